@@ -1,0 +1,190 @@
+"""Direction sets (the sampled light or view directions of a BTF) and angular interpolation weights.
+
+Directions are stored as polar angle theta (from the surface normal) and azimuth phi, in degrees.
+All neighbour searches work on 3-D unit vectors, so the pole (where phi is undefined), the
+phi = +-180 degree seam and directions below the last sampled ring need no special cases.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Literal
+
+import numpy as np
+
+from .errors import ParameterError
+
+Interp = Literal["nearest", "bilinear", "gaussian"]
+INTERPOLATIONS: tuple[str, ...] = ("nearest", "bilinear", "gaussian")
+#: Directions closer than this (radians) to a sample are that sample: interpolation returns it exactly.
+SNAP_RAD = 1e-6
+
+
+def unit_vectors(theta_deg: np.ndarray, phi_deg: np.ndarray) -> np.ndarray:
+    """(..., 3) unit vectors for polar angle theta and azimuth phi in degrees (z = normal)."""
+    t = np.radians(np.asarray(theta_deg, dtype=np.float64))
+    p = np.radians(np.asarray(phi_deg, dtype=np.float64))
+    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=-1)
+
+
+def angular_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Great-circle distance in radians between unit vectors; chord-based, exact near zero."""
+    chord = np.linalg.norm(np.asarray(a) - np.asarray(b), axis=-1)
+    return 2.0 * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
+
+
+@dataclass(frozen=True, eq=False)
+class DirectionSet:
+    """An ordered list of sampled directions; the index of a direction is its position here."""
+
+    name: str
+    theta_deg: np.ndarray
+    phi_deg: np.ndarray
+    _vectors: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        theta = np.asarray(self.theta_deg, dtype=np.float64).reshape(-1)
+        phi = np.asarray(self.phi_deg, dtype=np.float64).reshape(-1)
+        if theta.shape != phi.shape or theta.size == 0:
+            raise ParameterError(
+                f"direction set {self.name!r}: theta ({theta.size}) and phi ({phi.size}) "
+                "must be equally long and non-empty"
+            )
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
+            raise ParameterError(f"direction set {self.name!r}: non-finite angle")
+        if np.any(theta < 0) or np.any(theta > 90):
+            bad = int(np.flatnonzero((theta < 0) | (theta > 90))[0])
+            raise ParameterError(
+                f"direction set {self.name!r}: direction {bad} has theta {theta[bad]} degrees, "
+                "outside [0, 90]"
+            )
+        object.__setattr__(self, "theta_deg", theta)
+        object.__setattr__(self, "phi_deg", phi)
+        object.__setattr__(self, "_vectors", unit_vectors(theta, phi))
+
+    def __len__(self) -> int:
+        return int(self.theta_deg.size)
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, DirectionSet)
+            and len(self) == len(other)
+            and bool(np.all(angular_distance(self._vectors, other._vectors) < SNAP_RAD))
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def vectors(self) -> np.ndarray:
+        return self._vectors
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "theta_deg": self.theta_deg.tolist(), "phi_deg": self.phi_deg.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DirectionSet":
+        return cls(str(d.get("name", "custom")), np.asarray(d["theta_deg"]), np.asarray(d["phi_deg"]))
+
+    def index_of(self, theta_deg: float, phi_deg: float, tol_deg: float = 0.05) -> int | None:
+        """Index of the sample at (theta, phi), or None if no sample is within ``tol_deg``."""
+        d = angular_distance(self._vectors, unit_vectors(theta_deg, phi_deg))
+        i = int(np.argmin(d))
+        return i if d[i] <= np.radians(tol_deg) else None
+
+    def neighbours(self, theta_deg: np.ndarray, phi_deg: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``n`` nearest samples of each query, nearest first; ties broken by lower index.
+
+        Returns (indices (M, n), distances in radians (M, n)).
+        """
+        q = unit_vectors(np.atleast_1d(theta_deg), np.atleast_1d(phi_deg))
+        d = angular_distance(q[:, None, :], self._vectors[None, :, :])
+        n = min(n, len(self))
+        # Stable sort on distance keeps the lower index first among equal distances.
+        order = np.argsort(d, axis=1, kind="stable")[:, :n]
+        return order, np.take_along_axis(d, order, axis=1)
+
+    def spacing_rad(self) -> float:
+        """Mean distance from each sample to its nearest other sample (the set's angular resolution)."""
+        if len(self) < 2:
+            return float(np.pi / 2)
+        d = angular_distance(self._vectors[:, None, :], self._vectors[None, :, :])
+        np.fill_diagonal(d, np.inf)
+        return float(np.mean(d.min(axis=1)))
+
+    def weights(self, theta_deg: np.ndarray, phi_deg: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
+        """Interpolation indices and weights (each (M, n), weights summing to one) for queries.
+
+        ``nearest``: the nearest sample. ``bilinear``: the two nearest, weighted by inverse distance
+        (the seed's equation (1): alpha = d_s / (d_s + d_t)). ``gaussian``: the three nearest with
+        weights exp(-d^2 / (2 sigma^2)), sigma = half the set's mean sample spacing (the 3 x 3
+        light x view neighbourhood follows from applying it to both sets). A query within
+        ``SNAP_RAD`` of a sample gets exactly that sample.
+        """
+        n = {"nearest": 1, "bilinear": 2, "gaussian": 3}.get(method)
+        if n is None:
+            raise ParameterError(f"unknown interpolation {method!r}; choose one of {', '.join(INTERPOLATIONS)}")
+        idx, d = self.neighbours(theta_deg, phi_deg, n)
+        if method == "nearest" or idx.shape[1] == 1:
+            w = np.ones_like(d[:, :1])
+            idx = idx[:, :1]
+        elif method == "bilinear":
+            total = d[:, 0] + d[:, 1]
+            safe = np.where(total > 0, total, 1.0)
+            w = np.stack([d[:, 1] / safe, d[:, 0] / safe], axis=1)
+        else:
+            sigma = 0.5 * self.spacing_rad()
+            # Subtract the nearest distance before exponentiating: the same ratios, no underflow.
+            logw = -(d**2 - d[:, :1] ** 2) / (2.0 * sigma**2)
+            w = np.exp(logw)
+            w /= w.sum(axis=1, keepdims=True)
+        snap = d[:, 0] < SNAP_RAD
+        if np.any(snap):
+            w = w.copy()
+            w[snap] = 0.0
+            w[snap, 0] = 1.0
+        return idx, w
+
+
+def _rings(name: str, thetas: list[float], counts: list[int]) -> DirectionSet:
+    theta: list[float] = []
+    phi: list[float] = []
+    for t, c in zip(thetas, counts):
+        for j in range(c):
+            theta.append(t)
+            phi.append(360.0 * j / c if c > 1 else 0.0)
+    return DirectionSet(name, np.array(theta), np.array(phi))
+
+
+def _ubo2014() -> DirectionSet:
+    table = json.loads(resources.files("sparsebtf").joinpath("data/ubo2014.json").read_text())
+    return DirectionSet("ubo2014", np.array(table["theta_deg"]), np.array(table["phi_deg"]))
+
+
+#: Ring layout of UBO2014 (151 directions); the exact azimuths come from the shipped table.
+UBO2014_RINGS = ([0, 11, 23.5, 30, 37.5, 45, 52.5, 60, 67.5, 75], [1, 6, 12, 12, 12, 18, 18, 24, 24, 24])
+#: Ring layout of UBO2003 (81 directions), azimuths evenly spaced from 0.
+UBO2003_RINGS = ([0, 15, 30, 45, 60, 75], [1, 6, 12, 18, 20, 24])
+
+
+def builtin(name: str) -> DirectionSet:
+    """A named direction set: ``ubo2014`` (151) or ``ubo2003`` (81)."""
+    if name == "ubo2014":
+        return _ubo2014()
+    if name == "ubo2003":
+        return _rings("ubo2003", *UBO2003_RINGS)
+    raise ParameterError(f"unknown direction set {name!r}; built-in sets are ubo2014, ubo2003")
+
+
+def ring_set(name: str, thetas: list[float], counts: list[int]) -> DirectionSet:
+    """A set of rings of evenly spaced azimuths (for small test samplings and user layouts)."""
+    return _rings(name, thetas, counts)
+
+
+def match_builtin(ds: DirectionSet) -> DirectionSet:
+    """Return the built-in set equal to ``ds`` (same directions, same order), else ``ds`` itself."""
+    for name in ("ubo2014", "ubo2003"):
+        b = builtin(name)
+        if b == ds:
+            return b
+    return ds

@@ -1,0 +1,123 @@
+"""Dictionary ensembles: K orthonormal 4-D dictionaries per colour channel.
+
+A dictionary is four orthonormal factor matrices U1, U2 (the patch's two spatial axes), U3
+(light) and U4 (view); columns are atoms. An :class:`Ensemble` holds one channel's K
+dictionaries as four arrays of shape (K, n_j, n_j). The project format (``.sbens``) is a NumPy
+``.npz`` with ``format = "sparsebtf-ensemble"``, ``version``, ``channels`` and, per channel C and
+mode j, the float32 array ``C/U{j}`` of shape (K, n_j, n_j).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CorruptFileError, FormatError
+
+FORMAT = "sparsebtf-ensemble"
+VERSION = 1
+
+
+@dataclass
+class Ensemble:
+    """One channel's K dictionaries: ``factors[j][k]`` is mode j+1's matrix of dictionary k."""
+
+    factors: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+    def __post_init__(self) -> None:
+        fs = tuple(np.ascontiguousarray(f, dtype=np.float32) for f in self.factors)
+        if len(fs) != 4 or any(f.ndim != 3 or f.shape[1] != f.shape[2] for f in fs):
+            raise FormatError(f"an ensemble needs four (K, n, n) factor arrays, got {[f.shape for f in fs]}")
+        if len({f.shape[0] for f in fs}) != 1:
+            raise FormatError(f"factor arrays disagree on K: {[f.shape[0] for f in fs]}")
+        self.factors = fs  # type: ignore[assignment]
+
+    @property
+    def k(self) -> int:
+        return int(self.factors[0].shape[0])
+
+    @property
+    def dims(self) -> tuple[int, int, int, int]:
+        return tuple(int(f.shape[1]) for f in self.factors)  # type: ignore[return-value]
+
+    def rounded_float16(self) -> "Ensemble":
+        """The ensemble as the archive stores it (float16), back in float32 for computation."""
+        return Ensemble(tuple(f.astype(np.float16).astype(np.float32) for f in self.factors))  # type: ignore[arg-type]
+
+    def orthonormality_error(self) -> float:
+        """max |U^T U - I| over all factors, in float64."""
+        worst = 0.0
+        for f in self.factors:
+            f64 = f.astype(np.float64)
+            g = np.einsum("kia,kib->kab", f64, f64) - np.eye(f.shape[1])
+            worst = max(worst, float(np.abs(g).max()))
+        return worst
+
+    def select(self, keep: list[int]) -> "Ensemble":
+        return Ensemble(tuple(f[keep] for f in self.factors))  # type: ignore[arg-type]
+
+
+def random_orthonormal(rng: np.random.Generator, k: int, dims: tuple[int, ...]) -> Ensemble:
+    """K dictionaries of Haar-random orthonormal matrices (QR of Gaussians, sign-fixed)."""
+    mats = []
+    for n in dims:
+        g = rng.standard_normal((k, n, n))
+        q, r = np.linalg.qr(g)
+        q *= np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+        mats.append(q)
+    return Ensemble(tuple(mats))  # type: ignore[arg-type]
+
+
+def save_ensembles(path: str | Path, ensembles: dict[str, Ensemble]) -> Path:
+    path = Path(path)
+    arrays: dict[str, np.ndarray] = {
+        "format": np.array(FORMAT), "version": np.array(VERSION), "channels": np.array(list(ensembles)),
+    }
+    for c, e in ensembles.items():
+        for j, f in enumerate(e.factors):
+            arrays[f"{c}/U{j + 1}"] = f
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    return path
+
+
+def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["format"]) != FORMAT:
+                raise FormatError(f"{path}: not a sparsebtf ensemble file")
+            if int(z["version"]) > VERSION:
+                raise FormatError(f"{path}: ensemble format version {int(z['version'])} is newer than this sparsebtf")
+            return {str(c): Ensemble(tuple(z[f"{c}/U{j}"] for j in range(1, 5))) for c in z["channels"]}
+    except (OSError, KeyError, ValueError) as err:
+        if isinstance(err, FormatError):
+            raise
+        raise CorruptFileError(f"{path}: unreadable ensemble file ({err})") from err
+
+
+# -- the original implementation's released ensembles ---------------------------------------------
+def import_reference_mat(path: str | Path) -> Ensemble:
+    """``DictEnsOrth4D?.mat`` (MATLAB v7.3 / HDF5): ``DictDim{j}`` (K, n, n); U(:,:,k) = dataset[k].T."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as h:
+            return Ensemble(tuple(np.transpose(np.asarray(h[f"DictDim{j}"], dtype=np.float64), (0, 2, 1)) for j in range(1, 5)))
+    except (OSError, KeyError) as err:
+        raise FormatError(f"{path}: not a SparseBTF dictionary .mat file ({err})") from err
+
+
+def import_reference_bin(path: str | Path, k: int = 8, dims: tuple[int, ...] = (10, 10, 151, 151)) -> Ensemble:
+    """``DictEnsOrth4D?.bin``: float16, mode-major (all K U1, then U2, U3, U4), each column-major."""
+    raw = np.fromfile(path, dtype="<f2")
+    need = k * sum(n * n for n in dims)
+    if raw.size != need:
+        raise CorruptFileError(f"{path}: {raw.size * 2} bytes, expected {need * 2} for K={k} and dims {dims}")
+    mats, off = [], 0
+    for n in dims:
+        block = raw[off: off + k * n * n].reshape(k, n, n)  # C-order of a column-major matrix = U^T
+        mats.append(np.transpose(block, (0, 2, 1)).astype(np.float32))
+        off += k * n * n
+    return Ensemble(tuple(mats))  # type: ignore[arg-type]

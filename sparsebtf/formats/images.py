@@ -1,0 +1,308 @@
+"""Sets of angular images in a directory, ``.zip`` or ``.tar``, named as UBO2003/UTIA do.
+
+Names: ``tl{theta_l}_pl{phi_l}_tv{theta_v}_pv{phi_v}.{exr,png,jpg}`` in degrees (decimals
+allowed, ``_`` or space separators). EXR goes through the OpenEXR library (half or float RGB);
+8-bit images are read as sRGB and linearised. Archive members are never extracted by name:
+absolute paths and ``..`` are rejected, and member count, decompressed bytes and image size are
+capped before anything is decoded.
+"""
+from __future__ import annotations
+
+import io
+import re
+import tarfile
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+
+from ..btf import BTFMeta, Source, check_samples
+from ..directions import DirectionSet, match_builtin
+from ..errors import CorruptFileError, FormatError, InvalidDataError
+
+NAME_RE = re.compile(
+    r"tl[ _]?(?P<tl>-?\d+(?:\.\d+)?)[ _]+pl[ _]?(?P<pl>-?\d+(?:\.\d+)?)[ _]+"
+    r"tv[ _]?(?P<tv>-?\d+(?:\.\d+)?)[ _]+pv[ _]?(?P<pv>-?\d+(?:\.\d+)?)\.(?P<ext>exr|png|jpe?g)$",
+    re.IGNORECASE,
+)
+EXTENSIONS = (".exr", ".png", ".jpg", ".jpeg")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Caps applied before decoding (the service tightens them for uploads)."""
+
+    max_members: int = 200_000
+    max_total_bytes: int = 64 * 2**30
+    max_image_pixels: int = 8192 * 8192
+
+
+def srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float32)
+    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(v: np.ndarray) -> np.ndarray:
+    v = np.clip(np.asarray(v, dtype=np.float32), 0, 1)
+    return np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055).astype(np.float32)
+
+
+def _norm_phi(p: float) -> float:
+    p = (p + 180.0) % 360.0 - 180.0
+    return 180.0 if p == -180.0 else p
+
+
+class _Container:
+    """Uniform access to the members of a directory, zip or tar."""
+
+    def __init__(self, path: Path, limits: Limits):
+        self.path, self.limits = path, limits
+        self._zip = self._tar = None
+        if path.is_dir():
+            names = sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file())
+            sizes = {n: (path / n).stat().st_size for n in names}
+        elif zipfile.is_zipfile(path):
+            self._zip = zipfile.ZipFile(path)
+            infos = self._zip.infolist()
+            names = [i.filename for i in infos if not i.is_dir()]
+            sizes = {i.filename: i.file_size for i in infos}
+        elif tarfile.is_tarfile(path):
+            self._tar = tarfile.open(path)
+            members = [m for m in self._tar.getmembers() if m.isfile()]
+            names = [m.name for m in members]
+            sizes = {m.name: m.size for m in members}
+        else:
+            raise FormatError(f"{path}: neither a directory nor a zip or tar archive of images")
+        if len(names) > limits.max_members:
+            raise FormatError(f"{path}: {len(names)} members exceed the limit of {limits.max_members}")
+        for n in names:
+            pp = PurePosixPath(n.replace("\\", "/"))
+            if pp.is_absolute() or ".." in pp.parts:
+                raise FormatError(f"{path}: member {n!r} has an absolute or parent-relative path")
+        total = sum(sizes.values())
+        if total > limits.max_total_bytes:
+            raise FormatError(f"{path}: members decompress to {total} bytes, over the limit of {limits.max_total_bytes}")
+        self.names = names
+
+    def read(self, name: str) -> bytes:
+        if self._zip is not None:
+            return self._zip.read(name)
+        if self._tar is not None:
+            f = self._tar.extractfile(name)
+            assert f is not None
+            return f.read()
+        return (self.path / name).read_bytes()
+
+    def local_file(self, name: str) -> tuple[str, tempfile.TemporaryDirectory | None]:
+        """A path the OpenEXR library can open (it reads files only): the file, or a temp copy."""
+        if self._zip is None and self._tar is None:
+            return str(self.path / name), None
+        tmp = tempfile.TemporaryDirectory(prefix="sbtf-exr-")
+        p = Path(tmp.name) / "member.exr"
+        p.write_bytes(self.read(name))
+        return str(p), tmp
+
+    def close(self) -> None:
+        if self._zip is not None:
+            self._zip.close()
+        if self._tar is not None:
+            self._tar.close()
+
+
+def read_exr(path: str, where: str, limits: Limits) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        head = OpenEXR.File(path, header_only=True).header()
+        lo, hi = head["dataWindow"]
+        w, h = int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1)
+        if w * h > limits.max_image_pixels:
+            raise FormatError(f"{where}: EXR image of {w} x {h} pixels exceeds the limit of {limits.max_image_pixels}")
+        channels = OpenEXR.File(path, separate_channels=True).channels()
+    except FormatError:
+        raise
+    except Exception as err:  # the binding raises plain RuntimeError/OSError on bad files
+        raise CorruptFileError(f"{where}: unreadable EXR ({err})") from err
+    if not all(c in channels for c in "RGB"):
+        if "Y" in channels:
+            y = channels["Y"].pixels
+            return np.repeat(y[..., None], 3, axis=2).astype(np.float32)
+        raise FormatError(f"{where}: EXR has channels {sorted(channels)}, expected R, G, B")
+    return np.stack([channels[c].pixels for c in "RGB"], axis=-1).astype(np.float32)
+
+
+def read_8bit(data: bytes, where: str, limits: Limits) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            if im.width * im.height > limits.max_image_pixels:
+                raise FormatError(f"{where}: image of {im.width} x {im.height} exceeds the limit of {limits.max_image_pixels} pixels")
+            arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    except FormatError:
+        raise
+    except Exception as err:
+        raise CorruptFileError(f"{where}: unreadable image ({err})") from err
+    return srgb_to_linear(arr)
+
+
+class ImageSetSource:
+    """Reader over an image set; ``read_texels`` uses an angular-major scratch copy built once."""
+
+    def __init__(self, path: str | Path, limits: Limits = Limits()):
+        self.path = Path(path)
+        self.name = str(self.path)
+        self.limits = limits
+        self._c = _Container(self.path, limits)
+        entries: dict[tuple, str] = {}
+        for n in self._c.names:
+            m = NAME_RE.search(PurePosixPath(n).name)
+            if not m:
+                continue
+            key = (float(m["tl"]), _norm_phi(float(m["pl"])), float(m["tv"]), _norm_phi(float(m["pv"])))
+            if key in entries:
+                raise FormatError(f"{self.path}: duplicated angular image {key} ({entries[key]!r} and {n!r})")
+            entries[key] = n
+        if not entries:
+            raise FormatError(f"{self.path}: no member is named like tl{{theta}}_pl{{phi}}_tv{{theta}}_pv{{phi}}.exr|png|jpg")
+        light = self._directions({(k[0], k[1]) for k in entries}, "light")
+        view = self._directions({(k[2], k[3]) for k in entries}, "view")
+        self._files = np.empty((len(light), len(view)), dtype=object)
+        for (tl, pl, tv, pv), n in entries.items():
+            li, vi = light.index_of(tl, pl), view.index_of(tv, pv)
+            self._files[li, vi] = n
+        missing = [(l, v) for l in range(len(light)) for v in range(len(view)) if self._files[l, v] is None]
+        if missing:
+            l, v = missing[0]
+            raise FormatError(
+                f"{self.path}: {len(missing)} angular images missing, first: light {l} "
+                f"(theta {light.theta_deg[l]}, phi {light.phi_deg[l]}), view {v} "
+                f"(theta {view.theta_deg[v]}, phi {view.phi_deg[v]})"
+            )
+        first = self._load(0, 0)
+        self.meta = BTFMeta(first.shape[0], first.shape[1], light, view, {"format": "images"})
+        self._scratch: tempfile.TemporaryDirectory | None = None
+
+    @staticmethod
+    def _directions(pairs: set, what: str) -> DirectionSet:
+        ordered = sorted(pairs, key=lambda tp: (tp[0], tp[1] % 360.0))
+        ds = DirectionSet(f"images-{what}", np.array([p[0] for p in ordered]), np.array([p[1] for p in ordered]))
+        return match_builtin(ds)
+
+    def _load(self, light: int, view: int) -> np.ndarray:
+        name = self._files[light, view]
+        where = f"{self.path}:{name}"
+        if name.lower().endswith(".exr"):
+            local, tmp = self._c.local_file(name)
+            try:
+                img = read_exr(local, where, self.limits)
+            finally:
+                if tmp is not None:
+                    tmp.cleanup()
+        else:
+            img = read_8bit(self._c.read(name), where, self.limits)
+        if hasattr(self, "meta") and img.shape[:2] != (self.meta.height, self.meta.width):
+            raise InvalidDataError(
+                f"{where}: image is {img.shape[1]} x {img.shape[0]} but the first image is "
+                f"{self.meta.width} x {self.meta.height}"
+            )
+        check_samples(img, where, light=light, view=view)
+        return img
+
+    def angular_image(self, light: int, view: int) -> np.ndarray:
+        return self._load(light, view)
+
+    def _scratch_path(self) -> Path:
+        if self._scratch is None:
+            self._scratch = tempfile.TemporaryDirectory(prefix="sbtf-images-")
+            m = self.meta
+            p = Path(self._scratch.name) / "angular.npy"
+            mm = np.lib.format.open_memmap(p, "w+", np.float32, (m.n_light, m.n_view, m.height, m.width, 3))
+            for l in range(m.n_light):
+                for v in range(m.n_view):
+                    mm[l, v] = self._load(l, v)
+                mm.flush()
+            del mm
+        return Path(self._scratch.name) / "angular.npy"
+
+    def read_texels(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        mm = np.load(self._scratch_path(), mmap_mode="r")
+        try:
+            block = np.array(mm[:, :, y0:y1, x0:x1, :])
+        finally:
+            del mm
+        return block.transpose(2, 3, 0, 1, 4)
+
+    def close(self) -> None:
+        self._c.close()
+        if self._scratch is not None:
+            self._scratch.cleanup()
+
+
+def image_name(meta: BTFMeta, light: int, view: int, ext: str) -> str:
+    def f(x: float) -> str:
+        return f"{x:g}"
+
+    return (
+        f"tl{f(meta.light.theta_deg[light])}_pl{f(meta.light.phi_deg[light])}_"
+        f"tv{f(meta.view.theta_deg[view])}_pv{f(meta.view.phi_deg[view])}.{ext}"
+    )
+
+
+def write_exr(path: str | Path, rgb: np.ndarray, half: bool = False) -> None:
+    """An RGB EXR (ZIP-compressed scanlines) through the OpenEXR library."""
+    import OpenEXR
+
+    dt = np.float16 if half else np.float32
+    rgb = np.asarray(rgb)
+    chans = {c: np.ascontiguousarray(rgb[..., i], dtype=dt) for i, c in enumerate("RGB")}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, chans).write(str(path))
+
+
+def tonemap_png(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
+    """8-bit sRGB preview: exposure puts the 99th percentile at 1 unless given."""
+    rgb = np.asarray(rgb, dtype=np.float32)
+    if exposure is None:
+        p = float(np.percentile(rgb, 99)) if rgb.size else 1.0
+        exposure = 1.0 / p if p > 0 else 1.0
+    return (linear_to_srgb(rgb * exposure) * 255 + 0.5).astype(np.uint8)
+
+
+def write_png(path: str | Path, rgb: np.ndarray, exposure: float | None = None) -> None:
+    from PIL import Image
+
+    Image.fromarray(tonemap_png(rgb, exposure)).save(str(path))
+
+
+def write_image_set(source: Source, out: str | Path, ext: str = "exr", half: bool = False, progress=None) -> Path:
+    """Write every angular image of ``source`` into a directory, ``.zip`` or ``.tar``."""
+    out = Path(out)
+    m = source.meta
+    total = m.n_light * m.n_view
+    with tempfile.TemporaryDirectory(prefix="sbtf-write-") as tmp:
+        target = out if out.suffix.lower() not in (".zip", ".tar") else Path(tmp)
+        target.mkdir(parents=True, exist_ok=True)
+        names = []
+        for l in range(m.n_light):
+            for v in range(m.n_view):
+                name = image_name(m, l, v, ext)
+                img = source.angular_image(l, v)
+                if ext == "exr":
+                    write_exr(target / name, img, half)
+                else:
+                    write_png(target / name, img, exposure=1.0)
+                names.append(name)
+                if progress:
+                    progress(len(names), total)
+        if out.suffix.lower() == ".zip":
+            with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED) as z:
+                for n in names:
+                    z.write(target / n, n)
+        elif out.suffix.lower() == ".tar":
+            with tarfile.open(out, "w") as t:
+                for n in names:
+                    t.add(target / n, n)
+    return out

@@ -1,0 +1,133 @@
+"""NumPy ``.npy`` BTFs: an array (H, W, L, V, 3) plus a JSON sidecar naming the direction sets.
+
+The sidecar ``NAME.json`` beside ``NAME.npy`` holds ``{"light": SET, "view": SET}`` where SET is
+a built-in name (``"ubo2014"``) or ``{"theta_deg": [...], "phi_deg": [...]}``.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..btf import BTFMeta, Source
+from ..directions import DirectionSet, builtin
+from ..errors import CorruptFileError, FormatError
+
+SIGNATURE = b"\x93NUMPY"
+
+
+def _direction_set(spec: object, what: str, path: Path) -> DirectionSet:
+    if isinstance(spec, str):
+        return builtin(spec)
+    if isinstance(spec, dict) and "theta_deg" in spec and "phi_deg" in spec:
+        return DirectionSet.from_dict({"name": spec.get("name", what), **spec})
+    raise FormatError(f"{path}: sidecar entry {what!r} must be a set name or theta_deg/phi_deg lists")
+
+
+def npy_header(path: str | Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, fortran_order, dtype, data offset) of a .npy file, reading only its header."""
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(f, max_header_size=2**20)
+        return tuple(shape), bool(fortran), np.dtype(dtype), f.tell()
+
+
+def sidecar_path(path: Path) -> Path:
+    return path.with_suffix(".json")
+
+
+def sampling_for(n: int, path: Path, what: str) -> DirectionSet:
+    for name in ("ubo2014", "ubo2003"):
+        if len(builtin(name)) == n:
+            return builtin(name)
+    raise FormatError(
+        f"{path}: {n} {what} directions match no built-in set and there is no sidecar "
+        f"{sidecar_path(path).name} naming them"
+    )
+
+
+class NpySource:
+    """Lazy reader: each texel row segment is one ``pread``; no memory map is held."""
+
+    def __init__(self, path: str | Path, light: DirectionSet | None = None, view: DirectionSet | None = None):
+        self.path = Path(path)
+        self.name = str(self.path)
+        try:
+            shape, fortran, dtype, self._offset = npy_header(self.path)
+        except (ValueError, OSError) as err:
+            raise FormatError(f"{self.path}: not a readable .npy file ({err})") from err
+        self._file = open(self.path, "rb")
+        if fortran or len(shape) != 5 or shape[4] != 3:
+            raise FormatError(
+                f"{self.path}: expected a C-order array (H, W, L, V, 3), found shape {shape}"
+                + (" in Fortran order" if fortran else "")
+            )
+        if dtype.kind != "f":
+            raise FormatError(f"{self.path}: samples must be floating point, found {dtype}")
+        self.dtype = dtype
+        expected = self._offset + int(np.prod(shape)) * dtype.itemsize
+        size = os.fstat(self._file.fileno()).st_size
+        if size != expected:
+            raise CorruptFileError(
+                f"{self.path}: {size} bytes but the header's shape {shape} needs {expected} "
+                f"({'truncated' if size < expected else 'trailing bytes'} from byte offset {min(size, expected)})"
+            )
+        H, W, L, V, _ = shape
+        side = sidecar_path(self.path)
+        if light is None or view is None:
+            if side.exists():
+                spec = json.loads(side.read_text())
+                light = light or _direction_set(spec.get("light"), "light", side)
+                view = view or _direction_set(spec.get("view"), "view", side)
+            else:
+                light = light or sampling_for(L, self.path, "light")
+                view = view or sampling_for(V, self.path, "view")
+        if len(light) != L or len(view) != V:
+            raise FormatError(
+                f"{self.path}: array has {L} lights x {V} views but the direction sets have "
+                f"{len(light)} x {len(view)}"
+            )
+        self.meta = BTFMeta(H, W, light, view, {"format": "npy"})
+        self._texel = L * V * 3
+
+    def read_texels(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        W = self.meta.width
+        n = (x1 - x0) * self._texel
+        out = np.empty((y1 - y0, n), dtype=self.dtype)
+        for i, y in enumerate(range(y0, y1)):
+            off = self._offset + (y * W + x0) * self._texel * self.dtype.itemsize
+            os.preadv(self._file.fileno(), [memoryview(out[i]).cast("B")], off)
+        shape = (y1 - y0, x1 - x0, self.meta.n_light, self.meta.n_view, 3)
+        return out.reshape(shape).astype(np.float32, copy=False)
+
+    def angular_image(self, light: int, view: int) -> np.ndarray:
+        mm = np.load(self.path, mmap_mode="r")
+        try:
+            return np.array(mm[:, :, light, view, :], dtype=np.float32)
+        finally:
+            del mm
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def write_npy(source: Source, path: str | Path, dtype: str = "float32", progress=None) -> Path:
+    """Stream ``source`` into ``path`` (.npy) and its direction sidecar, one texel row at a time."""
+    path = Path(path)
+    m = source.meta
+    shape = (m.height, m.width, m.n_light, m.n_view, 3)
+    arr = np.lib.format.open_memmap(path, mode="w+", dtype=np.dtype(dtype), shape=shape)
+    del arr
+    offset = npy_header(path)[3]
+    row_bytes = m.width * m.n_light * m.n_view * 3 * np.dtype(dtype).itemsize
+    with open(path, "r+b") as f:
+        for y in range(m.height):
+            row = np.ascontiguousarray(source.read_texels(y, y + 1, 0, m.width), dtype=dtype)
+            os.pwrite(f.fileno(), row.data, offset + y * row_bytes)
+            if progress:
+                progress(y + 1, m.height)
+    sidecar_path(path).write_text(json.dumps({"light": m.light.to_dict(), "view": m.view.to_dict()}))
+    return path
