@@ -45,6 +45,14 @@ class Ensemble:
         """The ensemble as the archive stores it (float16), back in float32 for computation."""
         return Ensemble(tuple(f.astype(np.float16).astype(np.float32) for f in self.factors))  # type: ignore[arg-type]
 
+    def analysis(self) -> "Ensemble":
+        """Matrices A with A^T = U^-1, so projecting with A inverts decoding with U exactly.
+
+        For orthonormal U this is U itself; for the float16-rounded dictionaries an archive stores
+        (orthonormal only to ~5e-4) it removes that drift from the encode/decode round trip.
+        """
+        return Ensemble(tuple(np.linalg.inv(f.astype(np.float64)).transpose(0, 2, 1) for f in self.factors))  # type: ignore[arg-type]
+
     def orthonormality_error(self) -> float:
         """max |U^T U - I| over all factors, in float64."""
         worst = 0.0

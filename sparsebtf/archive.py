@@ -1,0 +1,239 @@
+"""The ``.sbtf`` archive: one memory-mappable file per compressed BTF.
+
+Layout::
+
+    b"SBTF" | u16 version | u16 0 | u64 header length | header (UTF-8 JSON) | sections ...
+
+The JSON header holds shapes, sampling directions, patch size and padding, the colour transform,
+any normalisation, per-channel tau/eps, and ``sections``: name -> [offset, nbytes, dtype, shape],
+offsets from the file start, each 64-byte aligned. Per channel C the sections are
+
+* ``C.U1`` .. ``C.U4``: the K dictionaries as float16 (K, n, n) - what decoding uses;
+* ``C.dictionary``: u8 per patch; ``C.count``: u16 per patch (u32 when tau > 65535);
+* ``C.locations``: 3 bytes per coefficient, the little-endian flat C-order index into the
+  (P, P, L, V) data point (4 bytes when the data point has more than 2^24 elements);
+* ``C.values``: float16 per coefficient, patch after patch, each patch in descending magnitude;
+* ``C.scale``: i8 per patch, a power-of-two exponent e with value = stored * 2^e, chosen so the
+  patch's largest coefficient lands in [2^14, 2^15): float16 never overflows and small kept
+  coefficients stay normal. It costs one byte per patch and channel, reported apart.
+
+Patches are in row-major order over the patch grid; the patch index (where each patch's
+coefficients start) is the prefix sum of the counts, built on open, so any patch decodes without
+touching the others.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .btf import BTFMeta
+from .ensemble import Ensemble
+from .errors import CorruptFileError, FormatError
+
+MAGIC = b"SBTF"
+VERSION = 1
+ALIGN = 64
+CHANNELS = ("Y", "U", "V")
+
+
+@dataclass
+class ChannelData:
+    """Encoded coefficients of one channel for all patches (float32 values, unscaled)."""
+
+    dictionary: np.ndarray
+    counts: np.ndarray
+    locations: np.ndarray
+    values: np.ndarray
+
+
+def scale_exponents(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Per-patch power-of-two exponents putting each patch's max |value| in [2^14, 2^15)."""
+    n = len(counts)
+    peak = np.zeros(n, np.float64)
+    if values.size:
+        owner = np.repeat(np.arange(n), counts)
+        np.maximum.at(peak, owner, np.abs(values.astype(np.float64)))
+    exp = np.zeros(n, np.int64)
+    pos = peak > 0
+    exp[pos] = np.floor(np.log2(peak[pos])).astype(np.int64) - 14
+    return np.clip(exp, -128, 127).astype(np.int8)
+
+
+def quantise(values: np.ndarray, counts: np.ndarray, exps: np.ndarray) -> np.ndarray:
+    """float16 values scaled by 2^-e (exact scaling: only the float16 rounding is lossy)."""
+    e = np.repeat(exps.astype(np.int64), counts)
+    return np.ldexp(values.astype(np.float64), -e).astype(np.float16)
+
+
+def dequantise(stored: np.ndarray, exps_per_value: np.ndarray) -> np.ndarray:
+    return np.ldexp(stored.astype(np.float32), exps_per_value.astype(np.int32)).astype(np.float32)
+
+
+def pack_locations(loc: np.ndarray, nbytes: int) -> np.ndarray:
+    loc = np.asarray(loc, dtype="<u4")
+    return loc.view(np.uint8).reshape(-1, 4)[:, :nbytes].reshape(-1).copy()
+
+
+def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
+    b = np.zeros((raw.size // nbytes, 4), np.uint8)
+    b[:, :nbytes] = np.asarray(raw).reshape(-1, nbytes)
+    return b.view("<u4").reshape(-1).astype(np.int64)
+
+
+def write_archive(path: str | Path, header: dict, ensembles: dict[str, Ensemble],
+                  channels: dict[str, ChannelData], normalisation: np.ndarray | None = None) -> Path:
+    """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added."""
+    path = Path(path)
+    data_elems = int(np.prod(header["data_point"]))
+    loc_bytes = 3 if data_elems <= 2**24 else 4
+    max_count = max((int(ch.counts.max()) if ch.counts.size else 0) for ch in channels.values())
+    count_dtype = "<u2" if max_count <= 0xFFFF else "<u4"
+    blobs: list[tuple[str, np.ndarray]] = []
+    for c in CHANNELS:
+        ens, ch = ensembles[c], channels[c]
+        for j, f in enumerate(ens.factors):
+            blobs.append((f"{c}.U{j + 1}", f.astype("<f2")))
+        exps = scale_exponents(ch.values, ch.counts)
+        blobs += [
+            (f"{c}.dictionary", ch.dictionary.astype(np.uint8)),
+            (f"{c}.count", ch.counts.astype(count_dtype)),
+            (f"{c}.locations", pack_locations(ch.locations, loc_bytes)),
+            (f"{c}.values", quantise(ch.values, ch.counts, exps).astype("<f2")),
+            (f"{c}.scale", exps),
+        ]
+    if normalisation is not None:
+        blobs.append(("normalisation", normalisation.astype("<f4")))
+    header = dict(header, format="sparsebtf-archive", version=VERSION, location_bytes=loc_bytes,
+                  count_dtype=count_dtype, channels=list(CHANNELS))
+    # Offsets depend on the header length, which depends on the offsets: iterate to a fixed point.
+    head_len = 0
+    for _ in range(8):
+        off = _align(16 + head_len)
+        sections = {}
+        for name, arr in blobs:
+            sections[name] = [off, int(arr.nbytes), arr.dtype.str, list(arr.shape)]
+            off = _align(off + arr.nbytes)
+        header["sections"] = sections
+        text = json.dumps(header, separators=(",", ":")).encode()
+        if len(text) == head_len:
+            break
+        head_len = len(text)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(MAGIC + struct.pack("<HHQ", VERSION, 0, len(text)) + text)
+        for name, arr in blobs:
+            f.seek(sections[name][0])
+            f.write(np.ascontiguousarray(arr).tobytes())
+        f.truncate(max(off, f.tell()))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _align(n: int) -> int:
+    return -(-n // ALIGN) * ALIGN
+
+
+class Archive:
+    """Read side: header parsed, sections memory-mapped, nothing decoded until asked."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        size = self.path.stat().st_size
+        with open(self.path, "rb") as f:
+            head = f.read(16)
+            if len(head) < 16 or head[:4] != MAGIC:
+                raise FormatError(f"{self.path}: not a .sbtf archive (first bytes {head[:4]!r})")
+            version, _, n = struct.unpack("<HHQ", head[4:])
+            if version > VERSION:
+                raise FormatError(f"{self.path}: archive version {version} is newer than this sparsebtf ({VERSION})")
+            if 16 + n > size:
+                raise CorruptFileError(f"{self.path}: header of {n} bytes runs past the end of the file ({size} bytes)")
+            try:
+                self.header = json.loads(f.read(n))
+            except ValueError as err:
+                raise CorruptFileError(f"{self.path}: header is not valid JSON ({err})") from err
+        for name, (off, nbytes, _, _) in self.header["sections"].items():
+            if off + nbytes > size:
+                raise CorruptFileError(f"{self.path}: section {name} at byte offset {off} runs past the end ({size} bytes)")
+        self._mm = np.memmap(self.path, dtype=np.uint8, mode="r")
+        h = self.header
+        self.meta = BTFMeta.from_dict(h["meta"])
+        self.patch = int(h["patch"])
+        self.rows, self.cols = int(h["rows"]), int(h["cols"])
+        self.dims = tuple(h["data_point"])
+        self.ensembles = {c: Ensemble(tuple(self.section(f"{c}.U{j}") for j in range(1, 5))) for c in CHANNELS}  # type: ignore[arg-type]
+        self.counts = {c: self.section(f"{c}.count").astype(np.int64) for c in CHANNELS}
+        self.starts = {c: np.concatenate([[0], np.cumsum(self.counts[c])]) for c in CHANNELS}
+        for c in CHANNELS:
+            nnz = int(self.starts[c][-1])
+            if self.section(f"{c}.values").size != nnz:
+                raise CorruptFileError(f"{self.path}: channel {c} counts sum to {nnz} but {self.section(f'{c}.values').size} values are stored")
+            d = self.section(f"{c}.dictionary")
+            if d.size and int(d.max()) >= self.ensembles[c].k:
+                bad = int(np.argmax(d >= self.ensembles[c].k))
+                raise CorruptFileError(f"{self.path}: channel {c} patch {bad} names dictionary {int(d[bad])} of {self.ensembles[c].k}")
+
+    def section(self, name: str) -> np.ndarray:
+        off, nbytes, dtype, shape = self.header["sections"][name]
+        return self._mm[off: off + nbytes].view(np.dtype(dtype)).reshape(shape)
+
+    @property
+    def n_patches(self) -> int:
+        return self.rows * self.cols
+
+    def normalisation(self) -> np.ndarray | None:
+        """(2, 3, L, V) mean and std per channel and angular image, or None."""
+        return self.section("normalisation") if "normalisation" in self.header["sections"] else None
+
+    def coefficients(self, c: str, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(dictionary, counts, flat locations, float32 values) of the given patches of channel c."""
+        patches = np.asarray(patches, dtype=np.int64)
+        starts, counts = self.starts[c], self.counts[c]
+        cnt = counts[patches]
+        idx = np.concatenate([np.arange(starts[p], starts[p] + counts[p]) for p in patches]) if patches.size else np.empty(0, np.int64)
+        idx = idx.astype(np.int64)
+        lb = int(self.header["location_bytes"])
+        raw = self.section(f"{c}.locations").reshape(-1, lb)[idx].reshape(-1)
+        locs = unpack_locations(raw, lb)
+        exps = np.repeat(self.section(f"{c}.scale")[patches].astype(np.int64), cnt)
+        vals = dequantise(self.section(f"{c}.values")[idx], exps)
+        if locs.size and int(locs.max()) >= int(np.prod(self.dims)):
+            raise CorruptFileError(f"{self.path}: channel {c} holds a coefficient location outside the data point")
+        return self.section(f"{c}.dictionary")[patches].astype(np.int64), cnt, locs, vals
+
+    def storage(self) -> dict:
+        """Bytes by section group: the paper's payload (dictionary index, count, locations,
+        values, float16 dictionaries) apart from the scales, the normalisation and the header."""
+        secs = self.header["sections"]
+
+        def total(suffix: str) -> int:
+            return sum(v[1] for k, v in secs.items() if k.endswith(suffix))
+
+        groups = {
+            "dictionary_index": total(".dictionary"),
+            "counts": total(".count"),
+            "locations": total(".locations"),
+            "values": total(".values"),
+            "dictionaries": sum(v[1] for k, v in secs.items() if ".U" in k),
+        }
+        payload = sum(groups.values())
+        extra = {"scales": total(".scale"), "normalisation": secs.get("normalisation", [0, 0])[1]}
+        size = self.path.stat().st_size
+        return {
+            "total_bytes": size,
+            "payload_bytes": payload,
+            "sections": groups,
+            "scales_bytes": extra["scales"],
+            "normalisation_bytes": extra["normalisation"],
+            "header_and_padding_bytes": size - payload - extra["scales"] - extra["normalisation"],
+        }
+
+    def close(self) -> None:
+        del self._mm

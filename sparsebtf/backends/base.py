@@ -1,0 +1,71 @@
+"""The backend contract: the few hot operations of Algorithms 1 and 2, nothing else.
+
+numpy (:mod:`.numpy_backend`) is complete and defines the results; OpenCL is the fast path and may
+decline a case by raising :class:`Declined`, in which case the caller runs numpy and says so.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..ensemble import Ensemble
+
+
+class Declined(Exception):
+    """A fast backend cannot handle this call (shape, device limit); numpy takes it."""
+
+
+@dataclass
+class Encoded:
+    """Algorithm 2's result for a batch of B data points of one channel.
+
+    ``dictionary`` (B,) chosen index; ``counts`` (B,) kept coefficients; ``tail`` (B,) discarded
+    energy (sum of squares, float64) of the chosen dictionary; ``locations`` (sum counts,) flat
+    C-order indices into the data point and ``values`` (sum counts,) float32, patch after patch,
+    each patch's coefficients in descending magnitude (ties: lower index first);
+    ``all_counts``/``all_tails`` (B, K) per dictionary.
+    """
+
+    dictionary: np.ndarray
+    counts: np.ndarray
+    tail: np.ndarray
+    locations: np.ndarray
+    values: np.ndarray
+    all_counts: np.ndarray
+    all_tails: np.ndarray
+
+
+class Backend(Protocol):
+    name: str
+
+    def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
+        """S[b, k] = X[b] x1 U1k^T x2 U2k^T x3 U3k^T x4 U4k^T; x (B, n1..n4) -> (B, K, n1..n4)."""
+        ...
+
+    def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
+        """Algorithm 2 for a batch: project, threshold each (b, k), choose, compact."""
+        ...
+
+    def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
+                    values: np.ndarray, ens: Ensemble) -> np.ndarray:
+        """Dense data points (B, n1..n4) from sparse coefficients (the inverse mode products)."""
+        ...
+
+
+def choose_dictionary(counts: np.ndarray, tails: np.ndarray, tau: int, rtol: float = 1e-6) -> np.ndarray:
+    """The membership rule of Algorithm 2, shared by every backend so the choice is identical.
+
+    Fewest coefficients wins; among equal counts (and when every dictionary hits tau) the lowest
+    discarded energy wins, energies within ``rtol`` of each other counting as equal so that
+    float32 summation order cannot flip a choice; remaining ties go to the lowest index.
+    """
+    counts = np.asarray(counts)
+    tails = np.asarray(tails, dtype=np.float64)
+    best_count = counts.min(axis=1, keepdims=True)
+    cand = counts == best_count
+    t = np.where(cand, tails, np.inf)
+    tmin = t.min(axis=1, keepdims=True)
+    near = cand & (t <= tmin + rtol * np.abs(tmin))
+    return np.argmax(near, axis=1).astype(np.int64)

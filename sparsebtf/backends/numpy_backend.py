@@ -1,0 +1,110 @@
+"""The numpy reference backend: mode products as large BLAS products, exact thresholding."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..ensemble import Ensemble
+from .base import Encoded, choose_dictionary
+
+
+def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
+                  out: np.ndarray | None = None) -> np.ndarray:
+    """x (B, n1, n2, n3, n4) times the four matrices (transposed for projection) along modes 1..4.
+
+    The two short spatial modes run together as one product with kron(U1, U2) (a 100 x 100
+    matrix for 10 x 10 patches: more flops than two 10 x 10 products but one efficient GEMM
+    instead of two memory-bound ones); mode 4 is one large GEMM and mode 3 a batched GEMM.
+    """
+    u1, u2, u3, u4 = mats
+    b, n1, n2, n3, n4 = x.shape
+    a12 = np.kron(u1, u2)
+    a12, a3, a4 = (a12.T, u3.T, u4) if transpose else (a12, u3, u4.T)
+    t = np.matmul(a12, x.reshape(b, n1 * n2, n3 * n4))             # modes 1 and 2
+    t = t.reshape(-1, n4) @ a4                                       # mode 4 (right product)
+    res = np.matmul(a3, t.reshape(b * n1 * n2, n3, n4), out=None if out is None else out.reshape(b * n1 * n2, n3, n4))
+    return res.reshape(b, n1, n2, n3, n4)
+
+
+def threshold(s: np.ndarray, tau: int, eps_sum: float) -> tuple[int, float, np.ndarray, np.ndarray]:
+    """Smallest count c <= tau whose discarded energy is <= eps_sum, for one coefficient tensor.
+
+    Returns (count, discarded energy, the tau candidate locations and their float32 values in
+    descending magnitude, lower index first among equals). The discarded energy is always a direct
+    float64 sum of the discarded squares, never total minus kept.
+    """
+    flat = s.reshape(-1)
+    sq = np.square(flat, dtype=np.float32)
+    n = flat.size
+    total = float(np.sum(sq, dtype=np.float64))
+    if total <= eps_sum or tau == 0:
+        return 0, total, np.empty(0, np.int64), np.empty(0, np.float32)
+    if tau >= n:
+        cand = np.arange(n)
+        rest = 0.0
+    else:
+        kth = np.partition(sq, n - tau)[n - tau]
+        above = np.flatnonzero(sq > kth)
+        ties = np.flatnonzero(sq == kth)[: tau - above.size]
+        cand = np.concatenate([above, ties])
+        keep = np.zeros(n, dtype=bool)
+        keep[cand] = True
+        rest = float(np.sum(sq, where=~keep, dtype=np.float64))
+    order = np.lexsort((cand, -sq[cand]))
+    cand = cand[order]
+    csq = sq[cand].astype(np.float64)
+    # tails[c] = rest + sum(csq[c:]) for c = 0..tau: a suffix sum of the discarded part only.
+    tails = rest + np.concatenate([np.cumsum(csq[::-1])[::-1], [0.0]])
+    ok = np.flatnonzero(tails <= eps_sum)
+    count = int(ok[0]) if ok.size else cand.size
+    return count, float(tails[count]), cand, flat[cand]
+
+
+class NumpyBackend:
+    name = "numpy"
+
+    def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        out = np.empty((x.shape[0], ens.k) + x.shape[1:], np.float32)
+        tmp = np.empty(x.shape, np.float32)
+        for k in range(ens.k):
+            out[:, k] = mode_products(x, tuple(f[k] for f in ens.factors), transpose=True, out=tmp)
+        return out
+
+    def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
+        s = self.project(x, ens)
+        b, k = s.shape[:2]
+        n = int(np.prod(s.shape[2:]))
+        eps_sum = eps * n
+        counts = np.zeros((b, k), np.int64)
+        tails = np.zeros((b, k), np.float64)
+        cands: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        for i in range(b):
+            for j in range(k):
+                c, t, loc, val = threshold(s[i, j], tau, eps_sum)
+                counts[i, j], tails[i, j] = c, t
+                cands[i, j] = (loc, val)
+        choice = choose_dictionary(counts, tails, tau)
+        chosen = counts[np.arange(b), choice]
+        locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
+        vals = [cands[i, int(choice[i])][1][: chosen[i]] for i in range(b)]
+        return Encoded(
+            dictionary=choice, counts=chosen, tail=tails[np.arange(b), choice],
+            locations=np.concatenate(locs).astype(np.int64) if b else np.empty(0, np.int64),
+            values=np.concatenate(vals).astype(np.float32) if b else np.empty(0, np.float32),
+            all_counts=counts, all_tails=tails,
+        )
+
+    def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
+                    values: np.ndarray, ens: Ensemble) -> np.ndarray:
+        b = len(counts)
+        dims = ens.dims
+        n = int(np.prod(dims))
+        s = np.zeros((b, n), np.float32)
+        rows = np.repeat(np.arange(b), counts)
+        s[rows, locations] = values
+        s = s.reshape((b,) + dims)
+        out = np.empty_like(s)
+        for k in np.unique(dictionary):
+            sel = np.flatnonzero(dictionary == k)
+            out[sel] = mode_products(s[sel], tuple(f[k] for f in ens.factors), transpose=False)
+        return out

@@ -1,0 +1,212 @@
+"""Algorithm 2 over a whole BTF: stream patches, encode every channel, write the archive."""
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .archive import CHANNELS, ChannelData, write_archive
+from .backends import Backend, Declined, NumpyBackend
+from .color import RGB_TO_YUV
+from .ensemble import Ensemble
+from .errors import ParameterError
+from .store import BTFStore
+
+#: The seed's SparseBTF(n) testing sparsities (tau_Y, tau_U, tau_V), storage-matched to n latents.
+PRESETS: dict[int, tuple[int, int, int]] = {
+    16: (308, 32, 32), 32: (885, 64, 64), 64: (2037, 128, 128), 128: (4617, 256, 256), 256: (9226, 512, 512),
+}
+DEFAULT_EPS = 1e-5
+
+
+@dataclass(frozen=True)
+class Params:
+    """Per-channel tau (coefficient cap) and eps (per-element MSE target) for Y, U, V."""
+
+    tau: tuple[int, int, int]
+    eps: tuple[float, float, float] = (DEFAULT_EPS,) * 3
+    normalise: bool = False
+    batch: int = 4
+
+    @classmethod
+    def make(cls, preset: int | None = None, tau: tuple[int, ...] | None = None,
+             eps: float | tuple[float, ...] = DEFAULT_EPS, normalise: bool = False, batch: int = 4) -> "Params":
+        if (preset is None) == (tau is None):
+            raise ParameterError("give exactly one of a preset (16, 32, 64, 128, 256) or tau for Y, U, V")
+        if preset is not None:
+            if preset not in PRESETS:
+                raise ParameterError(f"unknown preset {preset}; presets are {', '.join(map(str, PRESETS))}")
+            tau = PRESETS[preset]
+        assert tau is not None
+        tau = tuple(int(t) for t in tau)
+        if len(tau) == 1:
+            tau = tau * 3
+        eps_t = (float(eps),) * 3 if np.isscalar(eps) else tuple(float(e) for e in eps)  # type: ignore[arg-type]
+        if len(tau) != 3 or len(eps_t) != 3:
+            raise ParameterError("tau and eps take one value, or three (Y, U, V)")
+        if any(t < 0 for t in tau):
+            raise ParameterError(f"tau must be non-negative, got {tau}")
+        if any(not np.isfinite(e) or e < 0 for e in eps_t):
+            raise ParameterError(f"eps must be finite and non-negative, got {eps_t}")
+        if batch < 1:
+            raise ParameterError("batch must be at least 1")
+        return cls(tau, eps_t, normalise, batch)  # type: ignore[arg-type]
+
+    def check(self, data_point_elements: int) -> None:
+        big = [t for t in self.tau if t > data_point_elements]
+        if big:
+            raise ParameterError(f"tau {big[0]} is larger than the data point ({data_point_elements} coefficients)")
+
+
+def to_yuv(block: np.ndarray) -> np.ndarray:
+    """(n, 3, ...) RGB patches -> (3, n, ...) YUV float32."""
+    return np.tensordot(RGB_TO_YUV.astype(np.float32), block, axes=([1], [1]))
+
+
+def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
+    """(2, 3, L, V): per-channel, per-angular-image mean and std of YUV over all texels.
+
+    Two float64 passes (mean, then squared deviations) so the variance does not cancel.
+    Padded texels are excluded. A zero std is stored as 1 (that image is constant).
+    """
+    meta, P = store.meta, store.patch
+    valid = _valid_mask(store)
+    total = valid.sum()
+    mean = np.zeros((3, meta.n_light, meta.n_view))
+    for first, blk in store.iter_batches(batch):
+        w = valid[first: first + len(blk)]
+        mean += np.einsum("cnijlv,nij->clv", to_yuv(blk).astype(np.float64), w)
+    mean /= total
+    var = np.zeros_like(mean)
+    for first, blk in store.iter_batches(batch):
+        w = valid[first: first + len(blk)]
+        d = to_yuv(blk).astype(np.float64) - mean[:, None, None, None]
+        var += np.einsum("cnijlv,nij->clv", d * d, w)
+    std = np.sqrt(var / total)
+    std[std == 0] = 1.0
+    del P
+    return np.stack([mean, std]).astype(np.float32)
+
+
+def _valid_mask(store: BTFStore) -> np.ndarray:
+    """(n_patches, P, P): 1 for real texels, 0 for edge-replicated padding."""
+    P, m = store.patch, store.meta
+    yy = np.arange(store.rows * P).reshape(store.rows, P) < m.height
+    xx = np.arange(store.cols * P).reshape(store.cols, P) < m.width
+    return (yy[:, None, :, None] & xx[None, :, None, :]).reshape(-1, P, P).astype(np.float64)
+
+
+@dataclass
+class EncodeResult:
+    channels: dict[str, ChannelData]
+    tails: dict[str, np.ndarray]       # discarded energy per patch (float64)
+    seconds: float
+    backend: str
+    fallbacks: int
+
+
+def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params, backend: Backend,
+                 norm: np.ndarray | None = None, progress: Callable[[int, int], None] | None = None,
+                 checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None) -> EncodeResult:
+    """Encode every patch of every channel; batches already in ``checkpoint`` are reused.
+
+    Each finished batch is written to ``checkpoint`` atomically (temp file + rename), so a run
+    killed at any point resumes from the batches done and gives byte-identical results.
+    """
+    params.check(store.patch_values)
+    fallback = NumpyBackend()
+    fallbacks = 0
+    parts: dict[str, list] = {c: [] for c in CHANNELS}
+    t0 = time.perf_counter()
+    if checkpoint is not None:
+        checkpoint.mkdir(parents=True, exist_ok=True)
+    for first, blk in store.iter_batches(params.batch):
+        if cancelled is not None and cancelled():
+            raise InterruptedError("encoding cancelled")
+        ck = checkpoint / f"batch-{first:08d}.npz" if checkpoint is not None else None
+        if ck is not None and ck.exists():
+            with np.load(ck) as z:
+                for c in CHANNELS:
+                    parts[c].append(tuple(z[f"{c}.{f}"] for f in ("dictionary", "counts", "locations", "values", "tail")))
+        else:
+            yuv = to_yuv(blk)
+            if norm is not None:
+                yuv = (yuv - norm[0][:, None, None, None]) / norm[1][:, None, None, None]
+            saved = {}
+            for ci, c in enumerate(CHANNELS):
+                x = np.ascontiguousarray(yuv[ci])
+                try:
+                    enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
+                except Declined:
+                    fallbacks += 1
+                    enc = fallback.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
+                part = (enc.dictionary.astype(np.int64), enc.counts.astype(np.int64),
+                        enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64))
+                parts[c].append(part)
+                for f, a in zip(("dictionary", "counts", "locations", "values", "tail"), part):
+                    saved[f"{c}.{f}"] = a
+            if ck is not None:
+                tmp = ck.with_name(ck.name + ".tmp")
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **saved)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, ck)
+        if progress:
+            progress(min(first + params.batch, store.n_patches), store.n_patches)
+    channels, tails = {}, {}
+    for c in CHANNELS:
+        cols = list(zip(*parts[c]))
+        channels[c] = ChannelData(*(np.concatenate(col) for col in cols[:4]))
+        tails[c] = np.concatenate(cols[4])
+    return EncodeResult(channels, tails, time.perf_counter() - t0, backend.name, fallbacks)
+
+
+def archive_header(store: BTFStore, params: Params, ensembles: dict[str, Ensemble], result: EncodeResult) -> dict:
+    n = store.patch_values
+    return {
+        "meta": store.meta.to_dict(),
+        "patch": store.patch,
+        "rows": store.rows,
+        "cols": store.cols,
+        "padding": [store.rows * store.patch - store.meta.height, store.cols * store.patch - store.meta.width],
+        "data_point": [store.patch, store.patch, store.meta.n_light, store.meta.n_view],
+        "color": {"space": "YUV (BT.601 analog)", "rgb_to_yuv": RGB_TO_YUV.tolist()},
+        "normalised": params.normalise,
+        "params": asdict(params),
+        "dictionaries": {c: ensembles[c].k for c in CHANNELS},
+        "encode": {
+            "backend": result.backend,
+            "seconds": result.seconds,
+            "fallback_batches": result.fallbacks,
+            "coefficient_mse": {c: float(result.tails[c].sum() / (n * store.n_patches)) for c in CHANNELS},
+        },
+    }
+
+
+def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], params: Params,
+             backend: Backend, progress: Callable[[int, int], None] | None = None,
+             checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None) -> Path:
+    """Store -> ``.sbtf``. Encoding inverts the float16-rounded dictionaries the archive stores
+    (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes."""
+    for c in CHANNELS:
+        if c not in ensembles:
+            raise ParameterError(f"the ensemble has no dictionaries for channel {c}")
+        if ensembles[c].dims != (store.patch, store.patch, store.meta.n_light, store.meta.n_view):
+            raise ParameterError(
+                f"channel {c} dictionaries are {ensembles[c].dims} but the data points are "
+                f"{(store.patch, store.patch, store.meta.n_light, store.meta.n_view)}"
+            )
+        if ensembles[c].k > 256:
+            raise ParameterError(f"channel {c} has {ensembles[c].k} dictionaries; the archive's 1-byte index allows 256")
+    ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
+    norm = normalisation_stats(store, params.batch) if params.normalise else None
+    analysis = {c: ens16[c].analysis() for c in CHANNELS}
+    result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
+    header = archive_header(store, params, ens16, result)
+    return write_archive(out, header, ens16, result.channels, norm)
+
