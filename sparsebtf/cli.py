@@ -1,0 +1,377 @@
+"""The ``sparsebtf`` command line. Errors print one line and exit non-zero (``--debug``: traceback)."""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from . import directions
+from .errors import ParameterError, SparseBTFError
+
+
+# -- helpers --------------------------------------------------------------------------------------
+class Bar:
+    """A tqdm progress bar on stderr, silent with --json or when stderr is not a terminal in CI."""
+
+    def __init__(self, desc: str, enabled: bool):
+        self.desc, self.enabled, self._bar = desc, enabled and sys.stderr.isatty(), None
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=self.desc, unit="patch" if "patch" in self.desc else "it", file=sys.stderr, leave=False)
+        self._bar.n = done
+        self._bar.refresh()
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+def parse_sampling(spec: str) -> directions.DirectionSet:
+    """``ubo2014``, ``ubo2003``, ``rings:T1/T2/..:N1/N2/..`` or a JSON file with theta_deg/phi_deg."""
+    if spec.startswith("rings:"):
+        try:
+            _, th, ns = spec.split(":")
+            return directions.ring_set("rings", [float(t) for t in th.split("/")], [int(n) for n in ns.split("/")])
+        except ValueError as err:
+            raise ParameterError(f"bad --sampling {spec!r}: expected rings:THETA/THETA/..:COUNT/COUNT/..") from err
+    if spec.endswith(".json"):
+        return directions.DirectionSet.from_dict(json.loads(Path(spec).read_text()))
+    return directions.builtin(spec)
+
+
+def parse_ints(text: str, n: int | None = None, what: str = "value") -> tuple[int, ...]:
+    try:
+        vals = tuple(int(v) for v in text.split(","))
+    except ValueError as err:
+        raise ParameterError(f"bad {what} {text!r}: expected comma-separated integers") from err
+    if n is not None and len(vals) != n:
+        raise ParameterError(f"bad {what} {text!r}: expected {n} comma-separated integers")
+    return vals
+
+
+@contextlib.contextmanager
+def opened_store(path: str, patch: int, show: bool, workdir: str | None = None) -> Iterator:
+    """A working store for ``path``: the store itself, or a temporary one ingested from any format."""
+    from .formats import detect, open_source
+    from .store import BTFStore, ingest
+
+    if detect(path).name == "store":
+        st = BTFStore(path)
+        if st.patch != patch:
+            raise ParameterError(f"store {path} uses {st.patch} x {st.patch} patches, not {patch}")
+        yield st
+        st.close()
+        return
+    tmp = tempfile.mkdtemp(prefix="sbtf-store-", dir=workdir)
+    try:
+        src = open_source(path)
+        bar = Bar("ingest patches", show)
+        st = ingest(src, Path(tmp) / "store", patch, bar)
+        bar.close()
+        src.close()
+        yield st
+        st.close()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def emit(obj: dict, as_json: bool, text: str | None = None) -> None:
+    print(json.dumps(obj, indent=2) if as_json or text is None else text)
+
+
+# -- commands -------------------------------------------------------------------------------------
+def cmd_synth(a: argparse.Namespace) -> None:
+    from .formats import write
+    from .synth import SynthSource
+
+    light = parse_sampling(a.sampling)
+    view = parse_sampling(a.view_sampling) if a.view_sampling else light
+    src = SynthSource(a.material, a.size, light, view, seed=a.seed)
+    bar = Bar("synth", not a.json)
+    out = write(src, a.out, progress=bar)
+    bar.close()
+    m = src.meta
+    emit({"out": str(out), "height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view}, a.json,
+         f"wrote {out}: {m.width} x {m.height} texels, {m.n_light} lights x {m.n_view} views ({a.material}, seed {a.seed})")
+
+
+def cmd_convert(a: argparse.Namespace) -> None:
+    from .formats import open_source, write
+
+    src = open_source(a.input)
+    bar = Bar("convert", not a.json)
+    out = write(src, a.output, progress=bar)
+    bar.close()
+    emit({"out": str(out)}, a.json, f"wrote {out}")
+
+
+def _train_ensembles(store, k: int, sparsity: int, samples: int, seed: int, budget: float | None,
+                     max_outer: int, show: bool, backend) -> tuple[dict, dict]:
+    from .ensemble import Ensemble  # noqa: F401  (type only)
+    from .train import TrainConfig, sample_points, train
+
+    pts = sample_points([store], samples, seed)
+    ens, traces = {}, {}
+    for c, x in pts.items():
+        bar = Bar(f"train {c}", show)
+        cfg = TrainConfig(k=k, sparsity=min(sparsity, int(np.prod(x.shape[1:]))), seed=seed,
+                          time_budget=budget, max_outer=max_outer)
+        res = train(x, cfg, backend, progress=lambda r, b=bar, m=cfg.max_outer: b(r["outer"] + 1, m))
+        bar.close()
+        ens[c] = res.ensemble
+        traces[c] = {"stopped": res.stopped, "trace": res.trace}
+    return ens, traces
+
+
+def cmd_train(a: argparse.Namespace) -> None:
+    from .backends import get_backend
+    from .ensemble import save_ensembles
+    from .train import TrainConfig, sample_points, train
+    from contextlib import ExitStack
+
+    backend = get_backend(a.backend)
+    with ExitStack() as stack:
+        stores = [stack.enter_context(opened_store(p, a.patch, not a.json)) for p in a.inputs]
+        pts = sample_points(stores, a.samples, a.seed)
+        ens, info = {}, {}
+        for c, x in pts.items():
+            bar = Bar(f"train {c}", not a.json)
+            cfg = TrainConfig(k=a.dictionaries, sparsity=min(a.train_sparsity, int(np.prod(x.shape[1:]))),
+                              seed=a.seed, time_budget=a.time_budget, max_outer=a.max_outer)
+            res = train(x, cfg, backend, progress=lambda r, b=bar, m=cfg.max_outer: b(r["outer"] + 1, m))
+            bar.close()
+            ens[c] = res.ensemble
+            info[c] = {"stopped": res.stopped, "iterations": len(res.trace),
+                       "objective": res.trace[-1]["objective"] if res.trace else None,
+                       "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=a.dictionaries).tolist()}
+    save_ensembles(a.output, ens)
+    emit({"out": a.output, "channels": info}, a.json, f"wrote {a.output}: K={a.dictionaries} per channel; " +
+         "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()))
+
+
+def cmd_compress(a: argparse.Namespace) -> None:
+    from .archive import Archive
+    from .backends import get_backend
+    from .compress import Params, compress
+    from .ensemble import load_ensembles
+
+    tau = parse_ints(a.tau, 3, "--tau") if a.tau else None
+    params = Params.make(preset=a.preset if tau is None else None, tau=tau, eps=a.eps, normalise=a.normalise, batch=a.batch)
+    backend = get_backend(a.backend)
+    with opened_store(a.input, a.patch, not a.json, a.workdir) as st:
+        params.check(st.patch_values)
+        if a.ensemble:
+            ens = load_ensembles(a.ensemble)
+        else:
+            ens, _ = _train_ensembles(st, a.dictionaries, a.train_sparsity, a.samples, a.seed, a.time_budget,
+                                      a.max_outer, not a.json, backend)
+        bar = Bar("encode patches", not a.json)
+        out = compress(st, a.output, ens, params, backend, bar)
+        bar.close()
+    s = Archive(out).storage()
+    emit({"out": str(out), "storage": s}, a.json, f"wrote {out}: {s['total_bytes']} bytes ({backend.name} backend)")
+
+
+def _crop(text: str | None) -> tuple[int, int, int, int] | None:
+    return parse_ints(text, 4, "--crop") if text else None  # type: ignore[return-value]
+
+
+def cmd_decompress(a: argparse.Namespace) -> None:
+    from .decode import Decoder
+    from .formats import write
+    from .formats.images import write_exr, write_png
+
+    dec = Decoder(a.archive)
+    crop = _crop(a.crop)
+    single = a.light is not None or a.theta_l is not None
+    if single:
+        if a.light is not None:
+            if a.view is None:
+                raise ParameterError("--light needs --view")
+            img = dec.angular_image(a.light, a.view, crop)
+        else:
+            if None in (a.phi_l, a.theta_v, a.phi_v):
+                raise ParameterError("directions need all of --theta-l --phi-l --theta-v --phi-v")
+            img = dec.interpolated_image(a.theta_l, a.phi_l, a.theta_v, a.phi_v, a.interp, crop)
+        out = Path(a.output)
+        if out.suffix.lower() == ".exr":
+            write_exr(out, img, half=a.half)
+        elif out.suffix.lower() == ".png":
+            write_png(out, img)
+        elif out.suffix.lower() == ".npy":
+            np.save(out, img)
+        else:
+            raise ParameterError(f"{out}: a single angular image is written as .exr, .png or .npy")
+        emit({"out": str(out), "shape": list(img.shape)}, a.json, f"wrote {out}: {img.shape[1]} x {img.shape[0]}")
+        return
+    if crop is not None:
+        raise ParameterError("--crop applies to one angular image (--light/--view or directions)")
+    bar = Bar("decode", not a.json)
+    out = write(dec, a.output, progress=bar)
+    bar.close()
+    emit({"out": str(out)}, a.json, f"wrote {out}")
+
+
+def cmd_info(a: argparse.Namespace) -> None:
+    from .archive import Archive
+
+    arc = Archive(a.archive)
+    h = arc.header
+    m = arc.meta
+    s = arc.storage()
+    raw = m.n_samples * 2  # half floats, as UBO2014 ships
+    counts = {c: {"mean": float(arc.counts[c].mean()), "max": int(arc.counts[c].max())} for c in ("Y", "U", "V")}
+    n = max(1, h["params"]["tau"][0] // 1)
+    info = {
+        "storage": s,
+        "shape": {"height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view, "patch": arc.patch},
+        "params": h["params"],
+        "coefficients": counts,
+        "raw_half_bytes": raw,
+        "compression_ratio": raw / s["total_bytes"],
+        "bits_per_sample": 8 * s["total_bytes"] / m.n_samples,
+        "encode": h.get("encode", {}),
+    }
+    del n
+    text = (f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
+            f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
+            f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
+            f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample")
+    emit(info, a.json, text)
+
+
+def cmd_report(a: argparse.Namespace) -> None:
+    from .archive import Archive
+    from .decode import Decoder
+    from .metrics import evaluate
+
+    arc = Archive(a.archive)
+    with opened_store(a.reference, arc.patch, not a.json) as st:
+        res = evaluate(Decoder(arc), st, pca=not a.no_pca)
+    res["storage"] = arc.storage()
+    text = (f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  PU2-PSNR {res['pu2_psnr']:.2f} dB"
+            + (f"  sigma vs PCA {res['sigma_pca']:.3f}" if "sigma_pca" in res else ""))
+    emit(res, a.json, text)
+
+
+def cmd_import_reference(a: argparse.Namespace) -> None:
+    from .ensemble import import_reference_bin, import_reference_mat, save_ensembles
+
+    ens = {}
+    for c, p in zip("YUV", a.files):
+        ens[c] = import_reference_mat(p) if p.endswith(".mat") else import_reference_bin(p)
+    save_ensembles(a.output, ens)
+    emit({"out": a.output, "orthonormality_error": {c: e.orthonormality_error() for c, e in ens.items()}}, a.json,
+         f"wrote {a.output}: K={ens['Y'].k}, dims {ens['Y'].dims}")
+
+
+# -- parser ---------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sparsebtf", description="SparseBTF compression of bidirectional texture functions")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def add(name: str, fn, help: str) -> argparse.ArgumentParser:
+        sp = sub.add_parser(name, help=help, description=help)
+        sp.add_argument("--json", action="store_true", help="machine-readable output")
+        sp.set_defaults(fn=fn)
+        return sp
+
+    s = add("synth", cmd_synth, "write a synthetic material")
+    s.add_argument("out")
+    s.add_argument("--material", default="leather", help="fabric, leather, metal, uniform")
+    s.add_argument("--size", type=int, default=40)
+    s.add_argument("--sampling", default="ubo2014", help="ubo2014, ubo2003, rings:T/T:N/N or a JSON file")
+    s.add_argument("--view-sampling", default=None)
+    s.add_argument("--seed", type=int, default=0)
+
+    s = add("convert", cmd_convert, "convert between BTF formats (.btf, .npy, directory/.zip/.tar of images)")
+    s.add_argument("input")
+    s.add_argument("output")
+
+    def training_args(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--dictionaries", "-K", type=int, default=8)
+        sp.add_argument("--train-sparsity", type=int, default=885)
+        sp.add_argument("--samples", type=int, default=64, help="training patches drawn")
+        sp.add_argument("--time-budget", type=float, default=None, help="seconds of training per channel")
+        sp.add_argument("--max-outer", type=int, default=12, help="annealing steps (beta doublings)")
+        sp.add_argument("--seed", type=int, default=0)
+
+    s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
+    s.add_argument("inputs", nargs="+")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--patch", type=int, default=10)
+    s.add_argument("--backend", default=None)
+    training_args(s)
+
+    s = add("compress", cmd_compress, "compress a BTF into a .sbtf archive (Algorithm 2)")
+    s.add_argument("input")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--preset", type=int, default=32)
+    s.add_argument("--tau", default=None, help="Y,U,V coefficient caps (overrides --preset)")
+    s.add_argument("--eps", type=float, default=1e-5, help="per-element MSE target")
+    s.add_argument("--ensemble", default=None, help="dictionary file; without it one is trained first")
+    s.add_argument("--backend", default=None, help="numpy or opencl (default: SPARSEBTF_BACKEND, else best)")
+    s.add_argument("--patch", type=int, default=10)
+    s.add_argument("--normalise", action="store_true", help="per-angular-image mean/std normalisation")
+    s.add_argument("--batch", type=int, default=4)
+    s.add_argument("--workdir", default=None, help="where the temporary working store goes")
+    training_args(s)
+
+    s = add("decompress", cmd_decompress, "decode a whole BTF or one angular image")
+    s.add_argument("archive")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--light", type=int)
+    s.add_argument("--view", type=int)
+    for n in ("theta-l", "phi-l", "theta-v", "phi-v"):
+        s.add_argument(f"--{n}", type=float)
+    s.add_argument("--interp", default="gaussian", choices=directions.INTERPOLATIONS)
+    s.add_argument("--crop", default=None, help="x,y,w,h")
+    s.add_argument("--half", action="store_true", help="half-float EXR")
+
+    s = add("info", cmd_info, "storage breakdown of an archive")
+    s.add_argument("archive")
+
+    s = add("report", cmd_report, "reconstruction error against a reference BTF")
+    s.add_argument("archive")
+    s.add_argument("--reference", required=True)
+    s.add_argument("--no-pca", action="store_true")
+
+    s = add("import-reference", cmd_import_reference, "import the original SparseBTF dictionaries (Y U V files)")
+    s.add_argument("files", nargs=3, metavar="FILE", help="DictEnsOrth4D{Y,U,V}.mat or .bin")
+    s.add_argument("-o", "--output", required=True)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.fn(args)
+    except SparseBTFError as err:
+        if args.debug:
+            raise
+        print(f"sparsebtf: error: {err}", file=sys.stderr)
+        return 2
+    except (OSError, MemoryError) as err:
+        if args.debug:
+            raise
+        print(f"sparsebtf: error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

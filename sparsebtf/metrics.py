@@ -1,0 +1,136 @@
+"""Reconstruction error: MSE, PSNR, PU-PSNR, log MSE, per angular image, and the PCA baseline.
+
+* PSNR: peak = the reference's largest sample (overall, or of each angular image for the
+  per-image figures), in linear RGB.
+* PU2-PSNR: PSNR after the perceptually uniform encoding of Aydin, Mantiuk and Seidel (2008), here
+  in the closed form later fitted to it (PU21, Mantiuk and Azimi 2021, 'banding_glare'), since
+  the 2008 lookup table is not available; peak = the encoding of 10,000 cd/m^2. Luminance scaling:
+  the reference's 99th-percentile luminance is mapped to 100 cd/m^2 (display white).
+* sigma = e / e_PCA: the seed's error ratio against a truncated SVD of the texel x angle matrix
+  per YUV channel, its factors stored as float16, at the archive's payload size.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .archive import CHANNELS
+from .color import RGB_TO_YUV, YUV_TO_RGB
+from .compress import _valid_mask, to_yuv
+from .decode import Decoder
+from .errors import ParameterError
+from .store import BTFStore
+
+_PU21 = (0.353487901, 0.3734658629, 8.277049286e-05, 0.9062562627, 0.09150303166, 0.9099517204, 596.3148142)
+PU_PEAK_CDM2 = 10000.0
+
+
+def pu_encode(lum_cdm2: np.ndarray) -> np.ndarray:
+    p = _PU21
+    y = np.clip(np.asarray(lum_cdm2, dtype=np.float64), 0.005, PU_PEAK_CDM2)
+    return p[6] * (((p[0] + p[1] * y ** p[3]) / (1 + p[2] * y ** p[3])) ** p[4] - p[5])
+
+
+def psnr(mse: np.ndarray | float, peak: np.ndarray | float) -> np.ndarray:
+    mse = np.asarray(mse, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        return np.where(mse > 0, 10 * np.log10(np.asarray(peak, dtype=np.float64) ** 2 / np.where(mse > 0, mse, 1)), np.inf)
+
+
+def _quartiles(v: np.ndarray) -> dict:
+    v = v[np.isfinite(v)] if np.isfinite(v).any() else v
+    q = np.percentile(v, [0, 25, 50, 75, 100])
+    return dict(zip(("min", "p25", "median", "p75", "max"), map(float, q)))
+
+
+def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = True) -> dict:
+    """All error figures of ``decoder`` against the reference store, streamed patch batch by batch."""
+    a = decoder.archive
+    if reference.shape != (a.rows, a.cols, 3, a.patch, a.patch, a.dims[2], a.dims[3]):
+        raise ParameterError(f"reference {reference.path} has shape {reference.shape}, unlike the archive")
+    valid = _valid_mask(reference)
+    L, V = a.dims[2], a.dims[3]
+    n_tex = float(valid.sum())
+    white = _white_luminance(reference)
+    sq_rgb = np.zeros((L, V))
+    sq_yuv = np.zeros(3)
+    sq_pu = np.zeros((L, V))
+    peak_img = np.zeros((L, V))
+    sq_log = 0.0
+    for first, ref in reference.iter_batches(batch):
+        ids = np.arange(first, first + len(ref))
+        dec = decoder.patches(ids)
+        w = valid[first: first + len(ref)][:, None, :, :, None, None]
+        d = (dec.astype(np.float64) - ref) * w
+        sq_rgb += (d * d).sum(axis=(0, 1, 2, 3))
+        dy = to_yuv(dec) - to_yuv(ref)
+        sq_yuv += np.einsum("cnijlv,nij->c", dy.astype(np.float64) ** 2, valid[first: first + len(ref)])
+        peak_img = np.maximum(peak_img, (ref * w).max(axis=(0, 1, 2, 3)))
+        lum_r = np.tensordot(RGB_TO_YUV[0], ref, axes=([0], [1])) * (100.0 / white)
+        lum_d = np.tensordot(RGB_TO_YUV[0], dec, axes=([0], [1])) * (100.0 / white)
+        dp = (pu_encode(lum_d) - pu_encode(lum_r)) * valid[first: first + len(ref)][:, :, :, None, None]
+        sq_pu += (dp * dp).sum(axis=(0, 1, 2))
+        lg = (np.log(np.maximum(dec, 0) + 1e-5) - np.log(ref + 1e-5)) * w
+        sq_log += float((lg * lg).sum())
+    mse_img = sq_rgb / (n_tex * 3)
+    mse = float(sq_rgb.sum() / (n_tex * 3 * L * V))
+    pu_mse_img = sq_pu / n_tex
+    pu_peak = float(pu_encode(PU_PEAK_CDM2))
+    out = {
+        "mse": mse,
+        "psnr": float(psnr(mse, peak_img.max())),
+        "pu2_psnr": float(psnr(pu_mse_img.mean(), pu_peak)),
+        "log_mse": float(sq_log / (n_tex * 3 * L * V)),
+        "mse_yuv": {c: float(sq_yuv[i] / (n_tex * L * V)) for i, c in enumerate(CHANNELS)},
+        "per_image": {
+            "mse": _quartiles(mse_img.reshape(-1)),
+            "psnr": _quartiles(psnr(mse_img, peak_img).reshape(-1)),
+            "pu2_psnr": _quartiles(psnr(pu_mse_img, pu_peak).reshape(-1)),
+        },
+        "peak": float(peak_img.max()),
+        "white_luminance": white,
+    }
+    if pca:
+        base = pca_baseline(reference, a.storage()["payload_bytes"])
+        out["pca"] = base
+        out["sigma_pca"] = mse / base["mse"] if base["mse"] > 0 else float("inf")
+    return out
+
+
+def _white_luminance(store: BTFStore) -> float:
+    """99th percentile of reference luminance over a seeded sample of samples."""
+    rng = np.random.default_rng(0)
+    picks = rng.choice(store.n_patches, size=min(store.n_patches, 32), replace=False)
+    lum = [np.tensordot(RGB_TO_YUV[0], store.read_patches(int(p), 1)[0], axes=([0], [0])).reshape(-1)[::7] for p in picks]
+    w = float(np.percentile(np.concatenate(lum), 99))
+    return w if w > 0 else 1.0
+
+
+def pca_baseline(store: BTFStore, budget_bytes: int, max_bytes: int = 2**30) -> dict:
+    """MSE of a truncated SVD per YUV channel with float16 factors using ``budget_bytes`` in all.
+
+    The texel x angle matrix of each channel is held in memory (refused above ``max_bytes``).
+    Components are shared out equally between channels: n = budget / (3 * 2 * (T + A)).
+    """
+    m = store.meta
+    T, A = m.height * m.width, m.n_light * m.n_view
+    if T * A * 3 * 4 > max_bytes:
+        raise ParameterError(f"PCA baseline needs {T * A * 12} bytes in memory, over the {max_bytes} limit")
+    n = max(1, int(budget_bytes // (3 * 2 * (T + A))))
+    n = min(n, T, A)
+    full = store.read_texels(0, m.height, 0, m.width).reshape(T, A, 3).astype(np.float64)
+    yuv = full @ RGB_TO_YUV.T
+    rec = np.empty_like(yuv)
+    for c in range(3):
+        mat = yuv[:, :, c]
+        if T <= A:
+            w, vec = np.linalg.eigh(mat @ mat.T)
+            basis = vec[:, ::-1][:, :n]                      # (T, n)
+            coef = basis.T @ mat                             # (n, A)
+            rec[:, :, c] = basis.astype(np.float16).astype(np.float64) @ coef.astype(np.float16).astype(np.float64)
+        else:
+            w, vec = np.linalg.eigh(mat.T @ mat)
+            basis = vec[:, ::-1][:, :n]                      # (A, n)
+            coef = mat @ basis                               # (T, n)
+            rec[:, :, c] = coef.astype(np.float16).astype(np.float64) @ basis.T.astype(np.float16).astype(np.float64)
+    rgb = rec @ YUV_TO_RGB.T
+    return {"components": n, "bytes": int(3 * 2 * n * (T + A)), "mse": float(((rgb - full) ** 2).mean())}

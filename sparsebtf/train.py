@@ -1,0 +1,162 @@
+"""Algorithm 1: learning an ensemble of K orthonormal 4-D dictionaries by deterministic annealing.
+
+Numerically careful where the seed's literal text is not:
+
+* memberships M_ik = exp(-beta e_ik) / sum_b exp(-beta e_ib) by log-sum-exp (the literal
+  exp(beta (e_k - e_b)) overflows once beta grows past ~1e3 / e);
+* errors are per element (sum of discarded squares / elements), so beta's scale does not depend
+  on the data's;
+* U = Z (Z^T Z)^(-1/2) is computed as the polar factor W V^T of the SVD Z = W S V^T, which is
+  defined and stable when Z^T Z is singular or ill-conditioned;
+* a dictionary whose cluster empties (sum_i M_ik = 0) keeps its previous factors;
+* explicit tolerances and caps on both loops; every random draw comes from one seeded generator.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .backends import Backend, NumpyBackend
+from .ensemble import Ensemble, random_orthonormal
+
+
+@dataclass
+class TrainConfig:
+    k: int = 8
+    sparsity: int = 885            # tau_l: coefficients kept per training point
+    beta0: float = 0.01            # doubled before the first inner loop, as the seed
+    inner_tol: float = 1e-4        # max |U_new - U_old| ending the inner loop
+    max_inner: int = 10
+    max_outer: int = 60
+    binary_tol: float = 1e-3       # ||M - round(M)||_F^2 / N_l ending the outer loop
+    time_budget: float | None = None  # seconds; training stops at the next iteration boundary
+    seed: int = 0
+
+
+@dataclass
+class TrainResult:
+    ensemble: Ensemble
+    memberships: np.ndarray
+    trace: list[dict] = field(default_factory=list)
+    stopped: str = ""
+
+
+def polar(z: np.ndarray) -> np.ndarray:
+    """Nearest orthonormal matrix to z (the polar factor), by SVD."""
+    w, _, vt = np.linalg.svd(z)
+    return w @ vt
+
+
+def memberships(err: np.ndarray, beta: float) -> np.ndarray:
+    """Soft memberships (N, K) from per-element errors by a log-sum-exp softmax of -beta e."""
+    a = -beta * np.asarray(err, dtype=np.float64)
+    a -= a.max(axis=1, keepdims=True)
+    e = np.exp(a)
+    return e / e.sum(axis=1, keepdims=True)
+
+
+def _keep_largest(s: np.ndarray, tau: int) -> tuple[np.ndarray, float]:
+    """s with all but its tau largest-magnitude entries zeroed, and the discarded energy (float64)."""
+    flat = s.reshape(-1)
+    n = flat.size
+    if tau >= n:
+        return s.copy(), 0.0
+    sq = flat.astype(np.float64) ** 2
+    order = np.lexsort((np.arange(n), -sq))  # descending magnitude, lower index first
+    out = np.zeros_like(flat)
+    keep = order[:tau]
+    out[keep] = flat[keep]
+    return out.reshape(s.shape), float(sq[order[tau:]].sum())
+
+
+def _partial(x: np.ndarray, mats: tuple[np.ndarray, ...], skip: int) -> np.ndarray:
+    """x projected on every mode but ``skip`` (x x_m U_m^T for m != skip)."""
+    t = x
+    for m, u in enumerate(mats):
+        if m != skip:
+            t = np.moveaxis(np.tensordot(t, u, axes=([m], [0])), -1, m)
+    return t
+
+
+def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = None,
+          progress: Callable[[dict], None] | None = None) -> TrainResult:
+    """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4), one colour channel."""
+    backend = backend or NumpyBackend()
+    x = np.ascontiguousarray(points, dtype=np.float32)
+    n_points, dims = x.shape[0], x.shape[1:]
+    n_elem = int(np.prod(dims))
+    tau = min(config.sparsity, n_elem)
+    rng = np.random.default_rng(config.seed)
+    ens = random_orthonormal(rng, config.k, dims)
+    m = np.full((n_points, config.k), 1.0 / config.k)
+    beta = config.beta0
+    trace: list[dict] = []
+    t0 = time.perf_counter()
+    stopped = "max_outer"
+    it = 0
+    for outer in range(config.max_outer):
+        beta *= 2.0
+        for inner in range(config.max_inner):
+            s = backend.project(x, ens)  # (N, K, ...)
+            err = np.empty((n_points, config.k))
+            kept = np.empty_like(s)
+            for i in range(n_points):
+                for k in range(config.k):
+                    kept[i, k], tail = _keep_largest(s[i, k], tau)
+                    err[i, k] = tail / n_elem
+            m = memberships(err, beta)
+            new = [f.astype(np.float64).copy() for f in ens.factors]
+            for k in range(config.k):
+                w = m[:, k]
+                if w.sum() <= 1e-12:
+                    continue  # empty cluster: keep its factors
+                mats = tuple(f[k].astype(np.float64) for f in ens.factors)
+                for j in range(4):
+                    z = np.zeros((dims[j], dims[j]))
+                    for i in np.flatnonzero(w > 1e-12):
+                        y = _partial(x[i].astype(np.float64), mats, j)
+                        yj = np.moveaxis(y, j, 0).reshape(dims[j], -1)
+                        sj = np.moveaxis(kept[i, k].astype(np.float64), j, 0).reshape(dims[j], -1)
+                        z += w[i] * (yj @ sj.T)
+                    if np.linalg.norm(z) > 0:
+                        new[j][k] = polar(z)
+            change = max(float(np.abs(a - b).max()) for a, b in zip(new, ens.factors))
+            ens = Ensemble(tuple(new))  # type: ignore[arg-type]
+            it += 1
+            objective = float((m * err).sum(axis=1).mean())
+            rec = {"iteration": it, "outer": outer, "inner": inner, "beta": beta, "objective": objective,
+                   "change": change, "elapsed": time.perf_counter() - t0}
+            trace.append(rec)
+            if progress:
+                progress(rec)
+            if config.time_budget is not None and rec["elapsed"] >= config.time_budget:
+                return TrainResult(ens, m, trace, "time_budget")
+            if change < config.inner_tol:
+                break
+        binary = float(((m - np.round(m)) ** 2).sum() / n_points)
+        trace[-1]["binary_gap"] = binary
+        if binary < config.binary_tol:
+            stopped = "binary"
+            break
+    return TrainResult(ens, m, trace, stopped)
+
+
+def sample_points(stores: list, n: int, seed: int = 0, normalisation: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """A seeded random subsample of patches from one or many stores, as YUV data points per channel."""
+    from .compress import to_yuv
+
+    rng = np.random.default_rng(seed)
+    pool = [(si, p) for si, st in enumerate(stores) for p in range(st.n_patches)]
+    pick = sorted(rng.choice(len(pool), size=min(n, len(pool)), replace=False).tolist())
+    out: dict[str, list] = {c: [] for c in "YUV"}
+    for idx in pick:
+        si, p = pool[idx]
+        yuv = to_yuv(stores[si].read_patches(p, 1))
+        if normalisation is not None:
+            yuv = (yuv - normalisation[0][:, None, None, None]) / normalisation[1][:, None, None, None]
+        for ci, c in enumerate("YUV"):
+            out[c].append(yuv[ci, 0])
+    return {c: np.stack(v) for c, v in out.items()}

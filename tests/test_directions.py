@@ -1,0 +1,59 @@
+import numpy as np
+import pytest
+
+from sparsebtf.directions import DirectionSet, builtin
+from sparsebtf.errors import ParameterError
+
+
+def test_ubo2014_rings():
+    ds = builtin("ubo2014")
+    assert len(ds) == 151
+    thetas, counts = np.unique(ds.theta_deg, return_counts=True)
+    assert thetas.tolist() == [0, 11, 23.5, 30, 37.5, 45, 52.5, 60, 67.5, 75]
+    assert counts.tolist() == [1, 6, 12, 12, 12, 18, 18, 24, 24, 24]
+
+
+def test_ubo2003_rings():
+    ds = builtin("ubo2003")
+    assert len(ds) == 81
+    assert np.unique(ds.theta_deg, return_counts=True)[1].tolist() == [1, 6, 12, 18, 20, 24]
+
+
+@pytest.mark.parametrize("method", ["nearest", "bilinear", "gaussian"])
+def test_weights_exact_at_samples(method):
+    ds = builtin("ubo2014")
+    for i in (0, 5, 77, 150):
+        idx, w = ds.weights(ds.theta_deg[i], ds.phi_deg[i], method)
+        assert idx[0, 0] == i and w[0, 0] == 1.0 and np.all(w[0, 1:] == 0)
+
+
+@pytest.mark.parametrize("method", ["bilinear", "gaussian"])
+def test_weights_sum_to_one_and_extremes(method):
+    ds = builtin("ubo2014")
+    # pole with any phi, the +-180 seam, and grazing below the last ring
+    for theta, phi in [(0.0, 123.0), (23.5, 179.999), (23.5, -180.0), (89.0, 7.0), (5.0, 0.0)]:
+        idx, w = ds.weights(theta, phi, method)
+        assert np.isclose(w.sum(), 1.0) and np.all(w >= 0)
+    # phi = 180 and phi = -180 are the same direction
+    def dense(theta, phi):
+        idx, w = ds.weights(theta, phi, method)
+        out = np.zeros(len(ds))
+        np.add.at(out, idx[0], w[0])
+        return out
+
+    for theta in (37.5, 41.0):
+        assert np.allclose(dense(theta, 180.0), dense(theta, -180.0), atol=1e-9)
+    # the pole is reached from every azimuth alike
+    assert ds.weights(0.0, 10.0, method)[0][0, 0] == ds.weights(0.0, -170.0, method)[0][0, 0] == 0
+    # below the last ring the neighbours are on the last ring
+    idx, _ = ds.weights(88.0, 0.0, method)
+    assert np.all(ds.theta_deg[idx[0]] == 75)
+
+
+def test_bad_sets():
+    with pytest.raises(ParameterError, match="theta"):
+        DirectionSet("x", np.array([0, 95.0]), np.array([0, 0.0]))
+    with pytest.raises(ParameterError, match="unknown direction set"):
+        builtin("nope")
+    with pytest.raises(ParameterError, match="unknown interpolation"):
+        builtin("ubo2003").weights(0, 0, "cubic")
