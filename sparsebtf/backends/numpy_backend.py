@@ -33,25 +33,25 @@ def threshold(s: np.ndarray, tau: int, eps_sum: float) -> tuple[int, float, np.n
     float64 sum of the discarded squares, never total minus kept.
     """
     flat = s.reshape(-1)
-    sq = np.square(flat, dtype=np.float32)
+    mag = np.abs(flat)  # exact in float32: ordering and ties use it, sums use float64 squares
     n = flat.size
-    total = float(np.sum(sq, dtype=np.float64))
+    total = float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
     if total <= eps_sum or tau == 0:
         return 0, total, np.empty(0, np.int64), np.empty(0, np.float32)
     if tau >= n:
         cand = np.arange(n)
         rest = 0.0
     else:
-        kth = np.partition(sq, n - tau)[n - tau]
-        above = np.flatnonzero(sq > kth)
-        ties = np.flatnonzero(sq == kth)[: tau - above.size]
+        kth = np.partition(mag, n - tau)[n - tau]
+        above = np.flatnonzero(mag > kth)
+        ties = np.flatnonzero(mag == kth)[: tau - above.size]
         cand = np.concatenate([above, ties])
-        keep = np.zeros(n, dtype=bool)
-        keep[cand] = True
-        rest = float(np.sum(sq, where=~keep, dtype=np.float64))
-    order = np.lexsort((cand, -sq[cand]))
+        dropped = flat.astype(np.float64)
+        dropped[cand] = 0.0
+        rest = float(np.dot(dropped, dropped))
+    order = np.lexsort((cand, -mag[cand]))
     cand = cand[order]
-    csq = sq[cand].astype(np.float64)
+    csq = flat[cand].astype(np.float64) ** 2
     # tails[c] = rest + sum(csq[c:]) for c = 0..tau: a suffix sum of the discarded part only.
     tails = rest + np.concatenate([np.cumsum(csq[::-1])[::-1], [0.0]])
     ok = np.flatnonzero(tails <= eps_sum)

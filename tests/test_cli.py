@@ -1,0 +1,66 @@
+"""The command line as a user runs it: real processes, one-line errors, non-zero exits."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sparsebtf.archive import Archive
+
+
+def run(*args, cwd, ok=True):
+    p = subprocess.run([sys.executable, "-m", "sparsebtf.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    if ok:
+        assert p.returncode == 0, p.stderr
+    return p
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    run("synth", "m.npy", "--material", "leather", "--size", "9", "--sampling", "rings:0/40:1/5", "--seed", "1", cwd=d)
+    run("convert", "m.npy", "m.btf", cwd=d)
+    run("train", "m.btf", "-o", "e.sbens", "--patch", "4", "-K", "2", "--samples", "6", "--train-sparsity", "40",
+        "--max-outer", "3", cwd=d)
+    run("compress", "m.btf", "-o", "m.sbtf", "--tau", "120,30,30", "--patch", "4", "--ensemble", "e.sbens",
+        "--backend", "numpy", cwd=d)
+    return d
+
+
+def test_info_and_report_json(workdir):
+    info = json.loads(run("info", "m.sbtf", "--json", cwd=workdir).stdout)
+    assert info["storage"]["total_bytes"] == (workdir / "m.sbtf").stat().st_size
+    rep = json.loads(run("report", "m.sbtf", "--reference", "m.npy", "--json", cwd=workdir).stdout)
+    for key in ("mse", "psnr", "pu2_psnr", "sigma_pca"):
+        assert np.isfinite(rep[key])
+    assert rep["mse"] > 0 and rep["per_image"]["psnr"]["min"] <= rep["per_image"]["psnr"]["max"]
+
+
+def test_decompress_outputs(workdir):
+    import OpenEXR
+
+    run("decompress", "m.sbtf", "-o", "one.exr", "--light", "2", "--view", "3", cwd=workdir)
+    f = OpenEXR.File(str(workdir / "one.exr"), separate_channels=True)
+    img = np.stack([f.channels()[c].pixels for c in "RGB"], -1)
+    run("decompress", "m.sbtf", "-o", "all.npy", cwd=workdir)
+    full = np.load(workdir / "all.npy")
+    np.testing.assert_allclose(img, full[:, :, 2, 3], atol=1e-6)
+    run("decompress", "m.sbtf", "-o", "crop.npy", "--theta-l", "40", "--phi-l", "72", "--theta-v", "0",
+        "--phi-v", "0", "--crop", "1,2,4,3", cwd=workdir)
+    assert np.load(workdir / "crop.npy").shape == (3, 4, 3)
+    assert Archive(workdir / "m.sbtf").meta.n_light == 6
+
+
+def test_errors_are_one_line(workdir):
+    for args, pattern in [
+        (("compress", "missing.btf", "-o", "x.sbtf"), "no such file"),
+        (("compress", "m.btf", "-o", "x.sbtf", "--tau", "99999,1,1", "--patch", "4", "--ensemble", "e.sbens"), "larger than the data point"),
+        (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "unknown preset 17"),
+        (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
+        (("info", "m.npy"), "not a .sbtf archive"),
+    ]:
+        p = run(*args, cwd=workdir, ok=False)
+        assert p.returncode == 2
+        lines = [ln for ln in p.stderr.splitlines() if ln.startswith("sparsebtf: error:")]
+        assert len(lines) == 1 and pattern in lines[0] and "Traceback" not in p.stderr

@@ -1,0 +1,156 @@
+"""Algorithm 2, the archive and decoding, checked against float64 references."""
+import numpy as np
+import pytest
+
+from sparsebtf.archive import Archive, ChannelData, write_archive
+from sparsebtf.backends import NumpyBackend, choose_dictionary
+from sparsebtf.backends.numpy_backend import threshold
+from sparsebtf.compress import PRESETS, Params, compress
+from sparsebtf.decode import Decoder
+from sparsebtf.ensemble import Ensemble, random_orthonormal
+from sparsebtf.errors import ParameterError
+from sparsebtf.store import ingest
+
+DIMS = (4, 4, 11, 6)
+
+
+@pytest.fixture
+def ens(rng):
+    return {c: random_orthonormal(rng, 3, DIMS) for c in "YUV"}
+
+
+def test_projection_matches_float64_einsum(rng):
+    e = random_orthonormal(rng, 3, (2, 3, 4, 5))
+    x = rng.standard_normal((4, 2, 3, 4, 5)).astype(np.float32)
+    s = NumpyBackend().project(x, e)
+    for b in range(4):
+        for k in range(3):
+            u = [f[k].astype(np.float64) for f in e.factors]
+            ref = np.einsum("ijlv,ia,jb,lc,vd->abcd", x[b].astype(np.float64), *u)
+            np.testing.assert_allclose(s[b, k], ref, atol=2e-6)
+
+
+def test_threshold_against_sorted_float64(rng):
+    s = rng.standard_normal(5000).astype(np.float32) * np.exp(rng.uniform(-6, 3, 5000)).astype(np.float32)
+    sq = s.astype(np.float64) ** 2
+    desc = np.sort(sq)[::-1]
+    for tau in (1, 10, 400, 5000):
+        for eps_sum in (0.0, 1e-3 * sq.sum(), 0.2 * sq.sum(), 2 * sq.sum()):
+            count, tail, loc, val = threshold(s, tau, eps_sum)
+            tails = np.array([desc[c:].sum() for c in range(tau + 1)])
+            ok = np.flatnonzero(tails <= eps_sum)
+            want = int(ok[0]) if ok.size else tau
+            assert count == want
+            assert np.isclose(tail, tails[want], rtol=1e-12)
+            assert np.array_equal(val[:count], s[loc[:count]])
+            assert np.all(np.abs(val[:-1]) >= np.abs(val[1:]))
+
+
+def test_threshold_ties_take_lower_index():
+    s = np.array([1.0, -3.0, 3.0, 2.0, -3.0, 0.5], np.float32)
+    count, _, loc, _ = threshold(s, 2, 0.0)
+    assert count == 2 and loc.tolist() == [1, 2]
+
+
+def test_choose_dictionary_rule():
+    counts = np.array([[5, 3, 3], [9, 9, 9], [9, 9, 9], [4, 4, 2]])
+    tails = np.array([[0.1, 0.5, 0.2], [3.0, 1.0, 2.0], [1.0, 1.0 + 1e-9, 0.5 + 1.0], [0, 0, 9]])
+    assert choose_dictionary(counts, tails, 9).tolist() == [2, 1, 0, 2]
+
+
+def test_lossless_round_trip_to_float16(tmp_path, tiny_source, ens):
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    n = int(np.prod(DIMS))
+    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(n, n, n), eps=0.0), NumpyBackend())
+    dec = Decoder(tmp_path / "a.sbtf")
+    ref = tiny_source.read_texels(0, 7, 0, 9)
+    out = dec.read_texels(0, 7, 0, 9)
+    assert np.abs(out - ref).max() <= 2 ** -10 * ref.max()
+    np.testing.assert_allclose(dec.angular_image(5, 3), out[:, :, 5, 3], atol=1e-6)
+    np.testing.assert_allclose(dec.angular_image(5, 3, crop=(2, 1, 5, 4)), out[1:5, 2:7, 5, 3], atol=1e-6)
+    np.testing.assert_allclose(dec.texel(6, 8), out[6, 8], atol=1e-6)
+
+
+def test_error_is_what_decodes(tmp_path, tiny_source, ens):
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(60, 10, 10), eps=0.0), NumpyBackend())
+    arc = Archive(tmp_path / "a.sbtf")
+    assert all(int(arc.counts[c].max()) == t for c, t in zip("YUV", (60, 10, 10)))
+    # the coefficient MSE of the chosen dictionaries equals the decoded YUV error within float16 effects
+    from sparsebtf.compress import to_yuv
+
+    dec = Decoder(arc)
+    err_y = ((to_yuv(dec.patches(np.arange(st.n_patches)))[0] - to_yuv(st.read_patches(0, st.n_patches))[0]) ** 2).mean()
+    assert np.isclose(err_y, arc.header["encode"]["coefficient_mse"]["Y"], rtol=0.02)
+
+
+@pytest.mark.parametrize("interp", ["nearest", "bilinear", "gaussian"])
+def test_interpolation_exact_at_samples_and_convex(tmp_path, tiny_source, ens, interp):
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(80, 20, 20), eps=0.0), NumpyBackend())
+    dec = Decoder(tmp_path / "a.sbtf")
+    L, V = dec.meta.light, dec.meta.view
+    for li, vi in [(0, 0), (7, 4)]:
+        img = dec.interpolated_image(L.theta_deg[li], L.phi_deg[li], V.theta_deg[vi], V.phi_deg[vi], interp)
+        np.testing.assert_allclose(img, dec.angular_image(li, vi), atol=1e-6)
+    # between samples: the coefficient-space result equals the same mix of decoded images
+    li, lw = L.weights(40.0, 20.0, interp)
+    vi, vw = V.weights(20.0, 100.0, interp)
+    mix = sum(a * b * dec.angular_image(int(i), int(j)) for i, a in zip(li[0], lw[0]) for j, b in zip(vi[0], vw[0]))
+    np.testing.assert_allclose(dec.interpolated_image(40.0, 20.0, 20.0, 100.0, interp), mix, rtol=1e-4, atol=1e-6)
+
+
+def test_normalised_archive(tmp_path, tiny_source, ens):
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    n = int(np.prod(DIMS))
+    compress(st, tmp_path / "n.sbtf", ens, Params.make(tau=(n, n, n), eps=0.0, normalise=True), NumpyBackend())
+    dec = Decoder(tmp_path / "n.sbtf")
+    ref = tiny_source.read_texels(0, 7, 0, 9)
+    assert np.abs(dec.read_texels(0, 7, 0, 9) - ref).max() <= 2 ** -9 * ref.max()
+    assert Archive(tmp_path / "n.sbtf").storage()["normalisation_bytes"] == 2 * 3 * 11 * 6 * 4
+
+
+def test_paper_storage_formula_to_the_byte(tmp_path):
+    """400 x 400 texels, 10 x 10 patches, K = 8, every patch at its tau: 8000 sum(tau) + 2212896."""
+    rng = np.random.default_rng(0)
+    dims = (10, 10, 151, 151)
+    e = Ensemble(tuple(np.zeros((8, n, n), np.float32) for n in dims))
+    for preset, tau in PRESETS.items():
+        if preset > 32:
+            break
+        chans = {}
+        for c, t in zip("YUV", tau):
+            counts = np.full(1600, t)
+            chans[c] = ChannelData(rng.integers(0, 8, 1600), counts, rng.integers(0, 2280100, 1600 * t),
+                                   rng.standard_normal(1600 * t).astype(np.float32))
+        header = {"meta": {}, "patch": 10, "rows": 40, "cols": 40, "data_point": list(dims), "params": {"tau": list(tau)}}
+        write_archive(tmp_path / "p.sbtf", header, {c: e for c in "YUV"}, chans)
+        s = Archive.__new__(Archive)
+        s.path = tmp_path / "p.sbtf"
+        import json
+        import struct
+
+        raw = (tmp_path / "p.sbtf").read_bytes()
+        s.header = json.loads(raw[16: 16 + struct.unpack("<Q", raw[8:16])[0]])
+        st = Archive.storage(s)
+        assert st["payload_bytes"] == 8000 * sum(tau) + 2212896
+        assert st["scales_bytes"] == 3 * 1600
+
+
+def test_quantisation_keeps_extremes():
+    from sparsebtf.archive import dequantise, quantise, scale_exponents
+
+    vals = np.array([1e5, -3e4, 7.0, 1e-3, 5e-7, 2e-30, -1e-30], np.float32)
+    counts = np.array([3, 2, 2])
+    e = scale_exponents(vals, counts)
+    back = dequantise(quantise(vals, counts, e), np.repeat(e, counts))
+    np.testing.assert_allclose(back, vals, rtol=2 ** -11)
+
+
+def test_parameters_rejected():
+    with pytest.raises(ParameterError, match="unknown preset 17"):
+        Params.make(preset=17)
+    with pytest.raises(ParameterError, match="larger than the data point"):
+        Params.make(tau=(500, 1, 1)).check(100)
+    with pytest.raises(ParameterError, match="eps"):
+        Params.make(preset=16, eps=float("nan"))

@@ -1,0 +1,53 @@
+import numpy as np
+
+from sparsebtf.backends.numpy_backend import mode_products
+from sparsebtf.ensemble import random_orthonormal
+from sparsebtf.train import TrainConfig, memberships, polar, train
+
+
+def test_memberships_survive_huge_beta():
+    err = np.array([[1e-3, 2e-3, 1e-3 + 1e-12], [5.0, 1.0, 3.0]])
+    for beta in (1e2, 1e30, 1e300):
+        m = memberships(err, beta)
+        assert np.all(np.isfinite(m)) and np.allclose(m.sum(axis=1), 1)
+        assert m[1].argmax() == 1
+    assert np.allclose(memberships(err, 1e30)[1], [0, 1, 0])
+
+
+def test_polar_of_singular_and_ill_conditioned():
+    rng = np.random.default_rng(0)
+    z = rng.standard_normal((6, 3)) @ rng.standard_normal((3, 6))  # rank 3: Z^T Z singular
+    u = polar(z)
+    assert np.allclose(u.T @ u, np.eye(6), atol=1e-12)
+    q, _ = np.linalg.qr(rng.standard_normal((6, 6)))
+    z = q @ np.diag(np.logspace(0, -13, 6))  # condition number 1e13
+    u = polar(z)
+    assert np.allclose(u.T @ u, np.eye(6), atol=1e-12) and np.allclose(u, q, atol=1e-8)
+
+
+def test_training_recovers_two_clusters_deterministically():
+    rng = np.random.default_rng(1)
+    true = random_orthonormal(rng, 2, (3, 3, 5, 5))
+    pts = []
+    for i in range(24):
+        s = np.zeros((3, 3, 5, 5), np.float32)
+        s.reshape(-1)[rng.choice(225, 6, replace=False)] = rng.standard_normal(6) * 3
+        pts.append(mode_products(s[None], tuple(f[i % 2] for f in true.factors), transpose=False)[0])
+    pts = np.stack(pts)
+    cfg = TrainConfig(k=2, sparsity=6, max_outer=25, seed=0)
+    a, b = train(pts, cfg), train(pts, cfg)
+    labels = a.memberships.argmax(1)
+    assert set(labels[::2]) != set(labels[1::2]) and len(set(labels[::2])) == 1
+    assert a.trace[-1]["objective"] < 1e-2 * a.trace[0]["objective"]
+    assert a.ensemble.orthonormality_error() < 1e-6
+    assert all(np.array_equal(x, y) for x, y in zip(a.ensemble.factors, b.ensemble.factors))
+    assert a.stopped == "binary"
+
+
+def test_training_time_budget_and_empty_cluster():
+    rng = np.random.default_rng(2)
+    pts = rng.standard_normal((3, 2, 2, 3, 3)).astype(np.float32)
+    res = train(pts, TrainConfig(k=5, sparsity=4, max_outer=40, seed=1))  # more dictionaries than points
+    assert res.ensemble.orthonormality_error() < 1e-6 and np.all(np.isfinite(res.memberships))
+    res = train(pts, TrainConfig(k=2, sparsity=4, time_budget=0.0, seed=1))
+    assert res.stopped == "time_budget" and len(res.trace) == 1
