@@ -53,6 +53,16 @@ def main() -> None:
     print(f"{'numpy sgemm 4096^2':<28}{'':>10}{gemm:>10.1f}{1.0:>10.2f}")
     print(f"{'numpy projection (K=8)':<28}{t_proj / a.batch * 1e3:>10.1f}{proj:>10.1f}{proj / gemm:>10.2f}")
     print(f"{'numpy encode tau=885':<28}{t_enc / a.batch * 1e3:>10.1f}{flop / t_enc / 1e9:>10.1f}{'':>10}")
+    try:
+        from sparsebtf.backends import get_backend
+
+        ocl = get_backend("opencl")
+        t_ocl = median_time(lambda: ocl.project(x, ens), a.repeats)
+        r = flop / t_ocl / 1e9
+        print(f"{'opencl projection (K=8)':<28}{t_ocl / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}   [{ocl.device.name.strip()}]")
+        print(f"opencl / numpy projection time: {t_ocl / t_proj:.2f}")
+    except Exception as err:  # a benchmark reports what it could not run
+        print(f"opencl projection: not run ({err})")
     print(f"selection share of encode: {(t_enc - t_proj) / t_enc:.0%}")
     print(f"projected full UBO2014 material (1600 patches x 3 channels), numpy encode: {t_enc / a.batch * 4800 / 60:.1f} min")
 

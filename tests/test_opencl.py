@@ -1,0 +1,56 @@
+"""The OpenCL backend on a real device (PoCL's CPU device in CI) against the numpy reference."""
+import numpy as np
+import pytest
+
+from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.backends.opencl import OpenCLBackend, pick_device
+from sparsebtf.ensemble import import_reference_bin, random_orthonormal
+from sparsebtf.errors import BackendUnavailableError
+
+
+
+@pytest.fixture(scope="module")
+def ocl():
+    be = get_backend("opencl")
+    yield be
+    be.close()
+
+
+@pytest.mark.parametrize("dims,b,k", [((4, 4, 11, 6), 5, 3), ((3, 5, 7, 9), 2, 2), ((10, 10, 13, 17), 3, 4)])
+def test_projection_matches_numpy(ocl, rng, dims, b, k):
+    ens = random_orthonormal(rng, k, dims)
+    x = rng.standard_normal((b,) + dims).astype(np.float32)
+    a, r = ocl.project(x, ens), NumpyBackend().project(x, ens)
+    assert np.abs(a - r).max() <= 1e-5 * np.abs(r).max()
+
+
+def test_encode_and_reconstruct_match_numpy(ocl, rng):
+    ens = random_orthonormal(rng, 3, (4, 4, 11, 6))
+    x = rng.standard_normal((6, 4, 4, 11, 6)).astype(np.float32)
+    for tau, eps in [(50, 1e-3), (10, 0.0), (528, 0.0), (1, 1e9)]:
+        e1, e2 = ocl.encode(x, ens, tau, eps), NumpyBackend().encode(x, ens, tau, eps)
+        assert np.array_equal(e1.counts, e2.counts) and np.array_equal(e1.dictionary, e2.dictionary)
+        assert np.array_equal(e1.locations, e2.locations)
+        np.testing.assert_allclose(e1.values, e2.values, rtol=1e-4, atol=1e-6)
+        r1 = ocl.reconstruct(e1.dictionary, e1.counts, e1.locations, e1.values, ens)
+        r2 = NumpyBackend().reconstruct(e2.dictionary, e2.counts, e2.locations, e2.values, ens)
+        assert np.abs(r1 - r2).max() <= 1e-5 * max(1.0, np.abs(r2).max())
+
+
+def test_full_size_data_point(ocl, rng):
+    """One 10 x 10 x 151 x 151 data point on the released K = 8 dictionaries (random ones without ../shared)."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1].parent / "shared" / "reference-data" / "DictEnsOrth4DY.bin"
+    ens = import_reference_bin(path) if path.exists() else random_orthonormal(rng, 8, (10, 10, 151, 151))
+    x = rng.random((1, 10, 10, 151, 151), dtype=np.float32)
+    e1, e2 = ocl.encode(x, ens, 885, 1e-5), NumpyBackend().encode(x, ens, 885, 1e-5)
+    assert np.array_equal(e1.all_counts, e2.all_counts) and np.array_equal(e1.dictionary, e2.dictionary)
+    assert np.array_equal(e1.locations, e2.locations)
+    np.testing.assert_allclose(e1.values, e2.values, rtol=1e-4)
+
+
+def test_device_selection_errors():
+    with pytest.raises(BackendUnavailableError, match="matches no device"):
+        pick_device("no-such-device-name")
+    assert isinstance(OpenCLBackend(pick_device("0:0")), OpenCLBackend)
