@@ -9,10 +9,8 @@ child's peak RSS (ru_maxrss) beside the input size.
 from __future__ import annotations
 
 import argparse
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 CHILD = r"""
@@ -56,7 +54,6 @@ def main() -> None:
         out = subprocess.run([sys.executable, "-c", CHILD, mode, str(src), str(d / "store")], capture_output=True, text=True, check=True)
         secs, rss_kb = out.stdout.split()
         print(f"{mode:<16}{float(secs):>10.1f}{int(rss_kb) / 1024:>14.0f}{int(rss_kb) * 1024 / size:>13.3f}")
-    del resource, time
 
 
 if __name__ == "__main__":

@@ -117,13 +117,13 @@ def cmd_convert(a: argparse.Namespace) -> None:
     emit({"out": str(out)}, a.json, f"wrote {out}")
 
 
-def _train_ensembles(store, k: int, sparsity: int, samples: int, seed: int, budget: float | None,
+def _train_ensembles(stores: list, k: int, sparsity: int, samples: int, seed: int, budget: float | None,
                      max_outer: int, show: bool, backend) -> tuple[dict, dict]:
-    from .ensemble import Ensemble  # noqa: F401  (type only)
+    """Train one ensemble per channel on a seeded sample of the stores' patches."""
     from .train import TrainConfig, sample_points, train
 
-    pts = sample_points([store], samples, seed)
-    ens, traces = {}, {}
+    pts = sample_points(stores, samples, seed)
+    ens, info = {}, {}
     for c, x in pts.items():
         bar = Bar(f"train {c}", show)
         cfg = TrainConfig(k=k, sparsity=min(sparsity, int(np.prod(x.shape[1:]))), seed=seed,
@@ -131,31 +131,20 @@ def _train_ensembles(store, k: int, sparsity: int, samples: int, seed: int, budg
         res = train(x, cfg, backend, progress=lambda r, b=bar, m=cfg.max_outer: b(r["outer"] + 1, m))
         bar.close()
         ens[c] = res.ensemble
-        traces[c] = {"stopped": res.stopped, "trace": res.trace}
-    return ens, traces
+        info[c] = {"stopped": res.stopped, "iterations": len(res.trace),
+                   "objective": res.trace[-1]["objective"] if res.trace else None,
+                   "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=k).tolist()}
+    return ens, info
 
 
 def cmd_train(a: argparse.Namespace) -> None:
     from .backends import get_backend
     from .ensemble import save_ensembles
-    from .train import TrainConfig, sample_points, train
-    from contextlib import ExitStack
-
     backend = get_backend(a.backend)
-    with ExitStack() as stack:
+    with contextlib.ExitStack() as stack:
         stores = [stack.enter_context(opened_store(p, a.patch, not a.json)) for p in a.inputs]
-        pts = sample_points(stores, a.samples, a.seed)
-        ens, info = {}, {}
-        for c, x in pts.items():
-            bar = Bar(f"train {c}", not a.json)
-            cfg = TrainConfig(k=a.dictionaries, sparsity=min(a.train_sparsity, int(np.prod(x.shape[1:]))),
-                              seed=a.seed, time_budget=a.time_budget, max_outer=a.max_outer)
-            res = train(x, cfg, backend, progress=lambda r, b=bar, m=cfg.max_outer: b(r["outer"] + 1, m))
-            bar.close()
-            ens[c] = res.ensemble
-            info[c] = {"stopped": res.stopped, "iterations": len(res.trace),
-                       "objective": res.trace[-1]["objective"] if res.trace else None,
-                       "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=a.dictionaries).tolist()}
+        ens, info = _train_ensembles(stores, a.dictionaries, a.train_sparsity, a.samples, a.seed,
+                                     a.time_budget, a.max_outer, not a.json, backend)
     save_ensembles(a.output, ens)
     emit({"out": a.output, "channels": info}, a.json, f"wrote {a.output}: K={a.dictionaries} per channel; " +
          "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()))
@@ -175,7 +164,7 @@ def cmd_compress(a: argparse.Namespace) -> None:
         if a.ensemble:
             ens = load_ensembles(a.ensemble)
         else:
-            ens, _ = _train_ensembles(st, a.dictionaries, a.train_sparsity, a.samples, a.seed, a.time_budget,
+            ens, _ = _train_ensembles([st], a.dictionaries, a.train_sparsity, a.samples, a.seed, a.time_budget,
                                       a.max_outer, not a.json, backend)
         bar = Bar("encode patches", not a.json)
         out = compress(st, a.output, ens, params, backend, bar)
@@ -233,7 +222,6 @@ def cmd_info(a: argparse.Namespace) -> None:
     s = arc.storage()
     raw = m.n_samples * 2  # half floats, as UBO2014 ships
     counts = {c: {"mean": float(arc.counts[c].mean()), "max": int(arc.counts[c].max())} for c in ("Y", "U", "V")}
-    n = max(1, h["params"]["tau"][0] // 1)
     info = {
         "storage": s,
         "shape": {"height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view, "patch": arc.patch},
@@ -244,7 +232,6 @@ def cmd_info(a: argparse.Namespace) -> None:
         "bits_per_sample": 8 * s["total_bytes"] / m.n_samples,
         "encode": h.get("encode", {}),
     }
-    del n
     text = (f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
             f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
             f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"

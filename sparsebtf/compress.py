@@ -73,7 +73,7 @@ def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
     Two float64 passes (mean, then squared deviations) so the variance does not cancel.
     Padded texels are excluded. A zero std is stored as 1 (that image is constant).
     """
-    meta, P = store.meta, store.patch
+    meta = store.meta
     valid = _valid_mask(store)
     total = valid.sum()
     mean = np.zeros((3, meta.n_light, meta.n_view))
@@ -88,7 +88,6 @@ def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
         var += np.einsum("cnijlv,nij->clv", d * d, w)
     std = np.sqrt(var / total)
     std[std == 0] = 1.0
-    del P
     return np.stack([mean, std]).astype(np.float32)
 
 

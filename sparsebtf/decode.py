@@ -99,7 +99,7 @@ class Decoder:
                            vidx: np.ndarray, vw: np.ndarray) -> np.ndarray:
         """(3, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""
         a = self.archive
-        P, L, V = a.patch, a.dims[2], a.dims[3]
+        P = a.patch
         out = np.empty((3, len(ids), P, P), np.float32)
         for ci, c in enumerate(CHANNELS):
             ens = a.ensembles[c]
@@ -112,7 +112,6 @@ class Decoder:
             core = np.bincount((owner * P + l1) * P + l2, weights=val * u3 * u4, minlength=len(ids) * P * P)
             core = core.reshape(len(ids), P, P).astype(np.float32)
             out[ci] = np.einsum("nia,nab,njb->nij", ens.factors[0][d], core, ens.factors[1][d], optimize=True)
-        del L, V
         return out
 
     def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
