@@ -41,30 +41,45 @@ def main() -> None:
     rng = np.random.default_rng(0)
     x = rng.random((a.batch, 10, 10, 151, 151), dtype=np.float32)
     m = rng.random((4096, 4096), dtype=np.float32)
-    be = NumpyBackend()
-    t_gemm = median_time(lambda: m @ m, a.repeats)
-    gemm = 2 * 4096**3 / t_gemm / 1e9
-    t_proj = median_time(lambda: be.project(x, ens), a.repeats)
-    flop = FLOP_PER_POINT_K * ens.k * a.batch
-    proj = flop / t_proj / 1e9
-    t_enc = median_time(lambda: be.encode(x, ens, 885, 1e-5), max(1, a.repeats - 1))
-    print(f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points")
-    print(f"{'stage':<28}{'ms/point':>10}{'GFLOP/s':>10}{'vs sgemm':>10}")
-    print(f"{'numpy sgemm 4096^2':<28}{'':>10}{gemm:>10.1f}{1.0:>10.2f}")
-    print(f"{'numpy projection (K=8)':<28}{t_proj / a.batch * 1e3:>10.1f}{proj:>10.1f}{proj / gemm:>10.2f}")
-    print(f"{'numpy encode tau=885':<28}{t_enc / a.batch * 1e3:>10.1f}{flop / t_enc / 1e9:>10.1f}{'':>10}")
+    backends = [NumpyBackend()]
     try:
         from sparsebtf.backends import get_backend
 
-        ocl = get_backend("opencl")
-        t_ocl = median_time(lambda: ocl.project(x, ens), a.repeats)
-        r = flop / t_ocl / 1e9
-        print(f"{'opencl projection (K=8)':<28}{t_ocl / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}   [{ocl.device.name.strip()}]")
-        print(f"opencl / numpy projection time: {t_ocl / t_proj:.2f}")
+        backends.append(get_backend("opencl"))
     except Exception as err:  # a benchmark reports what it could not run
-        print(f"opencl projection: not run ({err})")
-    print(f"selection share of encode: {(t_enc - t_proj) / t_enc:.0%}")
-    print(f"projected full UBO2014 material (1600 patches x 3 channels), numpy encode: {t_enc / a.batch * 4800 / 60:.1f} min")
+        print(f"opencl: not run ({err})")
+    t_gemm = median_time(lambda: m @ m, a.repeats)
+    gemm = 2 * 4096**3 / t_gemm / 1e9
+    flop = FLOP_PER_POINT_K * ens.k * a.batch
+    print(f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points; medians of {a.repeats}")
+    print(f"{'stage':<34}{'ms/point':>10}{'GFLOP/s':>10}{'vs sgemm':>10}")
+    print(f"{'numpy sgemm 4096^2':<34}{'':>10}{gemm:>10.1f}{1.0:>10.2f}")
+    res = {}
+    for be in backends:
+        t_proj = median_time(lambda: be.project(x, ens), a.repeats)
+        t_enc = median_time(lambda: be.encode(x, ens, 885, 1e-5), a.repeats)
+        res[be.name] = (t_proj, t_enc)
+        for what, t in (("projection", t_proj), ("encode tau=885", t_enc)):
+            r = flop / t / 1e9
+            print(f"{be.name + ' ' + what:<34}{t / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}")
+    if "opencl" in res:
+        ocl = backends[1]
+
+        def device_projection() -> None:
+            ocl._project_device(x, ens)
+            ocl.queue.finish()
+
+        t_dev = median_time(device_projection, a.repeats)
+        r = flop / t_dev / 1e9
+        print(f"{'opencl projection (on device)':<34}{t_dev / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}")
+        (pn, en), (po, eo) = res["numpy"], res["opencl"]
+        dev = backends[1].device.name.strip()
+        print(f"opencl device: {dev}")
+        print(f"encode speed-up opencl vs numpy: {en / eo:.2f}x; device projection vs numpy projection: {pn / t_dev:.2f}x")
+        print(f"opencl selection + compaction: {(eo - t_dev) / a.batch * 1e3:.1f} ms/point = {(eo - t_dev) / t_dev:.0%} of device projection")
+        print("(opencl 'projection' above includes reading all K coefficient tensors back and reordering them on the host)")
+    for name, (_, t_enc) in res.items():
+        print(f"projected full UBO2014 material (1600 patches x 3 channels), {name} encode: {t_enc / a.batch * 4800 / 60:.1f} min")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,12 @@
 """Backend choice: explicit argument, then ``SPARSEBTF_BACKEND``, then the default.
 
-The default (``auto``) is numpy for now: the OpenCL projection is correct but, on PoCL's CPU
-device, still slower than numpy's BLAS (see bench/encode.py), so making it the default would
-slow every user down. ``opencl`` selects it explicitly.
+The default (``auto``) is OpenCL whenever a device exists (its encode is faster than numpy's,
+see bench/encode.py), else numpy, with a warning saying why.
 """
 from __future__ import annotations
 
 import os
+import warnings
 
 from ..errors import BackendUnavailableError, ParameterError
 from .base import Backend, Declined, Encoded, choose_dictionary
@@ -19,12 +19,18 @@ NAMES = ("numpy", "opencl", "auto")
 def get_backend(name: str | None = None) -> Backend:
     """The named backend; with no name, ``SPARSEBTF_BACKEND`` or the best one available."""
     name = name or os.environ.get("SPARSEBTF_BACKEND") or "auto"
-    if name in ("numpy", "auto"):
+    if name == "numpy":
         return NumpyBackend()
-    if name == "opencl":
+    if name in ("opencl", "auto"):
         try:
             from .opencl import OpenCLBackend
-        except ImportError as err:  # pyopencl or its ICD loader missing
-            raise BackendUnavailableError(f"OpenCL backend unavailable: {err}") from err
-        return OpenCLBackend()
+
+            return OpenCLBackend()
+        except (ImportError, BackendUnavailableError) as err:  # no pyopencl, ICD loader or device
+            if name == "opencl":
+                if isinstance(err, BackendUnavailableError):
+                    raise
+                raise BackendUnavailableError(f"OpenCL backend unavailable: {err}") from err
+            warnings.warn(f"OpenCL unavailable ({err}); using the numpy backend", RuntimeWarning, stacklevel=2)
+            return NumpyBackend()
     raise ParameterError(f"unknown backend {name!r}; choose one of {', '.join(NAMES)}")

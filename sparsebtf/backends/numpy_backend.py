@@ -25,22 +25,23 @@ def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
     return res.reshape(b, n1, n2, n3, n4)
 
 
-def threshold(s: np.ndarray, tau: int, eps_sum: float) -> tuple[int, float, np.ndarray, np.ndarray]:
+def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
+              index: np.ndarray | None = None) -> tuple[int, float, np.ndarray, np.ndarray]:
     """Smallest count c <= tau whose discarded energy is <= eps_sum, for one coefficient tensor.
 
     Returns (count, discarded energy, the tau candidate locations and their float32 values in
     descending magnitude, lower index first among equals). The discarded energy is always a direct
-    float64 sum of the discarded squares, never total minus kept.
+    float64 sum of the discarded squares, never total minus kept. A fast backend passes only the
+    candidates it kept, with ``rest`` the energy of those it left out and ``index`` their locations.
     """
     flat = s.reshape(-1)
     mag = np.abs(flat)  # exact in float32: ordering and ties use it, sums use float64 squares
     n = flat.size
-    total = float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
+    total = rest + float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
     if total <= eps_sum or tau == 0:
         return 0, total, np.empty(0, np.int64), np.empty(0, np.float32)
     if tau >= n:
         cand = np.arange(n)
-        rest = 0.0
     else:
         kth = np.partition(mag, n - tau)[n - tau]
         above = np.flatnonzero(mag > kth)
@@ -48,15 +49,16 @@ def threshold(s: np.ndarray, tau: int, eps_sum: float) -> tuple[int, float, np.n
         cand = np.concatenate([above, ties])
         dropped = flat.astype(np.float64)
         dropped[cand] = 0.0
-        rest = float(np.dot(dropped, dropped))
-    order = np.lexsort((cand, -mag[cand]))
+        rest += float(np.dot(dropped, dropped))
+    where = np.arange(n) if index is None else np.asarray(index, dtype=np.int64)
+    order = np.lexsort((where[cand], -mag[cand]))
     cand = cand[order]
     csq = flat[cand].astype(np.float64) ** 2
     # tails[c] = rest + sum(csq[c:]) for c = 0..tau: a suffix sum of the discarded part only.
     tails = rest + np.concatenate([np.cumsum(csq[::-1])[::-1], [0.0]])
     ok = np.flatnonzero(tails <= eps_sum)
     count = int(ok[0]) if ok.size else cand.size
-    return count, float(tails[count]), cand, flat[cand]
+    return count, float(tails[count]), where[cand], flat[cand]
 
 
 class NumpyBackend:

@@ -1,12 +1,21 @@
-"""The OpenCL backend (pyopencl host side; kernels in ``kernels/*.cl``).
+"""The OpenCL backend: pyopencl host side of ``kernels/gemm16.cl``.
 
-Projection and reconstruction run on the device as the numpy backend's three products (the
-kron(U1, U2) spatial product, the mode-4 right product, the batched mode-3 product) through one
-register-tiled GEMM kernel. Thresholding and compaction currently run on the host with the
-reference code, on the coefficients read back, so results match numpy's rule exactly.
+Device layout of a batch: per data point (light, patch texel, view), the view axis padded from V to
+a multiple of 32 so every row is 64-byte aligned. The four mode products run as
+
+1. mode 4: ``X[b, p] (L x V) @ U4`` batched over (b, p), written transposed to (b, l, p, v);
+2. mode 3: ``U3^T @ T[b]`` (L x L times L x P*V), one large product per data point;
+3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
+
+with ``gemm16`` (8 x 32 float16 register tiles, local size (1, 1, 1) on CPUs). Selection stays on
+the device: a bucketed magnitude histogram per tensor (counts and energies, double where the
+device has fp64), the cut bucket found on the host from the 2,048 bucket totals, and compaction
+of the candidates at or above it. The host finishes exactly on those few candidates with the
+reference rule (:func:`.numpy_backend.threshold`, with the energy below the cut added), so counts,
+locations and membership follow numpy's definition; only energy summation order differs.
 
 Device: ``SPARSEBTF_OPENCL_DEVICE`` (``platform:device`` indices or a name substring), default a
-GPU if present, else the first CPU device.
+GPU if present, else the first device. A batch too large for the device is declined (numpy runs it).
 """
 from __future__ import annotations
 
@@ -22,8 +31,11 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError
-from .base import Encoded, choose_dictionary
+from .base import Declined, Encoded, choose_dictionary
 from .numpy_backend import threshold
+
+NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
+i32, i64 = np.int32, np.int64
 
 
 def pick_device(spec: str | None = None) -> "cl.Device":
@@ -56,76 +68,155 @@ class OpenCLBackend:
         self.device = device or pick_device()
         self.ctx = cl.Context([self.device])
         self.queue = cl.CommandQueue(self.ctx)
-        gpu = bool(self.device.type & cl.device_type.GPU)
-        self.tm, self.tn = (4, 4) if gpu else (4, 8)
-        src = resources.files("kernels").joinpath("gemm.cl").read_text()
-        self.prg = cl.Program(self.ctx, src).build(options=[f"-DTM={self.tm}", f"-DTN={self.tn}"])
-        self._gemm = self.prg.gemm
+        self.fp64 = "cl_khr_fp64" in self.device.extensions
+        self.cpu = bool(self.device.type & cl.device_type.CPU)
+        self._programs: dict[tuple[int, int], "cl.Program"] = {}
+        self._kernels: dict[tuple, "cl.Kernel"] = {}
         self._bufs: dict[str, tuple[int, "cl.Buffer"]] = {}
+
+    # -- plumbing -------------------------------------------------------------------------------
+    def _kernel(self, name: str, p1: int, p2: int) -> "cl.Kernel":
+        key = (name, p1, p2)
+        if key not in self._kernels:
+            if (p1, p2) not in self._programs:
+                src = resources.files("kernels").joinpath("gemm16.cl").read_text()
+                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DNB={NB}", f"-DSHIFT={SHIFT}"] + (["-DUSE_DOUBLE"] if self.fp64 else [])
+                self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
+            self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
+        return self._kernels[key]
 
     def _buf(self, name: str, nbytes: int) -> "cl.Buffer":
         """A device buffer reused across batches, grown when needed."""
         have = self._bufs.get(name)
         if have is None or have[0] < nbytes:
             if nbytes > self.device.max_mem_alloc_size:
-                from .base import Declined
-
                 raise Declined(f"buffer {name} of {nbytes} bytes exceeds the device's allocation limit")
             self._bufs[name] = (nbytes, cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, max(nbytes, 4)))
         return self._bufs[name][1]
 
-    def _mm(self, a, b, c, m: int, n: int, k: int, batch: int, inner: int, sa=(0, 0), sb=(0, 0), sc=(0, 0),
-            offs=(0, 0, 0)) -> None:
-        """C = A @ B for ``batch`` slices; offsets and (outer, inner) strides in floats."""
-        gs = (-(-n // self.tn), -(-m // self.tm), batch)
-        self._gemm(self.queue, gs, None, a, b, c, *(np.int64(o) for o in offs),
-                   np.int32(m), np.int32(n), np.int32(k), np.int32(inner), *(np.int64(v) for v in (*sa, *sb, *sc)))
+    def _upload(self, name: str, arr: np.ndarray) -> "cl.Buffer":
+        arr = np.ascontiguousarray(arr, dtype=np.float32)
+        buf = self._buf(name, arr.nbytes)
+        cl.enqueue_copy(self.queue, buf, arr)
+        return buf
 
-    def _mode_products(self, x_buf, out_buf, out_off: int, out_stride: int, b: int, dims, mats, transpose: bool) -> None:
-        """out[b] (at out_off + b * out_stride floats) = x[b] times the four matrices on the device."""
+    def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
+        kern = self._kernel("gemm16", *p)
+        kern(self.queue, (-(-m // 8), n // 32, batch), (1, 1, 1) if self.cpu else None, a, b, c,
+             *(i64(o) for o in offs), i32(m), i32(n), i32(k), i32(lda), i32(ldb), i32(ldc), i32(inner),
+             *(i64(v) for v in (*sa, *sb, *sc)))
+
+    # -- the pipeline of four mode products ----------------------------------------------------
+    def _pipeline(self, x: np.ndarray, mats: tuple[np.ndarray, ...], out, out_off: int, out_stride: int) -> None:
+        """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
+        A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i])."""
+        b, n1, n2, n3, n4 = x.shape
+        p, vp = n1 * n2, -(-n4 // 32) * 32
+        a1, a2, a3, a4 = mats
+        xp = np.zeros((b, p, n3, vp), np.float32)
+        xp[..., :n4] = x.reshape(b, p, n3, n4)
+        xb = self._upload("x", xp)
+        a4p = np.zeros((vp, vp), np.float32)
+        a4p[:n4, :n4] = a4.T  # right product: row v of X times column d = sum_v X[v] A4[d, v]
+        a4b = self._upload("a4", a4p)
+        a3b = self._upload("a3", a3)
+        a1b = self._upload("a1", a1)
+        a2b = self._upload("a2", a2)
+        t1 = self._buf("t1", 4 * b * n3 * p * vp)
+        t2 = self._buf("t2", 4 * b * n3 * p * vp)
+        sl = n3 * p * vp
+        self._gemm(xb, a4b, t1, n3, vp, vp, vp, vp, p * vp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+        self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, p * vp, p * vp, b, 1, (0, 0), (sl, 0), (sl, 0))
+        spatial = self._kernel("spatial", n1, n2)
+        spatial(self.queue, (vp // 16, b * n3), (1, 1) if self.cpu else None, t2, out, a1b, a2b, i32(vp), i32(vp),
+                i32(n3), i64(sl), i64(p * vp), i64(out_stride), i64(p * vp), i64(out_off))
+
+    def _to_canonical(self, dev: np.ndarray, dims: tuple[int, ...]) -> np.ndarray:
+        """(..., L, P, VP) device layout -> (..., n1, n2, L, V)."""
         n1, n2, n3, n4 = dims
-        u1, u2, u3, u4 = mats
-        a12 = np.kron(u1, u2)
-        a12, a3, a4 = (a12.T, u3.T, u4) if transpose else (a12, u3, u4.T)
-        n12, n34 = n1 * n2, n3 * n4
-        mats_buf = self._buf("mats", 4 * (n12 * n12 + n3 * n3 + n4 * n4))
-        host = np.concatenate([np.ascontiguousarray(m, np.float32).reshape(-1) for m in (a12, a3, a4)])
-        cl.enqueue_copy(self.queue, mats_buf, host)
-        t1 = self._buf("t1", 4 * b * n12 * n34)
-        t2 = self._buf("t2", 4 * b * n12 * n34)
-        # modes 1+2: t1[b] = a12 (n12 x n12) @ x[b] (n12 x n34)
-        self._mm(mats_buf, x_buf, t1, n12, n34, n12, b, 1, sb=(n12 * n34, 0), sc=(n12 * n34, 0))
-        # mode 4: t2 = t1 (b n12 n3 x n4) @ a4 (n4 x n4)
-        self._mm(t1, mats_buf, t2, b * n12 * n3, n4, n4, 1, 1, offs=(0, n12 * n12 + n3 * n3, 0))
-        # mode 3: out[slice] = a3 (n3 x n3) @ t2[slice] (n3 x n4), slice = (b, p)
-        self._mm(mats_buf, t2, out_buf, n3, n4, n3, b * n12, n12,
-                 sb=(n12 * n34, n34), sc=(out_stride, n34), offs=(n12 * n12, 0, out_off))
+        lead = dev.shape[:-3]
+        return np.ascontiguousarray(np.moveaxis(dev[..., :n4], -2, -3)).reshape(*lead, n1, n2, n3, n4)
 
+    def _project_device(self, x: np.ndarray, ens: Ensemble):
+        b = x.shape[0]
+        n1, n2, n3, n4 = x.shape[1:]
+        tsize = n3 * n1 * n2 * (-(-n4 // 32) * 32)
+        s = self._buf("s", 4 * b * ens.k * tsize)
+        for k in range(ens.k):
+            mats = (ens.factors[0][k].T, ens.factors[1][k].T, ens.factors[2][k].T, ens.factors[3][k].T)
+            self._pipeline(x, mats, s, k * tsize, ens.k * tsize)
+        return s, tsize
+
+    # -- the backend contract ------------------------------------------------------------------
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float32)
-        b = x.shape[0]
-        n = int(np.prod(x.shape[1:]))
-        xb = self._buf("x", x.nbytes)
-        cl.enqueue_copy(self.queue, xb, x)
-        out = self._buf("s", 4 * b * ens.k * n)
-        for k in range(ens.k):
-            self._mode_products(xb, out, k * n, ens.k * n, b, x.shape[1:], tuple(f[k] for f in ens.factors), True)
-        s = np.empty((b, ens.k) + x.shape[1:], np.float32)
-        cl.enqueue_copy(self.queue, s, out)
-        self.queue.finish()
-        return s
+        s, tsize = self._project_device(x, ens)
+        n1, n2, n3, n4 = x.shape[1:]
+        dev = np.empty((x.shape[0], ens.k, n3, n1 * n2, tsize // (n3 * n1 * n2)), np.float32)
+        cl.enqueue_copy(self.queue, dev, s)
+        return self._to_canonical(dev, x.shape[1:])
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
-        s = self.project(x, ens)
-        b, k = s.shape[:2]
-        eps_sum = eps * int(np.prod(s.shape[2:]))
-        counts = np.zeros((b, k), np.int64)
-        tails = np.zeros((b, k))
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        b, (n1, n2, n3, n4) = x.shape[0], x.shape[1:]
+        n = n1 * n2 * n3 * n4
+        if n >= 2**31:
+            raise Declined("data point too large for 32-bit device indices")
+        s, tsize = self._project_device(x, ens)
+        vp = tsize // (n3 * n1 * n2)
+        nt = b * ens.k
+        rows = tsize // vp
+        nchunks = -(-rows // CHUNK_ROWS)
+        acc = np.float64 if self.fp64 else np.float32
+        hn = self._buf("hn", 4 * nt * nchunks * NB)
+        he = self._buf("he", acc().itemsize * nt * nchunks * NB)
+        self._kernel("histogram", n1, n2)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
+                                         i32(CHUNK_ROWS), i32(vp), i32(n4), hn, he)
+        on, oe = self._buf("on", 8 * nt * NB), self._buf("oe", acc().itemsize * nt * NB)
+        self._kernel("hist_reduce", n1, n2)(self.queue, (NB, nt), None, hn, he, i32(nchunks), on, oe)
+        counts_h = np.empty((nt, NB), np.int64)
+        energy_h = np.empty((nt, NB), acc)
+        cl.enqueue_copy(self.queue, counts_h, on)
+        cl.enqueue_copy(self.queue, energy_h, oe)
+        energy_h = energy_h.astype(np.float64)
+        # cut bucket: the highest bucket such that buckets at or above it hold >= tau coefficients
+        from_top = np.cumsum(counts_h[:, ::-1], axis=1)[:, ::-1]
+        total = energy_h.sum(axis=1)
+        eps_sum = eps * n
+        need = max(tau, 1)
+        cut = np.array([int(np.flatnonzero(ft >= need)[-1]) if ft[0] >= need else 0 for ft in from_top], np.uint32)
+        cap = from_top[np.arange(nt), cut].astype(np.int64)
+        rest = np.array([energy_h[t, : cut[t]].sum() for t in range(nt)])
+        base = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
+        ncand = int(cap.sum())
+        if ncand > 2**31 - 1:
+            raise Declined("too many selection candidates")
+        vals_b, idx_b = self._buf("cv", 4 * max(ncand, 1)), self._buf("ci", 4 * max(ncand, 1))
+        fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
+        mk = lambda a: cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)  # noqa: E731
+        self._kernel("compact", n1, n2)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
+                                       i32(CHUNK_ROWS), i32(vp), i32(n4), mk(cut), mk(cap.astype(np.int32)),
+                                       mk(base), fill, vals_b, idx_b)
+        cvals = np.empty(max(ncand, 1), np.float32)
+        cidx = np.empty(max(ncand, 1), np.int32)
+        cl.enqueue_copy(self.queue, cvals, vals_b)
+        cl.enqueue_copy(self.queue, cidx, idx_b)
+        self.queue.finish()
+        # device index (l, p, v padded) -> canonical flat index (p, l, v)
+        l_, rem = np.divmod(cidx.astype(np.int64), n1 * n2 * vp)
+        p_, v_ = np.divmod(rem, vp)
+        canon = (p_ * n3 + l_) * n4 + v_
+        counts = np.zeros((b, ens.k), np.int64)
+        tails = np.zeros((b, ens.k))
         cands = {}
-        for i in range(b):
-            for j in range(k):
-                counts[i, j], tails[i, j], loc, val = threshold(s[i, j], tau, eps_sum)
-                cands[i, j] = (loc, val)
+        for t in range(nt):
+            i, j = divmod(t, ens.k)
+            sl = slice(base[t], base[t] + cap[t])
+            if total[t] <= eps_sum or tau == 0:
+                counts[i, j], tails[i, j], cands[i, j] = 0, total[t], (np.empty(0, np.int64), np.empty(0, np.float32))
+                continue
+            c, tl, loc, val = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon[sl])
+            counts[i, j], tails[i, j], cands[i, j] = c, tl, (loc, val)
         choice = choose_dictionary(counts, tails, tau)
         chosen = counts[np.arange(b), choice]
         locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
@@ -135,23 +226,22 @@ class OpenCLBackend:
 
     def reconstruct(self, dictionary, counts, locations, values, ens: Ensemble) -> np.ndarray:
         b = len(counts)
-        n = int(np.prod(ens.dims))
-        s = np.zeros((b, n), np.float32)
-        s[np.repeat(np.arange(b), counts), locations] = values
-        out = np.empty((b,) + ens.dims, np.float32)
+        dims = ens.dims
+        n1, n2, n3, n4 = dims
+        vp = -(-n4 // 32) * 32
+        dense = np.zeros((b, int(np.prod(dims))), np.float32)
+        dense[np.repeat(np.arange(b), counts), locations] = values
+        dense = dense.reshape((b,) + dims)
+        out = np.empty_like(dense)
         for k in np.unique(dictionary):
             sel = np.flatnonzero(dictionary == k)
-            xs = np.ascontiguousarray(s[sel])
-            xb = self._buf("x", xs.nbytes)
-            cl.enqueue_copy(self.queue, xb, xs)
-            ob = self._buf("s", xs.nbytes)
-            self._mode_products(xb, ob, 0, n, len(sel), ens.dims, tuple(f[k] for f in ens.factors), False)
-            res = np.empty((len(sel),) + ens.dims, np.float32)
-            cl.enqueue_copy(self.queue, res, ob)
-            self.queue.finish()
-            out[sel] = res
+            ob = self._buf("r", 4 * len(sel) * n3 * n1 * n2 * vp)
+            self._pipeline(dense[sel], tuple(f[k] for f in ens.factors), ob, 0, n3 * n1 * n2 * vp)
+            dev = np.empty((len(sel), n3, n1 * n2, vp), np.float32)
+            cl.enqueue_copy(self.queue, dev, ob)
+            out[sel] = self._to_canonical(dev, dims)
         return out
 
     def close(self) -> None:
-        self._bufs.clear()
         self.queue.finish()
+        self._bufs.clear()
