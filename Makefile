@@ -15,17 +15,9 @@ $(VENV)/.installed: $(BIN)/activate pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $@
 
-# The HTTP service (issue 5) is not built yet: until it is, `make serve` runs the local
-# end-to-end demo of the CLI on a synthetic material, writing into out/demo.
+# The service on $(HOST):$(PORT) with embedded defaults: SQLite job store and data under ./sparsebtf-data.
 serve: $(VENV)/.installed
-	@echo "sparsebtf: the HTTP service is not built yet; running the end-to-end CLI demo in out/demo"
-	mkdir -p out/demo
-	cd out/demo && ../../$(BIN)/sparsebtf synth leather.npy --material leather --size 20 --sampling ubo2003 --seed 1
-	cd out/demo && ../../$(BIN)/sparsebtf compress leather.npy -o leather.sbtf --preset 16 --samples 16 --max-outer 6 --backend numpy
-	cd out/demo && ../../$(BIN)/sparsebtf info leather.sbtf
-	cd out/demo && ../../$(BIN)/sparsebtf report leather.sbtf --reference leather.npy
-	cd out/demo && ../../$(BIN)/sparsebtf decompress leather.sbtf -o preview.png --theta-l 45 --phi-l 30 --theta-v 30 --phi-v 200
-	@echo "sparsebtf: wrote out/demo/leather.sbtf and out/demo/preview.png"
+	$(BIN)/sparsebtf serve --host $(HOST) --port $(PORT)
 
 test: $(VENV)/.installed
 	$(BIN)/python -m pytest -q

@@ -264,6 +264,22 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
          f"wrote {a.output}: K={ens['Y'].k}, dims {ens['Y'].dims}")
 
 
+def cmd_serve(a: argparse.Namespace) -> None:
+    """Run the HTTP service (the library never imports the service; only this command does)."""
+    import uvicorn
+
+    from service.app import create_app
+    from service.config import Settings
+
+    s = Settings()
+    for key in ("host", "port", "workers", "token", "max_upload_bytes"):
+        if getattr(a, key) is not None:
+            setattr(s, key, getattr(a, key))
+    if a.data is not None:
+        s.data_dir = Path(a.data).resolve()
+    uvicorn.run(create_app(s), host=s.host, port=s.port, log_level="warning")
+
+
 # -- parser ---------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sparsebtf", description="SparseBTF compression of bidirectional texture functions")
@@ -339,6 +355,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = add("import-reference", cmd_import_reference, "import the original SparseBTF dictionaries (Y U V files)")
     s.add_argument("files", nargs=3, metavar="FILE", help="DictEnsOrth4D{Y,U,V}.mat or .bin")
     s.add_argument("-o", "--output", required=True)
+    s = add("serve", cmd_serve, "run the HTTP service (settings: SPARSEBTF_* environment variables)")
+    s.add_argument("--host", default=None)
+    s.add_argument("--port", type=int, default=None)
+    s.add_argument("--data", default=None, help="data directory (uploads, jobs, SQLite)")
+    s.add_argument("--workers", type=int, default=None)
+    s.add_argument("--token", default=None, help="bearer token required on every route but /healthz")
+    s.add_argument("--max-upload-bytes", type=int, default=None)
     return p
 
 

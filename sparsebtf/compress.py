@@ -166,6 +166,8 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
 
 
 def archive_header(store: BTFStore, params: Params, ensembles: dict[str, Ensemble], result: EncodeResult) -> dict:
+    """The archive's header: everything needed to decode, and nothing run-dependent (no timings),
+    so the same input and parameters always give byte-identical archives."""
     n = store.patch_values
     return {
         "meta": store.meta.to_dict(),
@@ -180,7 +182,6 @@ def archive_header(store: BTFStore, params: Params, ensembles: dict[str, Ensembl
         "dictionaries": {c: ensembles[c].k for c in CHANNELS},
         "encode": {
             "backend": result.backend,
-            "seconds": result.seconds,
             "fallback_batches": result.fallbacks,
             "coefficient_mse": {c: float(result.tails[c].sum() / (n * store.n_patches)) for c in CHANNELS},
         },

@@ -77,17 +77,20 @@ def random_orthonormal(rng: np.random.Generator, k: int, dims: tuple[int, ...]) 
     return Ensemble(tuple(mats))  # type: ignore[arg-type]
 
 
-def save_ensembles(path: str | Path, ensembles: dict[str, Ensemble]) -> Path:
-    path = Path(path)
+def save_ensembles(path, ensembles: dict[str, Ensemble]):
+    """Write ``ensembles`` to a path or a binary file object."""
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT), "version": np.array(VERSION), "channels": np.array(list(ensembles)),
     }
     for c, e in ensembles.items():
         for j, f in enumerate(e.factors):
             arrays[f"{c}/U{j + 1}"] = f
+    if hasattr(path, "write"):
+        np.savez(path, **arrays)
+        return path
     with open(path, "wb") as fh:
         np.savez(fh, **arrays)
-    return path
+    return Path(path)
 
 
 def load_ensembles(path: str | Path) -> dict[str, Ensemble]:

@@ -1,0 +1,184 @@
+"""Worker processes: claim queued jobs from SQLite and run them stage by stage.
+
+A job's directory holds everything a restart needs: the working store (reused once complete), the
+trained ensemble (written atomically), encode checkpoints (one file per finished batch), then the
+archive and the report. A worker killed at any point leaves a job that resumes where it stopped.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import shutil
+import signal
+import time
+import traceback
+from pathlib import Path
+
+from sparsebtf.errors import SparseBTFError
+
+from .config import Settings
+from .store import JobStore
+
+
+def job_dir(settings: Settings, jid: str) -> Path:
+    return settings.data_dir / "jobs" / jid
+
+
+def upload_path(settings: Settings, uid: str) -> Path:
+    return settings.data_dir / "uploads" / uid / "data"
+
+
+class Cancelled(Exception):
+    pass
+
+
+def _die_with_parent() -> None:
+    """Linux: deliver SIGKILL to this worker when the service process dies (even by SIGKILL)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def run_job(settings: Settings, db: JobStore, job: dict) -> None:
+    from sparsebtf.backends import get_backend
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.ensemble import load_ensembles, save_ensembles
+    from sparsebtf.formats import open_source
+    from sparsebtf.metrics import evaluate
+    from sparsebtf.store import BTFStore, ingest
+    from sparsebtf.train import TrainConfig, sample_points, train
+
+    jid = job["id"]
+    d = job_dir(settings, jid)
+    d.mkdir(parents=True, exist_ok=True)
+    p = json.loads(job["params"])
+    timings = json.loads(job["timings"] or "{}")
+
+    def stage(name: str, progress: float) -> float:
+        db.update_job(jid, stage=name, progress=progress, heartbeat=time.time())
+        return time.perf_counter()
+
+    def cancelled() -> bool:
+        j = db.job(jid)
+        return j is None or j["state"] == "cancelled"
+
+    def done(name: str, t0: float) -> None:
+        timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
+        db.update_job(jid, timings=json.dumps(timings))
+
+    params = Params.make(tau=tuple(p["tau"]), eps=p.get("eps", 1e-5), batch=settings.batch)  # tau resolved at submission
+    backend = get_backend(p.get("backend") or settings.backend)
+    t0 = stage("ingest", 0.0)
+    sdir = d / "store"
+    st = None
+    if (sdir / "meta.json").exists():
+        st = BTFStore(sdir)
+        if not st.complete:
+            st.close()
+            st = None
+    if st is None:
+        shutil.rmtree(sdir, ignore_errors=True)
+        src = open_source(upload_path(settings, job["upload_id"]))
+        st = ingest(src, sdir, 10, lambda a, b: db.update_job(jid, progress=0.1 * a / b, heartbeat=time.time()))
+        src.close()
+    done("ingest", t0)
+    if cancelled():
+        raise Cancelled
+    t0 = stage("train", 0.1)
+    if p.get("ensemble"):
+        ens = load_ensembles(settings.data_dir / "ensembles" / f"{p['ensemble']}.sbens")
+    elif (d / "ensemble.sbens").exists():
+        ens = load_ensembles(d / "ensemble.sbens")
+    else:
+        pts = sample_points([st], settings.train_samples, 0)
+        ens, traces = {}, {}
+        for c, x in pts.items():
+            cfg = TrainConfig(k=8, sparsity=min(params.tau[0] if c == "Y" else params.tau[1], x[0].size),
+                              max_outer=settings.train_outer, max_inner=settings.train_inner, seed=0)
+            res = train(x, cfg, backend)
+            ens[c], traces[c] = res.ensemble, res.trace
+        (d / "train_trace.json").write_text(json.dumps(traces))
+        save_ensembles(d / "ensemble.tmp", ens)
+        os.replace(d / "ensemble.tmp", d / "ensemble.sbens")
+    done("train", t0)
+    t0 = stage("encode", 0.2)
+    start = time.perf_counter()
+
+    def enc_progress(a: int, b: int) -> None:
+        frac = a / b
+        db.update_job(jid, progress=0.2 + 0.7 * frac, heartbeat=time.time(),
+                      timings=json.dumps({**timings, "encode_eta": (time.perf_counter() - start) * (1 - frac) / max(frac, 1e-9)}))
+
+    try:
+        compress(st, d / "archive.sbtf", ens, params, backend, enc_progress, d / "checkpoints", cancelled)
+    except InterruptedError as err:
+        raise Cancelled from err
+    done("encode", t0)
+    t0 = stage("report", 0.9)
+    dec = Decoder(d / "archive.sbtf")
+    tt = time.perf_counter()
+    dec.angular_image(0, 0)
+    timings["decode_one_image"] = time.perf_counter() - tt
+    report = evaluate(dec, st, pca=st.meta.height * st.meta.width * st.meta.n_light * st.meta.n_view * 12 <= 2**30)
+    report["storage"] = dec.archive.storage()
+    done("report", t0)
+    report["timings"] = timings
+    if (d / "train_trace.json").exists():
+        report["training_trace"] = json.loads((d / "train_trace.json").read_text())
+    (d / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    _report_png(report, d / "report.png")
+    st.close()
+    shutil.rmtree(d / "checkpoints", ignore_errors=True)
+    db.update_job(jid, state="succeeded", stage="done", progress=1.0, finished=time.time(), timings=json.dumps(timings))
+
+
+def _report_png(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    q = report["per_image"]["psnr"]
+    ax[0].boxplot([[q["min"], q["p25"], q["median"], q["p75"], q["max"]]], whis=(0, 100))
+    ax[0].set_title("PSNR per angular image (dB)")
+    tr = report.get("training_trace") or {}
+    for c, t in tr.items():
+        ax[1].plot([r["elapsed"] for r in t], [r["objective"] for r in t], label=f"training {c}")
+    ax[1].set_xlabel("seconds")
+    ax[1].set_ylabel("mean representation error")
+    ax[1].set_yscale("log")
+    ax[1].set_title(f"error vs run time (encode {report['timings'].get('encode', 0):.1f} s, MSE {report['mse']:.3g})")
+    if tr:
+        ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def worker_main(env: dict[str, str], index: int) -> None:
+    """Entry point of one worker process."""
+    _die_with_parent()
+    os.nice(10)  # encoding yields the CPU to the API: polls stay fast while a job runs
+    os.environ.update(env)
+    settings = Settings()
+    db = JobStore(settings.data_dir / "jobs.sqlite")
+    parent = os.getppid()
+    while os.getppid() == parent:
+        job = db.claim(index)
+        if job is None:
+            time.sleep(0.2)
+            continue
+        try:
+            run_job(settings, db, job)
+        except Cancelled:
+            db.update_job(job["id"], state="cancelled", finished=time.time())
+        except SparseBTFError as err:
+            db.update_job(job["id"], state="failed", error=str(err), finished=time.time())
+        except Exception as err:  # never lose the worker: record the failure, keep serving
+            (job_dir(settings, job["id"]) / "error.log").write_text(traceback.format_exc())
+            db.update_job(job["id"], state="failed", error=f"internal error: {type(err).__name__}: {err}", finished=time.time())

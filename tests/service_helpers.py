@@ -1,0 +1,87 @@
+"""A real uvicorn service in a child process on 127.0.0.1, for the service tests."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Service:
+    def __init__(self, data: Path, **env: str):
+        self.data, self.env = data, env
+        self.port = free_port()
+        self.proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> "Service":
+        env = {**os.environ, "SPARSEBTF_BATCH": "1", "SPARSEBTF_TRAIN_SAMPLES": "4", "SPARSEBTF_TRAIN_OUTER": "2", **self.env}
+        self.proc = subprocess.Popen([sys.executable, "-m", "sparsebtf.cli", "serve", "--port", str(self.port),
+                                      "--data", str(self.data), "--workers", "1"], env=env,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        raise RuntimeError(f"service did not start: {self.proc.stderr.read().decode() if self.proc.stderr else ''}")
+
+    def kill(self) -> None:
+        """SIGKILL the whole process group: the service and its workers die at once."""
+        assert self.proc is not None
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+        if self.proc.stderr is not None:
+            self.proc.stderr.close()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+        if self.proc is not None and self.proc.stderr is not None:
+            self.proc.stderr.close()
+
+
+def upload(client: httpx.Client, data: bytes, chunk: int | None = None, **meta) -> dict:
+    r = client.post("/v1/uploads", json={"size": len(data), **meta})
+    assert r.status_code == 201, r.text
+    uid = r.json()["id"]
+    if chunk is None:
+        r = client.put(f"/v1/uploads/{uid}", content=data)
+    else:
+        for start in range(0, len(data), chunk):
+            end = min(len(data), start + chunk) - 1
+            r = client.patch(f"/v1/uploads/{uid}", content=data[start: end + 1],
+                             headers={"Content-Range": f"bytes {start}-{end}/{len(data)}"})
+            assert r.status_code == 200, r.text
+    return r.json() | {"status": r.status_code}
+
+
+def wait_job(client: httpx.Client, jid: str, until=("succeeded", "failed", "cancelled"), timeout: float = 300) -> dict:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        j = client.get(f"/v1/jobs/{jid}").json()
+        if j["state"] in until:
+            return j
+        time.sleep(0.2)
+    raise TimeoutError(f"job {jid} still {j}")

@@ -1,0 +1,221 @@
+"""The service through real HTTP against a real uvicorn on 127.0.0.1, with real SQLite and processes."""
+import asyncio
+import hashlib
+import json
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from sparsebtf.directions import builtin, ring_set
+from sparsebtf.formats import write
+from sparsebtf.synth import SynthSource
+
+from .service_helpers import Service, upload, wait_job
+
+
+@pytest.fixture(scope="module")
+def material(tmp_path_factory):
+    d = tmp_path_factory.mktemp("mat")
+    ls = ring_set("l", [0, 30, 60], [1, 4, 6])
+    path = write(SynthSource("leather", 14, ls, seed=2), d / "m.btf")
+    return path.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    s = Service(tmp_path_factory.mktemp("svc")).start()
+    yield s
+    s.stop()
+
+
+def register_ensemble(client: httpx.Client, name: str, dims: tuple, k: int = 4) -> None:
+    """Upload a seeded random ensemble and register it: jobs that name it skip training."""
+    import io
+
+    from sparsebtf.ensemble import random_orthonormal, save_ensembles
+
+    rng = np.random.default_rng(7)
+    buf = io.BytesIO()
+    save_ensembles(buf, {c: random_orthonormal(rng, k, dims) for c in "YUV"})
+    u = upload(client, buf.getvalue(), kind="ensemble")
+    assert u["state"] == "ready" and u["format"] == "ensemble", u
+    r = client.post("/v1/ensembles", json={"name": name, "upload_id": u["id"]})
+    assert r.status_code == 201, r.text
+    assert name in [e["name"] for e in client.get("/v1/ensembles").json()]
+
+
+@pytest.fixture
+def client(service):
+    with httpx.Client(base_url=service.url, timeout=60) as c:
+        yield c
+
+
+def test_end_to_end_with_resumed_upload(client, material, tmp_path):
+    import OpenEXR
+
+    from sparsebtf.decode import Decoder
+
+    data = material
+    r = client.post("/v1/uploads", json={"size": len(data), "sha256": hashlib.sha256(data).hexdigest(), "filename": "m.btf"})
+    assert r.status_code == 201 and r.headers["location"] == f"/v1/uploads/{r.json()['id']}"
+    uid = r.json()["id"]
+    third = len(data) // 3
+    r = client.patch(f"/v1/uploads/{uid}", content=data[:third], headers={"Content-Range": f"bytes 0-{third - 1}/{len(data)}"})
+    assert r.status_code == 200 and r.json()["offset"] == third
+    # an interrupted chunk: it announces two thirds but only part arrives
+    r = client.patch(f"/v1/uploads/{uid}", content=data[third: third + 100],
+                     headers={"Content-Range": f"bytes {third}-{2 * third - 1}/{len(data)}"})
+    assert r.status_code == 400 and "resume at" in r.json()["detail"]
+    offset = int(client.head(f"/v1/uploads/{uid}").headers["upload-offset"])
+    assert offset == third + 100
+    # a gap is refused and named
+    r = client.patch(f"/v1/uploads/{uid}", content=data[offset + 5:], headers={"Content-Range": f"bytes {offset + 5}-{len(data) - 1}/{len(data)}"})
+    assert r.status_code == 409 and "gap" in r.json()["detail"] and r.headers["content-type"] == "application/problem+json"
+    r = client.patch(f"/v1/uploads/{uid}", content=data[offset:], headers={"Content-Range": f"bytes {offset}-{len(data) - 1}/{len(data)}"})
+    assert r.status_code == 200 and r.json()["state"] == "ready" and r.json()["format"] == "btf"
+    r = client.post("/v1/jobs", json={"upload_id": uid, "tau": [60, 12, 12], "eps": 1e-6})
+    assert r.status_code == 202
+    job = wait_job(client, r.json()["id"])
+    assert job["state"] == "succeeded", job
+    assert set(job["timings"]) >= {"ingest", "train", "encode", "report"}
+    jid = job["id"]
+    arc = client.get(f"/v1/jobs/{jid}/archive")
+    assert arc.status_code == 200 and arc.content[:4] == b"SBTF"
+    part = client.get(f"/v1/jobs/{jid}/archive", headers={"Range": "bytes=4-9"})
+    assert part.status_code == 206 and part.content == arc.content[4:10]
+    (tmp_path / "a.sbtf").write_bytes(arc.content)
+    local = Decoder(tmp_path / "a.sbtf").angular_image(3, 7)
+    img = client.get(f"/v1/jobs/{jid}/images", params={"light": 3, "view": 7, "format": "exr"})
+    assert img.status_code == 200
+    (tmp_path / "i.exr").write_bytes(img.content)
+    f = OpenEXR.File(str(tmp_path / "i.exr"), separate_channels=True)
+    served = np.stack([f.channels()[c].pixels for c in "RGB"], -1)
+    np.testing.assert_allclose(served, local, rtol=1e-6, atol=1e-7)
+    crop = client.get(f"/v1/jobs/{jid}/images", params={"theta_l": 20, "phi_l": 45, "theta_v": 0, "phi_v": 0,
+                                                        "interp": "bilinear", "crop": "2,3,5,4", "format": "png"})
+    assert crop.status_code == 200 and crop.content[:8] == b"\x89PNG\r\n\x1a\n"
+    rep = client.get(f"/v1/jobs/{jid}/report").json()
+    for key in ("mse", "psnr", "pu2_psnr", "sigma_pca", "storage", "timings", "per_image"):
+        assert key in rep
+    assert rep["mse"] > 0 and rep["storage"]["total_bytes"] == len(arc.content)
+    assert client.get(f"/v1/jobs/{jid}/report.png").content[:4] == b"\x89PNG"
+    events = client.get(f"/v1/jobs/{jid}/events").text
+    assert '"state":"succeeded"' in events
+    metrics = client.get("/metrics").text
+    assert 'sparsebtf_jobs{state="succeeded"}' in metrics
+
+
+def test_bad_input_gives_problems_and_harms_nothing(client, material):
+    def problem(r, status, words):
+        assert r.status_code == status, r.text
+        assert r.headers["content-type"] == "application/problem+json"
+        assert words in r.json()["detail"]
+
+    problem(client.get("/v1/jobs/nope"), 404, "no job with id 'nope'")
+    problem(client.get("/v1/uploads/nope"), 404, "no upload")
+    bad = upload(client, material[:-50])  # truncated .btf: declared size matches what is sent
+    assert bad["status"] == 422 and "truncated" in bad["detail"]
+    r = client.post("/v1/uploads", json={"size": 10, "sha256": "0" * 64})
+    uid = r.json()["id"]
+    problem(client.put(f"/v1/uploads/{uid}", content=b"0123456789"), 422, "SHA-256")
+    good = upload(client, material, chunk=4096)
+    problem(client.post("/v1/jobs", json={"upload_id": good["id"], "preset": 17}), 422, "unknown preset 17")
+    problem(client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [10**7, 1, 1]}), 422, "larger than the data point")
+    problem(client.post("/v1/jobs", json={"upload_id": good["id"], "eps": -1}), 422, "eps")
+    bad_id = bad["instance"].rsplit("/", 1)[1]
+    assert client.get(f"/v1/uploads/{bad_id}").json()["state"] == "invalid"
+    problem(client.post("/v1/jobs", json={"upload_id": bad_id}), 409, "invalid")
+    # NaN samples: the upload's header is valid, the job fails naming the sample, other jobs unharmed
+    nan = np.ones((4, 4, 81, 81, 3), np.float32)
+    nan[1, 2, 5, 6, 0] = np.nan
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, nan)
+    u = upload(client, buf.getvalue())
+    j1 = client.post("/v1/jobs", json={"upload_id": u["id"], "preset": 16}).json()
+    j2 = client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [20, 5, 5]}).json()
+    f1, f2 = wait_job(client, j1["id"]), wait_job(client, j2["id"])
+    assert f1["state"] == "failed" and "light 5, view 6" in f1["error"] and "y 1, x 2" in f1["error"]
+    assert f2["state"] == "succeeded"
+    assert client.get(f"/v1/uploads/{good['id']}").json()["state"] == "ready"
+
+
+def test_limits_and_auth(tmp_path, material):
+    s = Service(tmp_path / "svc", SPARSEBTF_TOKEN="s3cret", SPARSEBTF_MAX_UPLOAD_BYTES="1000").start()
+    try:
+        assert httpx.get(f"{s.url}/healthz").status_code == 200
+        r = httpx.get(f"{s.url}/v1/jobs")
+        assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
+        h = {"Authorization": "Bearer s3cret"}
+        assert httpx.get(f"{s.url}/v1/jobs", headers=h).status_code == 200
+        assert httpx.get(f"{s.url}/v1/jobs", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        r = httpx.post(f"{s.url}/v1/uploads", json={"size": 5000}, headers=h)
+        assert r.status_code == 413
+        uid = httpx.post(f"{s.url}/v1/uploads", json={}, headers=h).json()["id"]
+        r = httpx.put(f"{s.url}/v1/uploads/{uid}", content=material, headers=h)
+        assert r.status_code == 413 and "limit" in r.json()["detail"]
+    finally:
+        s.stop()
+
+
+def test_poll_latency_while_encoding(client, tmp_path):
+    """50 concurrent polls while a job encodes: p99 under 200 ms."""
+    data = write(SynthSource("metal", 40, builtin("ubo2003"), seed=1), tmp_path / "big.btf").read_bytes()
+    u = upload(client, data, chunk=1 << 20)
+    register_ensemble(client, "poll", (10, 10, 81, 81))
+    jid = client.post("/v1/jobs", json={"upload_id": u["id"], "tau": [400, 40, 40], "ensemble": "poll"}).json()["id"]
+    wait_job(client, jid, until=("running",))
+    while client.get(f"/v1/jobs/{jid}").json()["stage"] != "encode":
+        time.sleep(0.1)
+
+    async def poll(c: httpx.AsyncClient) -> float:
+        t = time.perf_counter()
+        r = await c.get(f"/v1/jobs/{jid}")
+        assert r.status_code == 200
+        return time.perf_counter() - t
+
+    async def burst() -> list[float]:
+        async with httpx.AsyncClient(base_url=str(client.base_url), timeout=30) as c:
+            return await asyncio.gather(*(poll(c) for _ in range(50)))
+
+    lat = np.array(asyncio.run(burst()))
+    still = client.get(f"/v1/jobs/{jid}").json()
+    p99 = float(np.percentile(lat, 99))
+    print(f"poll latency with a job encoding: median {np.median(lat) * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms")
+    assert still["state"] == "running", "the burst must overlap the encoding"
+    assert p99 < 0.2
+    client.delete(f"/v1/jobs/{jid}")
+    assert wait_job(client, jid)["state"] == "cancelled"
+
+
+def test_sigkill_and_restart_resumes_byte_identical(tmp_path):
+    data = write(SynthSource("fabric", 50, builtin("ubo2003"), seed=4), tmp_path / "f.btf").read_bytes()
+    s = Service(tmp_path / "svc").start()
+    params = {"tau": [300, 30, 30], "eps": 1e-6, "backend": "numpy", "ensemble": "kill"}
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            register_ensemble(c, "kill", (10, 10, 81, 81))
+            uid = upload(c, data, chunk=1 << 20)["id"]
+            jid = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
+            ck = tmp_path / "svc" / "jobs" / jid / "checkpoints"
+            deadline = time.time() + 120
+            while time.time() < deadline and len(list(ck.glob("batch-*.npz"))) < 5:
+                time.sleep(0.05)
+            done_before = len(list(ck.glob("batch-*.npz")))
+            assert 5 <= done_before < 25, "kill must land mid-encode"
+        s.kill()
+        s.start()
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            job = wait_job(c, jid)
+            assert job["state"] == "succeeded", job
+            resumed = c.get(f"/v1/jobs/{jid}/archive").content
+            jid2 = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
+            assert wait_job(c, jid2)["state"] == "succeeded"
+            fresh = c.get(f"/v1/jobs/{jid2}/archive").content
+        assert resumed == fresh
+        assert json.loads(resumed[16: 16 + int.from_bytes(resumed[8:16], "little")])["rows"] == 5
+    finally:
+        s.stop()
