@@ -432,6 +432,17 @@ def _jobs(settings: Settings, db: JobStore) -> APIRouter:
     def report_png(jid: str) -> FileResponse:
         return FileResponse(result(jid, "report.png"), media_type="image/png")
 
+    @r.post("/{jid}/subset")
+    async def subset_archive(jid: str, scene: dict) -> Response:
+        """The job's archive pruned to a scene (JSON: rect, interp, lights/light_indices, views/view_indices)."""
+        from sparsebtf.subset import subset
+
+        path = result(jid, "archive.sbtf")
+        with tempfile.TemporaryDirectory() as tmp:
+            out = await run_in_threadpool(subset, path, scene, Path(tmp) / "subset.sbtf")
+            data = out.read_bytes()
+        return Response(data, media_type="application/octet-stream")
+
     @r.get("/{jid}/images")
     async def images(jid: str, light: int | None = Query(None, ge=0), view: int | None = Query(None, ge=0),
                      theta_l: float | None = Query(None, ge=0, le=90), phi_l: float | None = Query(None, ge=-360, le=360),

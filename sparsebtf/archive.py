@@ -108,8 +108,14 @@ def write_archive(path: str | Path, header: dict, ensembles: dict[str, Ensemble]
         ]
     if normalisation is not None:
         blobs.append(("normalisation", normalisation.astype("<f4")))
-    header = dict(header, format="sparsebtf-archive", version=VERSION, location_bytes=loc_bytes,
-                  count_dtype=count_dtype, channels=list(CHANNELS))
+    header = dict(header, location_bytes=loc_bytes, count_dtype=count_dtype)
+    return write_sections(path, header, blobs)
+
+
+def write_sections(path: str | Path, header: dict, blobs: list[tuple[str, np.ndarray]]) -> Path:
+    """Lay out named arrays after the JSON header, 64-byte aligned; atomic (temp file + rename)."""
+    path = Path(path)
+    header = dict(header, format="sparsebtf-archive", version=VERSION, channels=list(CHANNELS))
     # Offsets depend on the header length, which depends on the offsets: iterate to a fixed point.
     head_len = 0
     for _ in range(8):
@@ -168,7 +174,9 @@ class Archive:
         self.patch = int(h["patch"])
         self.rows, self.cols = int(h["rows"]), int(h["cols"])
         self.dims = tuple(h["data_point"])
-        self.ensembles = {c: Ensemble(tuple(self.section(f"{c}.U{j}") for j in range(1, 5))) for c in CHANNELS}  # type: ignore[arg-type]
+        sub = h.get("subset")
+        self.subset = sub
+        self.ensembles = {c: self._ensemble(c) for c in CHANNELS}
         self.counts = {c: self.section(f"{c}.count").astype(np.int64) for c in CHANNELS}
         self.starts = {c: np.concatenate([[0], np.cumsum(self.counts[c])]) for c in CHANNELS}
         for c in CHANNELS:
@@ -180,6 +188,44 @@ class Archive:
                 bad = int(np.argmax(d >= self.ensembles[c].k))
                 raise CorruptFileError(f"{self.path}: channel {c} patch {bad} names dictionary {int(d[bad])} of {self.ensembles[c].k}")
 
+    def _ensemble(self, c: str) -> Ensemble:
+        """The channel's dictionaries; in a subset archive the missing U3/U4 rows are zero."""
+        mats = [self.section(f"{c}.U{j}").astype(np.float32) for j in range(1, 5)]
+        if self.subset:
+            for j, key in ((2, "light_rows"), (3, "view_rows")):
+                rows = np.asarray(self.subset[key], dtype=np.int64)
+                full = np.zeros((mats[j].shape[0], self.dims[j], self.dims[j]), np.float32)
+                full[:, rows] = mats[j]
+                mats[j] = full
+        return Ensemble(tuple(mats))  # type: ignore[arg-type]
+
+    def stored_patches(self, patches: np.ndarray) -> np.ndarray:
+        """Map patch indices of the full grid to the stored ones (identity unless a subset)."""
+        patches = np.asarray(patches, dtype=np.int64)
+        if not self.subset:
+            return patches
+        (py0, px0), (srows, scols) = self.subset["patch_origin"], self.subset["patch_grid"]
+        py, px = np.divmod(patches, self.cols)
+        inside = (py >= py0) & (py < py0 + srows) & (px >= px0) & (px < px0 + scols)
+        if not inside.all():
+            from .errors import ParameterError
+
+            bad = int(patches[~inside][0])
+            raise ParameterError(f"{self.path}: patch {bad} (grid row {bad // self.cols}, column {bad % self.cols}) "
+                                 "is not in this subset archive")
+        return (py - py0) * scols + (px - px0)
+
+    def check_directions(self, lights: np.ndarray, views: np.ndarray) -> None:
+        """A subset archive decodes only the light/view rows it kept."""
+        if not self.subset:
+            return
+        from .errors import ParameterError
+
+        for what, idx, key in (("light", lights, "light_rows"), ("view", views, "view_rows")):
+            missing = sorted(set(np.asarray(idx).tolist()) - set(self.subset[key]))
+            if missing:
+                raise ParameterError(f"{self.path}: {what} direction {missing[0]} is not in this subset archive")
+
     def section(self, name: str) -> np.ndarray:
         off, nbytes, dtype, shape = self.header["sections"][name]
         return self._mm[off: off + nbytes].view(np.dtype(dtype)).reshape(shape)
@@ -188,13 +234,17 @@ class Archive:
     def n_patches(self) -> int:
         return self.rows * self.cols
 
+    def raw(self, name: str) -> np.ndarray:
+        """A section's stored array, as is (for copying into a subset)."""
+        return np.array(self.section(name))
+
     def normalisation(self) -> np.ndarray | None:
         """(2, 3, L, V) mean and std per channel and angular image, or None."""
         return self.section("normalisation") if "normalisation" in self.header["sections"] else None
 
     def coefficients(self, c: str, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(dictionary, counts, flat locations, float32 values) of the given patches of channel c."""
-        patches = np.asarray(patches, dtype=np.int64)
+        patches = self.stored_patches(patches)
         starts, counts = self.starts[c], self.counts[c]
         cnt = counts[patches]
         idx = np.concatenate([np.arange(starts[p], starts[p] + counts[p]) for p in patches]) if patches.size else np.empty(0, np.int64)

@@ -231,6 +231,7 @@ def cmd_info(a: argparse.Namespace) -> None:
         "compression_ratio": raw / s["total_bytes"],
         "bits_per_sample": 8 * s["total_bytes"] / m.n_samples,
         "encode": h.get("encode", {}),
+        "subset": h.get("subset"),
     }
     text = (f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
             f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
@@ -251,6 +252,16 @@ def cmd_report(a: argparse.Namespace) -> None:
     text = (f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  PU2-PSNR {res['pu2_psnr']:.2f} dB"
             + (f"  sigma vs PCA {res['sigma_pca']:.3f}" if "sigma_pca" in res else ""))
     emit(res, a.json, text)
+
+
+def cmd_subset(a: argparse.Namespace) -> None:
+    from .archive import Archive
+    from .subset import load_scene, subset
+
+    out = subset(a.archive, load_scene(a.scene), a.output)
+    full, sub = Archive(a.archive).storage()["total_bytes"], Archive(out).storage()["total_bytes"]
+    emit({"out": str(out), "full_bytes": full, "subset_bytes": sub}, a.json,
+         f"wrote {out}: {sub} bytes, {sub / full:.1%} of the full archive ({full} bytes)")
 
 
 def cmd_import_reference(a: argparse.Namespace) -> None:
@@ -351,6 +362,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("archive")
     s.add_argument("--reference", required=True)
     s.add_argument("--no-pca", action="store_true")
+
+    s = add("subset", cmd_subset, "write an archive holding only what a scene needs (texel rectangle, directions)")
+    s.add_argument("archive")
+    s.add_argument("--scene", required=True, help="scene JSON: rect, interp, lights/light_indices, views/view_indices")
+    s.add_argument("-o", "--output", required=True)
 
     s = add("import-reference", cmd_import_reference, "import the original SparseBTF dictionaries (Y U V files)")
     s.add_argument("files", nargs=3, metavar="FILE", help="DictEnsOrth4D{Y,U,V}.mat or .bin")

@@ -77,8 +77,9 @@ class Decoder:
     def mixed_image(self, lidx: np.ndarray, lw: np.ndarray, vidx: np.ndarray, vw: np.ndarray,
                     crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """sum_ij lw_i vw_j * image(lidx_i, vidx_j), for all texels or a crop (x, y, w, h)."""
-        x, y, w, h = crop if crop is not None else (0, 0, self.meta.width, self.meta.height)
+        x, y, w, h = crop if crop is not None else self._default_rect()
         self._check_rect(y, y + h, x, x + w)
+        self.archive.check_directions(lidx, vidx)
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
         P = self.archive.patch
         if self._norm is None:
@@ -113,6 +114,16 @@ class Decoder:
             core = core.reshape(len(ids), P, P).astype(np.float32)
             out[ci] = np.einsum("nia,nab,njb->nij", ens.factors[0][d], core, ens.factors[1][d], optimize=True)
         return out
+
+    def _default_rect(self) -> tuple[int, int, int, int]:
+        """All texels, or in a subset archive the texels it holds."""
+        sub = self.archive.subset
+        if not sub:
+            return (0, 0, self.meta.width, self.meta.height)
+        P = self.archive.patch
+        (py0, px0), (rows, cols) = sub["patch_origin"], sub["patch_grid"]
+        y1, x1 = min(self.meta.height, (py0 + rows) * P), min(self.meta.width, (px0 + cols) * P)
+        return (px0 * P, py0 * P, x1 - px0 * P, y1 - py0 * P)
 
     def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
         m = self.meta

@@ -96,6 +96,10 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     crop = client.get(f"/v1/jobs/{jid}/images", params={"theta_l": 20, "phi_l": 45, "theta_v": 0, "phi_v": 0,
                                                         "interp": "bilinear", "crop": "2,3,5,4", "format": "png"})
     assert crop.status_code == 200 and crop.content[:8] == b"\x89PNG\r\n\x1a\n"
+    sub = client.post(f"/v1/jobs/{jid}/subset", json={"rect": [0, 0, 10, 10], "light_indices": [3], "view_indices": [7]})
+    assert sub.status_code == 200 and len(sub.content) < len(arc.content)
+    (tmp_path / "s.sbtf").write_bytes(sub.content)
+    assert np.array_equal(Decoder(tmp_path / "s.sbtf").angular_image(3, 7, (0, 0, 10, 10)), local[:10, :10])
     rep = client.get(f"/v1/jobs/{jid}/report").json()
     for key in ("mse", "psnr", "pu2_psnr", "sigma_pca", "storage", "timings", "per_image"):
         assert key in rep
