@@ -1,0 +1,71 @@
+"""Radiance from 1e-6 to 1e5 in one BTF, and values near float16's limits."""
+import numpy as np
+
+from sparsebtf.archive import dequantise, quantise, scale_exponents
+from sparsebtf.ensemble import random_orthonormal
+
+from .conftest import project64
+
+DIMS = (4, 4, 9, 8)
+
+
+def test_projection_relative_error_over_eleven_decades(backend):
+    rng = np.random.default_rng(0)
+    ens = random_orthonormal(rng, 2, DIMS)
+    x = np.full((2,) + DIMS, 1e-6, np.float32)
+    x[0, 1, 2, 3, 4] = 1e5          # a tight specular highlight beside deep shadow
+    x[1] = np.exp(rng.uniform(np.log(1e-6), np.log(1e5), DIMS)).astype(np.float32)
+    s = backend.project(x, ens)
+    for b in range(2):
+        for k in range(2):
+            ref = project64(x[b], ens, k)
+            # float32 products: error relative to the tensor's peak, not to each coefficient
+            assert np.abs(s[b, k] - ref).max() <= 1e-6 * np.abs(ref).max()
+    enc = backend.encode(x, ens, int(np.prod(DIMS)), 0.0)
+    rec = backend.reconstruct(enc.dictionary, enc.counts, enc.locations, enc.values, ens)
+    assert np.all(np.isfinite(rec))
+    assert np.abs(rec - x).max() <= 1e-6 * 1e5
+
+
+def test_float16_scaling_bounds_relative_error_per_patch():
+    """Each patch's values keep 2^-11 relative precision whatever their range (1e-30 .. 1e30)."""
+    rng = np.random.default_rng(1)
+    counts = np.array([50, 50, 50, 50])
+    scales = np.array([1e-30, 1e-6, 1e5, 1e30])
+    vals = np.concatenate([rng.standard_normal(50) * s for s in scales]).astype(np.float32)
+    e = scale_exponents(vals, counts)
+    stored = quantise(vals, counts, e)
+    assert np.all(np.isfinite(stored)) and np.abs(stored).max() < 65504
+    back = dequantise(stored, np.repeat(e, counts))
+    for i in range(4):
+        sl = slice(50 * i, 50 * i + 50)
+        peak = np.abs(vals[sl]).max()
+        # relative to the value for normal float16 results, to the patch peak for subnormal ones
+        err = np.abs(back[sl] - vals[sl])
+        assert np.all(err <= np.maximum(2**-11 * np.abs(vals[sl]), 2**-24 * peak * 2**15 / 2**14))
+
+
+def test_decoded_output_near_float16_limits(tmp_path):
+    from sparsebtf.backends import NumpyBackend
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.directions import ring_set
+    from sparsebtf.formats.npyfmt import NpySource
+    from sparsebtf.store import ingest
+
+    rng = np.random.default_rng(2)
+    ls, vs = ring_set("l", [0, 40], [1, 8]), ring_set("v", [0, 40], [1, 7])
+    x = np.exp(rng.uniform(np.log(1e-5), np.log(6e4), (4, 4, 9, 8, 3))).astype(np.float32)
+    x[0, 0, 0, 0] = 70000.0          # beyond float16's max
+    import json
+
+    np.save(tmp_path / "x.npy", x)
+    (tmp_path / "x.json").write_text(json.dumps({"light": ls.to_dict(), "view": vs.to_dict()}))
+    st = ingest(NpySource(tmp_path / "x.npy"), tmp_path / "st", 4)
+    ens = {c: random_orthonormal(rng, 2, DIMS) for c in "YUV"}
+    n = int(np.prod(DIMS))
+    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(n, n, n), eps=0.0), NumpyBackend())
+    out = Decoder(tmp_path / "a.sbtf").read_texels(0, 4, 0, 4)
+    assert np.all(np.isfinite(out))
+    # lossless up to float16: relative to the patch's peak (the scale is per patch and channel)
+    assert np.abs(out - x).max() <= 2**-10 * x.max()
