@@ -254,6 +254,19 @@ def cmd_report(a: argparse.Namespace) -> None:
     emit(res, a.json, text)
 
 
+def cmd_sweep(a: argparse.Namespace) -> None:
+    from .sweep import FIELDS, sweep
+
+    presets = list(parse_ints(a.presets, None, "--presets"))
+    backends = [b for b in a.backends.split(",") if b]
+    res = sweep(a.input, a.output, presets, backends, a.eps, a.train_iterations, a.samples,
+                progress=None if a.json else lambda r: print(f"  {r['backend']:>6} preset {r['preset']:>3}: "
+                                                             f"encode {r['encode_s']:.2f} s, MSE {r['mse']:.3g}, sigma {r['sigma_pca']:.3f}",
+                                                             file=sys.stderr))
+    table = "\n".join(" | ".join(f"{r[f]:.4g}" if isinstance(r[f], float) else str(r[f]) for f in FIELDS) for r in res["rows"])
+    emit(res, a.json, " | ".join(FIELDS) + "\n" + table + f"\nwrote {a.output}/sweep.json, sweep.csv, sweep.png")
+
+
 def cmd_subset(a: argparse.Namespace) -> None:
     from .archive import Archive
     from .subset import load_scene, subset
@@ -362,6 +375,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("archive")
     s.add_argument("--reference", required=True)
     s.add_argument("--no-pca", action="store_true")
+
+    s = add("sweep", cmd_sweep, "error against run time and storage over presets and backends")
+    s.add_argument("input")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--presets", default="16,32,64,128,256")
+    s.add_argument("--backends", default="numpy,opencl")
+    s.add_argument("--eps", type=float, default=1e-5)
+    s.add_argument("--train-iterations", type=int, default=3)
+    s.add_argument("--samples", type=int, default=8)
 
     s = add("subset", cmd_subset, "write an archive holding only what a scene needs (texel rectangle, directions)")
     s.add_argument("archive")

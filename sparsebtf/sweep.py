@@ -1,0 +1,121 @@
+"""Error against run time: the real pipeline for each setting, measured stage by stage.
+
+One ingest and one training per input (timed, with the training trace); then, for every backend
+and preset, encoding, archive writing, decoding one angular image and a full decode, each timed,
+with the archive's storage and the error figures of :func:`sparsebtf.metrics.evaluate`.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .archive import write_archive
+from .backends import get_backend
+from .compress import PRESETS, Params, archive_header, encode_store
+from .decode import Decoder
+from .formats import open_source
+from .metrics import evaluate
+from .store import ingest
+from .train import TrainConfig, sample_points, train
+
+FIELDS = ("backend", "preset", "tau_y", "tau_u", "tau_v", "eps", "storage_bytes", "ingest_s", "train_s", "encode_s",
+          "archive_s", "decode_image_s", "decode_full_s", "mse", "psnr", "pu2_psnr", "sigma_pca")
+
+
+def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[str], eps: float = 1e-5,
+          train_iterations: int = 3, samples: int = 8, k: int = 8, progress=None) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    src = open_source(path)
+    store = ingest(src, out / "store", 10)
+    src.close()
+    t_ingest = time.perf_counter() - t
+    t = time.perf_counter()
+    pts = sample_points([store], samples, 0)
+    ens, traces = {}, {}
+    for c, x in pts.items():
+        cfg = TrainConfig(k=k, sparsity=min(PRESETS[min(presets)][0 if c == "Y" else 1], x[0].size),
+                          max_outer=train_iterations, max_inner=1, seed=0)
+        res = train(x, cfg, get_backend(backends[0]))
+        ens[c], traces[c] = res.ensemble, res.trace
+    t_train = time.perf_counter() - t
+    ens16 = {c: e.rounded_float16() for c, e in ens.items()}
+    analysis = {c: e.analysis() for c, e in ens16.items()}
+    rows = []
+    for name in backends:
+        be = get_backend(name)
+        for preset in presets:
+            params = Params.make(preset=preset, eps=eps)
+            t = time.perf_counter()
+            res = encode_store(store, analysis, params, be)
+            t_enc = time.perf_counter() - t
+            arc = out / f"{name}-{preset}.sbtf"
+            t = time.perf_counter()
+            write_archive(arc, archive_header(store, params, ens16, res), ens16, res.channels)
+            t_arc = time.perf_counter() - t
+            dec = Decoder(arc)
+            t = time.perf_counter()
+            dec.angular_image(0, 0)
+            t_img = time.perf_counter() - t
+            t = time.perf_counter()
+            dec.patches(np.arange(dec.archive.n_patches))
+            t_full = time.perf_counter() - t
+            rep = evaluate(dec, store)
+            rows.append({"backend": name, "preset": preset, "tau_y": params.tau[0], "tau_u": params.tau[1],
+                         "tau_v": params.tau[2], "eps": eps, "storage_bytes": dec.archive.storage()["total_bytes"],
+                         "ingest_s": t_ingest, "train_s": t_train, "encode_s": t_enc, "archive_s": t_arc,
+                         "decode_image_s": t_img, "decode_full_s": t_full, "mse": rep["mse"], "psnr": rep["psnr"],
+                         "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"]})
+            if progress:
+                progress(rows[-1])
+    result = {"input": str(path), "rows": rows, "training_trace": traces}
+    (out / "sweep.json").write_text(json.dumps(result, indent=1))
+    with open(out / "sweep.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    plot(result, out / "sweep.png")
+    store.close()
+    return result
+
+
+def pareto(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points not dominated in (time, error), both to be minimised."""
+    keep = []
+    for i, (t, e) in enumerate(points):
+        if not any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for t2, e2 in points):
+            keep.append(i)
+    return keep
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = result["rows"]
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    for name in sorted({r["backend"] for r in rows}):
+        rs = sorted((r for r in rows if r["backend"] == name), key=lambda r: r["preset"])
+        ax[0].plot([r["encode_s"] for r in rs], [r["mse"] for r in rs], "o-", label=name)
+        for r in rs:
+            ax[0].annotate(str(r["preset"]), (r["encode_s"], r["mse"]), fontsize=7)
+        ax[1].plot([r["storage_bytes"] for r in rs], [r["mse"] for r in rs], "o-", label=name)
+    front = pareto([(r["encode_s"], r["mse"]) for r in rows])
+    ax[0].plot([rows[i]["encode_s"] for i in front], [rows[i]["mse"] for i in front], "k*", ms=12, label="Pareto front")
+    ax[0].set(xlabel="encode time (s)", ylabel="MSE", yscale="log", title="error against run time")
+    ax[1].set(xlabel="archive bytes", ylabel="MSE", yscale="log", xscale="log", title="error against storage")
+    for c, tr in result["training_trace"].items():
+        ax[2].plot([x["elapsed"] for x in tr], [x["objective"] for x in tr], "o-", label=f"training {c}")
+    ax[2].set(xlabel="training time (s)", ylabel="mean representation error", yscale="log", title="training trace")
+    for a in ax:
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
