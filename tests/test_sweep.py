@@ -1,0 +1,28 @@
+import csv
+import json
+
+from sparsebtf.directions import ring_set
+from sparsebtf.formats import write
+from sparsebtf.sweep import pareto, sweep
+from sparsebtf.synth import SynthSource
+
+
+def test_sweep_writes_tables_and_picture(tmp_path):
+    src = SynthSource("fabric", 10, ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=1)
+    path = write(src, tmp_path / "f.npy")
+    res = sweep(path, tmp_path / "out", [16, 32], ["numpy", "opencl"], eps=0.0, train_iterations=1, samples=1, k=2)
+    rows = res["rows"]
+    assert [(r["backend"], r["preset"]) for r in rows] == [("numpy", 16), ("numpy", 32), ("opencl", 16), ("opencl", 32)]
+    for b in ("numpy", "opencl"):
+        r16, r32 = (r for r in rows if r["backend"] == b)
+        assert r32["storage_bytes"] > r16["storage_bytes"] and r32["mse"] < r16["mse"]
+        assert all(r16[k] > 0 for k in ("encode_s", "archive_s", "decode_image_s", "decode_full_s", "train_s", "ingest_s"))
+    # both backends encode the same coefficients, hence the same error
+    assert abs(rows[0]["mse"] - rows[2]["mse"]) <= 1e-6 * rows[0]["mse"]
+    assert len(list(csv.DictReader(open(tmp_path / "out" / "sweep.csv")))) == 4
+    assert json.loads((tmp_path / "out" / "sweep.json").read_text())["training_trace"]["Y"]
+    assert (tmp_path / "out" / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_pareto_front():
+    assert pareto([(1, 5), (2, 3), (3, 4), (0.5, 9), (2, 3)]) == [0, 1, 3, 4]
