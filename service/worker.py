@@ -44,7 +44,7 @@ def _die_with_parent() -> None:
 
 def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     from sparsebtf.backends import get_backend
-    from sparsebtf.compress import Params, compress
+    from sparsebtf.compress import Params, compress, sparsity_report
     from sparsebtf.decode import Decoder
     from sparsebtf.ensemble import load_ensembles, save_ensembles
     from sparsebtf.formats import open_source
@@ -114,7 +114,7 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
                       timings=json.dumps({**timings, "encode_eta": (time.perf_counter() - start) * (1 - frac) / max(frac, 1e-9)}))
 
     try:
-        compress(st, d / "archive.sbtf", ens, params, backend, enc_progress, d / "checkpoints", cancelled)
+        _, encoded = compress(st, d / "archive.sbtf", ens, params, backend, enc_progress, d / "checkpoints", cancelled)
     except InterruptedError as err:
         raise Cancelled from err
     done("encode", t0)
@@ -125,6 +125,7 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     timings["decode_one_image"] = time.perf_counter() - tt
     report = evaluate(dec, st, pca=st.meta.height * st.meta.width * st.meta.n_light * st.meta.n_view * 12 <= 2**30)
     report["storage"] = dec.archive.storage()
+    report["sparsity"] = sparsity_report(encoded, st, params)
     done("report", t0)
     report["timings"] = timings
     if (d / "train_trace.json").exists():
@@ -142,7 +143,7 @@ def _report_png(report: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
     q = report["per_image"]["psnr"]
     ax[0].boxplot([[q["min"], q["p25"], q["median"], q["p75"], q["max"]]], whis=(0, 100))
     ax[0].set_title("PSNR per angular image (dB)")
@@ -155,6 +156,11 @@ def _report_png(report: dict, path: Path) -> None:
     ax[1].set_title(f"error vs run time (encode {report['timings'].get('encode', 0):.1f} s, MSE {report['mse']:.3g})")
     if tr:
         ax[1].legend()
+    for c, sp in report.get("sparsity", {}).items():
+        ax[2].plot(sp["tau"], sp["mse"], label=f"{c} (chosen tau {sp['chosen_tau']})")
+    ax[2].set(xlabel="coefficients per patch (tau)", ylabel="MSE per element", xscale="symlog", yscale="log",
+              title="error vs sparsity (this job's coefficients)")
+    ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

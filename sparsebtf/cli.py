@@ -167,7 +167,7 @@ def cmd_compress(a: argparse.Namespace) -> None:
             ens, _ = _train_ensembles([st], a.dictionaries, a.train_sparsity, a.samples, a.seed, a.time_budget,
                                       a.max_outer, not a.json, backend)
         bar = Bar("encode patches", not a.json)
-        out = compress(st, a.output, ens, params, backend, bar)
+        out, _ = compress(st, a.output, ens, params, backend, bar)
         bar.close()
     s = Archive(out).storage()
     emit({"out": str(out), "storage": s}, a.json, f"wrote {out}: {s['total_bytes']} bytes ({backend.name} backend)")

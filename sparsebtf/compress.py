@@ -99,10 +99,14 @@ def _valid_mask(store: BTFStore) -> np.ndarray:
     return (yy[:, None, :, None] & xx[None, :, None, :]).reshape(-1, P, P).astype(np.float64)
 
 
+FIELDS = ("dictionary", "counts", "locations", "values", "tail", "curve")
+
+
 @dataclass
 class EncodeResult:
     channels: dict[str, ChannelData]
     tails: dict[str, np.ndarray]       # discarded energy per patch (float64)
+    curves: dict[str, np.ndarray]      # discarded energy of the whole BTF for every count 0..tau
     seconds: float
     backend: str
     fallbacks: int
@@ -130,7 +134,7 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
         if ck is not None and ck.exists():
             with np.load(ck) as z:
                 for c in CHANNELS:
-                    parts[c].append(tuple(z[f"{c}.{f}"] for f in ("dictionary", "counts", "locations", "values", "tail")))
+                    parts[c].append(tuple(z[f"{c}.{f}"] for f in FIELDS))
         else:
             yuv = to_yuv(blk)
             if norm is not None:
@@ -144,9 +148,10 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
                     fallbacks += 1
                     enc = fallback.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
                 part = (enc.dictionary.astype(np.int64), enc.counts.astype(np.int64),
-                        enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64))
+                        enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64),
+                        enc.curve.sum(axis=0))
                 parts[c].append(part)
-                for f, a in zip(("dictionary", "counts", "locations", "values", "tail"), part):
+                for f, a in zip(FIELDS, part):
                     saved[f"{c}.{f}"] = a
             if ck is not None:
                 tmp = ck.with_name(ck.name + ".tmp")
@@ -157,12 +162,27 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
                 os.replace(tmp, ck)
         if progress:
             progress(min(first + params.batch, store.n_patches), store.n_patches)
-    channels, tails = {}, {}
+    channels, tails, curves = {}, {}, {}
     for c in CHANNELS:
         cols = list(zip(*parts[c]))
         channels[c] = ChannelData(*(np.concatenate(col) for col in cols[:4]))
         tails[c] = np.concatenate(cols[4])
-    return EncodeResult(channels, tails, time.perf_counter() - t0, backend.name, fallbacks)
+        curves[c] = np.sum(cols[5], axis=0)
+    return EncodeResult(channels, tails, curves, time.perf_counter() - t0, backend.name, fallbacks)
+
+
+def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, points: int = 48) -> dict:
+    """What every tau would have given (MSE per element, each channel) and cost (payload bytes),
+    on log-spaced counts up to the chosen tau, from the sorted coefficients of this run."""
+    n = store.patch_values * store.n_patches
+    out = {}
+    for ci, c in enumerate(CHANNELS):
+        curve = result.curves[c]
+        z = np.unique(np.round(np.geomspace(1, max(1, curve.size - 1), points)).astype(int))
+        z = np.concatenate([[0], z])
+        out[c] = {"tau": z.tolist(), "mse": (curve[z] / n).tolist(),
+                  "payload_bytes": (5 * z * store.n_patches + 3 * store.n_patches).tolist(), "chosen_tau": params.tau[ci]}
+    return out
 
 
 def archive_header(store: BTFStore, params: Params, ensembles: dict[str, Ensemble], result: EncodeResult) -> dict:
@@ -190,8 +210,8 @@ def archive_header(store: BTFStore, params: Params, ensembles: dict[str, Ensembl
 
 def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], params: Params,
              backend: Backend, progress: Callable[[int, int], None] | None = None,
-             checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None) -> Path:
-    """Store -> ``.sbtf``. Encoding inverts the float16-rounded dictionaries the archive stores
+             checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None) -> tuple[Path, EncodeResult]:
+    """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes."""
     for c in CHANNELS:
         if c not in ensembles:
@@ -208,5 +228,5 @@ def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], p
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
     header = archive_header(store, params, ens16, result)
-    return write_archive(out, header, ens16, result.channels, norm)
+    return write_archive(out, header, ens16, result.channels, norm), result
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from .archive import write_archive
 from .backends import get_backend
-from .compress import PRESETS, Params, archive_header, encode_store
+from .compress import PRESETS, Params, archive_header, encode_store, sparsity_report
 from .decode import Decoder
 from .formats import open_source
 from .metrics import evaluate
@@ -46,7 +46,7 @@ def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[
     t_train = time.perf_counter() - t
     ens16 = {c: e.rounded_float16() for c, e in ens.items()}
     analysis = {c: e.analysis() for c, e in ens16.items()}
-    rows = []
+    rows, curves = [], {}
     for name in backends:
         be = get_backend(name)
         for preset in presets:
@@ -71,9 +71,10 @@ def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[
                          "ingest_s": t_ingest, "train_s": t_train, "encode_s": t_enc, "archive_s": t_arc,
                          "decode_image_s": t_img, "decode_full_s": t_full, "mse": rep["mse"], "psnr": rep["psnr"],
                          "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"]})
+            curves[f"{name}-{preset}"] = sparsity_report(res, store, params)
             if progress:
                 progress(rows[-1])
-    result = {"input": str(path), "rows": rows, "training_trace": traces}
+    result = {"input": str(path), "rows": rows, "training_trace": traces, "sparsity": curves}
     (out / "sweep.json").write_text(json.dumps(result, indent=1))
     with open(out / "sweep.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=FIELDS)

@@ -36,7 +36,8 @@ def test_threshold_against_sorted_float64(rng):
     desc = np.sort(sq)[::-1]
     for tau in (1, 10, 400, 5000):
         for eps_sum in (0.0, 1e-3 * sq.sum(), 0.2 * sq.sum(), 2 * sq.sum()):
-            count, tail, loc, val = threshold(s, tau, eps_sum)
+            count, tail, loc, val, curve = threshold(s, tau, eps_sum)
+            assert curve[count] == tail and np.all(np.diff(curve) <= 0)
             tails = np.array([desc[c:].sum() for c in range(tau + 1)])
             ok = np.flatnonzero(tails <= eps_sum)
             want = int(ok[0]) if ok.size else tau
@@ -48,7 +49,7 @@ def test_threshold_against_sorted_float64(rng):
 
 def test_threshold_ties_take_lower_index():
     s = np.array([1.0, -3.0, 3.0, 2.0, -3.0, 0.5], np.float32)
-    count, _, loc, _ = threshold(s, 2, 0.0)
+    count, _, loc, _, _ = threshold(s, 2, 0.0)
     assert count == 2 and loc.tolist() == [1, 2]
 
 

@@ -101,8 +101,10 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     (tmp_path / "s.sbtf").write_bytes(sub.content)
     assert np.array_equal(Decoder(tmp_path / "s.sbtf").angular_image(3, 7, (0, 0, 10, 10)), local[:10, :10])
     rep = client.get(f"/v1/jobs/{jid}/report").json()
-    for key in ("mse", "psnr", "pu2_psnr", "sigma_pca", "storage", "timings", "per_image"):
+    for key in ("mse", "psnr", "pu2_psnr", "sigma_pca", "storage", "timings", "per_image", "sparsity", "training_trace"):
         assert key in rep
+    sp = rep["sparsity"]["Y"]
+    assert sp["tau"][-1] == 60 and np.all(np.diff(sp["mse"]) <= 0)
     assert rep["mse"] > 0 and rep["storage"]["total_bytes"] == len(arc.content)
     assert client.get(f"/v1/jobs/{jid}/report.png").content[:4] == b"\x89PNG"
     events = client.get(f"/v1/jobs/{jid}/events").text

@@ -22,6 +22,8 @@ def test_sweep_writes_tables_and_picture(tmp_path):
     assert len(list(csv.DictReader(open(tmp_path / "out" / "sweep.csv")))) == 4
     assert json.loads((tmp_path / "out" / "sweep.json").read_text())["training_trace"]["Y"]
     assert (tmp_path / "out" / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+    curve = res["sparsity"]["numpy-32"]["Y"]
+    assert curve["tau"][0] == 0 and curve["tau"][-1] == 885 and curve["mse"][0] >= curve["mse"][-1]
 
 
 def test_pareto_front():

@@ -25,7 +25,8 @@ class Encoded:
     energy (sum of squares, float64) of the chosen dictionary; ``locations`` (sum counts,) flat
     C-order indices into the data point and ``values`` (sum counts,) float32, patch after patch,
     each patch's coefficients in descending magnitude (ties: lower index first);
-    ``all_counts``/``all_tails`` (B, K) per dictionary.
+    ``all_counts``/``all_tails`` (B, K) per dictionary; ``curve`` (B, tau + 1) the chosen
+    dictionary's discarded energy for every count 0..tau (the error-vs-sparsity curve).
     """
 
     dictionary: np.ndarray
@@ -35,6 +36,7 @@ class Encoded:
     values: np.ndarray
     all_counts: np.ndarray
     all_tails: np.ndarray
+    curve: np.ndarray
 
 
 class Backend(Protocol):

@@ -26,11 +26,12 @@ def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
 
 
 def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
-              index: np.ndarray | None = None) -> tuple[int, float, np.ndarray, np.ndarray]:
+              index: np.ndarray | None = None) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray]:
     """Smallest count c <= tau whose discarded energy is <= eps_sum, for one coefficient tensor.
 
     Returns (count, discarded energy, the tau candidate locations and their float32 values in
-    descending magnitude, lower index first among equals). The discarded energy is always a direct
+    descending magnitude, lower index first among equals, and the discarded energy for every count
+    0..tau - the error-vs-sparsity curve, free once the candidates are sorted). The discarded energy is always a direct
     float64 sum of the discarded squares, never total minus kept. A fast backend passes only the
     candidates it kept, with ``rest`` the energy of those it left out and ``index`` their locations.
     """
@@ -39,7 +40,7 @@ def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
     n = flat.size
     total = rest + float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
     if total <= eps_sum or tau == 0:
-        return 0, total, np.empty(0, np.int64), np.empty(0, np.float32)
+        return 0, total, np.empty(0, np.int64), np.empty(0, np.float32), np.full(1, total)
     if tau >= n:
         cand = np.arange(n)
     else:
@@ -58,7 +59,17 @@ def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
     tails = rest + np.concatenate([np.cumsum(csq[::-1])[::-1], [0.0]])
     ok = np.flatnonzero(tails <= eps_sum)
     count = int(ok[0]) if ok.size else cand.size
-    return count, float(tails[count]), where[cand], flat[cand]
+    return count, float(tails[count]), where[cand], flat[cand], tails
+
+
+def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
+    """(B, tau + 1) discarded energy for every count; a curve that stopped early (its whole
+    energy under eps, or fewer candidates) stays flat at its last value."""
+    out = np.empty((len(curves), tau + 1))
+    for i, c in enumerate(curves):
+        out[i, : c.size] = c
+        out[i, c.size:] = c[-1]
+    return out
 
 
 class NumpyBackend:
@@ -82,15 +93,16 @@ class NumpyBackend:
         cands: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         for i in range(b):
             for j in range(k):
-                c, t, loc, val = threshold(s[i, j], tau, eps_sum)
+                c, t, loc, val, curve = threshold(s[i, j], tau, eps_sum)
                 counts[i, j], tails[i, j] = c, t
-                cands[i, j] = (loc, val)
+                cands[i, j] = (loc, val, curve)
         choice = choose_dictionary(counts, tails, tau)
         chosen = counts[np.arange(b), choice]
         locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
         vals = [cands[i, int(choice[i])][1][: chosen[i]] for i in range(b)]
         return Encoded(
             dictionary=choice, counts=chosen, tail=tails[np.arange(b), choice],
+            curve=sparsity_curves([cands[i, int(choice[i])][2] for i in range(b)], tau),
             locations=np.concatenate(locs).astype(np.int64) if b else np.empty(0, np.int64),
             values=np.concatenate(vals).astype(np.float32) if b else np.empty(0, np.float32),
             all_counts=counts, all_tails=tails,

@@ -32,7 +32,7 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError
 from .base import Declined, Encoded, choose_dictionary
-from .numpy_backend import threshold
+from .numpy_backend import sparsity_curves, threshold
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 i32, i64 = np.int32, np.int64
@@ -213,16 +213,18 @@ class OpenCLBackend:
             i, j = divmod(t, ens.k)
             sl = slice(base[t], base[t] + cap[t])
             if total[t] <= eps_sum or tau == 0:
-                counts[i, j], tails[i, j], cands[i, j] = 0, total[t], (np.empty(0, np.int64), np.empty(0, np.float32))
+                counts[i, j], tails[i, j] = 0, total[t]
+                cands[i, j] = (np.empty(0, np.int64), np.empty(0, np.float32), np.full(1, total[t]))
                 continue
-            c, tl, loc, val = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon[sl])
-            counts[i, j], tails[i, j], cands[i, j] = c, tl, (loc, val)
+            c, tl, loc, val, curve = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon[sl])
+            counts[i, j], tails[i, j], cands[i, j] = c, tl, (loc, val, curve)
         choice = choose_dictionary(counts, tails, tau)
         chosen = counts[np.arange(b), choice]
         locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
         vals = [cands[i, int(choice[i])][1][: chosen[i]] for i in range(b)]
+        curve = sparsity_curves([cands[i, int(choice[i])][2] for i in range(b)], tau)
         return Encoded(choice, chosen, tails[np.arange(b), choice], np.concatenate(locs).astype(np.int64),
-                       np.concatenate(vals).astype(np.float32), counts, tails)
+                       np.concatenate(vals).astype(np.float32), counts, tails, curve)
 
     def reconstruct(self, dictionary, counts, locations, values, ens: Ensemble) -> np.ndarray:
         b = len(counts)

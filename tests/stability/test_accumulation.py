@@ -18,7 +18,7 @@ def test_tail_sum_over_full_data_point(backend):
     # a heavy-tailed tensor: few large coefficients over a sea of tiny ones
     s = (rng.standard_normal(int(np.prod(dims))) * np.exp(rng.uniform(-12, 2, int(np.prod(dims))))).astype(np.float32)
     tau = 2037
-    count, tail, loc, _ = threshold(s, tau, 0.0)
+    count, tail, loc, _, _ = threshold(s, tau, 0.0)
     mask = np.ones(s.size, bool)
     mask[loc[:count]] = False
     exact = math.fsum((s[mask].astype(np.float64) ** 2).tolist())
