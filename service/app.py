@@ -97,9 +97,22 @@ class JobOut(BaseModel):
     error: str | None = None
 
 
+class TrainIn(BaseModel):
+    upload_ids: list[str] = Field(min_length=1, max_length=64)
+    dictionaries: int = Field(default=8, ge=1, le=256)
+    train_sparsity: int = Field(default=885, ge=1)
+    samples: int = Field(default=32, ge=1, le=100000)
+    max_outer: int = Field(default=6, ge=1, le=200)
+    max_inner: int = Field(default=2, ge=1, le=100)
+    seed: int = Field(default=0, ge=0)
+
+
 class EnsembleIn(BaseModel):
+    """Import an uploaded ``.sbens`` (``upload_id``) or train one from BTF uploads (``train``)."""
+
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
-    upload_id: str
+    upload_id: str | None = None
+    train: TrainIn | None = None
 
 
 def _upload_out(u: dict) -> UploadOut:
@@ -191,7 +204,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             rep = job_dir(settings, j["id"]) / "report.json"
             if j["state"] == "succeeded" and t.get("encode") and rep.exists():
                 info = json.loads(rep.read_text())
-                rates.append(info["storage"]["total_bytes"] / t["encode"])
+                if "storage" in info:
+                    rates.append(info["storage"]["total_bytes"] / t["encode"])
         lines += ["# TYPE sparsebtf_encode_archive_bytes_per_second gauge",
                   f"sparsebtf_encode_archive_bytes_per_second {sum(rates) / len(rates) if rates else 0}"]
         return "\n".join(lines) + "\n"
@@ -418,7 +432,10 @@ def _jobs(settings: Settings, db: JobStore) -> APIRouter:
         j = _get(db.job, "job", jid)
         if j["state"] != "succeeded":
             raise Problem(409, "Job not finished", f"job {jid} is {j['state']}; results exist once it has succeeded")
-        return job_dir(settings, jid) / name
+        path = job_dir(settings, jid) / name
+        if not path.exists():
+            raise Problem(404, "No such result", f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}")
+        return path
 
     @r.get("/{jid}/archive")
     def archive(jid: str) -> FileResponse:
@@ -484,8 +501,22 @@ def _ensembles(settings: Settings, db: JobStore) -> APIRouter:
     def list_ensembles() -> list[dict]:
         return [{"name": e["name"], "info": json.loads(e["info"])} for e in db.ensembles()]
 
-    @r.post("", status_code=201)
+    @r.post("", status_code=201, responses={202: {"model": JobOut, "description": "training job queued"}})
     def create(body: EnsembleIn, response: Response) -> dict:
+        if (body.upload_id is None) == (body.train is None):
+            raise Problem(422, "Invalid request", "give exactly one of upload_id (import a .sbens) or train (learn from BTF uploads)")
+        if body.train is not None:
+            for uid in body.train.upload_ids:
+                u = _get(db.upload, "upload", uid)
+                if u["state"] != "ready" or u["format"] == "ensemble":
+                    raise Problem(409, "Upload not usable", f"upload {uid} is {u['state']} ({u['format'] or 'no format'}); training needs valid BTFs")
+            metas = {json.dumps([json.loads(db.upload(uid)["meta"])[k] for k in ("lights", "views")]) for uid in body.train.upload_ids}
+            if len(metas) > 1:
+                raise Problem(422, "Mismatched uploads", "training uploads must share the light and view sampling")
+            j = db.new_job(body.train.upload_ids[0], {"kind": "train", "name": body.name, **body.train.model_dump()})
+            response.status_code = 202
+            response.headers["Location"] = f"/v1/jobs/{j['id']}"
+            return _job_out(j).model_dump()
         u = _get(db.upload, "upload", body.upload_id)
         if u["state"] != "ready" or u["format"] != "ensemble":
             raise Problem(409, "Upload not an ensemble", f"upload {body.upload_id} is {u['state']} ({u['format']}); upload a .sbens with kind 'ensemble'")

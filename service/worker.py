@@ -42,20 +42,77 @@ def _die_with_parent() -> None:
         pass
 
 
+def _store_for(settings: Settings, db: JobStore, jid: str, uid: str, path: Path, progress):
+    """The job's working store of an upload: reused once complete, else (re)ingested."""
+    from sparsebtf.formats import open_source
+    from sparsebtf.store import BTFStore, ingest
+
+    if (path / "meta.json").exists():
+        st = BTFStore(path)
+        if st.complete:
+            return st
+        st.close()
+    shutil.rmtree(path, ignore_errors=True)
+    src = open_source(upload_path(settings, uid))
+    try:
+        return ingest(src, path, 10, progress)
+    finally:
+        src.close()
+
+
+def run_training(settings: Settings, db: JobStore, job: dict) -> None:
+    """A training job: learn an ensemble from one or many uploads and register it by name."""
+    from sparsebtf.backends import get_backend
+    from sparsebtf.ensemble import save_ensembles
+    from sparsebtf.train import TrainConfig, sample_points, train
+
+    jid, p = job["id"], json.loads(job["params"])
+    d = job_dir(settings, jid)
+    d.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    db.update_job(jid, stage="ingest", progress=0.0)
+    stores = [_store_for(settings, db, jid, uid, d / f"store-{i}", None) for i, uid in enumerate(p["upload_ids"])]
+    t_ingest = time.perf_counter() - t0
+    pts = sample_points(stores, p["samples"], p["seed"])
+    ens, traces = {}, {}
+    backend = get_backend(settings.backend)
+    t0 = time.perf_counter()
+    for ci, (c, x) in enumerate(pts.items()):
+        db.update_job(jid, stage=f"train {c}", progress=0.1 + 0.3 * ci)
+        cfg = TrainConfig(k=p["dictionaries"], sparsity=min(p["train_sparsity"], x[0].size), max_outer=p["max_outer"],
+                          max_inner=p["max_inner"], seed=p["seed"])
+        res = train(x, cfg, backend, progress=lambda r, ci=ci, m=cfg.max_outer: db.update_job(
+            jid, progress=0.1 + 0.3 * ci + 0.3 * min(1.0, (r["outer"] + 1) / m), heartbeat=time.time()))
+        ens[c], traces[c] = res.ensemble, {"stopped": res.stopped, "trace": res.trace}
+        if db.job(jid)["state"] == "cancelled":
+            raise Cancelled
+    dest = settings.data_dir / "ensembles" / f"{p['name']}.sbens"
+    save_ensembles(dest.with_suffix(".tmp"), ens)
+    os.replace(dest.with_suffix(".tmp"), dest)
+    info = {c: {"k": e.k, "dims": list(e.dims)} for c, e in ens.items()}
+    db.add_ensemble(p["name"], str(dest), info)
+    timings = {"ingest": t_ingest, "train": time.perf_counter() - t0}
+    (d / "report.json").write_text(json.dumps({"ensemble": p["name"], "info": info, "timings": timings,
+                                               "training_trace": traces}, default=float))
+    for st in stores:
+        st.close()
+    db.update_job(jid, state="succeeded", stage="done", progress=1.0, finished=time.time(), timings=json.dumps(timings))
+
+
 def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     from sparsebtf.backends import get_backend
     from sparsebtf.compress import Params, compress, sparsity_report
     from sparsebtf.decode import Decoder
     from sparsebtf.ensemble import load_ensembles, save_ensembles
-    from sparsebtf.formats import open_source
     from sparsebtf.metrics import evaluate
-    from sparsebtf.store import BTFStore, ingest
     from sparsebtf.train import TrainConfig, sample_points, train
 
     jid = job["id"]
+    p = json.loads(job["params"])
+    if p.get("kind") == "train":
+        return run_training(settings, db, job)
     d = job_dir(settings, jid)
     d.mkdir(parents=True, exist_ok=True)
-    p = json.loads(job["params"])
     timings = json.loads(job["timings"] or "{}")
 
     def stage(name: str, progress: float) -> float:
@@ -73,18 +130,8 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     params = Params.make(tau=tuple(p["tau"]), eps=p.get("eps", 1e-5), batch=settings.batch)  # tau resolved at submission
     backend = get_backend(p.get("backend") or settings.backend)
     t0 = stage("ingest", 0.0)
-    sdir = d / "store"
-    st = None
-    if (sdir / "meta.json").exists():
-        st = BTFStore(sdir)
-        if not st.complete:
-            st.close()
-            st = None
-    if st is None:
-        shutil.rmtree(sdir, ignore_errors=True)
-        src = open_source(upload_path(settings, job["upload_id"]))
-        st = ingest(src, sdir, 10, lambda a, b: db.update_job(jid, progress=0.1 * a / b, heartbeat=time.time()))
-        src.close()
+    st = _store_for(settings, db, jid, job["upload_id"], d / "store",
+                    lambda a, b: db.update_job(jid, progress=0.1 * a / b, heartbeat=time.time()))
     done("ingest", t0)
     if cancelled():
         raise Cancelled

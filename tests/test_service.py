@@ -149,6 +149,23 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     assert client.get(f"/v1/uploads/{good['id']}").json()["state"] == "ready"
 
 
+def test_train_ensemble_as_a_job_then_use_it(client, material):
+    u = upload(client, material)
+    r = client.post("/v1/ensembles", json={"name": "learned", "train": {"upload_ids": [u["id"]], "dictionaries": 2,
+                                                                        "train_sparsity": 20, "samples": 2, "max_outer": 1, "max_inner": 1}})
+    assert r.status_code == 202, r.text
+    t = wait_job(client, r.json()["id"])
+    assert t["state"] == "succeeded", t
+    assert "learned" in [e["name"] for e in client.get("/v1/ensembles").json()]
+    rep = client.get(f"/v1/jobs/{t['id']}/report").json()
+    assert rep["training_trace"]["Y"]["trace"] and rep["info"]["Y"]["k"] == 2
+    assert client.get(f"/v1/jobs/{t['id']}/archive").status_code == 404
+    j = client.post("/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned"}).json()
+    assert wait_job(client, j["id"])["state"] == "succeeded"
+    bad = client.post("/v1/ensembles", json={"name": "x", "train": {"upload_ids": ["nope"]}})
+    assert bad.status_code == 404
+
+
 def test_limits_and_auth(tmp_path, material):
     s = Service(tmp_path / "svc", SPARSEBTF_TOKEN="s3cret", SPARSEBTF_MAX_UPLOAD_BYTES="1000").start()
     try:
