@@ -107,12 +107,20 @@ class TrainIn(BaseModel):
     seed: int = Field(default=0, ge=0)
 
 
-class EnsembleIn(BaseModel):
-    """Import an uploaded ``.sbens`` (``upload_id``) or train one from BTF uploads (``train``)."""
+class EnsembleImport(BaseModel):
+    """Import an uploaded ``.sbens``."""
 
+    model_config = {"extra": "forbid"}
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
-    upload_id: str | None = None
-    train: TrainIn | None = None
+    upload_id: str
+
+
+class EnsembleTrain(BaseModel):
+    """Train an ensemble from BTF uploads, as a job."""
+
+    model_config = {"extra": "forbid"}
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    train: TrainIn
 
 
 def _upload_out(u: dict) -> UploadOut:
@@ -502,10 +510,8 @@ def _ensembles(settings: Settings, db: JobStore) -> APIRouter:
         return [{"name": e["name"], "info": json.loads(e["info"])} for e in db.ensembles()]
 
     @r.post("", status_code=201, responses={202: {"model": JobOut, "description": "training job queued"}})
-    def create(body: EnsembleIn, response: Response) -> dict:
-        if (body.upload_id is None) == (body.train is None):
-            raise Problem(422, "Invalid request", "give exactly one of upload_id (import a .sbens) or train (learn from BTF uploads)")
-        if body.train is not None:
+    def create(body: EnsembleImport | EnsembleTrain, response: Response) -> dict:
+        if isinstance(body, EnsembleTrain):
             for uid in body.train.upload_ids:
                 u = _get(db.upload, "upload", uid)
                 if u["state"] != "ready" or u["format"] == "ensemble":
