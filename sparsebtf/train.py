@@ -7,7 +7,9 @@ Numerically careful where the seed's literal text is not:
 * errors are per element (sum of discarded squares / elements), so beta's scale does not depend
   on the data's;
 * U = Z (Z^T Z)^(-1/2) is computed as the polar factor W V^T of the SVD Z = W S V^T, which is
-  defined and stable when Z^T Z is singular or ill-conditioned;
+  defined and stable when Z^T Z is singular or ill-conditioned; since U is orthonormal,
+  Z_j = U_j G_j with G_j = sum_i M_ik S_[j] S~_[j]^T, built from the kept coefficients' fibres of
+  the projection already computed (no second pass over the data), and polar(Z_j) = U_j polar(G_j);
 * a dictionary whose cluster empties (sum_i M_ik = 0) keeps its previous factors;
 * explicit tolerances and caps on both loops; every random draw comes from one seeded generator.
 """
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .backends import Backend, NumpyBackend
+from .backends.numpy_backend import threshold
 from .ensemble import Ensemble, random_orthonormal
 
 
@@ -58,27 +61,12 @@ def memberships(err: np.ndarray, beta: float) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
-def _keep_largest(s: np.ndarray, tau: int) -> tuple[np.ndarray, float]:
-    """s with all but its tau largest-magnitude entries zeroed, and the discarded energy (float64)."""
-    flat = s.reshape(-1)
-    n = flat.size
-    if tau >= n:
-        return s.copy(), 0.0
-    sq = flat.astype(np.float64) ** 2
-    order = np.lexsort((np.arange(n), -sq))  # descending magnitude, lower index first
-    out = np.zeros_like(flat)
-    keep = order[:tau]
-    out[keep] = flat[keep]
-    return out.reshape(s.shape), float(sq[order[tau:]].sum())
-
-
-def _partial(x: np.ndarray, mats: tuple[np.ndarray, ...], skip: int) -> np.ndarray:
-    """x projected on every mode but ``skip`` (x x_m U_m^T for m != skip)."""
-    t = x
-    for m, u in enumerate(mats):
-        if m != skip:
-            t = np.moveaxis(np.tensordot(t, u, axes=([m], [0])), -1, m)
-    return t
+def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
+    """(len(loc), n_j): the mode-j fibre of tensor s through each flat location."""
+    idx = np.unravel_index(loc, s.shape)
+    moved = np.moveaxis(s, j, -1)
+    other = tuple(ix for m, ix in enumerate(idx) if m != j)
+    return moved[other]
 
 
 def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = None,
@@ -102,27 +90,32 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
         for inner in range(config.max_inner):
             s = backend.project(x, ens)  # (N, K, ...)
             err = np.empty((n_points, config.k))
-            kept = np.empty_like(s)
+            kept: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
             for i in range(n_points):
                 for k in range(config.k):
-                    kept[i, k], tail = _keep_largest(s[i, k], tau)
+                    _, tail, loc, val, _ = threshold(s[i, k], tau, 0.0)
                     err[i, k] = tail / n_elem
+                    kept[i, k] = (loc[:tau], val[:tau])
             m = memberships(err, beta)
             new = [f.astype(np.float64).copy() for f in ens.factors]
             for k in range(config.k):
                 w = m[:, k]
                 if w.sum() <= 1e-12:
                     continue  # empty cluster: keep its factors
-                mats = tuple(f[k].astype(np.float64) for f in ens.factors)
                 for j in range(4):
-                    z = np.zeros((dims[j], dims[j]))
+                    # Z_j = sum_i w_i X_[j] (kron of the other U) S~_[j]^T = U_j G_j with
+                    # G_j = sum_i w_i S_[j] S~_[j]^T, and S~ is sparse: each kept coefficient adds
+                    # its value times the mode-j fibre of S through it. polar(U_j G_j) = U_j polar(G_j).
+                    g = np.zeros((dims[j], dims[j]))
                     for i in np.flatnonzero(w > 1e-12):
-                        y = _partial(x[i].astype(np.float64), mats, j)
-                        yj = np.moveaxis(y, j, 0).reshape(dims[j], -1)
-                        sj = np.moveaxis(kept[i, k].astype(np.float64), j, 0).reshape(dims[j], -1)
-                        z += w[i] * (yj @ sj.T)
-                    if np.linalg.norm(z) > 0:
-                        new[j][k] = polar(z)
+                        loc, val = kept[i, k]
+                        if loc.size == 0:
+                            continue
+                        fib = _fibers(s[i, k], loc, j).astype(np.float64)       # (tau, n_j)
+                        col = np.unravel_index(loc, dims)[j]
+                        np.add.at(g.T, col, w[i] * val[:, None].astype(np.float64) * fib)
+                    if np.linalg.norm(g) > 0:
+                        new[j][k] = ens.factors[j][k].astype(np.float64) @ polar(g)
             change = max(float(np.abs(a - b).max()) for a, b in zip(new, ens.factors))
             ens = Ensemble(tuple(new))  # type: ignore[arg-type]
             it += 1
