@@ -5,10 +5,16 @@ coefficient; int16[n] 1-based dictionary per patch; int16[n] non-zero count per 
 float16[nnz] values, grouped by patch. Patches with no coefficient carry dictionary index 0
 (no dictionary); they are read as dictionary 0 with count 0.
 
-Open: the patch order over the 40 x 40 grid, the texel order inside a patch and the angular order
-of the mean/std files. A border-coherence test on the U/V channels of both materials does not
-tell the four patch/texel orderings apart (the chroma channels are nearly uncorrelated between
-neighbouring texels), so :data:`ANGULAR_ORDER` and the grid order are not yet settled.
+Settled (``tests/test_reference.py``): the mean/std files list angular images view-major,
+index v * 151 + l, like Bonn's DFMF rows. Evidence: averaged over the other index, one index's
+mean falls with cos(theta) and the other's rises with it, on both materials and in both mean and
+std; only light carries the cos(theta_l) irradiance factor, so the rising one is light, and it is
+the second (fastest-varying) index.
+
+Open: the patch order over the 40 x 40 grid and the texel order inside a patch. None of the 32
+combinations tried (row- or column-major grid, each of U1..U4 used as stored or transposed) decodes
+the released U/V coefficients to images that are coherent across patch borders (border jumps stay
+2.5-4.5 x the interior ones), so the spatial layout of these files is not yet understood.
 """
 from __future__ import annotations
 
@@ -20,7 +26,7 @@ import numpy as np
 from .archive import ChannelData
 from .errors import CorruptFileError
 
-#: How the mean/std files are read (not yet settled by a test; see module docstring).
+#: How the mean/std files order the 22,801 angular images (settled by a test; see module docstring).
 ANGULAR_ORDER = "view-major"
 
 

@@ -26,3 +26,19 @@ def test_reference_coefficients_read(reference_dir):
             assert np.isfinite(d.values).all()
         ms = read_mean_std(reference_dir / f"{mat}_mean_std.bin")
         assert ms.shape == (2, 151, 151) and np.isfinite(ms).all() and (ms[1] >= 0).all()
+
+
+def test_mean_std_files_are_view_major(reference_dir):
+    """Only light carries the cos(theta_l) irradiance factor: the index whose average rises with
+    cos(theta) is the light, and in the files it is the fastest-varying one (view-major)."""
+    from sparsebtf.directions import builtin
+
+    cos = np.cos(np.radians(builtin("ubo2014").theta_deg))
+    for mat in ("felt05", "carpet07"):
+        raw = np.fromfile(reference_dir / f"{mat}_mean_std.bin", "<f8")
+        mean = raw[:22801].reshape(151, 151)  # [first index, second index]
+        second = np.corrcoef(mean.mean(axis=0), cos)[0, 1]
+        first = np.corrcoef(mean.mean(axis=1), cos)[0, 1]
+        assert second > 0.8 and first < -0.8
+        ms = read_mean_std(reference_dir / f"{mat}_mean_std.bin")  # (2, light, view)
+        assert np.corrcoef(ms[0].mean(axis=1), cos)[0, 1] > 0.8
