@@ -145,7 +145,7 @@ def cmd_train(a: argparse.Namespace) -> None:
         stores = [stack.enter_context(opened_store(p, a.patch, not a.json)) for p in a.inputs]
         ens, info = _train_ensembles(stores, a.dictionaries, a.train_sparsity, a.samples, a.seed,
                                      a.time_budget, a.max_outer, not a.json, backend)
-    save_ensembles(a.output, ens)
+    save_ensembles(a.output, ens, "float16" if a.float16 else "float32")
     emit({"out": a.output, "channels": info}, a.json, f"wrote {a.output}: K={a.dictionaries} per channel; " +
          "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()))
 
@@ -213,6 +213,19 @@ def cmd_decompress(a: argparse.Namespace) -> None:
     emit({"out": str(out)}, a.json, f"wrote {out}")
 
 
+def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
+    """Rainer et al. (2020) store n latents per texel plus 38,269 network weights, 16 bits each:
+    n * H * W * 2 + 76,538 (the seed's 320000 n + 76538 at 400 x 400). Gives the n with this
+    archive's payload, and the seed's preset table for 400 x 400."""
+    from .compress import PRESETS
+
+    return {
+        "latents_at_this_payload": (payload - 76538) / (2 * height * width),
+        "presets_400x400": {n: {"rainer": 320000 * n + 76538, "sparsebtf_payload": 8000 * sum(t) + 2212896}
+                            for n, t in PRESETS.items()},
+    }
+
+
 def cmd_info(a: argparse.Namespace) -> None:
     from .archive import Archive
 
@@ -232,11 +245,13 @@ def cmd_info(a: argparse.Namespace) -> None:
         "bits_per_sample": 8 * s["total_bytes"] / m.n_samples,
         "encode": h.get("encode", {}),
         "subset": h.get("subset"),
+        "rainer_equal_storage": rainer_equal_storage(s["payload_bytes"], m.height, m.width),
     }
     text = (f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
             f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
             f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
-            f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample")
+            f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
+            f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents")
     emit(info, a.json, text)
 
 
@@ -341,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--patch", type=int, default=10)
     s.add_argument("--backend", default=None)
+    s.add_argument("--float16", action="store_true", help="export the dictionaries as float16")
     training_args(s)
 
     s = add("compress", cmd_compress, "compress a BTF into a .sbtf archive (Algorithm 2)")

@@ -4,7 +4,7 @@ A dictionary is four orthonormal factor matrices U1, U2 (the patch's two spatial
 (light) and U4 (view); columns are atoms. An :class:`Ensemble` holds one channel's K
 dictionaries as four arrays of shape (K, n_j, n_j). The project format (``.sbens``) is a NumPy
 ``.npz`` with ``format = "sparsebtf-ensemble"``, ``version``, ``channels`` and, per channel C and
-mode j, the float32 array ``C/U{j}`` of shape (K, n_j, n_j).
+mode j, the float32 (or, exported, float16) array ``C/U{j}`` of shape (K, n_j, n_j).
 """
 from __future__ import annotations
 
@@ -77,14 +77,15 @@ def random_orthonormal(rng: np.random.Generator, k: int, dims: tuple[int, ...]) 
     return Ensemble(tuple(mats))  # type: ignore[arg-type]
 
 
-def save_ensembles(path, ensembles: dict[str, Ensemble]):
-    """Write ``ensembles`` to a path or a binary file object."""
+def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32"):
+    """Write ``ensembles`` to a path or a binary file object; ``dtype="float16"`` exports them at
+    half size (what an archive stores; loading gives them back as float32)."""
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT), "version": np.array(VERSION), "channels": np.array(list(ensembles)),
     }
     for c, e in ensembles.items():
         for j, f in enumerate(e.factors):
-            arrays[f"{c}/U{j + 1}"] = f
+            arrays[f"{c}/U{j + 1}"] = f.astype(dtype)
     if hasattr(path, "write"):
         np.savez(path, **arrays)
         return path

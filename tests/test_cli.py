@@ -31,6 +31,10 @@ def workdir(tmp_path_factory):
 def test_info_and_report_json(workdir):
     info = json.loads(run("info", "m.sbtf", "--json", cwd=workdir).stdout)
     assert info["storage"]["total_bytes"] == (workdir / "m.sbtf").stat().st_size
+    rainer = info["rainer_equal_storage"]
+    assert rainer["presets_400x400"]["32"] == {"rainer": 10316538, "sparsebtf_payload": 10316896}
+    assert np.isclose(rainer["latents_at_this_payload"], (info["storage"]["payload_bytes"] - 76538) / (2 * 9 * 9))
+    assert info["compression_ratio"] == pytest.approx(9 * 9 * 6 * 6 * 3 * 2 / info["storage"]["total_bytes"])
     rep = json.loads(run("report", "m.sbtf", "--reference", "m.npy", "--json", cwd=workdir).stdout)
     for key in ("mse", "psnr", "pu2_psnr", "sigma_pca"):
         assert np.isfinite(rep[key])

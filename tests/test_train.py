@@ -51,3 +51,15 @@ def test_training_time_budget_and_empty_cluster():
     assert res.ensemble.orthonormality_error() < 1e-6 and np.all(np.isfinite(res.memberships))
     res = train(pts, TrainConfig(k=2, sparsity=4, time_budget=0.0, seed=1))
     assert res.stopped == "time_budget" and len(res.trace) == 1
+
+
+def test_ensemble_files_float32_and_float16(tmp_path):
+    from sparsebtf.ensemble import load_ensembles, save_ensembles
+
+    e = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 5, 5)) for c in "YUV"}
+    save_ensembles(tmp_path / "a.sbens", e)
+    save_ensembles(tmp_path / "h.sbens", e, "float16")
+    a, h = load_ensembles(tmp_path / "a.sbens"), load_ensembles(tmp_path / "h.sbens")
+    assert all(np.array_equal(x, y) for c in "YUV" for x, y in zip(a[c].factors, e[c].factors))
+    assert all(np.array_equal(x, y.astype(np.float16).astype(np.float32)) for c in "YUV" for x, y in zip(h[c].factors, e[c].factors))
+    assert (tmp_path / "h.sbens").stat().st_size < 0.7 * (tmp_path / "a.sbens").stat().st_size
