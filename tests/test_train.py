@@ -56,7 +56,7 @@ def test_training_time_budget_and_empty_cluster():
 def test_ensemble_files_float32_and_float16(tmp_path):
     from sparsebtf.ensemble import load_ensembles, save_ensembles
 
-    e = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 5, 5)) for c in "YUV"}
+    e = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 40, 40)) for c in "YUV"}
     save_ensembles(tmp_path / "a.sbens", e)
     save_ensembles(tmp_path / "h.sbens", e, "float16")
     a, h = load_ensembles(tmp_path / "a.sbens"), load_ensembles(tmp_path / "h.sbens")
