@@ -247,8 +247,9 @@ class Archive:
         patches = self.stored_patches(patches)
         starts, counts = self.starts[c], self.counts[c]
         cnt = counts[patches]
-        idx = np.concatenate([np.arange(starts[p], starts[p] + counts[p]) for p in patches]) if patches.size else np.empty(0, np.int64)
-        idx = idx.astype(np.int64)
+        # positions of the patches' coefficients: a run of cnt[i] indices from starts[p_i], vectorised
+        before = np.concatenate([[0], np.cumsum(cnt)[:-1]]) if cnt.size else np.empty(0, np.int64)
+        idx = np.arange(int(cnt.sum()), dtype=np.int64) + np.repeat(starts[patches] - before, cnt)
         lb = int(self.header["location_bytes"])
         raw = self.section(f"{c}.locations").reshape(-1, lb)[idx].reshape(-1)
         locs = unpack_locations(raw, lb)

@@ -25,6 +25,7 @@ class Decoder:
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)
         self._norm = self.archive.normalisation()
+        self._prepared: dict[tuple[str, bytes], tuple] = {}
 
     # -- whole patches --------------------------------------------------------------------------
     def patches(self, patch_ids: np.ndarray) -> np.ndarray:
@@ -100,17 +101,14 @@ class Decoder:
                            vidx: np.ndarray, vw: np.ndarray) -> np.ndarray:
         """(3, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""
         a = self.archive
-        P = a.patch
+        P, n3, n4 = a.patch, a.dims[2], a.dims[3]
         out = np.empty((3, len(ids), P, P), np.float32)
         for ci, c in enumerate(CHANNELS):
             ens = a.ensembles[c]
-            d, cnt, loc, val = a.coefficients(c, ids)
-            l1, l2, l3, l4 = np.unravel_index(loc, a.dims)
-            kz = np.repeat(d, cnt)
-            u3 = ens.factors[2][kz[:, None], lidx[None, :], l3[:, None]] @ lw.astype(np.float32)
-            u4 = ens.factors[3][kz[:, None], vidx[None, :], l4[:, None]] @ vw.astype(np.float32)
-            owner = np.repeat(np.arange(len(ids)), cnt)
-            core = np.bincount((owner * P + l1) * P + l2, weights=val * u3 * u4, minlength=len(ids) * P * P)
+            d, base3, base4, cell, val = self._prepare(c, ids)
+            u3 = sum(np.float32(w) * ens.factors[2].reshape(-1)[base3 + int(i) * n3] for i, w in zip(lidx, lw))
+            u4 = sum(np.float32(w) * ens.factors[3].reshape(-1)[base4 + int(j) * n4] for j, w in zip(vidx, vw))
+            core = np.bincount(cell, weights=val * u3 * u4, minlength=len(ids) * P * P)
             core = core.reshape(len(ids), P, P).astype(np.float32)
             out[ci] = np.einsum("nia,nab,njb->nij", ens.factors[0][d], core, ens.factors[1][d], optimize=True)
         return out
@@ -124,6 +122,24 @@ class Decoder:
         (py0, px0), (rows, cols) = sub["patch_origin"], sub["patch_grid"]
         y1, x1 = min(self.meta.height, (py0 + rows) * P), min(self.meta.width, (px0 + cols) * P)
         return (px0 * P, py0 * P, x1 - px0 * P, y1 - py0 * P)
+
+    def _prepare(self, c: str, ids: np.ndarray) -> tuple:
+        """Per coefficient, what every angular image of these patches needs, computed once:
+        flat offsets into U3/U4 (row 0; add row * n), the (patch, l1, l2) cell, the value."""
+        key = (c, np.asarray(ids, np.int64).tobytes())
+        hit = self._prepared.get(key)
+        if hit is None:
+            a = self.archive
+            n3, n4, P = a.dims[2], a.dims[3], a.patch
+            d, cnt, loc, val = a.coefficients(c, ids)
+            l1, l2, l3, l4 = np.unravel_index(loc, a.dims)
+            kz = np.repeat(d, cnt)
+            cell = (np.repeat(np.arange(len(ids)), cnt) * P + l1) * P + l2
+            hit = (d, kz * n3 * n3 + l3, kz * n4 * n4 + l4, cell, val)
+            if len(self._prepared) >= 8:
+                self._prepared.pop(next(iter(self._prepared)))
+            self._prepared[key] = hit
+        return hit
 
     def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
         m = self.meta

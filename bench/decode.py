@@ -1,0 +1,77 @@
+"""Decoding speed from an archive of the paper's configuration (400 x 400 texels, 10 x 10 patches,
+151 x 151 directions, K = 8, SparseBTF(32): every patch at tau = 885 / 64 / 64 coefficients).
+
+The archive's coefficients are random (decoding cost does not depend on their values), so no
+22 GB BTF is needed. Prints medians of one sampled angular image, one interpolated (gaussian, 3 x 3
+directions) image, one texel's full table, and the full decode of one data point per backend.
+
+    python bench/decode.py [--repeats 5]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sparsebtf.archive import ChannelData, write_archive
+from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.btf import BTFMeta
+from sparsebtf.decode import Decoder
+from sparsebtf.directions import builtin
+from sparsebtf.ensemble import random_orthonormal
+
+FLOP_PER_POINT_K = 2 * (2 * 151**3 * 100 + 2 * 10**3 * 22801)
+
+
+def med(fn, n: int) -> float:
+    fn()
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+    rng = np.random.default_rng(0)
+    dims = (10, 10, 151, 151)
+    ds = builtin("ubo2014")
+    ens = {c: random_orthonormal(rng, 8, dims).rounded_float16() for c in "YUV"}
+    chans = {}
+    for c, tau in zip("YUV", (885, 64, 64)):
+        counts = np.full(1600, tau)
+        locs = np.concatenate([np.sort(rng.choice(2280100, tau, replace=False)) for _ in range(1600)])
+        chans[c] = ChannelData(rng.integers(0, 8, 1600), counts, locs, rng.standard_normal(1600 * tau).astype(np.float32))
+    meta = BTFMeta(400, 400, ds, ds)
+    header = {"meta": meta.to_dict(), "patch": 10, "rows": 40, "cols": 40, "padding": [0, 0], "data_point": list(dims),
+              "params": {"tau": [885, 64, 64]}, "normalised": False}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = write_archive(Path(tmp) / "paper.sbtf", header, ens, chans)
+        dec = Decoder(path)
+        print(f"archive: {path.stat().st_size} bytes (paper configuration, SparseBTF(32))")
+        print(f"{'operation':<46}{'ms (median)':>12}")
+        rows = [
+            ("one sampled 400x400 RGB angular image", lambda: dec.angular_image(40, 100)),
+            ("one interpolated image (gaussian, 3x3 dirs)", lambda: dec.interpolated_image(33.0, 47.0, 61.0, -150.0, "gaussian")),
+            ("one 100x100 crop of a sampled image", lambda: dec.angular_image(40, 100, (150, 150, 100, 100))),
+            ("one texel's 151x151 table", lambda: dec.texel(123, 321)),
+        ]
+        for name, fn in rows:
+            print(f"{name:<46}{med(fn, a.repeats) * 1e3:>12.1f}")
+        ids = np.arange(4)
+        for be in (NumpyBackend(), get_backend("opencl")):
+            d2 = Decoder(path, be)
+            t = med(lambda: d2.patches(ids), max(1, a.repeats // 2)) / 4
+            print(f"{'full decode of one data point (3 ch), ' + be.name:<46}{t * 1e3:>12.1f}")
+
+
+if __name__ == "__main__":
+    main()
