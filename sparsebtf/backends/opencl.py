@@ -107,15 +107,20 @@ class OpenCLBackend:
              *(i64(v) for v in (*sa, *sb, *sc)))
 
     # -- the pipeline of four mode products ----------------------------------------------------
-    def _pipeline(self, x: np.ndarray, mats: tuple[np.ndarray, ...], out, out_off: int, out_stride: int) -> None:
-        """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
-        A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i])."""
+    def _upload_points(self, x: np.ndarray) -> "cl.Buffer":
+        """Data points (b, n1, n2, n3, n4) to the device, view axis zero-padded to a multiple of 32."""
         b, n1, n2, n3, n4 = x.shape
+        xp = np.zeros((b, n1 * n2, n3, -(-n4 // 32) * 32), np.float32)
+        xp[..., :n4] = x.reshape(b, n1 * n2, n3, n4)
+        return self._upload("x", xp)
+
+    def _pipeline(self, xb, shape: tuple[int, ...], mats: tuple[np.ndarray, ...], out, out_off: int, out_stride: int) -> None:
+        """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
+        A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i]); ``xb`` from
+        :meth:`_upload_points`."""
+        b, n1, n2, n3, n4 = shape
         p, vp = n1 * n2, -(-n4 // 32) * 32
         a1, a2, a3, a4 = mats
-        xp = np.zeros((b, p, n3, vp), np.float32)
-        xp[..., :n4] = x.reshape(b, p, n3, n4)
-        xb = self._upload("x", xp)
         a4p = np.zeros((vp, vp), np.float32)
         a4p[:n4, :n4] = a4.T  # right product: row v of X times column d = sum_v X[v] A4[d, v]
         a4b = self._upload("a4", a4p)
@@ -142,9 +147,10 @@ class OpenCLBackend:
         n1, n2, n3, n4 = x.shape[1:]
         tsize = n3 * n1 * n2 * (-(-n4 // 32) * 32)
         s = self._buf("s", 4 * b * ens.k * tsize)
+        xb = self._upload_points(x)
         for k in range(ens.k):
             mats = (ens.factors[0][k].T, ens.factors[1][k].T, ens.factors[2][k].T, ens.factors[3][k].T)
-            self._pipeline(x, mats, s, k * tsize, ens.k * tsize)
+            self._pipeline(xb, x.shape, mats, s, k * tsize, ens.k * tsize)
         return s, tsize
 
     # -- the backend contract ------------------------------------------------------------------
@@ -238,7 +244,8 @@ class OpenCLBackend:
         for k in np.unique(dictionary):
             sel = np.flatnonzero(dictionary == k)
             ob = self._buf("r", 4 * len(sel) * n3 * n1 * n2 * vp)
-            self._pipeline(dense[sel], tuple(f[k] for f in ens.factors), ob, 0, n3 * n1 * n2 * vp)
+            xs = dense[sel]
+            self._pipeline(self._upload_points(xs), xs.shape, tuple(f[k] for f in ens.factors), ob, 0, n3 * n1 * n2 * vp)
             dev = np.empty((len(sel), n3, n1 * n2, vp), np.float32)
             cl.enqueue_copy(self.queue, dev, ob)
             out[sel] = self._to_canonical(dev, dims)
