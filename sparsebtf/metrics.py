@@ -7,7 +7,9 @@
   the 2008 lookup table is not available; peak = the encoding of 10,000 cd/m^2. Luminance scaling:
   the reference's 99th-percentile luminance is mapped to 100 cd/m^2 (display white).
 * sigma = e / e_PCA: the seed's error ratio against a truncated SVD of the texel x angle matrix
-  per YUV channel, its factors stored as float16, at the archive's payload size.
+  per YUV channel, its factors stored as float16, at the archive's payload size; also at the
+  payload without the dictionaries (``sigma_pca_shared_dictionaries``), the fair figure when one
+  ensemble serves many materials.
 """
 from __future__ import annotations
 
@@ -90,9 +92,16 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
         "white_luminance": white,
     }
     if pca:
-        base = pca_baseline(reference, a.storage()["payload_bytes"])
+        storage = a.storage()
+        base = pca_baseline(reference, storage["payload_bytes"])
         out["pca"] = base
         out["sigma_pca"] = mse / base["mse"] if base["mse"] > 0 else float("inf")
+        # With an ensemble shared by many materials (as the released one, trained on 18), its bytes
+        # are not this material's cost: the same comparison without them.
+        coded = storage["payload_bytes"] - storage["sections"]["dictionaries"]
+        shared = pca_baseline(reference, coded)
+        out["pca_shared_dictionaries"] = shared
+        out["sigma_pca_shared_dictionaries"] = mse / shared["mse"] if shared["mse"] > 0 else float("inf")
     return out
 
 

@@ -23,7 +23,7 @@ from .store import ingest
 from .train import TrainConfig, sample_points, train
 
 FIELDS = ("backend", "preset", "tau_y", "tau_u", "tau_v", "eps", "storage_bytes", "ingest_s", "train_s", "encode_s",
-          "archive_s", "decode_image_s", "decode_full_s", "mse", "psnr", "pu2_psnr", "sigma_pca")
+          "archive_s", "decode_image_s", "decode_full_s", "mse", "psnr", "pu2_psnr", "sigma_pca", "sigma_pca_shared_dictionaries")
 
 
 def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[str], eps: float = 1e-5,
@@ -70,7 +70,8 @@ def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[
                          "tau_v": params.tau[2], "eps": eps, "storage_bytes": dec.archive.storage()["total_bytes"],
                          "ingest_s": t_ingest, "train_s": t_train, "encode_s": t_enc, "archive_s": t_arc,
                          "decode_image_s": t_img, "decode_full_s": t_full, "mse": rep["mse"], "psnr": rep["psnr"],
-                         "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"]})
+                         "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"],
+                         "sigma_pca_shared_dictionaries": rep["sigma_pca_shared_dictionaries"]})
             curves[f"{name}-{preset}"] = sparsity_report(res, store, params)
             if progress:
                 progress(rows[-1])
