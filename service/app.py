@@ -411,7 +411,7 @@ def _jobs(settings: Settings, db: JobStore) -> APIRouter:
         j = _get(db.job, "job", jid)
         if j["state"] in TERMINAL:
             shutil.rmtree(job_dir(settings, jid), ignore_errors=True)
-            db._exec("DELETE FROM jobs WHERE id=?", (jid,))
+            db.delete_job(jid)
         else:
             db.update_job(jid, state="cancelled", finished=time.time())
         return Response(status_code=204)

@@ -85,6 +85,9 @@ class JobStore:
     def update_job(self, jid: str, **kv: Any) -> None:
         self._exec(f"UPDATE jobs SET {', '.join(f'{k}=?' for k in kv)} WHERE id=?", (*kv.values(), jid))
 
+    def delete_job(self, jid: str) -> None:
+        self._exec("DELETE FROM jobs WHERE id=?", (jid,))
+
     def claim(self, worker: int) -> dict | None:
         """Atomically take the oldest queued job."""
         with self._conn() as c:
