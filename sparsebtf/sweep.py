@@ -108,11 +108,11 @@ def plot(result: dict, path: Path) -> None:
         ax[0].plot([r["encode_s"] for r in rs], [r["mse"] for r in rs], "o-", label=name)
         for r in rs:
             ax[0].annotate(str(r["preset"]), (r["encode_s"], r["mse"]), fontsize=7)
-        ax[1].plot([r["storage_bytes"] for r in rs], [r["mse"] for r in rs], "o-", label=name)
+        ax[1].plot([r["storage_bytes"] / 1e6 for r in rs], [r["mse"] for r in rs], "o-", label=name)
     front = pareto([(r["encode_s"], r["mse"]) for r in rows])
     ax[0].plot([rows[i]["encode_s"] for i in front], [rows[i]["mse"] for i in front], "k*", ms=12, label="Pareto front")
     ax[0].set(xlabel="encode time (s)", ylabel="MSE", yscale="log", title="error against run time")
-    ax[1].set(xlabel="archive bytes", ylabel="MSE", yscale="log", xscale="log", title="error against storage")
+    ax[1].set(xlabel="archive size (MB)", ylabel="MSE", yscale="log", title="error against storage")
     for c, tr in result["training_trace"].items():
         ax[2].plot([x["elapsed"] for x in tr], [x["objective"] for x in tr], "o-", label=f"training {c}")
     ax[2].set(xlabel="training time (s)", ylabel="mean representation error", yscale="log", title="training trace")
