@@ -1,7 +1,9 @@
 """Upload throughput and the service's memory while receiving a large upload.
 
-Starts the service on 127.0.0.1, streams --gb gigabytes with one PUT from a generator (the client
-never holds the file either), and reports MB/s and the service process's peak RSS (VmHWM).
+Starts the service on 127.0.0.1 and streams --gb gigabytes from a generator (the client never holds
+the file either) as one PATCH with Content-Range covering all but the last byte - so the timing is
+the receiving alone, not the format validation that completes an upload - and reports MB/s and
+the service process's peak RSS (VmHWM).
 
     python bench/upload.py --gb 2
 """
@@ -36,7 +38,7 @@ def main() -> None:
         s = Service(Path(tmp)).start()
         try:
             c = httpx.Client(base_url=s.url, timeout=600)
-            uid = c.post("/v1/uploads", json={"size": total}).json()["id"]
+            uid = c.post("/v1/uploads", json={"size": total + 1}).json()["id"]
             before = peak_rss_mib(s.proc.pid)
 
             def body():
@@ -47,11 +49,12 @@ def main() -> None:
                     sent += n
 
             t = time.perf_counter()
-            r = c.put(f"/v1/uploads/{uid}", content=body())
+            r = c.patch(f"/v1/uploads/{uid}", content=body(),
+                        headers={"Content-Range": f"bytes 0-{total - 1}/{total + 1}", "Content-Length": str(total)})
             dt = time.perf_counter() - t
             print(f"{'upload':<10}{'MiB':>8}{'seconds':>9}{'MB/s':>8}{'service peak RSS MiB (before -> after)':>42}")
-            print(f"{'PUT':<10}{total / 2**20:>8.0f}{dt:>9.1f}{total / dt / 1e6:>8.0f}{before:>30.0f} -> {peak_rss_mib(s.proc.pid):.0f}")
-            print(f"response: {r.status_code} {r.json().get('detail', r.json().get('state'))}")
+            print(f"{'PATCH':<10}{total / 2**20:>8.0f}{dt:>9.1f}{total / dt / 1e6:>8.0f}{before:>30.0f} -> {peak_rss_mib(s.proc.pid):.0f}")
+            print(f"response: {r.status_code}, offset {r.json().get('offset')}")
         finally:
             s.stop()
 

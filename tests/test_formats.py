@@ -188,3 +188,18 @@ def test_btf_fuzz_never_crashes(tmp_path_factory, tiny_source, cut, flips):
     except (FormatError, ValueError):
         return
     assert np.isfinite(blk).all() and (blk >= 0).all()
+
+
+def test_detection_by_signature_never_probes_decompressors(tmp_path):
+    """A large file of zeros is not mistaken for a tar (tarfile's probing would scan it all)."""
+    p = tmp_path / "zeros.bin"
+    with open(p, "wb") as f:
+        f.truncate(64 * 2**20)
+    with pytest.raises(FormatError, match="unrecognised BTF file"):
+        open_source(p)
+    import tarfile
+
+    with tarfile.open(tmp_path / "t.tar", "w") as t:
+        t.add(p, "zeros.bin")
+    with pytest.raises(FormatError, match="no member is named like"):
+        open_source(tmp_path / "t.tar")

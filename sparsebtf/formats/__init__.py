@@ -1,8 +1,6 @@
 """The table of BTF formats: detection by signature, then by name; one reader and writer each."""
 from __future__ import annotations
 
-import tarfile
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,11 +36,11 @@ def detect(path: str | Path) -> Format:
             return Format("store", (), None, _open_store, _no_writer)
         return FORMATS[2]
     with open(path, "rb") as f:
-        head = f.read(16)
+        head = f.read(512)
     for fmt in FORMATS:
         if fmt.signature and head.startswith(fmt.signature):
             return fmt
-    if zipfile.is_zipfile(path) or tarfile.is_tarfile(path):
+    if images.is_archive(head):
         return FORMATS[2]
     raise FormatError(
         f"{path}: unrecognised BTF file (first bytes {head[:10]!r}); readable formats: "

@@ -39,6 +39,21 @@ class Limits:
     max_image_pixels: int = 8192 * 8192
 
 
+ZIP_SIGNATURES = (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def is_archive(head: bytes) -> bool:
+    """Zip or (uncompressed, POSIX/GNU) tar by signature: the local-file or end-of-directory
+    record of a zip at byte 0, or ``ustar`` at byte 257 of a tar. Never probes decompressors,
+    which on a large file of the wrong kind can take minutes."""
+    return head[:4] in ZIP_SIGNATURES or head[257:262] == b"ustar"
+
+
+def _head(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(512)
+
+
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float32)
     return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
@@ -63,18 +78,24 @@ class _Container:
         if path.is_dir():
             names = sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file())
             sizes = {n: (path / n).stat().st_size for n in names}
-        elif zipfile.is_zipfile(path):
-            self._zip = zipfile.ZipFile(path)
+        elif not is_archive(head := _head(path)):
+            raise FormatError(f"{path}: neither a directory nor a zip or tar archive of images")
+        elif head[:2] == b"PK":
+            try:
+                self._zip = zipfile.ZipFile(path)
+            except zipfile.BadZipFile as err:
+                raise CorruptFileError(f"{path}: broken zip archive ({err})") from err
             infos = self._zip.infolist()
             names = [i.filename for i in infos if not i.is_dir()]
             sizes = {i.filename: i.file_size for i in infos}
-        elif tarfile.is_tarfile(path):
-            self._tar = tarfile.open(path)
+        else:
+            try:
+                self._tar = tarfile.open(path, "r:")
+            except tarfile.TarError as err:
+                raise CorruptFileError(f"{path}: broken tar archive ({err})") from err
             members = [m for m in self._tar.getmembers() if m.isfile()]
             names = [m.name for m in members]
             sizes = {m.name: m.size for m in members}
-        else:
-            raise FormatError(f"{path}: neither a directory nor a zip or tar archive of images")
         if len(names) > limits.max_members:
             raise FormatError(f"{path}: {len(names)} members exceed the limit of {limits.max_members}")
         for n in names:
