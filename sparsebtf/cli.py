@@ -343,11 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input")
     s.add_argument("output")
 
-    def training_args(sp: argparse.ArgumentParser) -> None:
+    def training_args(sp: argparse.ArgumentParser, budget: float | None) -> None:
         sp.add_argument("--dictionaries", "-K", type=int, default=8)
         sp.add_argument("--train-sparsity", type=int, default=885)
         sp.add_argument("--samples", type=int, default=64, help="training patches drawn")
-        sp.add_argument("--time-budget", type=float, default=None, help="seconds of training per channel")
+        sp.add_argument("--time-budget", type=float, default=budget,
+                        help=f"seconds of training per channel (default: {budget or 'none'})")
         sp.add_argument("--max-outer", type=int, default=12, help="annealing steps (beta doublings)")
         sp.add_argument("--seed", type=int, default=0)
 
@@ -357,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--patch", type=int, default=10)
     s.add_argument("--backend", default=None)
     s.add_argument("--float16", action="store_true", help="export the dictionaries as float16")
-    training_args(s)
+    training_args(s, None)
 
     s = add("compress", cmd_compress, "compress a BTF into a .sbtf archive (Algorithm 2)")
     s.add_argument("input")
@@ -371,7 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--normalise", action="store_true", help="per-angular-image mean/std normalisation")
     s.add_argument("--batch", type=int, default=4)
     s.add_argument("--workdir", default=None, help="where the temporary working store goes")
-    training_args(s)
+    training_args(s, 120.0)  # compress without --ensemble trains first, on a bounded budget
 
     s = add("decompress", cmd_decompress, "decode a whole BTF or one angular image")
     s.add_argument("archive")
