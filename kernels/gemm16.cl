@@ -10,39 +10,47 @@ __kernel void gemm16(
     __global const float *A, __global const float *B, __global float *C,
     const long oa, const long ob, const long oc,
     const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner,
-    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i)
+    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i,
+    const int mt)
 {
-    const int m0 = get_global_id(0) * 8;   /* row tiles vary fastest: neighbours share B's panel */
+    /* mt row tiles per work-item, row tiles fastest: one work-item sweeps a column panel of B
+     * (K x 32, L1-resident) down mt * 8 rows, so per-work-item overhead is paid once per panel. */
     const int n0 = get_global_id(1) * 32;
     const int i = get_global_id(2);
     const int io = i / inner, ii = i % inner;
-    __global const float *a = A + oa + io * sa_o + ii * sa_i + (long)m0 * lda;
+    __global const float *abase = A + oa + io * sa_o + ii * sa_i;
     __global const float *b = B + ob + io * sb_o + ii * sb_i + n0;
-    __global float *c = C + oc + io * sc_o + ii * sc_i + (long)m0 * ldc + n0;
-    const int rows = (M - m0) < 8 ? (M - m0) : 8;
-    float16 c00 = 0, c01 = 0, c10 = 0, c11 = 0, c20 = 0, c21 = 0, c30 = 0, c31 = 0;
-    float16 c40 = 0, c41 = 0, c50 = 0, c51 = 0, c60 = 0, c61 = 0, c70 = 0, c71 = 0;
-    const long l1 = rows > 1 ? lda : 0, l2 = rows > 2 ? 2L * lda : 0, l3 = rows > 3 ? 3L * lda : 0;
-    const long l4 = rows > 4 ? 4L * lda : 0, l5 = rows > 5 ? 5L * lda : 0, l6 = rows > 6 ? 6L * lda : 0;
-    const long l7 = rows > 7 ? 7L * lda : 0;
-    for (int k = 0; k < K; ++k) {
-        __global const float16 *bk = (__global const float16 *)(b + (long)k * ldb);
-        const float16 b0 = bk[0], b1 = bk[1];
-        float av;
-        av = a[k];      c00 = av * b0 + c00; c01 = av * b1 + c01;
-        av = a[l1 + k]; c10 = av * b0 + c10; c11 = av * b1 + c11;
-        av = a[l2 + k]; c20 = av * b0 + c20; c21 = av * b1 + c21;
-        av = a[l3 + k]; c30 = av * b0 + c30; c31 = av * b1 + c31;
-        av = a[l4 + k]; c40 = av * b0 + c40; c41 = av * b1 + c41;
-        av = a[l5 + k]; c50 = av * b0 + c50; c51 = av * b1 + c51;
-        av = a[l6 + k]; c60 = av * b0 + c60; c61 = av * b1 + c61;
-        av = a[l7 + k]; c70 = av * b0 + c70; c71 = av * b1 + c71;
-    }
-    __global float16 *cr;
+    __global float *cbase = C + oc + io * sc_o + ii * sc_i + n0;
+    for (int t = 0; t < mt; ++t) {
+        const int m0 = (get_global_id(0) * mt + t) * 8;
+        if (m0 >= M) return;
+        __global const float *a = abase + (long)m0 * lda;
+        __global float *c = cbase + (long)m0 * ldc;
+        const int rows = (M - m0) < 8 ? (M - m0) : 8;
+        float16 c00 = 0, c01 = 0, c10 = 0, c11 = 0, c20 = 0, c21 = 0, c30 = 0, c31 = 0;
+        float16 c40 = 0, c41 = 0, c50 = 0, c51 = 0, c60 = 0, c61 = 0, c70 = 0, c71 = 0;
+        const long l1 = rows > 1 ? lda : 0, l2 = rows > 2 ? 2L * lda : 0, l3 = rows > 3 ? 3L * lda : 0;
+        const long l4 = rows > 4 ? 4L * lda : 0, l5 = rows > 5 ? 5L * lda : 0, l6 = rows > 6 ? 6L * lda : 0;
+        const long l7 = rows > 7 ? 7L * lda : 0;
+        for (int k = 0; k < K; ++k) {
+            __global const float16 *bk = (__global const float16 *)(b + (long)k * ldb);
+            const float16 b0 = bk[0], b1 = bk[1];
+            float av;
+            av = a[k];      c00 = av * b0 + c00; c01 = av * b1 + c01;
+            av = a[l1 + k]; c10 = av * b0 + c10; c11 = av * b1 + c11;
+            av = a[l2 + k]; c20 = av * b0 + c20; c21 = av * b1 + c21;
+            av = a[l3 + k]; c30 = av * b0 + c30; c31 = av * b1 + c31;
+            av = a[l4 + k]; c40 = av * b0 + c40; c41 = av * b1 + c41;
+            av = a[l5 + k]; c50 = av * b0 + c50; c51 = av * b1 + c51;
+            av = a[l6 + k]; c60 = av * b0 + c60; c61 = av * b1 + c61;
+            av = a[l7 + k]; c70 = av * b0 + c70; c71 = av * b1 + c71;
+        }
+        __global float16 *cr;
 #define STORE(r, x0, x1) if (rows > r) { cr = (__global float16 *)(c + (long)r * ldc); cr[0] = x0; cr[1] = x1; }
-    STORE(0, c00, c01) STORE(1, c10, c11) STORE(2, c20, c21) STORE(3, c30, c31)
-    STORE(4, c40, c41) STORE(5, c50, c51) STORE(6, c60, c61) STORE(7, c70, c71)
+        STORE(0, c00, c01) STORE(1, c10, c11) STORE(2, c20, c21) STORE(3, c30, c31)
+        STORE(4, c40, c41) STORE(5, c50, c51) STORE(6, c60, c61) STORE(7, c70, c71)
 #undef STORE
+    }
 }
 
 /* The two spatial modes of a 10 x 10 patch (or any P1 x P2), applied directly:

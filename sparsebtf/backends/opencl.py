@@ -73,6 +73,7 @@ class OpenCLBackend:
         self._programs: dict[tuple[int, int], "cl.Program"] = {}
         self._kernels: dict[tuple, "cl.Kernel"] = {}
         self._bufs: dict[str, tuple[int, "cl.Buffer"]] = {}
+        self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "8"))
 
     # -- plumbing -------------------------------------------------------------------------------
     def _kernel(self, name: str, p1: int, p2: int) -> "cl.Kernel":
@@ -80,7 +81,7 @@ class OpenCLBackend:
         if key not in self._kernels:
             if (p1, p2) not in self._programs:
                 src = resources.files("kernels").joinpath("gemm16.cl").read_text()
-                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DNB={NB}", f"-DSHIFT={SHIFT}"] + (["-DUSE_DOUBLE"] if self.fp64 else [])
+                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DNB={NB}", f"-DSHIFT={SHIFT}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
                 self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
         return self._kernels[key]
@@ -102,9 +103,11 @@ class OpenCLBackend:
 
     def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
         kern = self._kernel("gemm16", *p)
-        kern(self.queue, (-(-m // 8), n // 32, batch), (1, 1, 1) if self.cpu else None, a, b, c,
+        tiles = -(-m // 8)
+        mt = min(tiles, self.row_tiles) if self.cpu else 1  # CPU: one work-item sweeps a panel
+        kern(self.queue, (-(-tiles // mt), n // 32, batch), (1, 1, 1) if self.cpu else None, a, b, c,
              *(i64(o) for o in offs), i32(m), i32(n), i32(k), i32(lda), i32(ldb), i32(ldc), i32(inner),
-             *(i64(v) for v in (*sa, *sb, *sc)))
+             *(i64(v) for v in (*sa, *sb, *sc)), i32(mt))
 
     # -- the pipeline of four mode products ----------------------------------------------------
     def _upload_points(self, x: np.ndarray) -> "cl.Buffer":
@@ -130,7 +133,8 @@ class OpenCLBackend:
         t1 = self._buf("t1", 4 * b * n3 * p * vp)
         t2 = self._buf("t2", 4 * b * n3 * p * vp)
         sl = n3 * p * vp
-        self._gemm(xb, a4b, t1, n3, vp, vp, vp, vp, p * vp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+        # K = n4: the padded input columns are zero and add nothing
+        self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, p * vp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
         self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, p * vp, p * vp, b, 1, (0, 0), (sl, 0), (sl, 0))
         spatial = self._kernel("spatial", n1, n2)
         spatial(self.queue, (vp // 16, b * n3), (1, 1) if self.cpu else None, t2, out, a1b, a2b, i32(vp), i32(vp),
