@@ -274,8 +274,8 @@ def cmd_sweep(a: argparse.Namespace) -> None:
 
     presets = list(parse_ints(a.presets, None, "--presets"))
     backends = [b for b in a.backends.split(",") if b]
-    res = sweep(a.input, a.output, presets, backends, a.eps, a.train_iterations, a.samples,
-                progress=None if a.json else lambda r: print(f"  {r['backend']:>6} preset {r['preset']:>3}: "
+    res = sweep(a.input, a.output, presets, backends, a.eps, list(parse_ints(a.train_iterations, None, "--train-iterations")), a.samples,
+                progress=None if a.json else lambda r: print(f"  {r['backend']:>6} preset {r['preset']:>3} after {r['train_iterations']} steps: "
                                                              f"encode {r['encode_s']:.2f} s, MSE {r['mse']:.3g}, sigma {r['sigma_pca']:.3f}",
                                                              file=sys.stderr))
     table = "\n".join(" | ".join(f"{r[f]:.4g}" if isinstance(r[f], float) else str(r[f]) for f in FIELDS) for r in res["rows"])
@@ -399,7 +399,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--presets", default="16,32,64,128,256")
     s.add_argument("--backends", default="numpy,opencl")
     s.add_argument("--eps", type=float, default=1e-5)
-    s.add_argument("--train-iterations", type=int, default=3)
+    s.add_argument("--train-iterations", default="1,3", help="training lengths (annealing steps) to compare, e.g. 1,2,4")
     s.add_argument("--samples", type=int, default=8)
 
     s = add("subset", cmd_subset, "write an archive holding only what a scene needs (texel rectangle, directions)")

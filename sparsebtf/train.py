@@ -37,6 +37,7 @@ class TrainConfig:
     binary_tol: float = 1e-3       # ||M - round(M)||_F^2 / N_l ending the outer loop
     time_budget: float | None = None  # seconds; training stops at the next iteration boundary
     seed: int = 0
+    snapshot_at: tuple[int, ...] = ()  # iteration counts at which to keep a copy of the ensemble
 
 
 @dataclass
@@ -45,6 +46,7 @@ class TrainResult:
     memberships: np.ndarray
     trace: list[dict] = field(default_factory=list)
     stopped: str = ""
+    snapshots: dict[int, tuple[Ensemble, float]] = field(default_factory=dict)  # iteration -> (ensemble, seconds)
 
 
 def polar(z: np.ndarray) -> np.ndarray:
@@ -82,6 +84,7 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
     m = np.full((n_points, config.k), 1.0 / config.k)
     beta = config.beta0
     trace: list[dict] = []
+    snapshots: dict[int, tuple[Ensemble, float]] = {}
     t0 = time.perf_counter()
     stopped = "max_outer"
     it = 0
@@ -123,10 +126,12 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
             rec = {"iteration": it, "outer": outer, "inner": inner, "beta": beta, "objective": objective,
                    "change": change, "elapsed": time.perf_counter() - t0}
             trace.append(rec)
+            if it in config.snapshot_at:
+                snapshots[it] = (ens, rec["elapsed"])
             if progress:
                 progress(rec)
             if config.time_budget is not None and rec["elapsed"] >= config.time_budget:
-                return TrainResult(ens, m, trace, "time_budget")
+                return TrainResult(ens, m, trace, "time_budget", snapshots)
             if change < config.inner_tol:
                 break
         binary = float(((m - np.round(m)) ** 2).sum() / n_points)
@@ -134,7 +139,7 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
         if binary < config.binary_tol:
             stopped = "binary"
             break
-    return TrainResult(ens, m, trace, stopped)
+    return TrainResult(ens, m, trace, stopped, snapshots)
 
 
 def sample_points(stores: list, n: int, seed: int = 0, normalisation: np.ndarray | None = None) -> dict[str, np.ndarray]:
