@@ -42,7 +42,7 @@ def _die_with_parent() -> None:
         pass
 
 
-def _store_for(settings: Settings, db: JobStore, jid: str, uid: str, path: Path, progress):
+def _store_for(settings: Settings, uid: str, path: Path, progress):
     """The job's working store of an upload: reused once complete, else (re)ingested."""
     from sparsebtf.formats import open_source
     from sparsebtf.store import BTFStore, ingest
@@ -71,7 +71,7 @@ def run_training(settings: Settings, db: JobStore, job: dict) -> None:
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     db.update_job(jid, stage="ingest", progress=0.0)
-    stores = [_store_for(settings, db, jid, uid, d / f"store-{i}", None) for i, uid in enumerate(p["upload_ids"])]
+    stores = [_store_for(settings, uid, d / f"store-{i}", None) for i, uid in enumerate(p["upload_ids"])]
     t_ingest = time.perf_counter() - t0
     pts = sample_points(stores, p["samples"], p["seed"])
     ens, traces = {}, {}
@@ -130,7 +130,7 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     params = Params.make(tau=tuple(p["tau"]), eps=p.get("eps", 1e-5), batch=settings.batch)  # tau resolved at submission
     backend = get_backend(p.get("backend") or settings.backend)
     t0 = stage("ingest", 0.0)
-    st = _store_for(settings, db, jid, job["upload_id"], d / "store",
+    st = _store_for(settings, job["upload_id"], d / "store",
                     lambda a, b: db.update_job(jid, progress=0.1 * a / b, heartbeat=time.time()))
     done("ingest", t0)
     if cancelled():
