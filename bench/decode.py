@@ -10,12 +10,14 @@ directions) image, one texel's full table, and the full decode of one data point
 from __future__ import annotations
 
 import argparse
-import statistics
+import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import median_time  # noqa: E402
 
 from sparsebtf.archive import ChannelData, write_archive
 from sparsebtf.backends import NumpyBackend, get_backend
@@ -25,16 +27,6 @@ from sparsebtf.directions import builtin
 from sparsebtf.ensemble import random_orthonormal
 
 FLOP_PER_POINT_K = 2 * (2 * 151**3 * 100 + 2 * 10**3 * 22801)
-
-
-def med(fn, n: int) -> float:
-    fn()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
 
 
 def main() -> None:
@@ -65,11 +57,11 @@ def main() -> None:
             ("one texel's 151x151 table", lambda: dec.texel(123, 321)),
         ]
         for name, fn in rows:
-            print(f"{name:<46}{med(fn, a.repeats) * 1e3:>12.1f}")
+            print(f"{name:<46}{median_time(fn, a.repeats) * 1e3:>12.1f}")
         ids = np.arange(4)
         for be in (NumpyBackend(), get_backend("opencl")):
             d2 = Decoder(path, be)
-            t = med(lambda: d2.patches(ids), max(1, a.repeats // 2)) / 4
+            t = median_time(lambda: d2.patches(ids), max(1, a.repeats // 2)) / 4
             print(f"{'full decode of one data point (3 ch), ' + be.name:<46}{t * 1e3:>12.1f}")
 
 

@@ -9,26 +9,18 @@ Run side by side in one process; medians of repeated runs; ratios reported. Full
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import median_time  # noqa: E402
 
 from sparsebtf.backends import NumpyBackend
 from sparsebtf.ensemble import import_reference_bin, random_orthonormal
 
 FLOP_PER_POINT_K = 2 * (2 * 151**3 * 100 + 2 * 10**3 * 22801)  # useful arithmetic of the four mode products
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()  # warm-up: page faults and allocator
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def main() -> None:
