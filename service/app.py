@@ -445,9 +445,15 @@ def _jobs(settings: Settings, db: JobStore) -> APIRouter:
             raise Problem(404, "No such result", f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}")
         return path
 
-    @r.get("/{jid}/archive")
-    def archive(jid: str) -> FileResponse:
-        return FileResponse(result(jid, "archive.sbtf"), media_type="application/octet-stream", filename=f"{jid}.sbtf")
+    @r.get("/{jid}/archive", responses={206: {"description": "the requested byte range"}, 304: {"description": "not modified"}})
+    def archive(jid: str, request: Request) -> Response:
+        """The .sbtf: Range requests (206), ETag and If-None-Match (304)."""
+        path = result(jid, "archive.sbtf")
+        resp = FileResponse(path, media_type="application/octet-stream", filename=f"{jid}.sbtf", stat_result=path.stat())
+        tags = [t.strip() for t in request.headers.get("if-none-match", "").split(",")]
+        if resp.headers.get("etag") in tags or "*" in tags:
+            return Response(status_code=304, headers={"ETag": resp.headers["etag"]})
+        return resp
 
     @r.get("/{jid}/report")
     def report(jid: str) -> JSONResponse:

@@ -203,3 +203,15 @@ def test_detection_by_signature_never_probes_decompressors(tmp_path):
         t.add(p, "zeros.bin")
     with pytest.raises(FormatError, match="no member is named like"):
         open_source(tmp_path / "t.tar")
+
+
+def test_archive_caps_apply_before_decoding(tmp_path, tiny_source):
+    from sparsebtf.formats.images import ImageSetSource, Limits
+
+    z = write(tiny_source, tmp_path / "a.zip")
+    with pytest.raises(FormatError, match="members exceed the limit of 10"):
+        ImageSetSource(z, Limits(max_members=10))
+    with pytest.raises(FormatError, match="decompress to .* over the limit of 1000"):
+        ImageSetSource(z, Limits(max_total_bytes=1000))
+    with pytest.raises(FormatError, match="EXR image of 9 x 7 pixels exceeds the limit of 50"):
+        ImageSetSource(z, Limits(max_image_pixels=50))

@@ -85,6 +85,8 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     assert arc.status_code == 200 and arc.content[:4] == b"SBTF"
     part = client.get(f"/v1/jobs/{jid}/archive", headers={"Range": "bytes=4-9"})
     assert part.status_code == 206 and part.content == arc.content[4:10]
+    etag = arc.headers["etag"]
+    assert client.get(f"/v1/jobs/{jid}/archive", headers={"If-None-Match": etag}).status_code == 304
     (tmp_path / "a.sbtf").write_bytes(arc.content)
     local = Decoder(tmp_path / "a.sbtf").angular_image(3, 7)
     img = client.get(f"/v1/jobs/{jid}/images", params={"light": 3, "view": 7, "format": "exr"})
@@ -126,6 +128,13 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     r = client.post("/v1/uploads", json={"size": 10, "sha256": "0" * 64})
     uid = r.json()["id"]
     problem(client.put(f"/v1/uploads/{uid}", content=b"0123456789"), 422, "SHA-256")
+    uid = client.post("/v1/uploads", json={"size": 100}).json()["id"]
+    problem(client.put(f"/v1/uploads/{uid}", content=b"x" * 50), 422, "received 50 bytes, declared 100")
+    uid = client.post("/v1/uploads", json={"size": 20}).json()["id"]
+    assert client.patch(f"/v1/uploads/{uid}", content=b"a" * 10, headers={"Content-Range": "bytes 0-9/20"}).status_code == 200
+    problem(client.patch(f"/v1/uploads/{uid}", content=b"b" * 5, headers={"Content-Range": "bytes 5-9/20"}), 409, "overlap")
+    problem(client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bytes 10-10/30"}), 400, "declared size")
+    problem(client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bites 10-10/20"}), 400, "Content-Range")
     good = upload(client, material, chunk=4096)
     problem(client.post("/v1/jobs", json={"upload_id": good["id"], "preset": 17}), 422, "unknown preset 17")
     problem(client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [10**7, 1, 1]}), 422, "larger than the data point")
@@ -147,6 +156,11 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     assert f1["state"] == "failed" and "light 5, view 6" in f1["error"] and "y 1, x 2" in f1["error"]
     assert f2["state"] == "succeeded"
     assert client.get(f"/v1/uploads/{good['id']}").json()["state"] == "ready"
+    # disk hygiene: a finished job's files go with it; an upload can be deleted once unused
+    r = client.delete(f"/v1/jobs/{j2['id']}")
+    assert r.status_code == 204 and client.get(f"/v1/jobs/{j2['id']}").status_code == 404
+    assert client.delete(f"/v1/uploads/{good['id']}").status_code == 204
+    assert client.get(f"/v1/uploads/{good['id']}").status_code == 404
 
 
 def test_train_ensemble_as_a_job_then_use_it(client, material):
