@@ -411,6 +411,7 @@ def _jobs(settings: Settings, db: JobStore) -> APIRouter:
     def delete(jid: str) -> Response:
         j = _get(db.job, "job", jid)
         if j["state"] in TERMINAL:
+            _decoder.cache_clear()  # no memory map may keep the deleted archive's disk space
             shutil.rmtree(job_dir(settings, jid), ignore_errors=True)
             db.delete_job(jid)
         else:
