@@ -77,11 +77,11 @@ class NumpyBackend:
 
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float32)
-        out = np.empty((x.shape[0], ens.k) + x.shape[1:], np.float32)
-        tmp = np.empty(x.shape, np.float32)
+        # (K, B, ...) so each dictionary's products land in place; returned as a (B, K, ...) view
+        out = np.empty((ens.k,) + x.shape, np.float32)
         for k in range(ens.k):
-            out[:, k] = mode_products(x, tuple(f[k] for f in ens.factors), transpose=True, out=tmp)
-        return out
+            mode_products(x, tuple(f[k] for f in ens.factors), transpose=True, out=out[k])
+        return out.swapaxes(0, 1)
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         s = self.project(x, ens)
