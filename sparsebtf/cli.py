@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import re
 import shutil
 import sys
 import tempfile
@@ -178,9 +179,11 @@ def _crop(text: str | None) -> tuple[int, int, int, int] | None:
 
 
 def cmd_decompress(a: argparse.Namespace) -> None:
+    from .archive import CHANNELS
+    from .color import RGB_TO_YUV
     from .decode import Decoder
     from .formats import write
-    from .formats.images import write_exr, write_png
+    from .formats.images import write_exr, write_gray_png, write_png
 
     dec = Decoder(a.archive)
     crop = _crop(a.crop)
@@ -194,11 +197,13 @@ def cmd_decompress(a: argparse.Namespace) -> None:
             if None in (a.phi_l, a.theta_v, a.phi_v):
                 raise ParameterError("directions need all of --theta-l --phi-l --theta-v --phi-v")
             img = dec.interpolated_image(a.theta_l, a.phi_l, a.theta_v, a.phi_v, a.interp, crop)
+        if a.channel:
+            img = np.tensordot(img, RGB_TO_YUV[CHANNELS.index(a.channel)], axes=([2], [0]))
         out = Path(a.output)
         if out.suffix.lower() == ".exr":
-            write_exr(out, img, half=a.half)
+            write_exr(out, img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2), half=a.half)
         elif out.suffix.lower() == ".png":
-            write_png(out, img)
+            write_png(out, img) if img.ndim == 3 else write_gray_png(out, img)
         elif out.suffix.lower() == ".npy":
             np.save(out, img)
         else:
@@ -294,13 +299,36 @@ def cmd_subset(a: argparse.Namespace) -> None:
 
 def cmd_import_reference(a: argparse.Namespace) -> None:
     from .ensemble import import_reference_bin, import_reference_mat, save_ensembles
+    from .reference import import_encoded
 
     ens = {}
     for c, p in zip("YUV", a.files):
         ens[c] = import_reference_mat(p) if p.endswith(".mat") else import_reference_bin(p)
-    save_ensembles(a.output, ens)
-    emit({"out": a.output, "orthonormality_error": {c: e.orthonormality_error() for c, e in ens.items()}}, a.json,
-         f"wrote {a.output}: K={ens['Y'].k}, dims {ens['Y'].dims}")
+    errors = {c: e.orthonormality_error() for c, e in ens.items()}
+    if not a.coeffs:
+        if a.output.endswith(".sbtf"):
+            raise ParameterError("an .sbtf output needs --coeffs (the released Coeffs_*_U.bin / _V.bin) and --mean-std")
+        save_ensembles(a.output, ens)
+        emit({"out": a.output, "orthonormality_error": errors}, a.json, f"wrote {a.output}: K={ens['Y'].k}, dims {ens['Y'].dims}")
+        return
+    if not a.output.endswith(".sbtf") or not a.mean_std:
+        raise ParameterError("with --coeffs, give --mean-std and an -o ending in .sbtf")
+    coeffs = {}
+    for item in a.coeffs:
+        c, sep, path = item.partition("=")
+        if not sep:
+            path = item
+            m = re.search(r"_([YUV])\.bin$", item)
+            if not m:
+                raise ParameterError(f"{item}: cannot tell the channel; name it C=PATH (C one of Y, U, V)")
+            c = m.group(1)
+        if c in coeffs:
+            raise ParameterError(f"channel {c} given twice ({coeffs[c]} and {path})")
+        coeffs[c] = path
+    out = import_encoded(coeffs, a.mean_std, ens, a.output)
+    absent = [c for c in "YUV" if c not in coeffs]
+    emit({"out": str(out), "channels": sorted(coeffs), "absent_channels": absent, "orthonormality_error": errors}, a.json,
+         f"wrote {out}: channels {', '.join(sorted(coeffs))}" + (f" ({', '.join(absent)} absent: decode to the per-image mean)" if absent else ""))
 
 
 def cmd_serve(a: argparse.Namespace) -> None:
@@ -384,6 +412,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--interp", default="gaussian", choices=directions.INTERPOLATIONS)
     s.add_argument("--crop", default=None, help="x,y,w,h")
     s.add_argument("--half", action="store_true", help="half-float EXR")
+    s.add_argument("--channel", choices=("Y", "U", "V"),
+                   help="one YUV channel of the angular image (e.g. the chroma of an imported reference material)")
 
     s = add("info", cmd_info, "storage breakdown of an archive")
     s.add_argument("archive")
@@ -407,9 +437,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene", required=True, help="scene JSON: rect, interp, lights/light_indices, views/view_indices")
     s.add_argument("-o", "--output", required=True)
 
-    s = add("import-reference", cmd_import_reference, "import the original SparseBTF dictionaries (Y U V files)")
+    s = add("import-reference", cmd_import_reference,
+            "import the original SparseBTF dictionaries (Y U V files), and optionally its encoded materials")
     s.add_argument("files", nargs=3, metavar="FILE", help="DictEnsOrth4D{Y,U,V}.mat or .bin")
-    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--coeffs", nargs="+", metavar="FILE", help="Coeffs_*_{Y,U,V}.bin (or C=FILE): write a decodable .sbtf")
+    s.add_argument("--mean-std", help="the material's *_mean_std.bin (with --coeffs)")
+    s.add_argument("-o", "--output", required=True, help="ensemble file, or OUT.sbtf with --coeffs")
     s = add("serve", cmd_serve, "run the HTTP service (settings: SPARSEBTF_* environment variables)")
     s.add_argument("--host", default=None)
     s.add_argument("--port", type=int, default=None)

@@ -11,6 +11,7 @@ import numpy as np
 
 from .archive import CHANNELS, ChannelData, write_archive
 from .backends import Backend, Declined, NumpyBackend
+from .btf import BTFMeta
 from .color import RGB_TO_YUV
 from .ensemble import Ensemble
 from .errors import ParameterError
@@ -185,27 +186,29 @@ def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, point
     return out
 
 
-def archive_header(store: BTFStore, params: Params, ensembles: dict[str, Ensemble], result: EncodeResult) -> dict:
+def archive_header(meta: BTFMeta, patch: int, params: Params, ensembles: dict[str, Ensemble], encode: dict) -> dict:
     """The archive's header: everything needed to decode, and nothing run-dependent (no timings),
     so the same input and parameters always give byte-identical archives."""
-    n = store.patch_values
+    rows, cols = -(-meta.height // patch), -(-meta.width // patch)
     return {
-        "meta": store.meta.to_dict(),
-        "patch": store.patch,
-        "rows": store.rows,
-        "cols": store.cols,
-        "padding": [store.rows * store.patch - store.meta.height, store.cols * store.patch - store.meta.width],
-        "data_point": [store.patch, store.patch, store.meta.n_light, store.meta.n_view],
+        "meta": meta.to_dict(),
+        "patch": patch,
+        "rows": rows,
+        "cols": cols,
+        "padding": [rows * patch - meta.height, cols * patch - meta.width],
+        "data_point": [patch, patch, meta.n_light, meta.n_view],
         "color": {"space": "YUV (BT.601 analog)", "rgb_to_yuv": RGB_TO_YUV.tolist()},
         "normalised": params.normalise,
         "params": asdict(params),
         "dictionaries": {c: ensembles[c].k for c in CHANNELS},
-        "encode": {
-            "backend": result.backend,
-            "fallback_batches": result.fallbacks,
-            "coefficient_mse": {c: float(result.tails[c].sum() / (n * store.n_patches)) for c in CHANNELS},
-        },
+        "encode": encode,
     }
+
+
+def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
+    n = store.patch_values * store.n_patches
+    return {"backend": result.backend, "fallback_batches": result.fallbacks,
+            "coefficient_mse": {c: float(result.tails[c].sum() / n) for c in CHANNELS}}
 
 
 def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], params: Params,
@@ -227,6 +230,6 @@ def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], p
     norm = normalisation_stats(store, params.batch) if params.normalise else None
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
-    header = archive_header(store, params, ens16, result)
+    header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result))
     return write_archive(out, header, ens16, result.channels, norm), result
 

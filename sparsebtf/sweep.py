@@ -15,7 +15,7 @@ import numpy as np
 
 from .archive import write_archive
 from .backends import get_backend
-from .compress import PRESETS, Params, archive_header, encode_store, sparsity_report
+from .compress import PRESETS, Params, archive_header, encode_store, encode_summary, sparsity_report
 from .decode import Decoder
 from .formats import open_source
 from .metrics import evaluate
@@ -83,7 +83,7 @@ def _encode_rows(store, out: Path, ens16: dict, analysis: dict, backends: list[s
             t_enc = time.perf_counter() - t
             arc = out / f"{name}-{preset}-it{it_count}.sbtf"
             t = time.perf_counter()
-            write_archive(arc, archive_header(store, params, ens16, res), ens16, res.channels)
+            write_archive(arc, archive_header(store.meta, store.patch, params, ens16, encode_summary(store, res)), ens16, res.channels)
             t_arc = time.perf_counter() - t
             dec = Decoder(arc)
             t = time.perf_counter()

@@ -298,6 +298,15 @@ def write_png(path: str | Path, rgb: np.ndarray, exposure: float | None = None) 
     Image.fromarray(tonemap_png(rgb, exposure)).save(str(path))
 
 
+def write_gray_png(path: str | Path, img: np.ndarray) -> None:
+    """8-bit preview of one signed channel: the 1st..99th percentiles stretched to 0..255."""
+    from PIL import Image
+
+    lo, hi = (np.percentile(img, [1, 99]) if img.size else (0.0, 1.0))
+    scaled = np.clip((np.asarray(img, np.float64) - lo) / (hi - lo if hi > lo else 1.0), 0, 1)
+    Image.fromarray((scaled * 255 + 0.5).astype(np.uint8)).save(str(path))
+
+
 def write_image_set(source: Source, out: str | Path, ext: str = "exr", half: bool = False, progress=None) -> Path:
     """Write every angular image of ``source`` into a directory, ``.zip`` or ``.tar``."""
     out = Path(out)
