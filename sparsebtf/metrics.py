@@ -7,8 +7,9 @@
   the 2008 lookup table is not available; peak = the encoding of 10,000 cd/m^2. Luminance scaling:
   the reference's 99th-percentile luminance is mapped to 100 cd/m^2 (display white).
 * sigma = e / e_PCA: the seed's error ratio against a truncated SVD of the texel x angle matrix
-  per YUV channel, its factors stored as float16, at the archive's payload size; also at the
-  payload without the dictionaries (``sigma_pca_shared_dictionaries``), the fair figure when one
+  per YUV channel, its factors stored as float16, at the archive's size less its header (payload,
+  scales and any normalisation), streamed by randomized subspace iteration; also without the
+  dictionaries' bytes (``sigma_pca_shared_dictionaries``), the fair figure when one
   ensemble serves many materials.
 """
 from __future__ import annotations
@@ -93,13 +94,15 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
     }
     if pca:
         storage = a.storage()
-        base = pca_baseline(reference, storage["payload_bytes"])
+        # Equal storage: everything the archive stores but its header (payload, scales, normalisation).
+        spent = storage["payload_bytes"] + storage["scales_bytes"] + storage["normalisation_bytes"]
+        base = pca_baseline(reference, spent, batch)
         out["pca"] = base
         out["sigma_pca"] = mse / base["mse"] if base["mse"] > 0 else float("inf")
         # With an ensemble shared by many materials (as the released one, trained on 18), its bytes
         # are not this material's cost: the same comparison without them.
-        coded = storage["payload_bytes"] - storage["sections"]["dictionaries"]
-        shared = pca_baseline(reference, coded)
+        coded = spent - storage["sections"]["dictionaries"]
+        shared = pca_baseline(reference, coded, batch)
         out["pca_shared_dictionaries"] = shared
         out["sigma_pca_shared_dictionaries"] = mse / shared["mse"] if shared["mse"] > 0 else float("inf")
     return out
@@ -114,32 +117,52 @@ def _white_luminance(store: BTFStore) -> float:
     return w if w > 0 else 1.0
 
 
-def pca_baseline(store: BTFStore, budget_bytes: int, max_bytes: int = 2**30) -> dict:
+def _texel_rows(store: BTFStore, valid: np.ndarray, batch: int):
+    """Stream the texel x angle matrix: (t, A, 3) float64 RGB rows of the real texels, batch by batch."""
+    A = store.meta.n_light * store.meta.n_view
+    for first, ref in store.iter_batches(batch):
+        keep = valid[first: first + len(ref)].astype(bool)  # (n, P, P)
+        rows = np.moveaxis(ref, 1, -1)[keep]                 # (t, L, V, 3)
+        yield rows.reshape(len(rows), A, 3).astype(np.float64)
+
+
+def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_iterations: int = 3, seed: int = 0) -> dict:
     """MSE of a truncated SVD per YUV channel with float16 factors using ``budget_bytes`` in all.
 
-    The texel x angle matrix of each channel is held in memory (refused above ``max_bytes``).
-    Components are shared out equally between channels: n = budget / (3 * 2 * (T + A)).
+    Components are shared out equally between channels: n = budget / (3 * 2 * (T + A)). The top-n
+    right singular vectors come from seeded randomized subspace iteration with a Rayleigh-Ritz
+    step (Halko, Martinsson and Tropp 2011), streamed over patch batches, so memory is bounded by
+    the batch and by A x (n + oversampling), never by the BTF; the subspace is exact whenever it
+    is at least as wide as the matrix's rank. It reads the store ``power_iterations + 2`` times.
     """
     m = store.meta
-    T, A = m.height * m.width, m.n_light * m.n_view
-    if T * A * 3 * 4 > max_bytes:
-        raise ParameterError(f"PCA baseline needs {T * A * 12} bytes in memory, over the {max_bytes} limit")
-    n = max(1, int(budget_bytes // (3 * 2 * (T + A))))
-    n = min(n, T, A)
-    full = store.read_texels(0, m.height, 0, m.width).reshape(T, A, 3).astype(np.float64)
-    yuv = full @ RGB_TO_YUV.T
-    rec = np.empty_like(yuv)
+    valid = _valid_mask(store)
+    T, A = int(valid.sum()), m.n_light * m.n_view
+    n = min(max(1, int(budget_bytes // (3 * 2 * (T + A)))), T, A)
+    r = min(A, T, n + max(10, n // 2))
+    rng = np.random.default_rng(seed)
+    q = [np.linalg.qr(rng.standard_normal((A, r)))[0] for _ in range(3)]
+    for it in range(power_iterations + 1):
+        z = [np.zeros((A, r)) for _ in range(3)]
+        gram = [np.zeros((r, r)) for _ in range(3)]
+        for rows in _texel_rows(store, valid, batch):
+            yuv = rows @ RGB_TO_YUV.T
+            for c in range(3):
+                y = yuv[:, :, c] @ q[c]
+                z[c] += yuv[:, :, c].T @ y
+                gram[c] += y.T @ y
+        if it < power_iterations:
+            q = [np.linalg.qr(zc)[0] for zc in z]
+    basis = []
     for c in range(3):
-        mat = yuv[:, :, c]
-        if T <= A:
-            w, vec = np.linalg.eigh(mat @ mat.T)
-            basis = vec[:, ::-1][:, :n]                      # (T, n)
-            coef = basis.T @ mat                             # (n, A)
-            rec[:, :, c] = basis.astype(np.float16).astype(np.float64) @ coef.astype(np.float16).astype(np.float64)
-        else:
-            w, vec = np.linalg.eigh(mat.T @ mat)
-            basis = vec[:, ::-1][:, :n]                      # (A, n)
-            coef = mat @ basis                               # (T, n)
-            rec[:, :, c] = coef.astype(np.float16).astype(np.float64) @ basis.T.astype(np.float16).astype(np.float64)
-    rgb = rec @ YUV_TO_RGB.T
-    return {"components": n, "bytes": int(3 * 2 * n * (T + A)), "mse": float(((rgb - full) ** 2).mean())}
+        w, vec = np.linalg.eigh(gram[c])  # Rayleigh-Ritz: X^T X restricted to span(q)
+        basis.append((q[c] @ vec[:, ::-1][:, :n]).astype(np.float16).astype(np.float64))
+    sq = 0.0
+    for rows in _texel_rows(store, valid, batch):
+        yuv = rows @ RGB_TO_YUV.T
+        rec = np.empty_like(yuv)
+        for c in range(3):
+            coef = (yuv[:, :, c] @ basis[c]).astype(np.float16).astype(np.float64)
+            rec[:, :, c] = coef @ basis[c].T
+        sq += float(((rec @ YUV_TO_RGB.T - rows) ** 2).sum())
+    return {"components": n, "bytes": int(3 * 2 * n * (T + A)), "mse": sq / (T * A * 3)}

@@ -1,0 +1,52 @@
+"""Error figures and the PCA baseline, against direct float64 computations."""
+import numpy as np
+import pytest
+
+from sparsebtf.color import RGB_TO_YUV, YUV_TO_RGB
+from sparsebtf.compress import Params, compress
+from sparsebtf.backends import NumpyBackend
+from sparsebtf.decode import Decoder
+from sparsebtf.ensemble import random_orthonormal
+from sparsebtf.metrics import evaluate, pca_baseline
+from sparsebtf.store import ingest
+
+
+def dense_pca_mse(full: np.ndarray, n: int) -> float:
+    """Truncated SVD per YUV channel of the (T, A, 3) matrix, factors rounded to float16."""
+    f16 = lambda x: x.astype(np.float16).astype(np.float64)  # noqa: E731
+    yuv = full @ RGB_TO_YUV.T
+    rec = np.empty_like(yuv)
+    for c in range(3):
+        _, _, vt = np.linalg.svd(yuv[:, :, c], full_matrices=False)
+        basis = f16(vt[:n].T)
+        rec[:, :, c] = f16(yuv[:, :, c] @ basis) @ basis.T
+    return float(((rec @ YUV_TO_RGB.T - full) ** 2).mean())
+
+
+@pytest.mark.parametrize("n", [1, 3, 10])  # subspaces 11-20 wide, far narrower than the 63 x 66 matrix
+def test_pca_baseline_matches_dense_svd(tmp_path, tiny_source, n):
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    m = st.meta
+    T, A = m.height * m.width, m.n_light * m.n_view
+    full = st.read_texels(0, m.height, 0, m.width).reshape(T, A, 3).astype(np.float64)
+    got = pca_baseline(st, 3 * 2 * n * (T + A), batch=2)
+    assert got["components"] == n and got["bytes"] == 3 * 2 * n * (T + A)
+    want = dense_pca_mse(full, n)
+    assert got["mse"] == pytest.approx(want, rel=1e-6)
+
+
+def test_evaluate_matches_direct_error(tmp_path, tiny_source, rng):
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    ens = {c: random_orthonormal(rng, 2, (4, 4, st.meta.n_light, st.meta.n_view)) for c in "YUV"}
+    arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(40, 8, 8)), NumpyBackend())
+    dec = Decoder(arc)
+    m = st.meta
+    ref = st.read_texels(0, m.height, 0, m.width).astype(np.float64)
+    got = dec.read_texels(0, m.height, 0, m.width).astype(np.float64)
+    mse = float(((got - ref) ** 2).mean())
+    rep = evaluate(dec, st, batch=2)
+    assert rep["mse"] == pytest.approx(mse, rel=1e-6)
+    assert rep["psnr"] == pytest.approx(10 * np.log10(ref.max() ** 2 / mse), rel=1e-6)
+    assert rep["sigma_pca"] == pytest.approx(mse / rep["pca"]["mse"], rel=1e-6)
+    s = dec.archive.storage()
+    assert rep["pca"]["bytes"] <= s["payload_bytes"] + s["scales_bytes"] + s["normalisation_bytes"]
