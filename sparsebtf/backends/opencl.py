@@ -1,4 +1,4 @@
-"""The OpenCL backend: pyopencl host side of ``kernels/gemm16.cl``.
+"""The OpenCL backend: pyopencl host side of ``kernels/*.cl`` (projection, selection, decode).
 
 Device layout of a batch: per data point (light, patch texel, view), the view axis padded from V to
 a multiple of 32 so every row is 64-byte aligned. The four mode products run as
@@ -7,15 +7,17 @@ a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 2. mode 3: ``U3^T @ T[b]`` (L x L times L x P*V), one large product per data point;
 3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
 
-with ``gemm16`` (8 x 32 float16 register tiles, local size (1, 1, 1) on CPUs). Selection stays on
-the device: a bucketed magnitude histogram per tensor (counts and energies, double where the
-device has fp64), the cut bucket found on the host from the 2,048 bucket totals, and compaction
-of the candidates at or above it. The host finishes exactly on those few candidates with the
-reference rule (:func:`.numpy_backend.threshold`, with the energy below the cut added), so counts,
-locations and membership follow numpy's definition; only energy summation order differs.
+with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 6x16 on CPUs,
+local size (1, 1, 1)). Selection stays on the device: a bucketed magnitude histogram per tensor
+(counts and energies, double where the device has fp64), the cut bucket found on the host from the
+2,048 bucket totals, and compaction of the candidates at or above it. The host finishes exactly on
+those few candidates with the reference rule (:func:`.numpy_backend.threshold`, with the energy
+below the cut added), so counts, locations and membership follow numpy's definition; only energy
+summation order differs.
 
 Device: ``SPARSEBTF_OPENCL_DEVICE`` (``platform:device`` indices or a name substring), default a
 GPU if present, else the first device. A batch too large for the device is declined (numpy runs it).
+Compiled programs are cached on disk by pyopencl (and PoCL), keyed by source and options.
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ from .base import Declined, Encoded, choose_dictionary
 from .numpy_backend import sparsity_curves, threshold
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
+KERNEL_FILES = ("projection.cl", "selection.cl")
 i32, i64 = np.int32, np.int64
 
 
@@ -73,15 +76,29 @@ class OpenCLBackend:
         self._programs: dict[tuple[int, int], "cl.Program"] = {}
         self._kernels: dict[tuple, "cl.Kernel"] = {}
         self._bufs: dict[str, tuple[int, "cl.Buffer"]] = {}
-        self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "8"))
+        tile = os.environ.get("SPARSEBTF_OPENCL_TILE", "6x16" if self.cpu else "4x16")
+        try:
+            self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
+        except ValueError as err:
+            raise BackendUnavailableError(f"SPARSEBTF_OPENCL_TILE={tile!r}: expected ROWSxCOLS, e.g. 6x16") from err
+        if self.tile_rows < 1 or cols < 16 or cols % 16:
+            raise BackendUnavailableError(f"SPARSEBTF_OPENCL_TILE={tile!r}: rows >= 1 and columns a multiple of 16")
+        self.tile_vecs = cols // 16
+        # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
+        self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "0" if self.cpu else "1"))
+        # Rows of the mode-3 operand are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
+        # multiple of 8 cache lines, so a GEMM column panel falls into a few L1 sets and thrashes.
+        # One extra cache line per row spreads it over all sets.
+        self.pitch_pad = int(os.environ.get("SPARSEBTF_OPENCL_PITCH_PAD", "16"))
 
     # -- plumbing -------------------------------------------------------------------------------
     def _kernel(self, name: str, p1: int, p2: int) -> "cl.Kernel":
         key = (name, p1, p2)
         if key not in self._kernels:
             if (p1, p2) not in self._programs:
-                src = resources.files("kernels").joinpath("gemm16.cl").read_text()
-                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DNB={NB}", f"-DSHIFT={SHIFT}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
+                src = "\n".join(resources.files("kernels").joinpath(f).read_text() for f in KERNEL_FILES)
+                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DNB={NB}", f"-DSHIFT={SHIFT}", f"-DTM={self.tile_rows}",
+                        f"-DTN={self.tile_vecs}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
                 self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
         return self._kernels[key]
@@ -102,10 +119,12 @@ class OpenCLBackend:
         return buf
 
     def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
-        kern = self._kernel("gemm16", *p)
-        tiles = -(-m // 8)
-        mt = min(tiles, self.row_tiles) if self.cpu else 1  # CPU: one work-item sweeps a panel
-        kern(self.queue, (-(-tiles // mt), n // 32, batch), (1, 1, 1) if self.cpu else None, a, b, c,
+        kern = self._kernel("gemm", *p)
+        tiles = -(-m // self.tile_rows)
+        mt = min(tiles, self.row_tiles) if self.row_tiles > 0 else tiles
+        if n % (16 * self.tile_vecs):
+            raise Declined(f"{n} columns are not a multiple of the {16 * self.tile_vecs}-column tile")
+        kern(self.queue, (-(-tiles // mt), n // (16 * self.tile_vecs), batch), (1, 1, 1) if self.cpu else None, a, b, c,
              *(i64(o) for o in offs), i32(m), i32(n), i32(k), i32(lda), i32(ldb), i32(ldc), i32(inner),
              *(i64(v) for v in (*sa, *sb, *sc)), i32(mt))
 
@@ -130,15 +149,16 @@ class OpenCLBackend:
         a3b = self._upload("a3", a3)
         a1b = self._upload("a1", a1)
         a2b = self._upload("a2", a2)
-        t1 = self._buf("t1", 4 * b * n3 * p * vp)
-        t2 = self._buf("t2", 4 * b * n3 * p * vp)
-        sl = n3 * p * vp
+        rp = p * vp + self.pitch_pad  # row pitch of the intermediates; see __init__
+        t1 = self._buf("t1", 4 * b * n3 * rp)
+        t2 = self._buf("t2", 4 * b * n3 * rp)
+        sl = n3 * rp
         # K = n4: the padded input columns are zero and add nothing
-        self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, p * vp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
-        self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, p * vp, p * vp, b, 1, (0, 0), (sl, 0), (sl, 0))
+        self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+        self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
         spatial = self._kernel("spatial", n1, n2)
         spatial(self.queue, (vp // 16, b * n3), (1, 1) if self.cpu else None, t2, out, a1b, a2b, i32(vp), i32(vp),
-                i32(n3), i64(sl), i64(p * vp), i64(out_stride), i64(p * vp), i64(out_off))
+                i32(n3), i64(sl), i64(rp), i64(out_stride), i64(p * vp), i64(out_off))
 
     def _to_canonical(self, dev: np.ndarray, dims: tuple[int, ...]) -> np.ndarray:
         """(..., L, P, VP) device layout -> (..., n1, n2, L, V)."""

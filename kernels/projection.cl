@@ -1,0 +1,98 @@
+/* CPU-oriented GEMM with explicit register tiles: C = A (M x K) * B (K x N).
+ *
+ * Each work-item computes TM rows x (16 * TN) columns in TM * TN float16 accumulators, sweeping
+ * `mt` row tiles down one column panel of B (K x 16 TN floats, L1-resident) so per-work-item
+ * overhead is paid once per panel. TM and TN are build options chosen per device: the tile must
+ * fit the vector registers, or the accumulators spill to the stack and the rate halves (pip's
+ * PoCL 3.0 compiles for znver3 here, 16 ymm registers: 6 x 16 leaves room for B and the
+ * broadcast; 8 x 32 spilled). N, ldb and ldc must be multiples of 16 TN and operand offsets
+ * multiples of 16 floats (64-byte aligned vector access); rows past M are guarded. Batch i adds
+ * (i / inner) * s_o + (i % inner) * s_i to each operand's offset. Plain a * b + c and direct vector
+ * pointer access: pip's PoCL 3.0 does not inline fma() or vload16. Launch with local size
+ * (1, 1, 1) on CPU devices.
+ */
+#ifndef TM
+#define TM 6
+#endif
+#ifndef TN
+#define TN 1
+#endif
+__kernel void gemm(
+    __global const float *A, __global const float *B, __global float *C,
+    const long oa, const long ob, const long oc,
+    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner,
+    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i,
+    const int mt)
+{
+    const int n0 = get_global_id(1) * (16 * TN);
+    const int i = get_global_id(2);
+    const int io = i / inner, ii = i % inner;
+    __global const float *abase = A + oa + io * sa_o + ii * sa_i;
+    __global const float *b = B + ob + io * sb_o + ii * sb_i + n0;
+    __global float *cbase = C + oc + io * sc_o + ii * sc_i + n0;
+    for (int t = 0; t < mt; ++t) {
+        const int m0 = (get_global_id(0) * mt + t) * TM;
+        if (m0 >= M) return;
+        __global const float *a = abase + (long)m0 * lda;
+        __global float *c = cbase + (long)m0 * ldc;
+        const int rows = (M - m0) < TM ? (M - m0) : TM;
+        long off[TM];
+#pragma unroll
+        for (int r = 0; r < TM; ++r) off[r] = (r < rows ? r : 0) * (long)lda;  /* past M: re-read row 0 */
+        float16 acc[TM][TN];
+#pragma unroll
+        for (int r = 0; r < TM; ++r)
+#pragma unroll
+            for (int j = 0; j < TN; ++j) acc[r][j] = 0;
+        for (int k = 0; k < K; ++k) {
+            __global const float16 *bk = (__global const float16 *)(b + (long)k * ldb);
+            float16 bv[TN];
+#pragma unroll
+            for (int j = 0; j < TN; ++j) bv[j] = bk[j];
+#pragma unroll
+            for (int r = 0; r < TM; ++r) {
+                const float av = a[off[r] + k];
+#pragma unroll
+                for (int j = 0; j < TN; ++j) acc[r][j] = av * bv[j] + acc[r][j];
+            }
+        }
+#pragma unroll
+        for (int r = 0; r < TM; ++r)
+            if (r < rows) {
+                __global float16 *cr = (__global float16 *)(c + (long)r * ldc);
+#pragma unroll
+                for (int j = 0; j < TN; ++j) cr[j] = acc[r][j];
+            }
+    }
+}
+
+/* The two spatial modes of a 10 x 10 patch (or any P1 x P2), applied directly:
+ * Y[a, b', v] = sum_i sum_j A1[a, i] A2[b', j] X[i, j, v] for a 16-wide block of v.
+ * X and Y hold (P1 * P2) rows of ldx floats per slice; slice s is at s_o * (s / inner) + s_i * (s % inner).
+ * Two small products instead of one kron(U1, U2) product: 2 P^3 instead of P^4 multiply-adds.
+ */
+__kernel void spatial(
+    __global const float *X, __global float *Y, __constant float *A1, __constant float *A2,
+    const int ldx, const int ldy, const int inner,
+    const long sx_o, const long sx_i, const long sy_o, const long sy_i, const long oy)
+{
+    const int v0 = get_global_id(0) * 16;
+    const int s = get_global_id(1);
+    __global const float *x = X + (s / inner) * sx_o + (s % inner) * sx_i + v0;
+    __global float *y = Y + oy + (s / inner) * sy_o + (s % inner) * sy_i + v0;
+    float16 z[P1 * P2];
+    for (int a = 0; a < P1; ++a)
+        for (int j = 0; j < P2; ++j) {
+            float16 acc = 0;
+            for (int i = 0; i < P1; ++i)
+                acc = A1[a * P1 + i] * ((__global const float16 *)(x + (long)(i * P2 + j) * ldx))[0] + acc;
+            z[a * P2 + j] = acc;
+        }
+    for (int a = 0; a < P1; ++a)
+        for (int bb = 0; bb < P2; ++bb) {
+            float16 acc = 0;
+            for (int j = 0; j < P2; ++j)
+                acc = A2[bb * P2 + j] * z[a * P2 + j] + acc;
+            ((__global float16 *)(y + (long)(a * P2 + bb) * ldy))[0] = acc;
+        }
+}
