@@ -1,10 +1,12 @@
-/* Magnitude histogram of each coefficient tensor, per chunk, for the selection of Algorithm 2.
+/* Selection for Algorithm 2 on the device: which coefficients can be among the tau largest.
  *
  * Tensor t (of the B x K projected data points) is `rows` rows of VP floats in S, in the device
- * layout (light, patch texel, view padded to VP); a chunk is `chunk` rows. The bucket of a coefficient is the top bits of its
- * magnitude's IEEE pattern (as_uint(|s|) >> SHIFT), which is monotone in |s|; pad columns
- * (view >= V) are never read. Per chunk the counts and the energies (sum of squares, in ACC, double
- * where the device has it) of every bucket go to hist_n / hist_e.
+ * layout (light, patch texel, view padded to VP, a multiple of 16); columns v >= V are padding and
+ * never count. The bucket of a coefficient is the top bits of its magnitude's IEEE pattern
+ * (as_uint(|s|) >> SHIFT), monotone in |s|. The host picks a cut bucket from `histogram` (run on
+ * every `stride`-th row for an estimate, or on all rows), `compact` gathers every coefficient at
+ * or above the cut and sums the squares of all the others directly (never total minus kept), and
+ * the host finishes exactly on the candidates.
  */
 #ifndef NB
 #define NB 2048
@@ -16,60 +18,73 @@ typedef double acc_t;
 typedef float acc_t;
 #endif
 
-__kernel void histogram(__global const float *S, const int rows, const int chunk, const int VP_, const int V_,
-                        __global int *hist_n, __global acc_t *hist_e)
+/* Bucket counts of chunk c of tensor t over rows c*chunk, c*chunk + stride, ... */
+__kernel void histogram(__global const float *S, const int rows, const int chunk, const int stride,
+                        const int VP_, const int V_, __global int *hist_n)
 {
     const int c = get_global_id(0), t = get_global_id(1), nchunks = get_global_size(0);
     __global int *hn = hist_n + ((long)t * nchunks + c) * NB;
-    __global acc_t *he = hist_e + ((long)t * nchunks + c) * NB;
-    for (int q = 0; q < NB; ++q) { hn[q] = 0; he[q] = 0; }
+    for (int q = 0; q < NB; ++q) hn[q] = 0;
     const int r1 = (c + 1) * chunk < rows ? (c + 1) * chunk : rows;
-    for (int r = c * chunk; r < r1; ++r) {
+    for (int r = c * chunk; r < r1; r += stride) {
         __global const float *s = S + ((long)t * rows + r) * VP_;
-        for (int v = 0; v < V_; ++v) {
-            const float x = s[v];
-            const uint key = as_uint(fabs(x)) >> SHIFT;
-            hn[key] += 1;
-            he[key] += (acc_t)x * (acc_t)x;
-        }
+        for (int v = 0; v < V_; ++v) hn[(as_uint(s[v]) & 0x7fffffffu) >> SHIFT] += 1;
     }
 }
 
-/* Sum the per-chunk histograms of each tensor: out[t][q] over chunks (energies in acc_t). */
-__kernel void hist_reduce(__global const int *hist_n, __global const acc_t *hist_e, const int nchunks,
-                          __global long *out_n, __global acc_t *out_e)
+/* Sum the per-chunk histograms of each tensor: out[t][q] over chunks. */
+__kernel void hist_reduce(__global const int *hist_n, const int nchunks, __global long *out_n)
 {
     const int q = get_global_id(0), t = get_global_id(1);
     long n = 0;
-    acc_t e = 0;
-    for (int c = 0; c < nchunks; ++c) {
-        const long at = ((long)t * nchunks + c) * NB + q;
-        n += hist_n[at];
-        e += hist_e[at];
-    }
+    for (int c = 0; c < nchunks; ++c) n += hist_n[((long)t * nchunks + c) * NB + q];
     out_n[(long)t * NB + q] = n;
-    out_e[(long)t * NB + q] = e;
 }
 
-/* Gather every coefficient whose bucket is >= cut[t] (the candidates for the tau largest) into
- * slots claimed with an atomic counter per tensor; the host orders them (by magnitude, then
- * index), so the claim order does not matter. Slots past cap[t] are counted, not written.
+/* Gather every coefficient whose bucket is >= cut[t] into slots claimed with an atomic counter
+ * per tensor (the host orders them by magnitude, then index, so claim order does not matter;
+ * slots past cap[t] are counted, not written), and write the direct sum of squares of all the
+ * other coefficients of the chunk to rest[t][c]. Rows are scanned 16 columns at a time; only a
+ * block holding a candidate (rare: tau of millions) takes the scalar path.
  */
 __kernel void compact(__global const float *S, const int rows, const int chunk, const int VP_, const int V_,
                       __global const uint *cut, __global const int *cap, __global const long *base,
-                      __global volatile int *fill, __global float *vals, __global int *idx)
+                      __global volatile int *fill, __global float *vals, __global int *idx, __global acc_t *rest)
 {
-    const int c = get_global_id(0), t = get_global_id(1);
+    const int c = get_global_id(0), t = get_global_id(1), nchunks = get_global_size(0);
     const uint ct = cut[t];
+    const uint16 ct16 = (uint16)(ct);
     const int r1 = (c + 1) * chunk < rows ? (c + 1) * chunk : rows;
+    acc_t e = 0;
     for (int r = c * chunk; r < r1; ++r) {
         __global const float *s = S + ((long)t * rows + r) * VP_;
-        for (int v = 0; v < V_; ++v) {
-            const float x = s[v];
-            if ((as_uint(fabs(x)) >> SHIFT) >= ct) {
-                const int slot = atomic_inc(&fill[t]);
-                if (slot < cap[t]) { vals[base[t] + slot] = x; idx[base[t] + slot] = r * VP_ + v; }
+        for (int v0 = 0; v0 < VP_; v0 += 16) {
+            if (ct != 0) {  /* cut 0: every real coefficient is a candidate, take the scalar path */
+                const float16 x = *(__global const float16 *)(s + v0);
+                const int16 hit = ((as_uint16(x) & 0x7fffffffu) >> SHIFT) >= ct16;  /* no fabs(): a call on pip's PoCL */
+                const int8 h8 = hit.lo | hit.hi;
+                const int4 h4 = h8.lo | h8.hi;
+                const int2 h2 = h4.lo | h4.hi;
+                if ((h2.x | h2.y) == 0) {  /* no candidate in the block (padding is zero) */
+                    /* squares in acc_t lane by lane (convert_double8 is a call on pip's PoCL) */
+#define SQ(l) ((acc_t)x.s##l * (acc_t)x.s##l)
+                    e += ((SQ(0) + SQ(1)) + (SQ(2) + SQ(3))) + ((SQ(4) + SQ(5)) + (SQ(6) + SQ(7)))
+                       + ((SQ(8) + SQ(9)) + (SQ(a) + SQ(b))) + ((SQ(c) + SQ(d)) + (SQ(e) + SQ(f)));
+#undef SQ
+                    continue;
+                }
+            }
+            const int vend = V_ - v0 < 16 ? V_ - v0 : 16;
+            for (int j = 0; j < vend; ++j) {
+                const float xv = s[v0 + j];
+                if (((as_uint(xv) & 0x7fffffffu) >> SHIFT) >= ct) {
+                    const int slot = atomic_inc(&fill[t]);
+                    if (slot < cap[t]) { vals[base[t] + slot] = xv; idx[base[t] + slot] = r * VP_ + v0 + j; }
+                } else {
+                    e += (acc_t)xv * (acc_t)xv;
+                }
             }
         }
     }
+    rest[(long)t * nchunks + c] = e;
 }

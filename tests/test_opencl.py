@@ -37,6 +37,22 @@ def test_encode_and_reconstruct_match_numpy(ocl, rng):
         assert np.abs(r1 - r2).max() <= 1e-5 * max(1.0, np.abs(r2).max())
 
 
+def test_selection_estimate_miss_falls_back_exactly(rng):
+    """A cut estimated from too few rows misses candidates; the full histogram must take over and
+    give numpy's result exactly."""
+    be = OpenCLBackend()
+    ens = random_orthonormal(rng, 2, (4, 4, 11, 6))
+    x = rng.standard_normal((3, 4, 4, 11, 6)).astype(np.float32)
+    be.sample_stride = 10**6  # the estimate sees one row per tensor
+    e1, e2 = be.encode(x, ens, 200, 0.0), NumpyBackend().encode(x, ens, 200, 0.0)
+    assert be.selection_fallbacks == 1
+    assert np.array_equal(e1.all_counts, e2.all_counts) and np.array_equal(e1.locations, e2.locations)
+    np.testing.assert_allclose(e1.all_tails, e2.all_tails, rtol=1e-5)
+    be.sample_stride = 1  # an exact histogram as the estimate: no fallback
+    assert np.array_equal(be.encode(x, ens, 200, 0.0).locations, e2.locations) and be.selection_fallbacks == 1
+    be.close()
+
+
 def test_full_size_data_point(ocl, rng):
     """One 10 x 10 x 151 x 151 data point on the released K = 8 dictionaries (random ones without ../shared)."""
     from pathlib import Path

@@ -84,6 +84,9 @@ class OpenCLBackend:
         if self.tile_rows < 1 or cols < 16 or cols % 16:
             raise BackendUnavailableError(f"SPARSEBTF_OPENCL_TILE={tile!r}: rows >= 1 and columns a multiple of 16")
         self.tile_vecs = cols // 16
+        # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
+        # histogram (counted in selection_fallbacks).
+        self.sample_stride, self.selection_fallbacks = 16, 0
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
         self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "0" if self.cpu else "1"))
         # Rows of the mode-3 operand are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
@@ -186,6 +189,42 @@ class OpenCLBackend:
         cl.enqueue_copy(self.queue, dev, s)
         return self._to_canonical(dev, x.shape[1:])
 
+    def _histogram(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], stride: int) -> np.ndarray:
+        """(nt, NB) bucket counts of every ``stride``-th row of each tensor."""
+        chunk = CHUNK_ROWS if stride == 1 else rows  # an estimate: one work-item per tensor
+        nchunks = -(-rows // chunk)
+        hn = self._buf("hn", 4 * nt * nchunks * NB)
+        self._kernel("histogram", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
+                                     i32(chunk), i32(stride), i32(vp), i32(n4), hn)
+        on = self._buf("on", 8 * nt * NB)
+        self._kernel("hist_reduce", *p)(self.queue, (NB, nt), None, hn, i32(nchunks), on)
+        counts = np.empty((nt, NB), np.int64)
+        cl.enqueue_copy(self.queue, counts, on)
+        return counts
+
+    def _compact(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray, cap: np.ndarray):
+        """Candidates at or above each tensor's cut bucket (values, device indices, how many there
+        were, each tensor's slot base) and the direct float64 energy of all the others."""
+        nchunks = -(-rows // CHUNK_ROWS)
+        base = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
+        room = int(cap.sum())
+        if room > 2**31 - 1:
+            raise Declined("too many selection candidates")
+        acc = np.float64 if self.fp64 else np.float32
+        vals_b, idx_b = self._buf("cv", 4 * max(room, 1)), self._buf("ci", 4 * max(room, 1))
+        rest_b = self._buf("rest", acc().itemsize * nt * nchunks)
+        fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
+        mk = lambda a: cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)  # noqa: E731
+        self._kernel("compact", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
+                                   i32(CHUNK_ROWS), i32(vp), i32(n4), mk(cut.astype(np.uint32)),
+                                   mk(cap.astype(np.int32)), mk(base), fill, vals_b, idx_b, rest_b)
+        got, rest = np.empty(nt, np.int32), np.empty((nt, nchunks), acc)
+        cvals, cidx = np.empty(max(room, 1), np.float32), np.empty(max(room, 1), np.int32)
+        for dst, src in ((got, fill), (rest, rest_b), (cvals, vals_b), (cidx, idx_b)):
+            cl.enqueue_copy(self.queue, dst, src)
+        self.queue.finish()
+        return cvals, cidx, got.astype(np.int64), base, rest.astype(np.float64).sum(axis=1)
+
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         x = np.ascontiguousarray(x, dtype=np.float32)
         b, (n1, n2, n3, n4) = x.shape[0], x.shape[1:]
@@ -194,58 +233,33 @@ class OpenCLBackend:
             raise Declined("data point too large for 32-bit device indices")
         s, tsize = self._project_device(x, ens)
         vp = tsize // (n3 * n1 * n2)
-        nt = b * ens.k
-        rows = tsize // vp
-        nchunks = -(-rows // CHUNK_ROWS)
-        acc = np.float64 if self.fp64 else np.float32
-        hn = self._buf("hn", 4 * nt * nchunks * NB)
-        he = self._buf("he", acc().itemsize * nt * nchunks * NB)
-        self._kernel("histogram", n1, n2)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
-                                         i32(CHUNK_ROWS), i32(vp), i32(n4), hn, he)
-        on, oe = self._buf("on", 8 * nt * NB), self._buf("oe", acc().itemsize * nt * NB)
-        self._kernel("hist_reduce", n1, n2)(self.queue, (NB, nt), None, hn, he, i32(nchunks), on, oe)
-        counts_h = np.empty((nt, NB), np.int64)
-        energy_h = np.empty((nt, NB), acc)
-        cl.enqueue_copy(self.queue, counts_h, on)
-        cl.enqueue_copy(self.queue, energy_h, oe)
-        energy_h = energy_h.astype(np.float64)
-        # cut bucket: the highest bucket such that buckets at or above it hold >= tau coefficients
-        from_top = np.cumsum(counts_h[:, ::-1], axis=1)[:, ::-1]
-        total = energy_h.sum(axis=1)
-        eps_sum = eps * n
-        need = max(tau, 1)
-        cut = np.array([int(np.flatnonzero(ft >= need)[-1]) if ft[0] >= need else 0 for ft in from_top], np.uint32)
-        cap = from_top[np.arange(nt), cut].astype(np.int64)
-        rest = np.array([energy_h[t, : cut[t]].sum() for t in range(nt)])
-        base = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
-        ncand = int(cap.sum())
-        if ncand > 2**31 - 1:
-            raise Declined("too many selection candidates")
-        vals_b, idx_b = self._buf("cv", 4 * max(ncand, 1)), self._buf("ci", 4 * max(ncand, 1))
-        fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
-        mk = lambda a: cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)  # noqa: E731
-        self._kernel("compact", n1, n2)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
-                                       i32(CHUNK_ROWS), i32(vp), i32(n4), mk(cut), mk(cap.astype(np.int32)),
-                                       mk(base), fill, vals_b, idx_b)
-        cvals = np.empty(max(ncand, 1), np.float32)
-        cidx = np.empty(max(ncand, 1), np.int32)
-        cl.enqueue_copy(self.queue, cvals, vals_b)
-        cl.enqueue_copy(self.queue, cidx, idx_b)
-        self.queue.finish()
+        nt, rows, p = b * ens.k, tsize // vp, (n1, n2)
+        need = min(max(tau, 1), n)
+        # Cut from a histogram of every sample_stride-th row, aimed at about twice the tau needed;
+        # exact whenever it catches at least tau candidates, which is checked (else: the full histogram).
+        st = self.sample_stride
+        est = np.cumsum(self._histogram(s, nt, rows, vp, n4, p, st)[:, ::-1], axis=1)[:, ::-1] * st
+        want = 2 * need + 64
+        cut = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
+        cap = np.where(cut == 0, n, np.minimum(n, 2 * est[np.arange(nt), cut] + 4096))
+        cvals, cidx, got, base, rest = self._compact(s, nt, rows, vp, n4, p, cut, cap)
+        if not ((got >= need) & (got <= cap)).all():
+            self.selection_fallbacks += 1
+            exact = np.cumsum(self._histogram(s, nt, rows, vp, n4, p, 1)[:, ::-1], axis=1)[:, ::-1]
+            cut = np.array([int(np.flatnonzero(e >= need)[-1]) for e in exact], np.int64)
+            cap = exact[np.arange(nt), cut]
+            cvals, cidx, got, base, rest = self._compact(s, nt, rows, vp, n4, p, cut, cap)
         # device index (l, p, v padded) -> canonical flat index (p, l, v)
         l_, rem = np.divmod(cidx.astype(np.int64), n1 * n2 * vp)
         p_, v_ = np.divmod(rem, vp)
         canon = (p_ * n3 + l_) * n4 + v_
+        eps_sum = eps * n
         counts = np.zeros((b, ens.k), np.int64)
         tails = np.zeros((b, ens.k))
         cands = {}
         for t in range(nt):
             i, j = divmod(t, ens.k)
-            sl = slice(base[t], base[t] + cap[t])
-            if total[t] <= eps_sum or tau == 0:
-                counts[i, j], tails[i, j] = 0, total[t]
-                cands[i, j] = (np.empty(0, np.int64), np.empty(0, np.float32), np.full(1, total[t]))
-                continue
+            sl = slice(base[t], base[t] + got[t])
             c, tl, loc, val, curve = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon[sl])
             counts[i, j], tails[i, j], cands[i, j] = c, tl, (loc, val, curve)
         choice = choose_dictionary(counts, tails, tau)
