@@ -3,7 +3,8 @@
 
 The archive's coefficients are random (decoding cost does not depend on their values), so no
 22 GB BTF is needed. Prints medians of one sampled angular image, one interpolated (gaussian, 3 x 3
-directions) image, one texel's full table, and the full decode of one data point per backend.
+directions) image, a batch of 16 interpolated images, a crop and one texel's full table, numpy and
+OpenCL side by side (ratio = numpy / OpenCL time), and the full decode of one data point per backend.
 
     python bench/decode.py [--repeats 5]
 """
@@ -47,22 +48,30 @@ def main() -> None:
               "params": {"tau": [885, 64, 64]}, "normalised": False}
     with tempfile.TemporaryDirectory() as tmp:
         path = write_archive(Path(tmp) / "paper.sbtf", header, ens, chans)
-        dec = Decoder(path)
+        decoders = [Decoder(path, NumpyBackend())]
+        try:
+            decoders.append(Decoder(path, get_backend("opencl")))
+        except Exception as err:  # a benchmark reports what it could not run
+            print(f"opencl: not run ({err})")
         print(f"archive: {path.stat().st_size} bytes (paper configuration, SparseBTF(32))")
-        print(f"{'operation':<46}{'ms (median)':>12}")
+        print(f"{'operation':<52}" + "".join(f"{d.backend.name + ' ms':>12}" for d in decoders) + f"{'ratio':>8}")
+        dirs = np.column_stack([rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16), rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16)])
         rows = [
-            ("one sampled 400x400 RGB angular image", lambda: dec.angular_image(40, 100)),
-            ("one interpolated image (gaussian, 3x3 dirs)", lambda: dec.interpolated_image(33.0, 47.0, 61.0, -150.0, "gaussian")),
-            ("one 100x100 crop of a sampled image", lambda: dec.angular_image(40, 100, (150, 150, 100, 100))),
-            ("one texel's 151x151 table", lambda: dec.texel(123, 321)),
+            ("one sampled 400x400 RGB angular image", lambda d: d.angular_image(40, 100)),
+            ("one interpolated image (gaussian, 3x3 dirs)", lambda d: d.interpolated_image(33.0, 47.0, 61.0, -150.0, "gaussian")),
+            ("16 interpolated images in one batch, per image", lambda d: d.interpolated_images(dirs, "gaussian")),
+            ("one 100x100 crop of a sampled image", lambda d: d.angular_image(40, 100, (150, 150, 100, 100))),
+            ("one texel's 151x151 table", lambda d: d.texel(123, 321)),
         ]
         for name, fn in rows:
-            print(f"{name:<46}{median_time(fn, a.repeats) * 1e3:>12.1f}")
+            per = 16 if name.startswith("16") else 1
+            ts = [median_time(lambda: fn(d), a.repeats) / per for d in decoders]
+            ratio = f"{ts[0] / ts[1]:>8.2f}" if len(ts) > 1 else ""
+            print(f"{name:<52}" + "".join(f"{t * 1e3:>12.1f}" for t in ts) + ratio)
         ids = np.arange(4)
-        for be in (NumpyBackend(), get_backend("opencl")):
-            d2 = Decoder(path, be)
-            t = median_time(lambda: d2.patches(ids), max(1, a.repeats // 2)) / 4
-            print(f"{'full decode of one data point (3 ch), ' + be.name:<46}{t * 1e3:>12.1f}")
+        for d in decoders:
+            t = median_time(lambda: d.patches(ids), max(1, a.repeats // 2)) / 4
+            print(f"{'full decode of one data point (3 ch), ' + d.backend.name:<52}{t * 1e3:>12.1f}")
 
 
 if __name__ == "__main__":

@@ -180,12 +180,13 @@ def _crop(text: str | None) -> tuple[int, int, int, int] | None:
 
 def cmd_decompress(a: argparse.Namespace) -> None:
     from .archive import CHANNELS
+    from .backends import get_backend
     from .color import RGB_TO_YUV
     from .decode import Decoder
     from .formats import write
     from .formats.images import write_exr, write_gray_png, write_png
 
-    dec = Decoder(a.archive)
+    dec = Decoder(a.archive, get_backend(a.backend))
     crop = _crop(a.crop)
     single = a.light is not None or a.theta_l is not None
     if single:
@@ -412,6 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--interp", default="gaussian", choices=directions.INTERPOLATIONS)
     s.add_argument("--crop", default=None, help="x,y,w,h")
     s.add_argument("--half", action="store_true", help="half-float EXR")
+    s.add_argument("--backend", default=None, help="numpy or opencl (default: SPARSEBTF_BACKEND, else best)")
     s.add_argument("--channel", choices=("Y", "U", "V"),
                    help="one YUV channel of the angular image (e.g. the chroma of an imported reference material)")
 

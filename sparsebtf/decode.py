@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from .archive import CHANNELS, Archive
-from .backends import Backend, NumpyBackend
+from .backends import Backend, Mixes, NumpyBackend, PatchCoefficients
 from .btf import BTFMeta
 from .color import YUV_TO_RGB
 from .errors import ParameterError
@@ -25,7 +25,7 @@ class Decoder:
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)
         self._norm = self.archive.normalisation()
-        self._prepared: dict[tuple[str, bytes], tuple] = {}
+        self._prepared: dict[tuple[str, bytes], PatchCoefficients] = {}
 
     # -- whole patches --------------------------------------------------------------------------
     def patches(self, patch_ids: np.ndarray) -> np.ndarray:
@@ -55,9 +55,23 @@ class Decoder:
         return img[y0 - py0 * P: y1 - py0 * P, x0 - px0 * P: x1 - px0 * P]
 
     def texel(self, y: int, x: int) -> np.ndarray:
-        """One texel's full light x view table (L, V, 3)."""
+        """One texel's full light x view table (L, V, 3): per channel one (L x n) (n x V) product
+        over its patch's n coefficients, sum_c v_c U1[y', l1] U2[x', l2] U3[:, l3] U4[:, l4]^T."""
         self._check_rect(y, y + 1, x, x + 1)
-        return self.read_texels(y, y + 1, x, x + 1)[0, 0]
+        a, P = self.archive, self.archive.patch
+        pid = np.array([(y // P) * a.cols + x // P])
+        yuv = []
+        for c in CHANNELS:
+            u1, u2, u3, u4 = a.ensembles[c].factors
+            pc = self._prepare(c, pid)
+            k = int(pc.dictionary[0]) if len(pc.dictionary) else 0
+            l1, l2 = np.divmod(pc.cell, a.dims[1])
+            w = pc.values * u1[k, y % P, l1] * u2[k, x % P, l2]
+            yuv.append((u3[k][:, pc.l3] * w) @ u4[k][:, pc.l4].T)
+        t = np.stack(yuv)
+        if self._norm is not None:
+            t = t * self._norm[1] + self._norm[0]
+        return np.ascontiguousarray(np.tensordot(t, YUV_TO_RGB.astype(np.float32).T, axes=([0], [0])), dtype=np.float32)
 
     # -- angular images -------------------------------------------------------------------------
     def angular_image(self, light: int, view: int, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
@@ -71,47 +85,51 @@ class Decoder:
     def interpolated_image(self, theta_l: float, phi_l: float, theta_v: float, phi_v: float,
                            interp: str = "gaussian", crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """The angular image at arbitrary directions (degrees), interpolated in coefficient space."""
-        li, lw = self.meta.light.weights(theta_l, phi_l, interp)
-        vi, vw = self.meta.view.weights(theta_v, phi_v, interp)
-        return self.mixed_image(li[0], lw[0], vi[0], vw[0], crop)
+        return self.interpolated_images(np.array([[theta_l, phi_l, theta_v, phi_v]]), interp, crop)[0]
+
+    def interpolated_images(self, directions: np.ndarray, interp: str = "gaussian",
+                            crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """(D, h, w, 3) images for a batch of (theta_l, phi_l, theta_v, phi_v) rows in degrees."""
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 4)
+        li, lw = self.meta.light.weights(d[:, 0], d[:, 1], interp)
+        vi, vw = self.meta.view.weights(d[:, 2], d[:, 3], interp)
+        return self.mixed_images(Mixes(li, lw, vi, vw), crop)
 
     def mixed_image(self, lidx: np.ndarray, lw: np.ndarray, vidx: np.ndarray, vw: np.ndarray,
                     crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """sum_ij lw_i vw_j * image(lidx_i, vidx_j), for all texels or a crop (x, y, w, h)."""
+        return self.mixed_images(Mixes(*(np.asarray(v)[None] for v in (lidx, lw, vidx, vw))), crop)[0]
+
+    def mixed_images(self, mixes: Mixes, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """(D, h, w, 3): image d = sum_ij light_w[d, i] view_w[d, j] * image(light[d, i], view[d, j])."""
         x, y, w, h = crop if crop is not None else self._default_rect()
         self._check_rect(y, y + h, x, x + w)
-        self.archive.check_directions(lidx, vidx)
+        self.archive.check_directions(np.asarray(mixes.light).reshape(-1), np.asarray(mixes.view).reshape(-1))
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
-        P = self.archive.patch
+        P, n_mix = self.archive.patch, len(mixes.light)
         if self._norm is None:
-            yuv = self._coefficient_space(ids, lidx, lw, vidx, vw)
+            yuv = self._coefficient_space(ids, mixes)
         else:
-            yuv = np.zeros((3, len(ids), P, P), np.float32)
-            for li, a in zip(lidx, lw):
-                for vi, b in zip(vidx, vw):
-                    one = np.ones(1)
-                    sample = self._coefficient_space(ids, np.array([li]), one, np.array([vi]), one)
-                    sample = sample * self._norm[1][:, li, vi, None, None, None] + self._norm[0][:, li, vi, None, None, None]
-                    yuv += np.float32(a * b) * sample
-        rgb = np.tensordot(YUV_TO_RGB.astype(np.float32), yuv, axes=([1], [0]))  # (3, n, P, P)
-        img = rgb.reshape(3, py1 - py0, px1 - px0, P, P).transpose(1, 3, 2, 4, 0).reshape((py1 - py0) * P, (px1 - px0) * P, 3)
-        return np.ascontiguousarray(img[y - py0 * P: y - py0 * P + h, x - px0 * P: x - px0 * P + w])
+            # Normalised per angular image: mix denormalised samples, all pairs decoded in one batch.
+            lidx, vidx = np.asarray(mixes.light), np.asarray(mixes.view)
+            ml, mv = lidx.shape[1], vidx.shape[1]
+            li = np.repeat(lidx, mv, axis=1).reshape(-1, 1)
+            vi = np.tile(vidx, (1, ml)).reshape(-1, 1)
+            one = np.ones_like(li, dtype=np.float64)
+            samples = self._coefficient_space(ids, Mixes(li, one, vi, one))  # (3, D * ml * mv, n, P, P)
+            std, mean = self._norm[1][:, li[:, 0], vi[:, 0]], self._norm[0][:, li[:, 0], vi[:, 0]]  # (3, D * ml * mv)
+            samples = samples * std[:, :, None, None, None] + mean[:, :, None, None, None]
+            wts = (np.asarray(mixes.light_w)[:, :, None] * np.asarray(mixes.view_w)[:, None, :]).reshape(n_mix, ml * mv)
+            samples = samples.reshape(3, n_mix, ml * mv, len(ids), P, P)
+            yuv = np.einsum("cdsnij,ds->cdnij", samples, wts.astype(np.float32))
+        rgb = np.tensordot(YUV_TO_RGB.astype(np.float32), yuv, axes=([1], [0]))  # (3, D, n, P, P)
+        img = rgb.reshape(3, n_mix, py1 - py0, px1 - px0, P, P).transpose(1, 2, 4, 3, 5, 0)
+        img = img.reshape(n_mix, (py1 - py0) * P, (px1 - px0) * P, 3)
+        return np.ascontiguousarray(img[:, y - py0 * P: y - py0 * P + h, x - px0 * P: x - px0 * P + w])
 
-    def _coefficient_space(self, ids: np.ndarray, lidx: np.ndarray, lw: np.ndarray,
-                           vidx: np.ndarray, vw: np.ndarray) -> np.ndarray:
-        """(3, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""
-        a = self.archive
-        P, n3, n4 = a.patch, a.dims[2], a.dims[3]
-        out = np.empty((3, len(ids), P, P), np.float32)
-        for ci, c in enumerate(CHANNELS):
-            ens = a.ensembles[c]
-            d, base3, base4, cell, val = self._prepare(c, ids)
-            u3 = sum(np.float32(w) * ens.factors[2].reshape(-1)[base3 + int(i) * n3] for i, w in zip(lidx, lw))
-            u4 = sum(np.float32(w) * ens.factors[3].reshape(-1)[base4 + int(j) * n4] for j, w in zip(vidx, vw))
-            core = np.bincount(cell, weights=val * u3 * u4, minlength=len(ids) * P * P)
-            core = core.reshape(len(ids), P, P).astype(np.float32)
-            out[ci] = np.einsum("nia,nab,njb->nij", ens.factors[0][d], core, ens.factors[1][d], optimize=True)
-        return out
+    def _coefficient_space(self, ids: np.ndarray, mixes: Mixes) -> np.ndarray:
+        """(3, D, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""
+        return np.stack([self.backend.angular(self._prepare(c, ids), self.archive.ensembles[c], mixes) for c in CHANNELS])
 
     def _default_rect(self) -> tuple[int, int, int, int]:
         """All texels, or in a subset archive the texels it holds."""
@@ -123,19 +141,16 @@ class Decoder:
         y1, x1 = min(self.meta.height, (py0 + rows) * P), min(self.meta.width, (px0 + cols) * P)
         return (px0 * P, py0 * P, x1 - px0 * P, y1 - py0 * P)
 
-    def _prepare(self, c: str, ids: np.ndarray) -> tuple:
-        """Per coefficient, what every angular image of these patches needs, computed once:
-        flat offsets into U3/U4 (row 0; add row * n), the (patch, l1, l2) cell, the value."""
+    def _prepare(self, c: str, ids: np.ndarray) -> PatchCoefficients:
+        """One channel's coefficients of these patches laid out for decoding, built once (and kept
+        for the last few patch sets, so a sequence of images pays the unpacking once)."""
         key = (c, np.asarray(ids, np.int64).tobytes())
         hit = self._prepared.get(key)
         if hit is None:
             a = self.archive
-            n3, n4, P = a.dims[2], a.dims[3], a.patch
             d, cnt, loc, val = a.coefficients(c, ids)
             l1, l2, l3, l4 = np.unravel_index(loc, a.dims)
-            kz = np.repeat(d, cnt)
-            cell = (np.repeat(np.arange(len(ids)), cnt) * P + l1) * P + l2
-            hit = (d, kz * n3 * n3 + l3, kz * n4 * n4 + l4, cell, val)
+            hit = PatchCoefficients(d, np.concatenate([[0], np.cumsum(cnt)]), l1 * a.dims[1] + l2, l3, l4, val)
             if len(self._prepared) >= 8:
                 self._prepared.pop(next(iter(self._prepared)))
             self._prepared[key] = hit

@@ -111,6 +111,17 @@ def test_normalised_archive(tmp_path, tiny_source, ens):
     assert Archive(tmp_path / "n.sbtf").storage()["normalisation_bytes"] == 2 * 3 * 11 * 6 * 4
 
 
+@pytest.mark.parametrize("normalise", [False, True])
+def test_texel_table_equals_patch_decode(tmp_path, tiny_source, ens, normalise):
+    """The texel path (one (L x n)(n x V) product per channel) agrees with decoding the whole patch."""
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    compress(st, tmp_path / "t.sbtf", ens, Params.make(tau=(25, 5, 5), normalise=normalise), NumpyBackend())
+    dec = Decoder(tmp_path / "t.sbtf")
+    full = dec.read_texels(0, 7, 0, 9)
+    for y, x in [(0, 0), (3, 5), (6, 8)]:
+        np.testing.assert_allclose(dec.texel(y, x), full[y, x], rtol=1e-5, atol=1e-6 * np.abs(full).max())
+
+
 def test_paper_storage_formula_to_the_byte(tmp_path):
     """400 x 400 texels, 10 x 10 patches, K = 8, every patch at its tau: 8000 sum(tau) + 2212896."""
     rng = np.random.default_rng(0)

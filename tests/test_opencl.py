@@ -53,6 +53,21 @@ def test_selection_estimate_miss_falls_back_exactly(rng):
     be.close()
 
 
+def test_batch_split_to_device_memory(rng):
+    """A batch larger than the memory budget runs as sub-batches with the same result."""
+    be = OpenCLBackend()
+    ens = random_orthonormal(rng, 2, (4, 4, 11, 6))
+    x = rng.standard_normal((5, 4, 4, 11, 6)).astype(np.float32)
+    be.memory_budget = 2 * (2 + 3) * 4 * 11 * (16 * 32 + be.pitch_pad)  # two points: (K + 3) tensors of floats
+    assert be.points_per_pass((4, 4, 11, 6), 2) == 2
+    e1, e2 = be.encode(x, ens, 30, 1e-4), NumpyBackend().encode(x, ens, 30, 1e-4)
+    for f in ("dictionary", "counts", "locations", "all_counts"):
+        assert np.array_equal(getattr(e1, f), getattr(e2, f)), f
+    np.testing.assert_allclose(e1.values, e2.values, rtol=1e-4, atol=1e-6)
+    assert e1.curve.shape == e2.curve.shape == (5, 31)
+    be.close()
+
+
 def test_full_size_data_point(ocl, rng):
     """One 10 x 10 x 151 x 151 data point on the released K = 8 dictionaries (random ones without ../shared)."""
     from pathlib import Path
@@ -70,3 +85,24 @@ def test_device_selection_errors():
     with pytest.raises(BackendUnavailableError, match="matches no device"):
         pick_device("no-such-device-name")
     assert isinstance(OpenCLBackend(pick_device("0:0")), OpenCLBackend)
+
+
+@pytest.mark.parametrize("normalise", [False, True])
+def test_angular_decode_matches_numpy(ocl, tmp_path, tiny_source, rng, normalise):
+    """Sampled images, a crop and a batch of gaussian-interpolated directions decode on the device
+    within 1e-5 of the numpy decode."""
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.store import ingest
+
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    ens = {c: random_orthonormal(rng, 3, (4, 4, st.meta.n_light, st.meta.n_view)) for c in "YUV"}
+    arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(30, 6, 6), normalise=normalise), NumpyBackend())
+    ref, dev = Decoder(arc), Decoder(arc, backend=ocl)
+    for li, vi, crop in [(0, 0, None), (5, 3, None), (10, 5, (2, 1, 5, 4))]:
+        a, b = dev.angular_image(li, vi, crop), ref.angular_image(li, vi, crop)
+        assert np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+    dirs = np.array([[40.0, 20.0, 20.0, 100.0], [5.0, -170.0, 44.0, 179.0], [60.0, 0.0, 0.0, 0.0]])
+    a, b = dev.interpolated_images(dirs, "gaussian"), ref.interpolated_images(dirs, "gaussian")
+    assert a.shape == (3, 7, 9, 3) and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+    np.testing.assert_allclose(a[1], ref.interpolated_image(5.0, -170.0, 44.0, 179.0), rtol=1e-4, atol=1e-6)

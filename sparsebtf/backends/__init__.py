@@ -9,10 +9,10 @@ import os
 import warnings
 
 from ..errors import BackendUnavailableError, ParameterError
-from .base import Backend, Declined, Encoded, choose_dictionary
+from .base import Backend, Declined, Encoded, Mixes, PatchCoefficients, choose_dictionary
 from .numpy_backend import NumpyBackend
 
-__all__ = ["Backend", "Declined", "Encoded", "choose_dictionary", "get_backend", "NumpyBackend"]
+__all__ = ["Backend", "Declined", "Encoded", "Mixes", "PatchCoefficients", "choose_dictionary", "get_backend", "NumpyBackend"]
 NAMES = ("numpy", "opencl", "auto")
 
 

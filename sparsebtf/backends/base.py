@@ -5,7 +5,7 @@ decline a case by raising :class:`Declined`, in which case the caller runs numpy
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Protocol
 
 import numpy as np
@@ -38,6 +38,36 @@ class Encoded:
     all_tails: np.ndarray
     curve: np.ndarray
 
+    @classmethod
+    def concat(cls, parts: list["Encoded"]) -> "Encoded":
+        """The result of consecutive sub-batches as one batch."""
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
+
+
+@dataclass(eq=False)
+class PatchCoefficients:
+    """One channel's coefficients of n patches as decoding wants them, built once per patch set
+    and reused for every image: per patch its dictionary and the run [start, start + count) of its
+    coefficients; per coefficient the spatial cell l1 * P2 + l2, the angular indices and the value."""
+
+    dictionary: np.ndarray
+    starts: np.ndarray
+    cell: np.ndarray
+    l3: np.ndarray
+    l4: np.ndarray
+    values: np.ndarray
+
+
+@dataclass
+class Mixes:
+    """D angular images as weighted light and view rows: image d mixes U3 rows ``light[d]`` with
+    weights ``light_w[d]`` and U4 rows ``view[d]`` with ``view_w[d]`` ((D, m) arrays, weight 0 pads)."""
+
+    light: np.ndarray
+    light_w: np.ndarray
+    view: np.ndarray
+    view_w: np.ndarray
+
 
 class Backend(Protocol):
     name: str
@@ -53,6 +83,11 @@ class Backend(Protocol):
     def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
                     values: np.ndarray, ens: Ensemble) -> np.ndarray:
         """Dense data points (B, n1..n4) from sparse coefficients (the inverse mode products)."""
+        ...
+
+
+    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
+        """(D, n, P1, P2) one channel's angular images of the patches, mixed in coefficient space."""
         ...
 
 

@@ -1,10 +1,12 @@
 """The numpy reference backend: mode products as large BLAS products, exact thresholding."""
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from ..ensemble import Ensemble
-from .base import Encoded, choose_dictionary
+from .base import Encoded, Mixes, PatchCoefficients, choose_dictionary
 
 
 def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
@@ -75,6 +77,9 @@ def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
 class NumpyBackend:
     name = "numpy"
 
+    def __init__(self) -> None:
+        self._flat: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
+
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float32)
         # (K, B, ...) so each dictionary's products land in place; returned as a (B, K, ...) view
@@ -121,4 +126,23 @@ class NumpyBackend:
         for k in np.unique(dictionary):
             sel = np.flatnonzero(dictionary == k)
             out[sel] = mode_products(s[sel], tuple(f[k] for f in ens.factors), transpose=False)
+        return out
+
+    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
+        u1, u2, u3, u4 = ens.factors
+        n, (p1, p2, n3, n4) = len(pc.dictionary), ens.dims
+        flat = self._flat.get(pc)
+        if flat is None:  # per coefficient: flat offsets of row 0 of its U3 / U4 column, its output cell
+            counts = np.diff(pc.starts)
+            kz = np.repeat(pc.dictionary, counts)
+            flat = (kz * n3 * n3 + pc.l3, kz * n4 * n4 + pc.l4, np.repeat(np.arange(n), counts) * (p1 * p2) + pc.cell)
+            self._flat[pc] = flat
+        base3, base4, cell = flat
+        f3, f4 = u3.reshape(-1), u4.reshape(-1)
+        out = np.empty((len(mixes.light), n, p1, p2), np.float32)
+        for d in range(len(mixes.light)):
+            a = sum(np.float32(w) * f3[base3 + int(i) * n3] for i, w in zip(mixes.light[d], mixes.light_w[d]) if w)
+            b = sum(np.float32(w) * f4[base4 + int(j) * n4] for j, w in zip(mixes.view[d], mixes.view_w[d]) if w)
+            core = np.bincount(cell, weights=pc.values * a * b, minlength=n * p1 * p2).reshape(n, p1, p2).astype(np.float32)
+            out[d] = np.einsum("nia,nab,njb->nij", u1[pc.dictionary], core, u2[pc.dictionary], optimize=True)
         return out

@@ -22,6 +22,7 @@ Compiled programs are cached on disk by pyopencl (and PoCL), keyed by source and
 from __future__ import annotations
 
 import os
+import weakref
 from importlib import resources
 
 import numpy as np
@@ -33,11 +34,11 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError
-from .base import Declined, Encoded, choose_dictionary
+from .base import Declined, Encoded, Mixes, PatchCoefficients, choose_dictionary
 from .numpy_backend import sparsity_curves, threshold
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
-KERNEL_FILES = ("projection.cl", "selection.cl")
+KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
 
 
@@ -76,6 +77,9 @@ class OpenCLBackend:
         self._programs: dict[tuple[int, int], "cl.Program"] = {}
         self._kernels: dict[tuple, "cl.Kernel"] = {}
         self._bufs: dict[str, tuple[int, "cl.Buffer"]] = {}
+        # decode inputs kept on the device while their host objects live (one upload per patch set)
+        self._coeff_bufs: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
+        self._ens_bufs: dict[int, tuple] = {}
         tile = os.environ.get("SPARSEBTF_OPENCL_TILE", "6x16" if self.cpu else "4x16")
         try:
             self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
@@ -87,6 +91,7 @@ class OpenCLBackend:
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
         self.sample_stride, self.selection_fallbacks = 16, 0
+        self.memory_budget = int(os.environ.get("SPARSEBTF_OPENCL_MEMORY", self.device.global_mem_size // 2))
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
         self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "0" if self.cpu else "1"))
         # Rows of the mode-3 operand are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
@@ -225,7 +230,23 @@ class OpenCLBackend:
         self.queue.finish()
         return cvals, cidx, got.astype(np.int64), base, rest.astype(np.float64).sum(axis=1)
 
+    def points_per_pass(self, dims: tuple[int, ...], k: int) -> int:
+        """Data points one device pass holds: the K coefficient tensors, the input and two
+        intermediates per point (each L x P x VP floats) within ``memory_budget`` (default half
+        the device's memory; ``SPARSEBTF_OPENCL_MEMORY`` in bytes) and its largest allocation."""
+        n1, n2, n3, n4 = dims
+        tensor = 4 * n3 * (n1 * n2 * (-(-n4 // 32) * 32) + self.pitch_pad)
+        by_total = self.memory_budget // ((k + 3) * tensor)
+        by_alloc = self.device.max_mem_alloc_size // (k * tensor)
+        return int(max(1, min(by_total, by_alloc)))
+
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
+        per = self.points_per_pass(x.shape[1:], ens.k)
+        if x.shape[0] <= per:
+            return self._encode_pass(x, ens, tau, eps)
+        return Encoded.concat([self._encode_pass(x[i: i + per], ens, tau, eps) for i in range(0, x.shape[0], per)])
+
+    def _encode_pass(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         x = np.ascontiguousarray(x, dtype=np.float32)
         b, (n1, n2, n3, n4) = x.shape[0], x.shape[1:]
         n = n1 * n2 * n3 * n4
@@ -288,6 +309,37 @@ class OpenCLBackend:
             cl.enqueue_copy(self.queue, dev, ob)
             out[sel] = self._to_canonical(dev, dims)
         return out
+
+    def _const(self, arr: np.ndarray, dtype) -> "cl.Buffer":
+        a = np.ascontiguousarray(arr, dtype=dtype)
+        return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a if a.size else np.zeros(1, dtype))
+
+    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
+        n, (p1, p2, n3, n4) = len(pc.dictionary), ens.dims
+        if len(pc.values) >= 2**31:
+            raise Declined("too many coefficients for 32-bit device indices")
+        coeffs = self._coeff_bufs.get(pc)
+        if coeffs is None:
+            coeffs = tuple(self._const(a, t) for a, t in ((pc.dictionary, np.int32), (pc.starts, np.int32), (pc.cell, np.int32),
+                                                          (pc.l3, np.int32), (pc.l4, np.int32), (pc.values, np.float32)))
+            self._coeff_bufs[pc] = coeffs
+        facs = self._ens_bufs.get(id(ens))
+        if facs is None or facs[0] is not ens:
+            if len(self._ens_bufs) >= 8:
+                self._ens_bufs.pop(next(iter(self._ens_bufs)))
+            facs = (ens, *(self._const(f, np.float32) for f in ens.factors))
+            self._ens_bufs[id(ens)] = facs
+        nd, ml, mv = len(mixes.light), np.shape(mixes.light)[1], np.shape(mixes.view)[1]
+        out = self._buf("angular", 4 * max(nd * n * p1 * p2, 1))
+        if n and nd:
+            self._kernel("angular", p1, p2)(
+                self.queue, (n, nd), (1, 1) if self.cpu else None, *facs[1:], i32(n3), i32(n4), *coeffs,
+                self._const(mixes.light, np.int32), self._const(mixes.light_w, np.float32), i32(ml),
+                self._const(mixes.view, np.int32), self._const(mixes.view_w, np.float32), i32(mv), out)
+        res = np.empty((nd, n, p1, p2), np.float32)
+        if res.size:
+            cl.enqueue_copy(self.queue, res, out)
+        return res
 
     def close(self) -> None:
         self.queue.finish()
