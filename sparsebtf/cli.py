@@ -470,6 +470,15 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"sparsebtf: error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("sparsebtf: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # a bug, not bad input: still one line, the traceback behind --debug
+        if args.debug:
+            raise
+        print(f"sparsebtf: internal error: {type(err).__name__}: {err} (rerun with --debug for the traceback; please report it)",
+              file=sys.stderr)
+        return 3
     return 0
 
 

@@ -2,10 +2,12 @@
 
 * PSNR: peak = the reference's largest sample (overall, or of each angular image for the
   per-image figures), in linear RGB.
-* PU2-PSNR: PSNR after the perceptually uniform encoding of Aydin, Mantiuk and Seidel (2008), here
-  in the closed form later fitted to it (PU21, Mantiuk and Azimi 2021, 'banding_glare'), since
-  the 2008 lookup table is not available; peak = the encoding of 10,000 cd/m^2. Luminance scaling:
-  the reference's 99th-percentile luminance is mapped to 100 cd/m^2 (display white).
+* PU2-PSNR: PSNR after the perceptually uniform encoding of Aydin, Mantiuk and Seidel (2008) in
+  its PU2 form (:func:`pu2_encode`: JND steps integrated from the HDR-VDP-2 joint rod-cone
+  sensitivity, scaled so 0.8 and 80 cd/m^2 - the sRGB display range - map to 0 and 255; values
+  outside go below 0 or above 255); peak 255, the encoding of sRGB white. Luminance scaling: the
+  reference's 99th-percentile luminance is mapped to 100 cd/m^2 (display white), the encoding is
+  clamped to 1e-5 .. 1e10 cd/m^2.
 * sigma = e / e_PCA: the seed's error ratio against a truncated SVD of the texel x angle matrix
   per YUV channel, its factors stored as float16, at the archive's size less its header (payload,
   scales and any normalisation), streamed by randomized subspace iteration; also without the
@@ -23,14 +25,21 @@ from .decode import Decoder
 from .errors import ParameterError
 from .store import BTFStore
 
-_PU21 = (0.353487901, 0.3734658629, 8.277049286e-05, 0.9062562627, 0.09150303166, 0.9099517204, 596.3148142)
-PU_PEAK_CDM2 = 10000.0
+# PU2 (Aydin et al. 2008 with HDR-VDP-2's CSF): S(La) = p0 ((p1 / La)^p2 + 1)^-p3 is the
+# sensitivity at adapting luminance La; one JND at L is L / S, so P(log10 L) = integral of
+# S ln(10) d(log10 L), tabulated on 4096 points of log10 L in [-5, 10] (trapezoids).
+_PU2_CSF = (30.162, 4.0627, 1.6596, 0.2712)
+_PU2_LOG_L = np.linspace(-5.0, 10.0, 4096)
+_PU2_DJND = _PU2_CSF[0] * ((_PU2_CSF[1] / 10.0**_PU2_LOG_L) ** _PU2_CSF[2] + 1.0) ** -_PU2_CSF[3] * np.log(10.0)
+_PU2_JND = np.concatenate([[0.0], np.cumsum(0.5 * (_PU2_DJND[1:] + _PU2_DJND[:-1]) * np.diff(_PU2_LOG_L))])
+_PU2_LO, _PU2_HI = (float(np.interp(np.log10(v), _PU2_LOG_L, _PU2_JND)) for v in (0.8, 80.0))
+PU_PEAK = 255.0
 
 
-def pu_encode(lum_cdm2: np.ndarray) -> np.ndarray:
-    p = _PU21
-    y = np.clip(np.asarray(lum_cdm2, dtype=np.float64), 0.005, PU_PEAK_CDM2)
-    return p[6] * (((p[0] + p[1] * y ** p[3]) / (1 + p[2] * y ** p[3])) ** p[4] - p[5])
+def pu2_encode(lum_cdm2: np.ndarray) -> np.ndarray:
+    """Absolute luminance (cd/m^2) -> PU2 code values (0.8 -> 0, 80 -> 255, monotone)."""
+    logl = np.log10(np.clip(np.asarray(lum_cdm2, dtype=np.float64), 1e-5, 1e10))
+    return 255.0 * (np.interp(logl, _PU2_LOG_L, _PU2_JND) - _PU2_LO) / (_PU2_HI - _PU2_LO)
 
 
 def psnr(mse: np.ndarray | float, peak: np.ndarray | float) -> np.ndarray:
@@ -70,14 +79,14 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
         peak_img = np.maximum(peak_img, (ref * w).max(axis=(0, 1, 2, 3)))
         lum_r = np.tensordot(RGB_TO_YUV[0], ref, axes=([0], [1])) * (100.0 / white)
         lum_d = np.tensordot(RGB_TO_YUV[0], dec, axes=([0], [1])) * (100.0 / white)
-        dp = (pu_encode(lum_d) - pu_encode(lum_r)) * valid[first: first + len(ref)][:, :, :, None, None]
+        dp = (pu2_encode(lum_d) - pu2_encode(lum_r)) * valid[first: first + len(ref)][:, :, :, None, None]
         sq_pu += (dp * dp).sum(axis=(0, 1, 2))
         lg = (np.log(np.maximum(dec, 0) + 1e-5) - np.log(ref + 1e-5)) * w
         sq_log += float((lg * lg).sum())
     mse_img = sq_rgb / (n_tex * 3)
     mse = float(sq_rgb.sum() / (n_tex * 3 * L * V))
     pu_mse_img = sq_pu / n_tex
-    pu_peak = float(pu_encode(PU_PEAK_CDM2))
+    pu_peak = PU_PEAK
     out = {
         "mse": mse,
         "psnr": float(psnr(mse, peak_img.max())),

@@ -96,6 +96,12 @@ def test_npy_truncated_and_wrong_shape(tmp_path):
     np.save(tmp_path / "n.npy", np.ones((2, 2, 5, 5, 3), np.float32))
     with pytest.raises(FormatError, match="no sidecar"):
         open_source(tmp_path / "n.npy")
+    (tmp_path / "n.json").write_text("")  # e.g. truncated by a shell redirect
+    with pytest.raises(CorruptFileError, match=r"n\.json: the sidecar of n\.npy is not valid JSON"):
+        open_source(tmp_path / "n.npy")
+    (tmp_path / "n.json").write_text("[1, 2]")
+    with pytest.raises(CorruptFileError, match="must be a JSON object"):
+        open_source(tmp_path / "n.npy")
 
 
 def test_unknown_signature(tmp_path):

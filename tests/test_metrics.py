@@ -50,3 +50,25 @@ def test_evaluate_matches_direct_error(tmp_path, tiny_source, rng):
     assert rep["sigma_pca"] == pytest.approx(mse / rep["pca"]["mse"], rel=1e-6)
     s = dec.archive.storage()
     assert rep["pca"]["bytes"] <= s["payload_bytes"] + s["scales_bytes"] + s["normalisation_bytes"]
+
+
+def test_pu2_encoding_against_direct_integration():
+    """PU2 = JND steps integrated from the HDR-VDP-2 CSF; check against a fine midpoint-rule integral
+    and its anchors (0.8 and 80 cd/m^2 -> 0 and 255), and that it is monotone."""
+    from sparsebtf.metrics import pu2_encode
+
+    p = (30.162, 4.0627, 1.6596, 0.2712)
+
+    def jnd(lum: float) -> float:  # integral from 1e-5 cd/m^2 of S ln 10 d(log10 L), 200k midpoints
+        edges = np.linspace(-5.0, np.log10(lum), 200001)
+        mid = 0.5 * (edges[1:] + edges[:-1])
+        s = p[0] * ((p[1] / 10.0**mid) ** p[2] + 1.0) ** -p[3] * np.log(10.0)
+        return float((s * np.diff(edges)).sum())
+
+    lo, hi = jnd(0.8), jnd(80.0)
+    lum = np.array([0.01, 0.8, 5.0, 80.0, 100.0, 2000.0, 10000.0])
+    want = 255 * (np.array([jnd(v) for v in lum]) - lo) / (hi - lo)
+    got = pu2_encode(lum)
+    np.testing.assert_allclose(got, want, atol=0.05)
+    assert abs(got[1]) < 1e-6 and abs(got[3] - 255) < 1e-6
+    assert np.all(np.diff(pu2_encode(np.logspace(-6, 11, 500))) >= 0)

@@ -79,7 +79,12 @@ class NpySource:
         side = sidecar_path(self.path)
         if light is None or view is None:
             if side.exists():
-                spec = json.loads(side.read_text())
+                try:
+                    spec = json.loads(side.read_text())
+                except (ValueError, UnicodeDecodeError) as err:
+                    raise CorruptFileError(f"{side}: the sidecar of {self.path.name} is not valid JSON ({err})") from err
+                if not isinstance(spec, dict):
+                    raise CorruptFileError(f"{side}: the sidecar of {self.path.name} must be a JSON object")
                 light = light or _direction_set(spec.get("light"), "light", side)
                 view = view or _direction_set(spec.get("view"), "view", side)
             else:

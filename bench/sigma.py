@@ -1,0 +1,69 @@
+"""SparseBTF against the PCA baseline at equal storage on the synthetic materials (sigma = e / e_PCA).
+
+Per material: synthesise (UBO2014 sampling), encode at SparseBTF(32) with per-angular-image
+normalisation using the released ensemble (trained on 18 real UBO2014 materials; read from
+../shared/reference-data, else a short training run on the material itself), and report
+sigma twice: with the ensemble's bytes charged to this material (the seed's storage formula), and
+without them (the fair figure when one ensemble serves many materials, as the released one does).
+
+    python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from sparsebtf.backends import get_backend
+from sparsebtf.compress import Params, compress, normalisation_stats
+from sparsebtf.decode import Decoder
+from sparsebtf.directions import builtin
+from sparsebtf.ensemble import import_reference_bin
+from sparsebtf.metrics import evaluate
+from sparsebtf.store import ingest
+from sparsebtf.synth import SynthSource
+from sparsebtf.train import TrainConfig, sample_points, train
+
+REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--size", type=int, default=30)
+    ap.add_argument("--seeds", default="1,2")
+    ap.add_argument("--materials", default="fabric,leather,metal,uniform")
+    a = ap.parse_args()
+    ds = builtin("ubo2014")
+    backend = get_backend()
+    released = (REFERENCE / "DictEnsOrth4DY.bin").exists()
+    print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, SparseBTF(32), normalised, backend {backend.name}, "
+          f"ensemble: {'released (18 real materials)' if released else 'trained on each material'}")
+    print(f"{'material':<10}{'seed':>5}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}{'sigma*':>9}{'s':>7}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for m in a.materials.split(","):
+            for seed in (int(s) for s in a.seeds.split(",")):
+                t0 = time.perf_counter()
+                st = ingest(SynthSource(m, a.size, ds, ds, seed=seed), Path(tmp) / f"{m}{seed}", 10)
+                if released:
+                    ens = {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
+                else:
+                    pts = sample_points([st], 16, seed, normalisation_stats(st))
+                    ens = {c: train(pts[c], TrainConfig(k=8, sparsity=885, max_outer=4), backend).ensemble for c in "YUV"}
+                arc, _ = compress(st, Path(tmp) / f"{m}{seed}.sbtf", ens, Params.make(preset=32, normalise=True), backend)
+                r = evaluate(Decoder(arc), st)
+                rows.append((m, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
+                print(f"{m:<10}{seed:>5}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
+                      f"{r['pca_shared_dictionaries']['mse']:>12.3e}{r['sigma_pca_shared_dictionaries']:>9.2f}"
+                      f"{time.perf_counter() - t0:>7.0f}")
+                st.close()
+    print("* without the ensemble's bytes (shared by many materials)")
+    for m in dict.fromkeys(r[0] for r in rows):
+        s = [r for r in rows if r[0] == m]
+        print(f"median {m:<10} sigma {statistics.median(r[1] for r in s):.2f}, without dictionaries {statistics.median(r[2] for r in s):.2f}")
+
+
+if __name__ == "__main__":
+    main()
