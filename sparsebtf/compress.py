@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -128,41 +129,60 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
     t0 = time.perf_counter()
     if checkpoint is not None:
         checkpoint.mkdir(parents=True, exist_ok=True)
-    for first, blk in store.iter_batches(params.batch):
-        if cancelled is not None and cancelled():
-            raise InterruptedError("encoding cancelled")
-        ck = checkpoint / f"batch-{first:08d}.npz" if checkpoint is not None else None
-        if ck is not None and ck.exists():
-            with np.load(ck) as z:
-                for c in CHANNELS:
-                    parts[c].append(tuple(z[f"{c}.{f}"] for f in FIELDS))
-        else:
-            yuv = to_yuv(blk)
-            if norm is not None:
-                yuv = (yuv - norm[0][:, None, None, None]) / norm[1][:, None, None, None]
-            saved = {}
-            for ci, c in enumerate(CHANNELS):
-                x = np.ascontiguousarray(yuv[ci])
-                try:
-                    enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
-                except Declined:
-                    fallbacks += 1
-                    enc = fallback.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
-                part = (enc.dictionary.astype(np.int64), enc.counts.astype(np.int64),
-                        enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64),
-                        enc.curve.sum(axis=0))
-                parts[c].append(part)
-                for f, a in zip(FIELDS, part):
-                    saved[f"{c}.{f}"] = a
-            if ck is not None:
-                tmp = ck.with_name(ck.name + ".tmp")
-                with open(tmp, "wb") as fh:
-                    np.savez(fh, **saved)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.replace(tmp, ck)
-        if progress:
-            progress(min(first + params.batch, store.n_patches), store.n_patches)
+
+    def load(first: int) -> np.ndarray:
+        """Read and convert one batch: runs in a helper thread while the previous batch encodes
+        (pread and numpy release the GIL), so disk, host and device work overlap."""
+        yuv = to_yuv(store.read_patches(first, min(params.batch, store.n_patches - first)))
+        if norm is not None:
+            yuv = (yuv - norm[0][:, None, None, None]) / norm[1][:, None, None, None]
+        return yuv
+
+    def ckpt(first: int) -> Path | None:
+        return checkpoint / f"batch-{first:08d}.npz" if checkpoint is not None else None
+
+    todo = list(range(0, store.n_patches, params.batch))
+    pending = [f for f in todo if not (ckpt(f) is not None and ckpt(f).exists())]
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        ahead = {f: pool.submit(load, f) for f in pending[:1]}
+        for first in todo:
+            if cancelled is not None and cancelled():
+                for fut in ahead.values():
+                    fut.cancel()
+                raise InterruptedError("encoding cancelled")
+            ck = ckpt(first)
+            if first not in ahead:
+                with np.load(ck) as z:
+                    for c in CHANNELS:
+                        parts[c].append(tuple(z[f"{c}.{f}"] for f in FIELDS))
+            else:
+                yuv = ahead.pop(first).result()
+                nxt = pending.index(first) + 1
+                if nxt < len(pending):
+                    ahead[pending[nxt]] = pool.submit(load, pending[nxt])
+                saved = {}
+                for ci, c in enumerate(CHANNELS):
+                    x = np.ascontiguousarray(yuv[ci])
+                    try:
+                        enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
+                    except Declined:
+                        fallbacks += 1
+                        enc = fallback.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
+                    part = (enc.dictionary.astype(np.int64), enc.counts.astype(np.int64),
+                            enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64),
+                            enc.curve.sum(axis=0))
+                    parts[c].append(part)
+                    for f, a in zip(FIELDS, part):
+                        saved[f"{c}.{f}"] = a
+                if ck is not None:
+                    tmp = ck.with_name(ck.name + ".tmp")
+                    with open(tmp, "wb") as fh:
+                        np.savez(fh, **saved)
+                        fh.flush()
+                        os.fsync(fh.fileno())
+                    os.replace(tmp, ck)
+            if progress:
+                progress(min(first + params.batch, store.n_patches), store.n_patches)
     channels, tails, curves = {}, {}, {}
     for c in CHANNELS:
         cols = list(zip(*parts[c]))
