@@ -211,8 +211,8 @@ def cmd_decompress(a: argparse.Namespace) -> None:
             raise ParameterError(f"{out}: a single angular image is written as .exr, .png or .npy")
         emit({"out": str(out), "shape": list(img.shape)}, a.json, f"wrote {out}: {img.shape[1]} x {img.shape[0]}")
         return
-    if crop is not None:
-        raise ParameterError("--crop applies to one angular image (--light/--view or directions)")
+    if crop is not None or a.channel:
+        raise ParameterError(f"{'--crop' if crop is not None else '--channel'} applies to one angular image (--light/--view or directions)")
     bar = Bar("decode", not a.json)
     out = write(dec, a.output, progress=bar)
     bar.close()
