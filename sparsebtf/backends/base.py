@@ -73,7 +73,8 @@ class Backend(Protocol):
     name: str
 
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
-        """S[b, k] = X[b] x1 U1k^T x2 U2k^T x3 U3k^T x4 U4k^T; x (B, n1..n4) -> (B, K, n1..n4)."""
+        """S[b, k] = X[b] x1 U1k^T x2 U2k^T x3 U3k^T x4 U4k^T; x (B, n1..n4) -> (B, K, n1..n4),
+        possibly a view of a buffer the backend reuses: valid until its next call."""
         ...
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:

@@ -10,7 +10,7 @@ from .base import Encoded, Mixes, PatchCoefficients, choose_dictionary
 
 
 def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
-                  out: np.ndarray | None = None) -> np.ndarray:
+                  out: np.ndarray | None = None, work: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """x (B, n1, n2, n3, n4) times the four matrices (transposed for projection) along modes 1..4.
 
     The two short spatial modes run together as one product with kron(U1, U2) (a 100 x 100
@@ -21,8 +21,9 @@ def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
     b, n1, n2, n3, n4 = x.shape
     a12 = np.kron(u1, u2)
     a12, a3, a4 = (a12.T, u3.T, u4) if transpose else (a12, u3, u4.T)
-    t = np.matmul(a12, x.reshape(b, n1 * n2, n3 * n4))             # modes 1 and 2
-    t = t.reshape(-1, n4) @ a4                                       # mode 4 (right product)
+    w1, w2 = (None, None) if work is None else (w.reshape(b, n1 * n2, n3 * n4) for w in work)  # reused intermediates
+    t = np.matmul(a12, x.reshape(b, n1 * n2, n3 * n4), out=w1)     # modes 1 and 2
+    t = np.matmul(t.reshape(-1, n4), a4, out=None if w2 is None else w2.reshape(-1, n4))  # mode 4 (right product)
     res = np.matmul(a3, t.reshape(b * n1 * n2, n3, n4), out=None if out is None else out.reshape(b * n1 * n2, n3, n4))
     return res.reshape(b, n1, n2, n3, n4)
 
@@ -79,13 +80,19 @@ class NumpyBackend:
 
     def __init__(self) -> None:
         self._flat: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
+        self._s: np.ndarray | None = None  # projection buffer, reused across calls
 
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float32)
-        # (K, B, ...) so each dictionary's products land in place; returned as a (B, K, ...) view
-        out = np.empty((ens.k,) + x.shape, np.float32)
+        # (K, B, ...) so each dictionary's products land in place; returned as a (B, K, ...) view.
+        # The buffer (and two intermediates) is kept for the next call: fresh pages cost ~20 %.
+        shape, n = (ens.k,) + x.shape, x.size
+        if self._s is None or self._s.size < (ens.k + 2) * n:
+            self._s = np.empty((ens.k + 2) * n, np.float32)
+        out = self._s[: ens.k * n].reshape(shape)
+        work = (self._s[ens.k * n: (ens.k + 1) * n], self._s[(ens.k + 1) * n: (ens.k + 2) * n])
         for k in range(ens.k):
-            mode_products(x, tuple(f[k] for f in ens.factors), transpose=True, out=out[k])
+            mode_products(x, tuple(f[k] for f in ens.factors), transpose=True, out=out[k], work=work)
         return out.swapaxes(0, 1)
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
