@@ -9,13 +9,11 @@ Run side by side in one process; medians of repeated runs; ratios reported. Full
 from __future__ import annotations
 
 import argparse
-import sys
+import statistics
+import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import median_time  # noqa: E402
 
 from sparsebtf.backends import NumpyBackend
 from sparsebtf.ensemble import import_reference_bin, random_orthonormal
@@ -40,38 +38,60 @@ def main() -> None:
         backends.append(get_backend("opencl"))
     except Exception as err:  # a benchmark reports what it could not run
         print(f"opencl: not run ({err})")
-    t_gemm = median_time(lambda: m @ m, a.repeats)
-    gemm = 2 * 4096**3 / t_gemm / 1e9
     flop = FLOP_PER_POINT_K * ens.k * a.batch
-    print(f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points; medians of {a.repeats}")
-    print(f"{'stage':<34}{'ms/point':>10}{'GFLOP/s':>10}{'vs sgemm':>10}")
-    print(f"{'numpy sgemm 4096^2':<34}{'':>10}{gemm:>10.1f}{1.0:>10.2f}")
-    res = {}
+    stages = {"numpy sgemm 4096^2": lambda: m @ m}
     for be in backends:
-        t_proj = median_time(lambda: be.project(x, ens), a.repeats)
-        t_enc = median_time(lambda: be.encode(x, ens, 885, 1e-5), a.repeats)
-        res[be.name] = (t_proj, t_enc)
-        for what, t in (("projection", t_proj), ("encode tau=885", t_enc)):
-            r = flop / t / 1e9
-            print(f"{be.name + ' ' + what:<34}{t / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}")
-    if "opencl" in res:
+        stages[f"{be.name} projection"] = lambda be=be: be.project(x, ens)
+        stages[f"{be.name} encode tau=885"] = lambda be=be: be.encode(x, ens, 885, 1e-5)
+    if len(backends) > 1:
         ocl = backends[1]
 
         def device_projection() -> None:
             ocl._project_device(x, ens)
             ocl.queue.finish()
 
-        t_dev = median_time(device_projection, a.repeats)
-        r = flop / t_dev / 1e9
-        print(f"{'opencl projection (on device)':<34}{t_dev / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}")
-        (pn, en), (po, eo) = res["numpy"], res["opencl"]
-        dev = backends[1].device.name.strip()
-        print(f"opencl device: {dev}")
+        stages["opencl projection (on device)"] = device_projection
+        split: list[dict] = []
+
+        def encode_split() -> None:
+            ocl.encode(x, ens, 885, 1e-5)
+            split.append(dict(ocl.last_timings))
+
+        stages["opencl encode tau=885"] = encode_split
+    # Round robin: every stage once per round, so the machine's slow and fast spells hit all alike.
+    times = {name: [] for name in stages}
+    for fn in stages.values():
+        fn()  # warm-up: compilation, buffers, page faults
+    for _ in range(a.repeats):
+        for name, fn in stages.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    med = {name: statistics.median(v) for name, v in times.items()}
+    gemm = 2 * 4096**3 / med["numpy sgemm 4096^2"] / 1e9
+    print(f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points; "
+          f"medians of {a.repeats} round-robin rounds")
+    print(f"{'stage':<34}{'ms/point':>10}{'GFLOP/s':>10}{'vs sgemm':>10}")
+    print(f"{'numpy sgemm 4096^2':<34}{'':>10}{gemm:>10.1f}{1.0:>10.2f}")
+    for name, t in med.items():
+        if name.startswith("numpy sgemm"):
+            continue
+        r = flop / t / 1e9
+        print(f"{name:<34}{t / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}")
+    if len(backends) > 1:
+        t_dev, en, eo, pn = (med[k] for k in ("opencl projection (on device)", "numpy encode tau=885",
+                                              "opencl encode tau=885", "numpy projection"))
+        print(f"opencl device: {backends[1].device.name.strip()}")
         print(f"encode speed-up opencl vs numpy: {en / eo:.2f}x; device projection vs numpy projection: {pn / t_dev:.2f}x")
-        print(f"opencl selection + compaction: {(eo - t_dev) / a.batch * 1e3:.1f} ms/point = {(eo - t_dev) / t_dev:.0%} of device projection")
+        sp = [d["selection"] / d["projection"] for d in split[1:]]
+        sel = statistics.median(d["selection"] for d in split[1:])
+        print(f"opencl selection (histograms, compaction, read-back, exact finish on the host), timed inside each encode: "
+              f"{sel / a.batch * 1e3:.1f} ms/point = {statistics.median(sp):.0%} of that call's projection "
+              f"(range {min(sp):.0%}-{max(sp):.0%})")
         print("(opencl 'projection' above includes reading all K coefficient tensors back and reordering them on the host)")
-    for name, (_, t_enc) in res.items():
-        print(f"projected full UBO2014 material (1600 patches x 3 channels), {name} encode: {t_enc / a.batch * 4800 / 60:.1f} min")
+    for be in backends:
+        print(f"projected full UBO2014 material (1600 patches x 3 channels), {be.name} encode: "
+              f"{med[f'{be.name} encode tau=885'] / a.batch * 4800 / 60:.1f} min")
 
 
 if __name__ == "__main__":

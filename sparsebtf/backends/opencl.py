@@ -22,6 +22,7 @@ Compiled programs are cached on disk by pyopencl (and PoCL), keyed by source and
 from __future__ import annotations
 
 import os
+import time
 import weakref
 from importlib import resources
 
@@ -90,7 +91,8 @@ class OpenCLBackend:
         self.tile_vecs = cols // 16
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
-        self.sample_stride, self.selection_fallbacks = 16, 0
+        self.sample_stride, self.selection_fallbacks = 32, 0
+        self.last_timings: dict = {}  # seconds of the last encode pass: projection, selection (incl. host finish)
         self.memory_budget = int(os.environ.get("SPARSEBTF_OPENCL_MEMORY", self.device.global_mem_size // 2))
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
         self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "0" if self.cpu else "1"))
@@ -252,7 +254,10 @@ class OpenCLBackend:
         n = n1 * n2 * n3 * n4
         if n >= 2**31:
             raise Declined("data point too large for 32-bit device indices")
+        t0 = time.perf_counter()
         s, tsize = self._project_device(x, ens)
+        self.queue.finish()
+        t1 = time.perf_counter()
         vp = tsize // (n3 * n1 * n2)
         nt, rows, p = b * ens.k, tsize // vp, (n1, n2)
         need = min(max(tau, 1), n)
@@ -260,7 +265,7 @@ class OpenCLBackend:
         # exact whenever it catches at least tau candidates, which is checked (else: the full histogram).
         st = self.sample_stride
         est = np.cumsum(self._histogram(s, nt, rows, vp, n4, p, st)[:, ::-1], axis=1)[:, ::-1] * st
-        want = 2 * need + 64
+        want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         cut = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
         cap = np.where(cut == 0, n, np.minimum(n, 2 * est[np.arange(nt), cut] + 4096))
         cvals, cidx, got, base, rest = self._compact(s, nt, rows, vp, n4, p, cut, cap)
@@ -270,10 +275,6 @@ class OpenCLBackend:
             cut = np.array([int(np.flatnonzero(e >= need)[-1]) for e in exact], np.int64)
             cap = exact[np.arange(nt), cut]
             cvals, cidx, got, base, rest = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-        # device index (l, p, v padded) -> canonical flat index (p, l, v)
-        l_, rem = np.divmod(cidx.astype(np.int64), n1 * n2 * vp)
-        p_, v_ = np.divmod(rem, vp)
-        canon = (p_ * n3 + l_) * n4 + v_
         eps_sum = eps * n
         counts = np.zeros((b, ens.k), np.int64)
         tails = np.zeros((b, ens.k))
@@ -281,13 +282,17 @@ class OpenCLBackend:
         for t in range(nt):
             i, j = divmod(t, ens.k)
             sl = slice(base[t], base[t] + got[t])
-            c, tl, loc, val, curve = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon[sl])
+            l_, rem = np.divmod(cidx[sl].astype(np.int64), n1 * n2 * vp)  # device index (l, p, v padded)
+            p_, v_ = np.divmod(rem, vp)
+            canon = (p_ * n3 + l_) * n4 + v_                              # -> canonical flat (p, l, v)
+            c, tl, loc, val, curve = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon)
             counts[i, j], tails[i, j], cands[i, j] = c, tl, (loc, val, curve)
         choice = choose_dictionary(counts, tails, tau)
         chosen = counts[np.arange(b), choice]
         locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
         vals = [cands[i, int(choice[i])][1][: chosen[i]] for i in range(b)]
         curve = sparsity_curves([cands[i, int(choice[i])][2] for i in range(b)], tau)
+        self.last_timings = {"projection": t1 - t0, "selection": time.perf_counter() - t1, "points": b}
         return Encoded(choice, chosen, tails[np.arange(b), choice], np.concatenate(locs).astype(np.int64),
                        np.concatenate(vals).astype(np.float32), counts, tails, curve)
 
