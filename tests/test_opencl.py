@@ -4,7 +4,7 @@ import pytest
 
 from sparsebtf.backends import NumpyBackend, get_backend
 from sparsebtf.backends.opencl import OpenCLBackend, pick_device
-from sparsebtf.ensemble import import_reference_bin, random_orthonormal
+from sparsebtf.ensemble import Ensemble, import_reference_bin, random_orthonormal
 from sparsebtf.errors import BackendUnavailableError
 
 
@@ -38,18 +38,22 @@ def test_encode_and_reconstruct_match_numpy(ocl, rng):
 
 
 def test_selection_estimate_miss_falls_back_exactly(rng):
-    """A cut estimated from too few rows misses candidates; the full histogram must take over and
-    give numpy's result exactly."""
+    """Large coefficients only in the rows the estimate samples make it overestimate the count
+    above its cut (fewer than tau candidates); the full histogram must take over and give numpy's
+    result exactly."""
     be = OpenCLBackend()
-    ens = random_orthonormal(rng, 2, (4, 4, 11, 6))
-    x = rng.standard_normal((3, 4, 4, 11, 6)).astype(np.float32)
-    be.sample_stride = 10**6  # the estimate sees one row per tensor
-    e1, e2 = be.encode(x, ens, 200, 0.0), NumpyBackend().encode(x, ens, 200, 0.0)
+    dims = (4, 4, 11, 6)
+    eye = Ensemble(tuple(np.eye(n, dtype=np.float32)[None] for n in dims))  # projection = identity
+    x = rng.standard_normal((3,) + dims).astype(np.float32)
+    x[:, 0, 0] *= 100.0  # device rows (light, texel 0): every 16th row holds all the large values
+    be.sample_stride = 16
+    e1, e2 = be.encode(x, eye, 200, 0.0), NumpyBackend().encode(x, eye, 200, 0.0)
     assert be.selection_fallbacks == 1
     assert np.array_equal(e1.all_counts, e2.all_counts) and np.array_equal(e1.locations, e2.locations)
     np.testing.assert_allclose(e1.all_tails, e2.all_tails, rtol=1e-5)
-    be.sample_stride = 1  # an exact histogram as the estimate: no fallback
-    assert np.array_equal(be.encode(x, ens, 200, 0.0).locations, e2.locations) and be.selection_fallbacks == 1
+    x = rng.standard_normal((3,) + dims).astype(np.float32)  # no structure: the estimate holds
+    assert np.array_equal(be.encode(x, eye, 200, 0.0).locations, NumpyBackend().encode(x, eye, 200, 0.0).locations)
+    assert be.selection_fallbacks == 1
     be.close()
 
 
