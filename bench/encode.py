@@ -64,6 +64,7 @@ def main() -> None:
         fn()  # warm-up: compilation, buffers, page faults
     for _ in range(a.repeats):
         for name, fn in stages.items():
+            time.sleep(0.5)  # PoCL's worker threads spin for a while after a kernel; let them settle
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)

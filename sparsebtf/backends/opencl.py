@@ -81,6 +81,7 @@ class OpenCLBackend:
         # decode inputs kept on the device while their host objects live (one upload per patch set)
         self._coeff_bufs: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
         self._ens_bufs: dict[int, tuple] = {}
+        self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
         tile = os.environ.get("SPARSEBTF_OPENCL_TILE", "6x16" if self.cpu else "4x16")
         try:
             self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
@@ -191,10 +192,15 @@ class OpenCLBackend:
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float32)
         s, tsize = self._project_device(x, ens)
-        n1, n2, n3, n4 = x.shape[1:]
-        dev = np.empty((x.shape[0], ens.k, n3, n1 * n2, tsize // (n3 * n1 * n2)), np.float32)
+        b, n1, n2, n3, n4 = x.shape
+        vp = tsize // (n3 * n1 * n2)
+        shape = (b, ens.k, n3, n1 * n2, vp)
+        size = int(np.prod(shape))
+        if self._host is None or self._host.size < size:  # kept for the next call: fresh pages are slow
+            self._host = np.empty(size, np.float32)
+        dev = self._host[:size].reshape(shape)
         cl.enqueue_copy(self.queue, dev, s)
-        return self._to_canonical(dev, x.shape[1:])
+        return np.moveaxis(dev[..., :n4], -2, -3).reshape(b, ens.k, n1, n2, n3, n4)  # a view, no copy
 
     def _histogram(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], stride: int) -> np.ndarray:
         """(nt, NB) bucket counts of every ``stride``-th row of each tensor."""
