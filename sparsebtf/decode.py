@@ -7,6 +7,8 @@ with per-image normalisation the mix runs over decoded sample pairs instead, whi
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .archive import CHANNELS, Archive
@@ -26,6 +28,7 @@ class Decoder:
         self.name = str(self.archive.path)
         self._norm = self.archive.normalisation()
         self._prepared: dict[tuple[str, bytes], PatchCoefficients] = {}
+        self._lock = threading.Lock()
 
     # -- whole patches --------------------------------------------------------------------------
     def patches(self, patch_ids: np.ndarray) -> np.ndarray:
@@ -145,15 +148,17 @@ class Decoder:
         """One channel's coefficients of these patches laid out for decoding, built once (and kept
         for the last few patch sets, so a sequence of images pays the unpacking once)."""
         key = (c, np.asarray(ids, np.int64).tobytes())
-        hit = self._prepared.get(key)
+        with self._lock:  # one decoder may serve concurrent requests (the service's threads)
+            hit = self._prepared.get(key)
         if hit is None:
             a = self.archive
             d, cnt, loc, val = a.coefficients(c, ids)
             l1, l2, l3, l4 = np.unravel_index(loc, a.dims)
             hit = PatchCoefficients(d, np.concatenate([[0], np.cumsum(cnt)]), l1 * a.dims[1] + l2, l3, l4, val)
-            if len(self._prepared) >= 8:
-                self._prepared.pop(next(iter(self._prepared)))
-            self._prepared[key] = hit
+            with self._lock:
+                if len(self._prepared) >= 8:
+                    self._prepared.pop(next(iter(self._prepared)))
+                self._prepared[key] = hit
         return hit
 
     def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:

@@ -188,3 +188,17 @@ def test_subset_is_bit_identical_and_smaller(tmp_path, ens):
         sub.angular_image(0, 0)
     with pytest.raises(ParameterError, match="not in this subset"):
         sub.angular_image(2, vi, (0, 10, 3, 3))
+
+
+def test_one_decoder_serves_concurrent_threads(tmp_path, tiny_source, ens):
+    """The service shares a decoder between request threads: results equal sequential decoding."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    compress(st, tmp_path / "c.sbtf", ens, Params.make(tau=(25, 5, 5)), NumpyBackend())
+    jobs = [(li, vi, (x, 0, 4, 4)) for li in range(0, 11, 2) for vi in range(6) for x in (0, 4)]
+    want = [Decoder(tmp_path / "c.sbtf").angular_image(*j) for j in jobs]
+    shared = Decoder(tmp_path / "c.sbtf")
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda j: shared.angular_image(*j), jobs))
+    assert all(np.array_equal(a, b) for a, b in zip(got, want))
