@@ -82,6 +82,7 @@ class OpenCLBackend:
         self._coeff_bufs: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
         self._ens_bufs: dict[int, tuple] = {}
         self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
+        self._staging: np.ndarray | None = None  # padded data points on their way to the device
         tile = os.environ.get("SPARSEBTF_OPENCL_TILE", "6x16" if self.cpu else "4x16")
         try:
             self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
@@ -143,9 +144,11 @@ class OpenCLBackend:
     def _upload_points(self, x: np.ndarray) -> "cl.Buffer":
         """Data points (b, n1, n2, n3, n4) to the device, view axis zero-padded to a multiple of 32."""
         b, n1, n2, n3, n4 = x.shape
-        xp = np.zeros((b, n1 * n2, n3, -(-n4 // 32) * 32), np.float32)
-        xp[..., :n4] = x.reshape(b, n1 * n2, n3, n4)
-        return self._upload("x", xp)
+        shape = (b, n1 * n2, n3, -(-n4 // 32) * 32)
+        if self._staging is None or self._staging.shape != shape:  # kept: fresh pages are slow
+            self._staging = np.zeros(shape, np.float32)
+        self._staging[..., :n4] = x.reshape(b, n1 * n2, n3, n4)  # the padding columns stay zero
+        return self._upload("x", self._staging)
 
     def _pipeline(self, xb, shape: tuple[int, ...], mats: tuple[np.ndarray, ...], out, out_off: int, out_stride: int) -> None:
         """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
