@@ -109,7 +109,8 @@ class OpenCLBackend:
         if key not in self._kernels:
             if (p1, p2) not in self._programs:
                 src = "\n".join(resources.files("kernels").joinpath(f).read_text() for f in KERNEL_FILES)
-                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DNB={NB}", f"-DSHIFT={SHIFT}", f"-DTM={self.tile_rows}",
+                ab = max(d for d in (5, 4, 3, 2, 1) if p1 % d == 0 and p2 % d == 0)  # spatial register block
+                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DAB={ab}", f"-DNB={NB}", f"-DSHIFT={SHIFT}", f"-DTM={self.tile_rows}",
                         f"-DTN={self.tile_vecs}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
                 self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
