@@ -67,7 +67,7 @@ class Decoder:
         for c in CHANNELS:
             u1, u2, u3, u4 = a.ensembles[c].factors
             pc = self._prepare(c, pid)
-            k = int(pc.dictionary[0]) if len(pc.dictionary) else 0
+            k = int(pc.dictionary[0])
             l1, l2 = np.divmod(pc.cell, a.dims[1])
             w = pc.values * u1[k, y % P, l1] * u2[k, x % P, l2]
             yuv.append((u3[k][:, pc.l3] * w) @ u4[k][:, pc.l4].T)

@@ -8,12 +8,15 @@ a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
 
 with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 6x16 on CPUs,
-local size (1, 1, 1)). Selection stays on the device: a bucketed magnitude histogram per tensor
-(counts and energies, double where the device has fp64), the cut bucket found on the host from the
-2,048 bucket totals, and compaction of the candidates at or above it. The host finishes exactly on
-those few candidates with the reference rule (:func:`.numpy_backend.threshold`, with the energy
-below the cut added), so counts, locations and membership follow numpy's definition; only energy
-summation order differs.
+local size (1, 1, 1)). Selection stays on the device: a bucketed magnitude histogram of every 32nd
+row of each tensor gives a cut bucket aimed at about 2 tau candidates, and one compaction pass
+gathers the candidates at or above it and sums the squares of all the others directly (double
+where the device has fp64). Too few candidates (checked) fall back to the full histogram. The host
+finishes exactly on those few candidates with the reference rule
+(:func:`.numpy_backend.threshold`, with the energy below the cut added), so counts, locations and
+membership follow numpy's definition; only energy summation order differs. Decoding
+(:meth:`OpenCLBackend.angular`) runs ``kernels/decode.cl``. One backend object is not
+thread-safe (it reuses its buffers): use one per thread.
 
 Device: ``SPARSEBTF_OPENCL_DEVICE`` (``platform:device`` indices or a name substring), default a
 GPU if present, else the first device. A batch too large for the device is declined (numpy runs it).
@@ -231,10 +234,9 @@ class OpenCLBackend:
         vals_b, idx_b = self._buf("cv", 4 * max(room, 1)), self._buf("ci", 4 * max(room, 1))
         rest_b = self._buf("rest", acc().itemsize * nt * nchunks)
         fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
-        mk = lambda a: cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)  # noqa: E731
         self._kernel("compact", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
-                                   i32(CHUNK_ROWS), i32(vp), i32(n4), mk(cut.astype(np.uint32)),
-                                   mk(cap.astype(np.int32)), mk(base), fill, vals_b, idx_b, rest_b)
+                                   i32(CHUNK_ROWS), i32(vp), i32(n4), self._const(cut, np.uint32),
+                                   self._const(cap, np.int32), self._const(base, np.int64), fill, vals_b, idx_b, rest_b)
         got, rest = np.empty(nt, np.int32), np.empty((nt, nchunks), acc)
         cvals, cidx = np.empty(max(room, 1), np.float32), np.empty(max(room, 1), np.int32)
         for dst, src in ((got, fill), (rest, rest_b), (cvals, vals_b), (cidx, idx_b)):
@@ -326,6 +328,7 @@ class OpenCLBackend:
         return out
 
     def _const(self, arr: np.ndarray, dtype) -> "cl.Buffer":
+        """A small read-only device copy of ``arr`` (never zero-sized)."""
         a = np.ascontiguousarray(arr, dtype=dtype)
         return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a if a.size else np.zeros(1, dtype))
 
