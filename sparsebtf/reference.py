@@ -31,23 +31,19 @@ from .btf import BTFMeta
 from .ensemble import Ensemble
 from .errors import CorruptFileError, ParameterError
 
-#: How the mean/std files order the 22,801 angular images (settled by a test; see module docstring).
-ANGULAR_ORDER = "view-major"
-
-
 @dataclass
 class ReferenceChannel:
     dims: tuple[int, int, int, int]
     data: ChannelData
 
 
-def read_coeffs(path: str | Path, texture: tuple[int, int] = (400, 400), grid_order: str = "column",
-                dictionary_base: int = 0) -> ReferenceChannel:
+def read_coeffs(path: str | Path, texture: tuple[int, int] = (400, 400), grid_order: str = "column") -> ReferenceChannel:
     """One channel's coefficients, reordered to this package's conventions: patches row-major over
     the grid, each patch's coefficients in descending magnitude, flat C-order locations.
 
-    ``grid_order`` and ``dictionary_base`` default to what the release uses (module docstring);
-    the alternatives exist so a test can show they decode to incoherent images.
+    ``grid_order`` defaults to the release's column-major grid (module docstring); ``"row"``
+    exists so a test can show that the alternative decodes to incoherent images. The texture size
+    is not in the file (the release's renderer assumes 400 x 400).
     """
     path = Path(path)
     raw = path.read_bytes()
@@ -68,14 +64,12 @@ def read_coeffs(path: str | Path, texture: tuple[int, int] = (400, 400), grid_or
         raise CorruptFileError(f"{path}: coefficient {bad[0]} (byte offset {off + 8 * bad[0]}) has location "
                                f"{loc4[bad[0]].tolist()} outside {dims}")
     off += 8 * nnz
-    dic = np.frombuffer(raw, "<i2", n, off).astype(np.int64) - dictionary_base
+    dic = np.frombuffer(raw, "<i2", n, off).astype(np.int64)
     cnt = np.frombuffer(raw, "<i2", n, off + 2 * n).astype(np.int64)
     vals = np.frombuffer(raw, "<f2", nnz, off + 4 * n).astype(np.float32)
     if (cnt < 0).any() or cnt.sum() != nnz:
         raise CorruptFileError(f"{path}: per-patch counts at byte offset {off + 2 * n} sum to {cnt.sum()}, "
                                f"but {nnz} coefficients are stored")
-    if dictionary_base:
-        dic = np.maximum(dic, 0)
     if (dic < 0).any():
         raise CorruptFileError(f"{path}: patch {int(np.argmax(dic < 0))} names a negative dictionary index")
     flat = np.ravel_multi_index(tuple(loc4.T), dims)
@@ -91,12 +85,12 @@ def read_coeffs(path: str | Path, texture: tuple[int, int] = (400, 400), grid_or
 
 
 def read_mean_std(path: str | Path, n_light: int = 151, n_view: int = 151) -> np.ndarray:
-    """(2, L, V) mean and std of one channel, reordered to (light, view)."""
+    """(2, L, V) mean and std per angular image (one pair for all three channels), from the
+    file's view-major order (index v * L + l) to (light, view)."""
     v = np.fromfile(path, "<f8")
     if v.size != 2 * n_light * n_view:
         raise CorruptFileError(f"{path}: {v.size} values, expected {2 * n_light * n_view}")
-    v = v.reshape(2, n_view, n_light).transpose(0, 2, 1) if ANGULAR_ORDER == "view-major" else v.reshape(2, n_light, n_view)
-    return v
+    return v.reshape(2, n_view, n_light).transpose(0, 2, 1)
 
 
 def import_encoded(coeffs: dict[str, str | Path], mean_std: str | Path, ensembles: dict[str, Ensemble],
