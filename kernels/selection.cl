@@ -88,3 +88,95 @@ __kernel void compact(__global const float *S, const int rows, const int chunk, 
     }
     rest[(long)t * nchunks + c] = e;
 }
+
+/* (|a|, ia) sorts before (|b|, ib): larger magnitude first, then lower index - the reference's order.
+ * Non-negative floats order as their bit patterns. */
+static inline int before(const float a, const int ia, const float b, const int ib)
+{
+    const uint ma = as_uint(a) & 0x7fffffffu, mb = as_uint(b) & 0x7fffffffu;
+    return ma > mb || (ma == mb && ia < ib);
+}
+
+/* The exact finish of tensor t on its candidates (slots base[t] .. base[t] + got[t]): device
+ * indices (light, texel, view padded) become canonical flat indices (texel, light, view), the
+ * candidates are merge-sorted into the reference order (in place, `sv`/`si` as scratch), and
+ * curve[t][c] = rest + (sum of squares of sorted candidates c.. m-1, summed from the end) is the
+ * discarded energy at every count c <= tau, where m = min(got, tau) and rest holds the energy
+ * below the cut plus that of candidates past tau - all direct sums, never total minus kept.
+ * count[t] is the smallest c with curve <= eps_sum (m if none); a tensor whose whole energy is
+ * within eps_sum (or tau = 0) keeps nothing and its curve is flat at that energy.
+ */
+__kernel void finish(__global float *vals, __global int *idx, __global const long *base, __global const int *got,
+                     __global const acc_t *rest_parts, const int nchunks, __global float *sv, __global int *si,
+                     const int tau, const acc_t eps_sum, const int PP, const int VP_, const int n3, const int n4,
+                     __global int *count, __global acc_t *tail, __global acc_t *curve)
+{
+    const int t = get_global_id(0);
+    const int m_all = got[t];
+    __global float *v = vals + base[t];
+    __global int *ix = idx + base[t];
+    __global float *tv = sv + base[t];
+    __global int *ti = si + base[t];
+    for (int i = 0; i < m_all; ++i) {
+        const int d = ix[i], l = d / (PP * VP_), rem = d - l * (PP * VP_), p = rem / VP_;
+        ix[i] = (p * n3 + l) * n4 + (rem - p * VP_);
+    }
+    __global float *av = v, *bv = tv;
+    __global int *ai = ix, *bi = ti;
+    for (int w = 1; w < m_all; w *= 2) {  /* bottom-up merge sort, ping-pong between the two arrays */
+        for (int lo = 0; lo < m_all; lo += 2 * w) {
+            const int mid = lo + w < m_all ? lo + w : m_all, hi = lo + 2 * w < m_all ? lo + 2 * w : m_all;
+            int i = lo, j = mid, k = lo;
+            while (i < mid && j < hi) {
+                if (before(av[j], ai[j], av[i], ai[i])) { bv[k] = av[j]; bi[k] = ai[j]; ++j; }
+                else { bv[k] = av[i]; bi[k] = ai[i]; ++i; }
+                ++k;
+            }
+            for (; i < mid; ++i, ++k) { bv[k] = av[i]; bi[k] = ai[i]; }
+            for (; j < hi; ++j, ++k) { bv[k] = av[j]; bi[k] = ai[j]; }
+        }
+        __global float *sf = av; av = bv; bv = sf;
+        __global int *sn = ai; ai = bi; bi = sn;
+    }
+    if (av != v)
+        for (int i = 0; i < m_all; ++i) { v[i] = av[i]; ix[i] = ai[i]; }
+    acc_t r = 0;
+    for (int c = 0; c < nchunks; ++c) r += rest_parts[(long)t * nchunks + c];
+    const int m = m_all < tau ? m_all : tau;
+    for (int i = m; i < m_all; ++i) r += (acc_t)v[i] * (acc_t)v[i];
+    __global acc_t *cv = curve + (long)t * (tau + 1);
+    acc_t s = 0;
+    cv[m] = r + s;
+    for (int c = m - 1; c >= 0; --c) { s += (acc_t)v[c] * (acc_t)v[c]; cv[c] = r + s; }
+    for (int c = m + 1; c <= tau; ++c) cv[c] = cv[m];
+    const acc_t total = cv[0];
+    int n = m;
+    if (total <= eps_sum || tau == 0) {
+        n = 0;
+        for (int c = 0; c <= tau; ++c) cv[c] = total;
+    } else {
+        for (int c = 0; c <= m; ++c) if (cv[c] <= eps_sum) { n = c; break; }
+    }
+    count[t] = n;
+    tail[t] = cv[n];
+}
+
+/* Algorithm 2's membership per data point over its K tensors, the rule of
+ * backends.base.choose_dictionary: fewest coefficients; among those the lowest discarded energy,
+ * energies within rtol of the lowest counting as equal; then the lowest index. */
+__kernel void choose(__global const int *count, __global const acc_t *tail, const int K, const acc_t rtol,
+                     __global int *choice)
+{
+    const int i = get_global_id(0);
+    int best = count[(long)i * K];
+    for (int k = 1; k < K; ++k) best = count[(long)i * K + k] < best ? count[(long)i * K + k] : best;
+    acc_t tmin = 0;
+    int first = 1;
+    for (int k = 0; k < K; ++k)
+        if (count[(long)i * K + k] == best && (first || tail[(long)i * K + k] < tmin)) { tmin = tail[(long)i * K + k]; first = 0; }
+    const acc_t lim = tmin + rtol * (tmin < 0 ? -tmin : tmin);
+    int pick = 0;
+    for (int k = K - 1; k >= 0; --k)
+        if (count[(long)i * K + k] == best && tail[(long)i * K + k] <= lim) pick = k;
+    choice[i] = pick;
+}

@@ -92,7 +92,11 @@ class Backend(Protocol):
         ...
 
 
-def choose_dictionary(counts: np.ndarray, tails: np.ndarray, tau: int, rtol: float = 1e-6) -> np.ndarray:
+#: energies within this relative distance of the lowest count as equal in the membership rule
+MEMBERSHIP_RTOL = 1e-6
+
+
+def choose_dictionary(counts: np.ndarray, tails: np.ndarray, tau: int, rtol: float = MEMBERSHIP_RTOL) -> np.ndarray:
     """The membership rule of Algorithm 2, shared by every backend so the choice is identical.
 
     Fewest coefficients wins; among equal counts (and when every dictionary hits tau) the lowest

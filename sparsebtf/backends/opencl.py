@@ -38,8 +38,7 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError
-from .base import Declined, Encoded, Mixes, PatchCoefficients, choose_dictionary
-from .numpy_backend import sparsity_curves, threshold
+from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
@@ -222,27 +221,26 @@ class OpenCLBackend:
         cl.enqueue_copy(self.queue, counts, on)
         return counts
 
-    def _compact(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray, cap: np.ndarray):
-        """Candidates at or above each tensor's cut bucket (values, device indices, how many there
-        were, each tensor's slot base) and the direct float64 energy of all the others."""
+    def _compact(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray,
+                 cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Candidates at or above each tensor's cut bucket into the device buffers ``cv`` (values)
+        and ``ci`` (device indices) from each tensor's slot base, and the direct energy of all the
+        others, per chunk, into ``rest``. Returns how many candidates each tensor had, and the bases."""
         nchunks = -(-rows // CHUNK_ROWS)
         base = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
         room = int(cap.sum())
         if room > 2**31 - 1:
             raise Declined("too many selection candidates")
         acc = np.float64 if self.fp64 else np.float32
-        vals_b, idx_b = self._buf("cv", 4 * max(room, 1)), self._buf("ci", 4 * max(room, 1))
-        rest_b = self._buf("rest", acc().itemsize * nt * nchunks)
         fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
         self._kernel("compact", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
                                    i32(CHUNK_ROWS), i32(vp), i32(n4), self._const(cut, np.uint32),
-                                   self._const(cap, np.int32), self._const(base, np.int64), fill, vals_b, idx_b, rest_b)
-        got, rest = np.empty(nt, np.int32), np.empty((nt, nchunks), acc)
-        cvals, cidx = np.empty(max(room, 1), np.float32), np.empty(max(room, 1), np.int32)
-        for dst, src in ((got, fill), (rest, rest_b), (cvals, vals_b), (cidx, idx_b)):
-            cl.enqueue_copy(self.queue, dst, src)
-        self.queue.finish()
-        return cvals, cidx, got.astype(np.int64), base, rest.astype(np.float64).sum(axis=1)
+                                   self._const(cap, np.int32), self._const(base, np.int64), fill,
+                                   self._buf("cv", 4 * max(room, 1)), self._buf("ci", 4 * max(room, 1)),
+                                   self._buf("rest", acc().itemsize * nt * nchunks))
+        got = np.empty(nt, np.int32)
+        cl.enqueue_copy(self.queue, got, fill)
+        return got.astype(np.int64), base
 
     def points_per_pass(self, dims: tuple[int, ...], k: int) -> int:
         """Data points one device pass holds: the K coefficient tensors, the input and two
@@ -280,33 +278,40 @@ class OpenCLBackend:
         want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         cut = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
         cap = np.where(cut == 0, n, np.minimum(n, 2 * est[np.arange(nt), cut] + 4096))
-        cvals, cidx, got, base, rest = self._compact(s, nt, rows, vp, n4, p, cut, cap)
+        got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
         if not ((got >= need) & (got <= cap)).all():
             self.selection_fallbacks += 1
             exact = np.cumsum(self._histogram(s, nt, rows, vp, n4, p, 1)[:, ::-1], axis=1)[:, ::-1]
             cut = np.array([int(np.flatnonzero(e >= need)[-1]) for e in exact], np.int64)
             cap = exact[np.arange(nt), cut]
-            cvals, cidx, got, base, rest = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-        eps_sum = eps * n
-        counts = np.zeros((b, ens.k), np.int64)
-        tails = np.zeros((b, ens.k))
-        cands = {}
-        for t in range(nt):
-            i, j = divmod(t, ens.k)
-            sl = slice(base[t], base[t] + got[t])
-            l_, rem = np.divmod(cidx[sl].astype(np.int64), n1 * n2 * vp)  # device index (l, p, v padded)
-            p_, v_ = np.divmod(rem, vp)
-            canon = (p_ * n3 + l_) * n4 + v_                              # -> canonical flat (p, l, v)
-            c, tl, loc, val, curve = threshold(cvals[sl], tau, eps_sum, rest=float(rest[t]), index=canon)
-            counts[i, j], tails[i, j], cands[i, j] = c, tl, (loc, val, curve)
-        choice = choose_dictionary(counts, tails, tau)
+            got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
+        # Exact finish and membership on the device; the host only slices out the chosen patches.
+        acc = np.float64 if self.fp64 else np.float32
+        room = int(base[-1] + got[-1])
+        vals_b, idx_b = self._buf("cv", 4 * max(room, 1)), self._buf("ci", 4 * max(room, 1))
+        cnt_b, tail_b = self._buf("count", 4 * nt), self._buf("tail", acc().itemsize * nt)
+        curve_b, choice_b = self._buf("curve", acc().itemsize * nt * (tau + 1)), self._buf("choice", 4 * b)
+        self._kernel("finish", *p)(
+            self.queue, (nt,), (1,) if self.cpu else None, vals_b, idx_b, self._const(base, np.int64),
+            self._const(got, np.int32), self._bufs["rest"][1], i32(-(-rows // CHUNK_ROWS)), self._buf("sv", 4 * max(room, 1)),
+            self._buf("si", 4 * max(room, 1)),
+            i32(tau), acc(eps * n), i32(n1 * n2), i32(vp), i32(n3), i32(n4), cnt_b, tail_b, curve_b)
+        self._kernel("choose", *p)(self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(ens.k),
+                                   acc(MEMBERSHIP_RTOL), choice_b)
+        counts, tails = np.empty(nt, np.int32), np.empty(nt, acc)
+        curves, choice = np.empty((nt, tau + 1), acc), np.empty(b, np.int32)
+        cvals, cidx = np.empty(max(room, 1), np.float32), np.empty(max(room, 1), np.int32)
+        for dst, src in ((counts, cnt_b), (tails, tail_b), (curves, curve_b), (choice, choice_b), (cvals, vals_b), (cidx, idx_b)):
+            cl.enqueue_copy(self.queue, dst, src)
+        self.queue.finish()
+        counts, tails = counts.reshape(b, ens.k).astype(np.int64), tails.reshape(b, ens.k).astype(np.float64)
+        chosen_t = np.arange(b) * ens.k + choice
         chosen = counts[np.arange(b), choice]
-        locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
-        vals = [cands[i, int(choice[i])][1][: chosen[i]] for i in range(b)]
-        curve = sparsity_curves([cands[i, int(choice[i])][2] for i in range(b)], tau)
+        locs = [cidx[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
+        vals = [cvals[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
         self.last_timings = {"projection": t1 - t0, "selection": time.perf_counter() - t1, "points": b}
-        return Encoded(choice, chosen, tails[np.arange(b), choice], np.concatenate(locs).astype(np.int64),
-                       np.concatenate(vals).astype(np.float32), counts, tails, curve)
+        return Encoded(choice.astype(np.int64), chosen, tails[np.arange(b), choice], np.concatenate(locs).astype(np.int64),
+                       np.concatenate(vals).astype(np.float32), counts, tails, curves[chosen_t].astype(np.float64))
 
     def reconstruct(self, dictionary, counts, locations, values, ens: Ensemble) -> np.ndarray:
         b = len(counts)
