@@ -86,7 +86,7 @@ def main() -> None:
         print(f"encode speed-up opencl vs numpy: {en / eo:.2f}x; device projection vs numpy projection: {pn / t_dev:.2f}x")
         sp = [d["selection"] / d["projection"] for d in split[1:]]
         sel = statistics.median(d["selection"] for d in split[1:])
-        print(f"opencl selection (histograms, compaction, read-back, exact finish on the host), timed inside each encode: "
+        print(f"opencl selection (histograms, compaction, exact finish and membership on the device, read-back), timed inside each encode: "
               f"{sel / a.batch * 1e3:.1f} ms/point = {statistics.median(sp):.0%} of that call's projection "
               f"(range {min(sp):.0%}-{max(sp):.0%})")
         print("(opencl 'projection' above includes reading all K coefficient tensors back and reordering them on the host)")

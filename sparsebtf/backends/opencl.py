@@ -11,10 +11,12 @@ with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, defau
 local size (1, 1, 1)). Selection stays on the device: a bucketed magnitude histogram of every 32nd
 row of each tensor gives a cut bucket aimed at about 2 tau candidates, and one compaction pass
 gathers the candidates at or above it and sums the squares of all the others directly (double
-where the device has fp64). Too few candidates (checked) fall back to the full histogram. The host
-finishes exactly on those few candidates with the reference rule
-(:func:`.numpy_backend.threshold`, with the energy below the cut added), so counts, locations and
-membership follow numpy's definition; only energy summation order differs. Decoding
+where the device has fp64). Too few candidates (checked) fall back to the full histogram. The
+``finish`` kernel then applies the reference rule (:func:`.numpy_backend.threshold`) to those few
+candidates - merge sort by magnitude then index, tails summed from the discarded end, smallest
+count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
+counts, locations and membership follow numpy's definition; only energy summation order differs.
+The host reads back the counts, tails, curves and the chosen patches' coefficients. Decoding
 (:meth:`OpenCLBackend.angular`) runs ``kernels/decode.cl``. One backend object is not
 thread-safe (it reuses its buffers): use one per thread.
 
