@@ -239,8 +239,16 @@ class Archive:
         return np.array(self.section(name))
 
     def normalisation(self) -> np.ndarray | None:
-        """(2, 3, L, V) mean and std per channel and angular image, or None."""
-        return self.section("normalisation") if "normalisation" in self.header["sections"] else None
+        """(2, 3, L, V) mean and std per channel and angular image, or None; a subset archive
+        stores only its kept (light, view) pairs, the others read as zero."""
+        if "normalisation" not in self.header["sections"]:
+            return None
+        norm = self.section("normalisation")
+        if not self.subset:
+            return norm
+        full = np.zeros(norm.shape[:2] + tuple(self.dims[2:]), np.float32)
+        full[np.ix_(range(norm.shape[0]), range(norm.shape[1]), self.subset["light_rows"], self.subset["view_rows"])] = norm
+        return full
 
     def coefficients(self, c: str, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(dictionary, counts, flat locations, float32 values) of the given patches of channel c."""

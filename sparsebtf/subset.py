@@ -8,8 +8,8 @@ A scene file (JSON)::
      "light_indices": [i, ...],                  # sampled directions by index
      "views": [[theta, phi], ...], "view_indices": [j, ...]}
 
-The subset keeps the patches covering ``rect`` and the U3/U4 rows of the listed directions and of
-their interpolation neighbours; everything is copied byte for byte, so decoding the scene's
+The subset keeps the patches covering ``rect`` and the U3/U4 rows (and any normalisation) of the
+listed directions and of their interpolation neighbours; everything is copied byte for byte, so decoding the scene's
 directions from the subset gives bit-identical results to the full archive.
 """
 from __future__ import annotations
@@ -60,8 +60,8 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
                   (f"{c}.locations", arc.raw(f"{c}.locations").reshape(-1, lb)[take].reshape(-1)),
                   (f"{c}.values", arc.raw(f"{c}.values")[take]),
                   (f"{c}.scale", arc.raw(f"{c}.scale")[ids])]
-    if arc.normalisation() is not None:
-        blobs.append(("normalisation", arc.raw("normalisation")))
+    if arc.normalisation() is not None:  # only the kept (light, view) pairs' mean and std
+        blobs.append(("normalisation", np.ascontiguousarray(arc.raw("normalisation")[:, :, lights][:, :, :, views])))
     header = {k: v for k, v in arc.header.items() if k not in ("sections", "format", "version", "channels")}
     header["subset"] = {"patch_origin": [py0, px0], "patch_grid": [py1 - py0, px1 - px0],
                         "light_rows": lights, "view_rows": views, "scene": scene}

@@ -168,14 +168,15 @@ def test_parameters_rejected():
         Params.make(preset=16, eps=float("nan"))
 
 
-def test_subset_is_bit_identical_and_smaller(tmp_path, ens):
+@pytest.mark.parametrize("normalise", [False, True])
+def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise):
     from sparsebtf.directions import ring_set
     from sparsebtf.subset import subset
     from sparsebtf.synth import SynthSource
 
     src = SynthSource("leather", (13, 17), ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=3)
     st = ingest(src, tmp_path / "st", 4)
-    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(80, 20, 20), eps=0.0), NumpyBackend())
+    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(80, 20, 20), eps=0.0, normalise=normalise), NumpyBackend())
     scene = {"rect": [5, 2, 7, 6], "interp": "gaussian", "lights": [[40, 20]], "light_indices": [2], "views": [[20, 100]]}
     subset(tmp_path / "a.sbtf", scene, tmp_path / "s.sbtf")
     full, sub = Decoder(tmp_path / "a.sbtf"), Decoder(tmp_path / "s.sbtf")
@@ -183,7 +184,11 @@ def test_subset_is_bit_identical_and_smaller(tmp_path, ens):
     assert np.array_equal(full.interpolated_image(40, 20, 20, 100, "gaussian", box), sub.interpolated_image(40, 20, 20, 100, "gaussian", box))
     vi = int(full.meta.view.weights(20, 100, "gaussian")[0][0][0])
     assert np.array_equal(full.angular_image(2, vi, box), sub.angular_image(2, vi, box))
-    assert Archive(tmp_path / "s.sbtf").storage()["total_bytes"] < 0.5 * Archive(tmp_path / "a.sbtf").storage()["total_bytes"]
+    sizes = Archive(tmp_path / "s.sbtf").storage(), Archive(tmp_path / "a.sbtf").storage()
+    assert sizes[0]["total_bytes"] < 0.5 * sizes[1]["total_bytes"]
+    if normalise:  # the kept (light, view) pairs only
+        kept = len(sub.archive.subset["light_rows"]) * len(sub.archive.subset["view_rows"])
+        assert sizes[0]["normalisation_bytes"] == 2 * 3 * kept * 4 < sizes[1]["normalisation_bytes"]
     with pytest.raises(ParameterError, match="not in this subset"):
         sub.angular_image(0, 0)
     with pytest.raises(ParameterError, match="not in this subset"):
