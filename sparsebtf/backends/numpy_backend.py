@@ -13,19 +13,23 @@ def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
                   out: np.ndarray | None = None, work: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """x (B, n1, n2, n3, n4) times the four matrices (transposed for projection) along modes 1..4.
 
-    The two short spatial modes run together as one product with kron(U1, U2) (a 100 x 100
-    matrix for 10 x 10 patches: more flops than two 10 x 10 products but one efficient GEMM
-    instead of two memory-bound ones); mode 4 is one large GEMM and mode 3 a batched GEMM.
+    Each mode is one large GEMM per data point that contracts the last axis of the current
+    layout and writes the new axis first (C = U^T M^T, a transposed operand BLAS reads in
+    place): four such rotations, modes 4, 3, 2, 1, bring the layout back to (n1, n2, n3, n4).
+    The obvious alternative, mode 3 as a batched product of 100 small 151 x 151 GEMMs, ran at
+    half its speed in some processes on the development machine; these four calls did not.
     """
-    u1, u2, u3, u4 = mats
-    b, n1, n2, n3, n4 = x.shape
-    a12 = np.kron(u1, u2)
-    a12, a3, a4 = (a12.T, u3.T, u4) if transpose else (a12, u3, u4.T)
-    w1, w2 = (None, None) if work is None else (w.reshape(b, n1 * n2, n3 * n4) for w in work)  # reused intermediates
-    t = np.matmul(a12, x.reshape(b, n1 * n2, n3 * n4), out=w1)     # modes 1 and 2
-    t = np.matmul(t.reshape(-1, n4), a4, out=None if w2 is None else w2.reshape(-1, n4))  # mode 4 (right product)
-    res = np.matmul(a3, t.reshape(b * n1 * n2, n3, n4), out=None if out is None else out.reshape(b * n1 * n2, n3, n4))
-    return res.reshape(b, n1, n2, n3, n4)
+    b, n, dtype = x.shape[0], x[0].size, np.result_type(x, *mats)
+    w1, w2 = (np.empty(n, dtype), np.empty(n, dtype)) if work is None else (w[:n] for w in work)
+    res = np.empty(x.shape, dtype) if out is None else out
+    steps = tuple(reversed(mats)) if transpose else tuple(m.T for m in reversed(mats))
+    for i in range(b):
+        src = x[i]
+        for u, dst in zip(steps, (w1, w2, w1, res[i])):
+            z = u.shape[0]
+            np.matmul(u.T, src.reshape(-1, z).T, out=dst.reshape(u.shape[1], -1))
+            src = dst
+    return res
 
 
 def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
@@ -85,12 +89,12 @@ class NumpyBackend:
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=np.float32)
         # (K, B, ...) so each dictionary's products land in place; returned as a (B, K, ...) view.
-        # The buffer (and two intermediates) is kept for the next call: fresh pages cost ~20 %.
-        shape, n = (ens.k,) + x.shape, x.size
-        if self._s is None or self._s.size < (ens.k + 2) * n:
-            self._s = np.empty((ens.k + 2) * n, np.float32)
+        # The buffer (and two one-point intermediates) is kept for the next call: fresh pages cost ~20 %.
+        shape, n, m = (ens.k,) + x.shape, x.size, x[0].size
+        if self._s is None or self._s.size < ens.k * n + 2 * m:
+            self._s = np.empty(ens.k * n + 2 * m, np.float32)
         out = self._s[: ens.k * n].reshape(shape)
-        work = (self._s[ens.k * n: (ens.k + 1) * n], self._s[(ens.k + 1) * n: (ens.k + 2) * n])
+        work = (self._s[ens.k * n: ens.k * n + m], self._s[ens.k * n + m: ens.k * n + 2 * m])
         for k in range(ens.k):
             mode_products(x, tuple(f[k] for f in ens.factors), transpose=True, out=out[k], work=work)
         return out.swapaxes(0, 1)
