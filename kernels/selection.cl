@@ -2,11 +2,14 @@
  *
  * Tensor t (of the B x K projected data points) is `rows` rows of VP floats in S, in the device
  * layout (light, patch texel, view padded to VP, a multiple of 16); columns v >= V are padding and
- * never count. The bucket of a coefficient is the top bits of its magnitude's IEEE pattern
- * (as_uint(|s|) >> SHIFT), monotone in |s|. The host picks a cut bucket from `histogram` (run on
- * every `stride`-th row for an estimate, or on all rows), `compact` gathers every coefficient at
- * or above the cut and sums the squares of all the others directly (never total minus kept), and
- * the host finishes exactly on the candidates.
+ * never count. A coefficient's key is its magnitude's IEEE pattern (as_uint(x) & 0x7fffffff),
+ * monotone in |x|. `histogram` counts, among the keys whose top bits (key >> pshift) equal the
+ * tensor's prefix, the 11-bit field (key >> sshift) & (NB - 1): level 1 (pshift 31, prefix 0)
+ * buckets every coefficient by its top 11 bits, levels 2 and 3 split one dense bucket by the next
+ * 11 and the last 9 bits. The host picks each tensor's cut key from these counts (run on every
+ * `stride`-th row for an estimate, or on all rows), `compact` gathers every coefficient whose key
+ * is at or above the cut and sums the squares of all the others directly (never total minus
+ * kept), and `finish` does the exact rule on the candidates.
  */
 #ifndef NB
 #define NB 2048
@@ -18,17 +21,23 @@ typedef double acc_t;
 typedef float acc_t;
 #endif
 
-/* Bucket counts of chunk c of tensor t over rows c*chunk, c*chunk + stride, ... */
+/* Bucket counts of chunk c of tensor t over rows c*chunk, c*chunk + stride, ...: keys with
+ * (key >> pshift) == prefix[t], counted by (key >> sshift) & (NB - 1). */
 __kernel void histogram(__global const float *S, const int rows, const int chunk, const int stride,
-                        const int VP_, const int V_, __global int *hist_n)
+                        const int VP_, const int V_, __global const uint *prefix, const uint pshift,
+                        const uint sshift, __global int *hist_n)
 {
     const int c = get_global_id(0), t = get_global_id(1), nchunks = get_global_size(0);
     __global int *hn = hist_n + ((long)t * nchunks + c) * NB;
     for (int q = 0; q < NB; ++q) hn[q] = 0;
+    const uint pre = prefix[t];
     const int r1 = (c + 1) * chunk < rows ? (c + 1) * chunk : rows;
     for (int r = c * chunk; r < r1; r += stride) {
         __global const float *s = S + ((long)t * rows + r) * VP_;
-        for (int v = 0; v < V_; ++v) hn[(as_uint(s[v]) & 0x7fffffffu) >> SHIFT] += 1;
+        for (int v = 0; v < V_; ++v) {
+            const uint key = as_uint(s[v]) & 0x7fffffffu;
+            if ((key >> pshift) == pre) hn[(key >> sshift) & (NB - 1)] += 1;
+        }
     }
 }
 
@@ -41,7 +50,7 @@ __kernel void hist_reduce(__global const int *hist_n, const int nchunks, __globa
     out_n[(long)t * NB + q] = n;
 }
 
-/* Gather every coefficient whose bucket is >= cut[t] into slots claimed with an atomic counter
+/* Gather every coefficient whose key is >= cut[t] (never 0: exact zeros are never needed) into slots claimed with an atomic counter
  * per tensor (the host orders them by magnitude, then index, so claim order does not matter;
  * slots past cap[t] are counted, not written), and write the direct sum of squares of all the
  * other coefficients of the chunk to rest[t][c]. Rows are scanned 16 columns at a time; only a
@@ -59,25 +68,23 @@ __kernel void compact(__global const float *S, const int rows, const int chunk, 
     for (int r = c * chunk; r < r1; ++r) {
         __global const float *s = S + ((long)t * rows + r) * VP_;
         for (int v0 = 0; v0 < VP_; v0 += 16) {
-            if (ct != 0) {  /* cut 0: every real coefficient is a candidate, take the scalar path */
-                const float16 x = *(__global const float16 *)(s + v0);
-                const int16 hit = ((as_uint16(x) & 0x7fffffffu) >> SHIFT) >= ct16;  /* no fabs(): a call on pip's PoCL */
-                const int8 h8 = hit.lo | hit.hi;
-                const int4 h4 = h8.lo | h8.hi;
-                const int2 h2 = h4.lo | h4.hi;
-                if ((h2.x | h2.y) == 0) {  /* no candidate in the block (padding is zero) */
-                    /* squares in acc_t lane by lane (convert_double8 is a call on pip's PoCL) */
+            const float16 x = *(__global const float16 *)(s + v0);
+            const int16 hit = (as_uint16(x) & 0x7fffffffu) >= ct16;  /* no fabs(): a call on pip's PoCL */
+            const int8 h8 = hit.lo | hit.hi;
+            const int4 h4 = h8.lo | h8.hi;
+            const int2 h2 = h4.lo | h4.hi;
+            if ((h2.x | h2.y) == 0) {  /* no candidate in the block (padding is zero) */
+                /* squares in acc_t lane by lane (convert_double8 is a call on pip's PoCL) */
 #define SQ(l) ((acc_t)x.s##l * (acc_t)x.s##l)
-                    e += ((SQ(0) + SQ(1)) + (SQ(2) + SQ(3))) + ((SQ(4) + SQ(5)) + (SQ(6) + SQ(7)))
-                       + ((SQ(8) + SQ(9)) + (SQ(a) + SQ(b))) + ((SQ(c) + SQ(d)) + (SQ(e) + SQ(f)));
+                e += ((SQ(0) + SQ(1)) + (SQ(2) + SQ(3))) + ((SQ(4) + SQ(5)) + (SQ(6) + SQ(7)))
+                   + ((SQ(8) + SQ(9)) + (SQ(a) + SQ(b))) + ((SQ(c) + SQ(d)) + (SQ(e) + SQ(f)));
 #undef SQ
-                    continue;
-                }
+                continue;
             }
             const int vend = V_ - v0 < 16 ? V_ - v0 : 16;
             for (int j = 0; j < vend; ++j) {
                 const float xv = s[v0 + j];
-                if (((as_uint(xv) & 0x7fffffffu) >> SHIFT) >= ct) {
+                if ((as_uint(xv) & 0x7fffffffu) >= ct) {
                     const int slot = atomic_inc(&fill[t]);
                     if (slot < cap[t]) { vals[base[t] + slot] = xv; idx[base[t] + slot] = r * VP_ + v0 + j; }
                 } else {

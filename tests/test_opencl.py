@@ -57,6 +57,67 @@ def test_selection_estimate_miss_falls_back_exactly(rng):
     be.close()
 
 
+def _identity(dims, k=1):
+    """K identity dictionaries: the projection is exact in both backends, so selection sees
+    bit-identical coefficients."""
+    return Ensemble(tuple(np.repeat(np.eye(n, dtype=np.float32)[None], k, axis=0) for n in dims))
+
+
+def _agree(be, x, ens, tau, eps):
+    e1, e2 = be.encode(x, ens, tau, eps), NumpyBackend().encode(x, ens, tau, eps)
+    assert np.array_equal(e1.all_counts, e2.all_counts) and np.array_equal(e1.dictionary, e2.dictionary)
+    assert np.array_equal(e1.locations, e2.locations) and np.array_equal(e1.values, e2.values)
+    np.testing.assert_allclose(e1.all_tails, e2.all_tails, rtol=1e-9, atol=1e-300)
+    np.testing.assert_allclose(e1.curve, e2.curve, rtol=1e-9, atol=1e-300)
+    return e1
+
+
+def test_selection_splits_dense_buckets_by_levels(rng):
+    """Thousands of magnitudes in one top-level bucket (1.0 .. 1.0002, in exact ties of 64 steps)
+    exceed the candidate allowance: levels 2 and 3 must split the bucket and the result must be
+    numpy's exactly (order by magnitude, then lower index among the ties)."""
+    be = OpenCLBackend()
+    be.candidate_slack = 0  # allowance 2 tau: the dense bucket cannot be taken whole
+    dims = (2, 3, 20, 40)
+    x = (1.0 + rng.integers(0, 64, (2,) + dims) * 2.0**-20).astype(np.float32)
+    x *= rng.choice(np.array([-1.0, 1.0], np.float32), x.shape)
+    x[1, 0, 0, :2] = 5.0  # a few large ones in the second point
+    before = list(be.selection_levels)
+    e = _agree(be, x, _identity(dims, 2), 100, 0.0)
+    assert be.selection_fallbacks == 1
+    assert be.selection_levels[1] > before[1] and be.selection_levels[2] > before[2]
+    assert (e.counts == 100).all()
+    be.close()
+
+
+@pytest.mark.parametrize("case", ["zeros", "sparse", "range", "denormal", "ties"])
+def test_selection_on_extreme_coefficients(rng, case):
+    """Stiff and extreme coefficient tensors, exact through the identity dictionaries: all zero,
+    fewer non-zeros than tau, 60 orders of magnitude, denormals, one value everywhere."""
+    be = OpenCLBackend()
+    dims = (2, 2, 16, 24)
+    x = rng.standard_normal((3,) + dims).astype(np.float32)
+    if case == "zeros":
+        x[:] = 0.0
+    elif case == "sparse":
+        x[:] = 0.0
+        x.reshape(3, -1)[:, rng.choice(x[0].size, 40, replace=False)] = 1.5
+    elif case == "range":
+        x *= (10.0 ** rng.uniform(-30, 30, x.shape)).astype(np.float32)
+    elif case == "denormal":
+        x *= np.float32(1e-40)  # below float32's smallest normal (1.2e-38)
+        x[0, 0, 0, 0, :3] = 1e-3
+    else:
+        x[:] = 0.25
+    for tau, eps in ((100, 0.0), (100, 1e-6), (1536, 0.0)):
+        e = _agree(be, x, _identity(dims, 2), tau, eps)
+        if case == "zeros":
+            assert (e.counts == 0).all()
+        if case == "sparse" and eps == 0.0:
+            assert (e.counts == 40).all()  # the zeros are never kept
+    be.close()
+
+
 def test_batch_split_to_device_memory(rng):
     """A batch larger than the memory budget runs as sub-batches with the same result."""
     be = OpenCLBackend()

@@ -8,10 +8,12 @@ a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
 
 with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 6x16 on CPUs,
-local size (1, 1, 1)). Selection stays on the device: a bucketed magnitude histogram of every 32nd
-row of each tensor gives a cut bucket aimed at about 2 tau candidates, and one compaction pass
-gathers the candidates at or above it and sums the squares of all the others directly (double
-where the device has fp64). Too few candidates (checked) fall back to the full histogram. The
+local size (1, 1, 1)). Selection stays on the device: a histogram of the top 11 bits of the
+magnitudes of every 32nd row of each tensor gives a cut aimed at about 2 tau candidates, and one
+compaction pass gathers the candidates at or above it and sums the squares of all the others
+directly (double where the device has fp64). Too few candidates or more than 2 tau + 4096
+(checked) fall back to exact cuts from full histograms, where a cut bucket holding too many is
+split by a second level (the next 11 bits) and a third (the last 9: exact). The
 ``finish`` kernel then applies the reference rule (:func:`.numpy_backend.threshold`) to those few
 candidates - merge sort by magnitude then index, tails summed from the discarded end, smallest
 count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
@@ -43,6 +45,7 @@ from ..errors import BackendUnavailableError
 from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
+LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
 
@@ -98,6 +101,9 @@ class OpenCLBackend:
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
         self.sample_stride, self.selection_fallbacks = 32, 0
+        # Candidates per tensor the finish may sort: 2 tau + candidate_slack; a cut bucket holding
+        # more is split by the next histogram level (selection_levels counts the passes per level).
+        self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
         self.last_timings: dict = {}  # seconds of the last encode pass: projection, selection (incl. host finish)
         self.memory_budget = int(os.environ.get("SPARSEBTF_OPENCL_MEMORY", self.device.global_mem_size // 2))
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
@@ -210,18 +216,46 @@ class OpenCLBackend:
         cl.enqueue_copy(self.queue, dev, s)
         return np.moveaxis(dev[..., :n4], -2, -3).reshape(b, ens.k, n1, n2, n3, n4)  # a view, no copy
 
-    def _histogram(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], stride: int) -> np.ndarray:
-        """(nt, NB) bucket counts of every ``stride``-th row of each tensor."""
+    def _histogram(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], stride: int,
+                   prefix: np.ndarray, pshift: int, sshift: int) -> np.ndarray:
+        """(nt, NB) counts, per tensor, of the keys with ``key >> pshift == prefix[t]`` by the
+        11-bit field at ``sshift``, over every ``stride``-th row (see ``kernels/selection.cl``)."""
         chunk = CHUNK_ROWS if stride == 1 else rows  # an estimate: one work-item per tensor
         nchunks = -(-rows // chunk)
         hn = self._buf("hn", 4 * nt * nchunks * NB)
         self._kernel("histogram", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
-                                     i32(chunk), i32(stride), i32(vp), i32(n4), hn)
+                                     i32(chunk), i32(stride), i32(vp), i32(n4), self._const(prefix, np.uint32),
+                                     np.uint32(pshift), np.uint32(sshift), hn)
         on = self._buf("on", 8 * nt * NB)
         self._kernel("hist_reduce", *p)(self.queue, (NB, nt), None, hn, i32(nchunks), on)
         counts = np.empty((nt, NB), np.int64)
         cl.enqueue_copy(self.queue, counts, on)
         return counts
+
+    def _exact_cuts(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], need: int,
+                    allowance: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per tensor the largest cut key with at least ``need`` coefficients at or above it, and
+        how many those are, from full histograms: a cut bucket that would give more than
+        ``allowance`` candidates is split by the next 11 key bits, then by the last 9 (exact:
+        only coefficients tied with the cut's magnitude can then exceed the allowance)."""
+        prefix, above = np.zeros(nt, np.int64), np.zeros(nt, np.int64)
+        cut, cap, todo = np.zeros(nt, np.int64), np.zeros(nt, np.int64), np.ones(nt, bool)
+        pshift = 31  # level 1: every key (magnitudes have bit 31 clear)
+        for level, sshift in enumerate(LEVEL_SHIFTS):
+            self.selection_levels[level] += 1
+            h = self._histogram(s, nt, rows, vp, n4, p, 1, prefix, pshift, sshift)
+            at_or_above = above[:, None] + np.cumsum(h[:, ::-1], axis=1)[:, ::-1]
+            for t in np.flatnonzero(todo):
+                q = int(np.flatnonzero(at_or_above[t] >= need)[-1])  # exists: level totals are >= need
+                if at_or_above[t, q] <= allowance or sshift == 0:
+                    cut[t], cap[t], todo[t] = (prefix[t] << pshift) | (q << sshift), at_or_above[t, q], False
+                else:  # too many in bucket q: split it at the next level
+                    above[t] = at_or_above[t, q] - h[t, q]
+                    prefix[t] = (prefix[t] << (pshift - sshift)) | q
+            if not todo.any():
+                break
+            pshift = sshift
+        return np.maximum(cut, 1), cap  # key 0 (exact zeros) is never a candidate
 
     def _compact(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray,
                  cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -273,19 +307,20 @@ class OpenCLBackend:
         vp = tsize // (n3 * n1 * n2)
         nt, rows, p = b * ens.k, tsize // vp, (n1, n2)
         need = min(max(tau, 1), n)
+        allowance = min(n, 2 * need + self.candidate_slack)
         # Cut from a histogram of every sample_stride-th row, aimed at about twice the tau needed;
-        # exact whenever it catches at least tau candidates, which is checked (else: the full histogram).
+        # kept when it catches at least tau candidates (or every non-zero one) and no more than the
+        # allowance, which is checked; else exact cuts from full histograms, refined by levels.
         st = self.sample_stride
-        est = np.cumsum(self._histogram(s, nt, rows, vp, n4, p, st)[:, ::-1], axis=1)[:, ::-1] * st
+        sampled = self._histogram(s, nt, rows, vp, n4, p, st, np.zeros(nt, np.int64), 31, SHIFT)
+        est = np.cumsum(sampled[:, ::-1], axis=1)[:, ::-1] * st
         want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         cut = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
-        cap = np.where(cut == 0, n, np.minimum(n, 2 * est[np.arange(nt), cut] + 4096))
+        cut, cap = np.maximum(cut << SHIFT, 1), np.full(nt, allowance, np.int64)
         got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-        if not ((got >= need) & (got <= cap)).all():
+        if not (((got >= need) | (cut == 1)) & (got <= cap)).all():
             self.selection_fallbacks += 1
-            exact = np.cumsum(self._histogram(s, nt, rows, vp, n4, p, 1)[:, ::-1], axis=1)[:, ::-1]
-            cut = np.array([int(np.flatnonzero(e >= need)[-1]) for e in exact], np.int64)
-            cap = exact[np.arange(nt), cut]
+            cut, cap = self._exact_cuts(s, nt, rows, vp, n4, p, need, allowance)
             got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
         # Exact finish and membership on the device; the host only slices out the chosen patches.
         acc = np.float64 if self.fp64 else np.float32
