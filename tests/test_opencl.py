@@ -118,14 +118,20 @@ def test_selection_on_extreme_coefficients(rng, case):
     be.close()
 
 
-def test_batch_split_to_device_memory(rng):
-    """A batch larger than the memory budget runs as sub-batches with the same result."""
+@pytest.mark.parametrize("limit", ["memory", "pass_points"])
+def test_batch_split_into_passes(rng, limit):
+    """A batch larger than the memory budget (or than pass_points) runs as passes whose uploads
+    alternate between two input slots while the previous pass computes: the same result."""
     be = OpenCLBackend()
     ens = random_orthonormal(rng, 2, (4, 4, 11, 6))
     x = rng.standard_normal((5, 4, 4, 11, 6)).astype(np.float32)
-    be.memory_budget = 2 * (2 + 3) * 4 * 11 * (16 * 32 + be.pitch_pad)  # two points: (K + 3) tensors of floats
+    if limit == "memory":
+        be.memory_budget = 2 * (2 + 4) * 4 * 11 * (16 * 32 + be.pitch_pad)  # two points: (K + 4) tensors of floats
+    else:
+        be.pass_points = 2
     assert be.points_per_pass((4, 4, 11, 6), 2) == 2
     e1, e2 = be.encode(x, ens, 30, 1e-4), NumpyBackend().encode(x, ens, 30, 1e-4)
+    assert be.last_timings["passes"] == 3 and be.last_timings["points"] == 5
     for f in ("dictionary", "counts", "locations", "all_counts"):
         assert np.array_equal(getattr(e1, f), getattr(e2, f)), f
     np.testing.assert_allclose(e1.values, e2.values, rtol=1e-4, atol=1e-6)

@@ -80,6 +80,7 @@ class OpenCLBackend:
         self.device = device or pick_device()
         self.ctx = cl.Context([self.device])
         self.queue = cl.CommandQueue(self.ctx)
+        self.transfer_queue = cl.CommandQueue(self.ctx)  # uploads, overlapping the kernels of `queue`
         self.fp64 = "cl_khr_fp64" in self.device.extensions
         self.cpu = bool(self.device.type & cl.device_type.CPU)
         self._programs: dict[tuple[int, int], "cl.Program"] = {}
@@ -87,9 +88,9 @@ class OpenCLBackend:
         self._bufs: dict[str, tuple[int, "cl.Buffer"]] = {}
         # decode inputs kept on the device while their host objects live (one upload per patch set)
         self._coeff_bufs: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
-        self._ens_bufs: dict[int, tuple] = {}
+        self._ens_bufs: dict[tuple, tuple] = {}  # (id(ensemble), tag) -> (ensemble, device copies)
         self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
-        self._staging: np.ndarray | None = None  # padded data points on their way to the device
+        self._staging: list = [None, None]  # per input slot: (point shape, padded host buffer)
         tile = os.environ.get("SPARSEBTF_OPENCL_TILE", "6x16" if self.cpu else "4x16")
         try:
             self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
@@ -98,13 +99,14 @@ class OpenCLBackend:
         if self.tile_rows < 1 or cols < 16 or cols % 16:
             raise BackendUnavailableError(f"SPARSEBTF_OPENCL_TILE={tile!r}: rows >= 1 and columns a multiple of 16")
         self.tile_vecs = cols // 16
+        self.pass_points = int(os.environ.get("SPARSEBTF_OPENCL_PASS_POINTS", "0" if self.cpu else "2"))
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
         self.sample_stride, self.selection_fallbacks = 32, 0
         # Candidates per tensor the finish may sort: 2 tau + candidate_slack; a cut bucket holding
         # more is split by the next histogram level (selection_levels counts the passes per level).
         self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
-        self.last_timings: dict = {}  # seconds of the last encode pass: projection, selection (incl. host finish)
+        self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
         self.memory_budget = int(os.environ.get("SPARSEBTF_OPENCL_MEMORY", self.device.global_mem_size // 2))
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
         self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "0" if self.cpu else "1"))
@@ -135,12 +137,6 @@ class OpenCLBackend:
             self._bufs[name] = (nbytes, cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, max(nbytes, 4)))
         return self._bufs[name][1]
 
-    def _upload(self, name: str, arr: np.ndarray) -> "cl.Buffer":
-        arr = np.ascontiguousarray(arr, dtype=np.float32)
-        buf = self._buf(name, arr.nbytes)
-        cl.enqueue_copy(self.queue, buf, arr)
-        return buf
-
     def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
         kern = self._kernel("gemm", *p)
         tiles = -(-m // self.tile_rows)
@@ -152,28 +148,51 @@ class OpenCLBackend:
              *(i64(v) for v in (*sa, *sb, *sc)), i32(mt))
 
     # -- the pipeline of four mode products ----------------------------------------------------
-    def _upload_points(self, x: np.ndarray) -> "cl.Buffer":
-        """Data points (b, n1, n2, n3, n4) to the device, view axis zero-padded to a multiple of 32."""
+    def _stage(self, x: np.ndarray, slot: int = 0) -> tuple["cl.Buffer", "cl.Event"]:
+        """Start copying data points (b, n1, n2, n3, n4), view axis zero-padded to a multiple of
+        32, to device input buffer ``slot`` on the transfer queue; returns the buffer and the
+        copy's event. Two slots let the next pass's upload overlap this pass's kernels."""
         b, n1, n2, n3, n4 = x.shape
-        shape = (b, n1 * n2, n3, -(-n4 // 32) * 32)
-        if self._staging is None or self._staging.shape != shape:  # kept: fresh pages are slow
-            self._staging = np.zeros(shape, np.float32)
-        self._staging[..., :n4] = x.reshape(b, n1 * n2, n3, n4)  # the padding columns stay zero
-        return self._upload("x", self._staging)
+        point, size = (n1 * n2, n3, -(-n4 // 32) * 32), b * n1 * n2 * n3 * (-(-n4 // 32) * 32)
+        have = self._staging[slot]
+        if have is None or have[0] != point or have[1].size < size:  # kept: fresh pages are slow
+            self._staging[slot] = have = (point, np.zeros(size, np.float32))  # padding columns stay zero
+        host = have[1][:size].reshape((b,) + point)
+        host[..., :n4] = x.reshape(b, n1 * n2, n3, n4)
+        buf = self._buf(f"x{slot}", host.nbytes)
+        return buf, cl.enqueue_copy(self.transfer_queue, buf, host, is_blocking=False)
 
-    def _pipeline(self, xb, shape: tuple[int, ...], mats: tuple[np.ndarray, ...], out, out_off: int, out_stride: int) -> None:
+    def _factors(self, ens: Ensemble, transpose: bool) -> list[tuple["cl.Buffer", ...]]:
+        """Per dictionary the device matrices (A1, A2, A3, padded A4^T) of :meth:`_pipeline`,
+        uploaded once per ensemble: no host round trip between the K dictionaries' kernels."""
+        def build() -> list[tuple["cl.Buffer", ...]]:
+            n4, vp = ens.dims[3], -(-ens.dims[3] // 32) * 32
+            out = []
+            for k in range(ens.k):
+                a1, a2, a3, a4 = (f[k].T if transpose else f[k] for f in ens.factors)
+                a4p = np.zeros((vp, vp), np.float32)
+                a4p[:n4, :n4] = a4.T  # right product: row v of X times column d = sum_v X[v] A4[d, v]
+                out.append(tuple(self._const(a, np.float32) for a in (a1, a2, a3, a4p)))
+            return out
+        return self._per_ensemble(ens, ("factors", transpose), build)
+
+    def _per_ensemble(self, ens: Ensemble, tag, build):
+        """Device copies derived from ``ens``, kept for the last 8 (ensemble, tag) pairs."""
+        key = (id(ens), tag)
+        have = self._ens_bufs.get(key)
+        if have is None or have[0] is not ens:
+            if len(self._ens_bufs) >= 8:
+                self._ens_bufs.pop(next(iter(self._ens_bufs)))
+            have = self._ens_bufs[key] = (ens, build())
+        return have[1]
+
+    def _pipeline(self, xb, shape: tuple[int, ...], mats: tuple["cl.Buffer", ...], out, out_off: int, out_stride: int) -> None:
         """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
-        A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i]); ``xb`` from
-        :meth:`_upload_points`."""
+        A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i]), ``mats`` one
+        entry of :meth:`_factors`; ``xb`` from :meth:`_stage`."""
         b, n1, n2, n3, n4 = shape
         p, vp = n1 * n2, -(-n4 // 32) * 32
-        a1, a2, a3, a4 = mats
-        a4p = np.zeros((vp, vp), np.float32)
-        a4p[:n4, :n4] = a4.T  # right product: row v of X times column d = sum_v X[v] A4[d, v]
-        a4b = self._upload("a4", a4p)
-        a3b = self._upload("a3", a3)
-        a1b = self._upload("a1", a1)
-        a2b = self._upload("a2", a2)
+        a1b, a2b, a3b, a4b = mats
         rp = p * vp + self.pitch_pad  # row pitch of the intermediates; see __init__
         t1 = self._buf("t1", 4 * b * n3 * rp)
         t2 = self._buf("t2", 4 * b * n3 * rp)
@@ -191,14 +210,15 @@ class OpenCLBackend:
         lead = dev.shape[:-3]
         return np.ascontiguousarray(np.moveaxis(dev[..., :n4], -2, -3)).reshape(*lead, n1, n2, n3, n4)
 
-    def _project_device(self, x: np.ndarray, ens: Ensemble):
+    def _project_device(self, x: np.ndarray, ens: Ensemble, staged: tuple | None = None):
+        """Enqueue the K projections of x (staged by :meth:`_stage`, else now); returns at once."""
         b = x.shape[0]
         n1, n2, n3, n4 = x.shape[1:]
         tsize = n3 * n1 * n2 * (-(-n4 // 32) * 32)
         s = self._buf("s", 4 * b * ens.k * tsize)
-        xb = self._upload_points(x)
-        for k in range(ens.k):
-            mats = (ens.factors[0][k].T, ens.factors[1][k].T, ens.factors[2][k].T, ens.factors[3][k].T)
+        xb, ready = staged if staged is not None else self._stage(x)
+        cl.enqueue_barrier(self.queue, wait_for=[ready])
+        for k, mats in enumerate(self._factors(ens, transpose=True)):
             self._pipeline(xb, x.shape, mats, s, k * tsize, ens.k * tsize)
         return s, tsize
 
@@ -279,33 +299,43 @@ class OpenCLBackend:
         return got.astype(np.int64), base
 
     def points_per_pass(self, dims: tuple[int, ...], k: int) -> int:
-        """Data points one device pass holds: the K coefficient tensors, the input and two
+        """Data points one device pass holds: the K coefficient tensors, two input slots and two
         intermediates per point (each L x P x VP floats) within ``memory_budget`` (default half
-        the device's memory; ``SPARSEBTF_OPENCL_MEMORY`` in bytes) and its largest allocation."""
+        the device's memory; ``SPARSEBTF_OPENCL_MEMORY`` in bytes) and its largest allocation,
+        and at most ``pass_points`` (``SPARSEBTF_OPENCL_PASS_POINTS``; 0 = no limit)."""
         n1, n2, n3, n4 = dims
         tensor = 4 * n3 * (n1 * n2 * (-(-n4 // 32) * 32) + self.pitch_pad)
-        by_total = self.memory_budget // ((k + 3) * tensor)
+        by_total = self.memory_budget // ((k + 4) * tensor)
         by_alloc = self.device.max_mem_alloc_size // (k * tensor)
-        return int(max(1, min(by_total, by_alloc)))
+        per = max(1, min(by_total, by_alloc))
+        return int(min(per, self.pass_points) if self.pass_points > 0 else per)
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
-        per = self.points_per_pass(x.shape[1:], ens.k)
-        if x.shape[0] <= per:
-            return self._encode_pass(x, ens, tau, eps)
-        return Encoded.concat([self._encode_pass(x[i: i + per], ens, tau, eps) for i in range(0, x.shape[0], per)])
-
-    def _encode_pass(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
+        """Encode in passes of :meth:`points_per_pass`; each pass's upload is started on the
+        transfer queue while the previous pass computes (double-buffered input)."""
         x = np.ascontiguousarray(x, dtype=np.float32)
-        b, (n1, n2, n3, n4) = x.shape[0], x.shape[1:]
-        n = n1 * n2 * n3 * n4
-        if n >= 2**31:
+        if int(np.prod(x.shape[1:])) >= 2**31:
             raise Declined("data point too large for 32-bit device indices")
-        t0 = time.perf_counter()
-        s, tsize = self._project_device(x, ens)
+        per = self.points_per_pass(x.shape[1:], ens.k)
+        passes = [x[i: i + per] for i in range(0, x.shape[0], per)]
+        staged, out = self._stage(passes[0], 0), []
+        self.last_timings = {"projection": 0.0, "selection": 0.0, "points": 0, "passes": len(passes)}
+        for j, xs in enumerate(passes):
+            t0 = time.perf_counter()
+            s, tsize = self._project_device(xs, ens, staged)
+            if j + 1 < len(passes):  # slot (j + 1) % 2 was last read by pass j - 1, which has finished
+                staged = self._stage(passes[j + 1], (j + 1) % 2)
+            out.append(self._select(xs.shape, s, tsize, ens.k, tau, eps, t0))
+        return out[0] if len(out) == 1 else Encoded.concat(out)
+
+    def _select(self, shape: tuple[int, ...], s, tsize: int, k: int, tau: int, eps: float, t0: float) -> Encoded:
+        """Algorithm 2's thresholding, finish and membership for one pass's projections ``s``."""
         self.queue.finish()
         t1 = time.perf_counter()
+        b, (n1, n2, n3, n4) = shape[0], shape[1:]
+        n = n1 * n2 * n3 * n4
         vp = tsize // (n3 * n1 * n2)
-        nt, rows, p = b * ens.k, tsize // vp, (n1, n2)
+        nt, rows, p = b * k, tsize // vp, (n1, n2)
         need = min(max(tau, 1), n)
         allowance = min(n, 2 * need + self.candidate_slack)
         # Cut from a histogram of every sample_stride-th row, aimed at about twice the tau needed;
@@ -333,7 +363,7 @@ class OpenCLBackend:
             self._const(got, np.int32), self._bufs["rest"][1], i32(-(-rows // CHUNK_ROWS)), self._buf("sv", 4 * max(room, 1)),
             self._buf("si", 4 * max(room, 1)),
             i32(tau), acc(eps * n), i32(n1 * n2), i32(vp), i32(n3), i32(n4), cnt_b, tail_b, curve_b)
-        self._kernel("choose", *p)(self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(ens.k),
+        self._kernel("choose", *p)(self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(k),
                                    acc(MEMBERSHIP_RTOL), choice_b)
         counts, tails = np.empty(nt, np.int32), np.empty(nt, acc)
         curves, choice = np.empty((nt, tau + 1), acc), np.empty(b, np.int32)
@@ -341,12 +371,14 @@ class OpenCLBackend:
         for dst, src in ((counts, cnt_b), (tails, tail_b), (curves, curve_b), (choice, choice_b), (cvals, vals_b), (cidx, idx_b)):
             cl.enqueue_copy(self.queue, dst, src)
         self.queue.finish()
-        counts, tails = counts.reshape(b, ens.k).astype(np.int64), tails.reshape(b, ens.k).astype(np.float64)
-        chosen_t = np.arange(b) * ens.k + choice
+        counts, tails = counts.reshape(b, k).astype(np.int64), tails.reshape(b, k).astype(np.float64)
+        chosen_t = np.arange(b) * k + choice
         chosen = counts[np.arange(b), choice]
         locs = [cidx[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
         vals = [cvals[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
-        self.last_timings = {"projection": t1 - t0, "selection": time.perf_counter() - t1, "points": b}
+        self.last_timings["projection"] += t1 - t0
+        self.last_timings["selection"] += time.perf_counter() - t1
+        self.last_timings["points"] += b
         return Encoded(choice.astype(np.int64), chosen, tails[np.arange(b), choice], np.concatenate(locs).astype(np.int64),
                        np.concatenate(vals).astype(np.float32), counts, tails, curves[chosen_t].astype(np.float64))
 
@@ -363,7 +395,9 @@ class OpenCLBackend:
             sel = np.flatnonzero(dictionary == k)
             ob = self._buf("r", 4 * len(sel) * n3 * n1 * n2 * vp)
             xs = dense[sel]
-            self._pipeline(self._upload_points(xs), xs.shape, tuple(f[k] for f in ens.factors), ob, 0, n3 * n1 * n2 * vp)
+            xb, ready = self._stage(xs)
+            cl.enqueue_barrier(self.queue, wait_for=[ready])
+            self._pipeline(xb, xs.shape, self._factors(ens, transpose=False)[k], ob, 0, n3 * n1 * n2 * vp)
             dev = np.empty((len(sel), n3, n1 * n2, vp), np.float32)
             cl.enqueue_copy(self.queue, dev, ob)
             out[sel] = self._to_canonical(dev, dims)
@@ -383,17 +417,12 @@ class OpenCLBackend:
             coeffs = tuple(self._const(a, t) for a, t in ((pc.dictionary, np.int32), (pc.starts, np.int32), (pc.cell, np.int32),
                                                           (pc.l3, np.int32), (pc.l4, np.int32), (pc.values, np.float32)))
             self._coeff_bufs[pc] = coeffs
-        facs = self._ens_bufs.get(id(ens))
-        if facs is None or facs[0] is not ens:
-            if len(self._ens_bufs) >= 8:
-                self._ens_bufs.pop(next(iter(self._ens_bufs)))
-            facs = (ens, *(self._const(f, np.float32) for f in ens.factors))
-            self._ens_bufs[id(ens)] = facs
+        facs = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors))
         nd, ml, mv = len(mixes.light), np.shape(mixes.light)[1], np.shape(mixes.view)[1]
         out = self._buf("angular", 4 * max(nd * n * p1 * p2, 1))
         if n and nd:
             self._kernel("angular", p1, p2)(
-                self.queue, (n, nd), (1, 1) if self.cpu else None, *facs[1:], i32(n3), i32(n4), *coeffs,
+                self.queue, (n, nd), (1, 1) if self.cpu else None, *facs, i32(n3), i32(n4), *coeffs,
                 self._const(mixes.light, np.int32), self._const(mixes.light_w, np.float32), i32(ml),
                 self._const(mixes.view, np.int32), self._const(mixes.view_w, np.float32), i32(mv), out)
         res = np.empty((nd, n, p1, p2), np.float32)
@@ -402,5 +431,6 @@ class OpenCLBackend:
         return res
 
     def close(self) -> None:
+        self.transfer_queue.finish()
         self.queue.finish()
         self._bufs.clear()
