@@ -1,12 +1,15 @@
 """SparseBTF against the PCA baseline at equal storage on the synthetic materials (sigma = e / e_PCA).
 
 Per material: synthesise (UBO2014 sampling), encode at SparseBTF(32) with per-angular-image
-normalisation using the released ensemble (trained on 18 real UBO2014 materials; read from
-../shared/reference-data, else a short training run on the material itself), and report
-sigma twice: with the ensemble's bytes charged to this material (the seed's storage formula), and
-without them (the fair figure when one ensemble serves many materials, as the released one does).
+normalisation, and report sigma twice: with the ensemble's bytes charged to this material (the
+seed's storage formula), and without them (the fair figure when one ensemble serves many
+materials, as the released one does). The ensemble is ``--ensemble released`` (trained on 18 real
+UBO2014 materials, from ../shared/reference-data) or ``trained``: Algorithm 1 (K = 8, 4 outer
+iterations) on 16 patches of another texture of the same material (seed 101, 40 x 40 texels),
+so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
+                          [--ensemble released|trained]
 """
 from __future__ import annotations
 
@@ -34,12 +37,15 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=30)
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--materials", default="fabric,leather,metal,uniform")
+    ap.add_argument("--ensemble", choices=("released", "trained"), default="released")
     a = ap.parse_args()
     ds = builtin("ubo2014")
     backend = get_backend()
-    released = (REFERENCE / "DictEnsOrth4DY.bin").exists()
+    released = a.ensemble == "released"
+    if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
+        raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
     print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, SparseBTF(32), normalised, backend {backend.name}, "
-          f"ensemble: {'released (18 real materials)' if released else 'trained on each material'}")
+          f"ensemble: {'released (18 real materials)' if released else 'trained on another texture of each material'}")
     print(f"{'material':<10}{'seed':>5}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}{'sigma*':>9}{'s':>7}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -50,8 +56,12 @@ def main() -> None:
                 if released:
                     ens = {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
                 else:
-                    pts = sample_points([st], 16, seed, normalisation_stats(st))
-                    ens = {c: train(pts[c], TrainConfig(k=8, sparsity=885, max_outer=4), backend).ensemble for c in "YUV"}
+                    other = ingest(SynthSource(m, 40, ds, ds, seed=101), Path(tmp) / f"{m}-train", 10)
+                    pts = sample_points([other], 16, 0, normalisation_stats(other))
+                    tau = dict(zip("YUV", Params.make(preset=32).tau))
+                    ens = {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2), backend).ensemble
+                           for c in "YUV"}
+                    other.close()
                 arc, _ = compress(st, Path(tmp) / f"{m}{seed}.sbtf", ens, Params.make(preset=32, normalise=True), backend)
                 r = evaluate(Decoder(arc), st)
                 rows.append((m, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))

@@ -11,9 +11,10 @@ with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, defau
 local size (1, 1, 1)). Selection stays on the device: a histogram of the top 11 bits of the
 magnitudes of every 32nd row of each tensor gives a cut aimed at about 2 tau candidates, and one
 compaction pass gathers the candidates at or above it and sums the squares of all the others
-directly (double where the device has fp64). Too few candidates or more than 2 tau + 4096
-(checked) fall back to exact cuts from full histograms, where a cut bucket holding too many is
-split by a second level (the next 11 bits) and a third (the last 9: exact). The
+directly (double where the device has fp64). Too few candidates (checked), or a sampled cut
+bucket far fuller than 2 tau + 4096, fall back to exact cuts from full histograms, where a cut
+bucket holding too many is split by a second level (the next 11 bits) and a third (the last 9:
+exact). The
 ``finish`` kernel then applies the reference rule (:func:`.numpy_backend.threshold`) to those few
 candidates - merge sort by magnitude then index, tails summed from the discarded end, smallest
 count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
@@ -103,8 +104,9 @@ class OpenCLBackend:
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
         self.sample_stride, self.selection_fallbacks = 32, 0
-        # Candidates per tensor the finish may sort: 2 tau + candidate_slack; a cut bucket holding
-        # more is split by the next histogram level (selection_levels counts the passes per level).
+        # Candidates per tensor the exact finish should sort: about 2 tau + candidate_slack; a cut
+        # bucket holding more is split by the next histogram level (selection_levels counts the
+        # full-histogram passes per level).
         self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
         self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
         self.memory_budget = int(os.environ.get("SPARSEBTF_OPENCL_MEMORY", self.device.global_mem_size // 2))
@@ -339,16 +341,21 @@ class OpenCLBackend:
         need = min(max(tau, 1), n)
         allowance = min(n, 2 * need + self.candidate_slack)
         # Cut from a histogram of every sample_stride-th row, aimed at about twice the tau needed;
-        # kept when it catches at least tau candidates (or every non-zero one) and no more than the
-        # allowance, which is checked; else exact cuts from full histograms, refined by levels.
+        # kept when it catches at least tau candidates (or every non-zero one) and no more than
+        # its room, which is checked. Else, or when the sample shows the cut bucket far fuller
+        # than the allowance, exact cuts from full histograms, refined by levels.
         st = self.sample_stride
         sampled = self._histogram(s, nt, rows, vp, n4, p, st, np.zeros(nt, np.int64), 31, SHIFT)
         est = np.cumsum(sampled[:, ::-1], axis=1)[:, ::-1] * st
         want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         cut = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
-        cut, cap = np.maximum(cut << SHIFT, 1), np.full(nt, allowance, np.int64)
-        got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-        if not (((got >= need) | (cut == 1)) & (got <= cap)).all():
+        at_cut = est[np.arange(nt), cut]
+        cut, cap = np.maximum(cut << SHIFT, 1), np.minimum(n, 2 * at_cut + self.candidate_slack)
+        ok = not (at_cut > 2 * allowance).any()
+        if ok:
+            got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
+            ok = bool((((got >= need) | (cut == 1)) & (got <= cap)).all())
+        if not ok:
             self.selection_fallbacks += 1
             cut, cap = self._exact_cuts(s, nt, rows, vp, n4, p, need, allowance)
             got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
