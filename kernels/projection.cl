@@ -66,6 +66,42 @@ __kernel void gemm(
     }
 }
 
+/* GPU-oriented variant of `gemm` (same arguments and batch rule; `mt` unused): classic
+ * local-memory tiles. A work-group of TS x TS work-items computes a TS x TS block of C, one
+ * element each; local id 0 runs along the columns so global reads and writes coalesce. Any
+ * M, N, K; launch with global size (N, M) rounded up to TS, times the batch, and local size
+ * (TS, TS, 1). On pip's PoCL CPU device it is correct but slow (the barriers); GPUs are its target.
+ */
+#ifndef TS
+#define TS 16
+#endif
+__kernel void gemm_local(
+    __global const float *A, __global const float *B, __global float *C,
+    const long oa, const long ob, const long oc,
+    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner,
+    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i,
+    const int mt)
+{
+    __local float As[TS][TS + 1], Bs[TS][TS + 1];  /* +1: no bank conflicts on the column reads */
+    const int tx = get_local_id(0), ty = get_local_id(1);
+    const int n = get_group_id(0) * TS + tx, m = get_group_id(1) * TS + ty;
+    const int i = get_global_id(2);
+    const int io = i / inner, ii = i % inner;
+    __global const float *a = A + oa + io * sa_o + ii * sa_i;
+    __global const float *b = B + ob + io * sb_o + ii * sb_i;
+    __global float *c = C + oc + io * sc_o + ii * sc_i;
+    float acc = 0.0f;
+    for (int k0 = 0; k0 < K; k0 += TS) {
+        As[ty][tx] = (m < M && k0 + tx < K) ? a[(long)m * lda + k0 + tx] : 0.0f;
+        Bs[ty][tx] = (k0 + ty < K && n < N) ? b[(long)(k0 + ty) * ldb + n] : 0.0f;
+        barrier(CLK_LOCAL_MEM_FENCE);
+#pragma unroll
+        for (int kk = 0; kk < TS; ++kk) acc = As[ty][kk] * Bs[kk][tx] + acc;
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (m < M && n < N) c[(long)m * ldc + n] = acc;
+}
+
 /* The two spatial modes of a 10 x 10 patch (or any P1 x P2), applied directly:
  * Y[a, b', v] = sum_i sum_j A1[a, i] A2[b', j] X[i, j, v] for a 16-wide block of v.
  * X and Y hold (P1 * P2) rows of ldx floats per slice; slice s is at s_o * (s / inner) + s_i * (s % inner).

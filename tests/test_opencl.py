@@ -24,6 +24,24 @@ def test_projection_matches_numpy(ocl, rng, dims, b, k):
     assert np.abs(a - r).max() <= 1e-5 * np.abs(r).max()
 
 
+def test_local_memory_gemm_variant_matches_numpy(rng):
+    """The GPU-oriented local-memory GEMM (SPARSEBTF_OPENCL_GEMM=local) gives the same projection,
+    encoding and reconstruction; run here on the CPU device, where it is correct but slow."""
+    be = OpenCLBackend()
+    be.gemm_variant = "local"
+    dims = (3, 5, 19, 21)  # no dimension a multiple of the 16 x 16 tile
+    ens = random_orthonormal(rng, 2, dims)
+    x = rng.standard_normal((3,) + dims).astype(np.float32)
+    a, r = be.project(x, ens), NumpyBackend().project(x, ens)
+    assert np.abs(a - r).max() <= 1e-5 * np.abs(r).max()
+    e1, e2 = be.encode(x, ens, 40, 1e-3), NumpyBackend().encode(x, ens, 40, 1e-3)
+    assert np.array_equal(e1.all_counts, e2.all_counts) and np.array_equal(e1.locations, e2.locations)
+    r1 = be.reconstruct(e1.dictionary, e1.counts, e1.locations, e1.values, ens)
+    r2 = NumpyBackend().reconstruct(e2.dictionary, e2.counts, e2.locations, e2.values, ens)
+    assert np.abs(r1 - r2).max() <= 1e-5 * max(1.0, np.abs(r2).max())
+    be.close()
+
+
 def test_encode_and_reconstruct_match_numpy(ocl, rng):
     ens = random_orthonormal(rng, 3, (4, 4, 11, 6))
     x = rng.standard_normal((6, 4, 4, 11, 6)).astype(np.float32)
@@ -152,9 +170,13 @@ def test_full_size_data_point(ocl, rng):
     np.testing.assert_allclose(e1.values, e2.values, rtol=1e-4)
 
 
-def test_device_selection_errors():
+def test_device_selection_errors(monkeypatch):
     with pytest.raises(BackendUnavailableError, match="matches no device"):
         pick_device("no-such-device-name")
+    monkeypatch.setenv("SPARSEBTF_OPENCL_GEMM", "fastest")
+    with pytest.raises(BackendUnavailableError, match="SPARSEBTF_OPENCL_GEMM='fastest'"):
+        OpenCLBackend()
+    monkeypatch.delenv("SPARSEBTF_OPENCL_GEMM")
     assert isinstance(OpenCLBackend(pick_device("0:0")), OpenCLBackend)
 
 

@@ -8,7 +8,7 @@ a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
 
 with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 6x16 on CPUs,
-local size (1, 1, 1)). Selection stays on the device: a histogram of the top 11 bits of the
+local size (1, 1, 1)) or, on GPUs, ``gemm_local`` (16 x 16 local-memory tiles; ``SPARSEBTF_OPENCL_GEMM``). Selection stays on the device: a histogram of the top 11 bits of the
 magnitudes of every 32nd row of each tensor gives a cut aimed at about 2 tau candidates, and one
 compaction pass gathers the candidates at or above it and sums the squares of all the others
 directly (double where the device has fp64). Too few candidates (checked), or a sampled cut
@@ -46,7 +46,8 @@ from ..errors import BackendUnavailableError
 from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
-LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
+LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)
+LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
 
@@ -100,6 +101,10 @@ class OpenCLBackend:
         if self.tile_rows < 1 or cols < 16 or cols % 16:
             raise BackendUnavailableError(f"SPARSEBTF_OPENCL_TILE={tile!r}: rows >= 1 and columns a multiple of 16")
         self.tile_vecs = cols // 16
+        # GEMM kernel: register tiles (CPUs) or local-memory tiles (GPUs); SPARSEBTF_OPENCL_GEMM overrides.
+        self.gemm_variant = os.environ.get("SPARSEBTF_OPENCL_GEMM", "register" if self.cpu else "local")
+        if self.gemm_variant not in ("register", "local"):
+            raise BackendUnavailableError(f"SPARSEBTF_OPENCL_GEMM={self.gemm_variant!r}: expected register or local")
         self.pass_points = int(os.environ.get("SPARSEBTF_OPENCL_PASS_POINTS", "0" if self.cpu else "2"))
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
@@ -125,7 +130,7 @@ class OpenCLBackend:
                 src = "\n".join(resources.files("kernels").joinpath(f).read_text() for f in KERNEL_FILES)
                 ab = max(d for d in (5, 4, 3, 2, 1) if p1 % d == 0 and p2 % d == 0)  # spatial register block
                 opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DAB={ab}", f"-DNB={NB}", f"-DSHIFT={SHIFT}", f"-DTM={self.tile_rows}",
-                        f"-DTN={self.tile_vecs}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
+                        f"-DTN={self.tile_vecs}", f"-DTS={LOCAL_TILE}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
                 self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
         return self._kernels[key]
@@ -140,14 +145,18 @@ class OpenCLBackend:
         return self._bufs[name][1]
 
     def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
-        kern = self._kernel("gemm", *p)
+        args = (a, b, c, *(i64(o) for o in offs), i32(m), i32(n), i32(k), i32(lda), i32(ldb), i32(ldc), i32(inner),
+                *(i64(v) for v in (*sa, *sb, *sc)))
+        if self.gemm_variant == "local":
+            ts = LOCAL_TILE
+            self._kernel("gemm_local", *p)(self.queue, (-(-n // ts) * ts, -(-m // ts) * ts, batch), (ts, ts, 1), *args, i32(0))
+            return
         tiles = -(-m // self.tile_rows)
         mt = min(tiles, self.row_tiles) if self.row_tiles > 0 else tiles
         if n % (16 * self.tile_vecs):
             raise Declined(f"{n} columns are not a multiple of the {16 * self.tile_vecs}-column tile")
-        kern(self.queue, (-(-tiles // mt), n // (16 * self.tile_vecs), batch), (1, 1, 1) if self.cpu else None, a, b, c,
-             *(i64(o) for o in offs), i32(m), i32(n), i32(k), i32(lda), i32(ldb), i32(ldc), i32(inner),
-             *(i64(v) for v in (*sa, *sb, *sc)), i32(mt))
+        self._kernel("gemm", *p)(self.queue, (-(-tiles // mt), n // (16 * self.tile_vecs), batch),
+                                 (1, 1, 1) if self.cpu else None, *args, i32(mt))
 
     # -- the pipeline of four mode products ----------------------------------------------------
     def _stage(self, x: np.ndarray, slot: int = 0) -> tuple["cl.Buffer", "cl.Event"]:
