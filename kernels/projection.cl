@@ -17,12 +17,15 @@
 #ifndef TN
 #define TN 1
 #endif
-__kernel void gemm(
-    __global const float *A, __global const float *B, __global float *C,
-    const long oa, const long ob, const long oc,
-    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner,
-    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i,
-    const int mt)
+/* Both GEMM variants' arguments: operands, offsets, sizes, leading dimensions, the batch rule. */
+#define GEMM_PARAMS \
+    __global const float *A, __global const float *B, __global float *C, \
+    const long oa, const long ob, const long oc, \
+    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner, \
+    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i, \
+    const int mt
+
+__kernel void gemm(GEMM_PARAMS)
 {
     const int n0 = get_global_id(1) * (16 * TN);
     const int i = get_global_id(2);
@@ -75,12 +78,7 @@ __kernel void gemm(
 #ifndef TS
 #define TS 16
 #endif
-__kernel void gemm_local(
-    __global const float *A, __global const float *B, __global float *C,
-    const long oa, const long ob, const long oc,
-    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner,
-    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i,
-    const int mt)
+__kernel void gemm_local(GEMM_PARAMS)
 {
     __local float As[TS][TS + 1], Bs[TS][TS + 1];  /* +1: no bank conflicts on the column reads */
     const int tx = get_local_id(0), ty = get_local_id(1);
