@@ -4,7 +4,8 @@
 The archive's coefficients are random (decoding cost does not depend on their values), so no
 22 GB BTF is needed. Prints medians of one sampled angular image, one interpolated (gaussian, 3 x 3
 directions) image, a batch of 16 interpolated images, a crop and one texel's full table, numpy and
-OpenCL side by side (ratio = numpy / OpenCL time), and the full decode of one data point per backend.
+OpenCL side by side (ratio = numpy / OpenCL time), and per backend a data point's reconstruction
+(one channel) and full decode (three channels to RGB) beside its projection on K = 8 dictionaries.
 
     python bench/decode.py [--repeats 5]
 """
@@ -69,9 +70,18 @@ def main() -> None:
             ratio = f"{ts[0] / ts[1]:>8.2f}" if len(ts) > 1 else ""
             print(f"{name:<52}" + "".join(f"{t * 1e3:>12.1f}" for t in ts) + ratio)
         ids = np.arange(4)
+        y = chans["Y"]
+        x = rng.random((4,) + dims, dtype=np.float32)
+        print(f"{'per data point, 4 at a time':<52}{'ms':>12}{'vs proj.':>10}")
         for d in decoders:
-            t = median_time(lambda: d.patches(ids), max(1, a.repeats // 2)) / 4
-            print(f"{'full decode of one data point (3 ch), ' + d.backend.name:<52}{t * 1e3:>12.1f}")
+            be, reps = d.backend, max(1, a.repeats // 2)
+            tp = median_time(lambda: be.project(x, ens["Y"]), reps) / 4
+            tr = median_time(lambda: be.reconstruct(y.dictionary[:4], y.counts[:4], y.locations[: 4 * 885],
+                                                    y.values[: 4 * 885], ens["Y"]), reps) / 4
+            tf = median_time(lambda: d.patches(ids), reps) / 4
+            for name, t in ((f"projection, Y, K = 8, {be.name}", tp), (f"reconstruction, Y (tau 885), {be.name}", tr),
+                            (f"full decode, 3 channels to RGB, {be.name}", tf)):
+                print(f"{name:<52}{t * 1e3:>12.1f}{t / tp:>10.2f}")
 
 
 if __name__ == "__main__":

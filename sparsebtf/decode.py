@@ -39,9 +39,14 @@ class Decoder:
         for ci, c in enumerate(CHANNELS):
             d, cnt, loc, val = a.coefficients(c, patch_ids)
             yuv[ci] = self.backend.reconstruct(d, cnt, loc, val, a.ensembles[c])
-        if self._norm is not None:
-            yuv = yuv * self._norm[1][:, None, None, None] + self._norm[0][:, None, None, None]
-        return np.moveaxis(np.tensordot(YUV_TO_RGB.astype(np.float32), yuv, axes=([1], [0])), 0, 1)
+        if self._norm is not None:  # in place: the batch's arrays are large
+            yuv *= self._norm[1][:, None, None, None]
+            yuv += self._norm[0][:, None, None, None]
+        # One (3 x 3)(3 x m) product per patch straight into (n, 3, ...): no transposed copy.
+        n = len(patch_ids)
+        rgb = np.empty((n, 3) + a.dims, np.float32)
+        np.matmul(YUV_TO_RGB.astype(np.float32), yuv.reshape(3, n, -1).transpose(1, 0, 2), out=rgb.reshape(n, 3, -1))
+        return rgb
 
     def _patch_ids(self, y0: int, y1: int, x0: int, x1: int) -> tuple[np.ndarray, int, int, int, int]:
         P, cols = self.archive.patch, self.archive.cols

@@ -164,12 +164,21 @@ class OpenCLBackend:
         32, to device input buffer ``slot`` on the transfer queue; returns the buffer and the
         copy's event. Two slots let the next pass's upload overlap this pass's kernels."""
         b, n1, n2, n3, n4 = x.shape
-        point, size = (n1 * n2, n3, -(-n4 // 32) * 32), b * n1 * n2 * n3 * (-(-n4 // 32) * 32)
+        host = self._staging_host(b, (n1, n2, n3, n4), slot)
+        host[..., :n4] = x.reshape(b, n1 * n2, n3, n4)
+        return self._send(host, slot)
+
+    def _staging_host(self, b: int, dims: tuple[int, ...], slot: int) -> np.ndarray:
+        """Host buffer (b, n1 n2, n3, VP) of input slot ``slot``; its padding columns stay zero."""
+        n1, n2, n3, n4 = dims
+        point = (n1 * n2, n3, -(-n4 // 32) * 32)
+        size = b * int(np.prod(point))
         have = self._staging[slot]
         if have is None or have[0] != point or have[1].size < size:  # kept: fresh pages are slow
-            self._staging[slot] = have = (point, np.zeros(size, np.float32))  # padding columns stay zero
-        host = have[1][:size].reshape((b,) + point)
-        host[..., :n4] = x.reshape(b, n1 * n2, n3, n4)
+            self._staging[slot] = have = (point, np.zeros(size, np.float32))
+        return have[1][:size].reshape((b,) + point)
+
+    def _send(self, host: np.ndarray, slot: int) -> tuple["cl.Buffer", "cl.Event"]:
         buf = self._buf(f"x{slot}", host.nbytes)
         return buf, cl.enqueue_copy(self.transfer_queue, buf, host, is_blocking=False)
 
@@ -214,12 +223,6 @@ class OpenCLBackend:
         spatial = self._kernel("spatial", n1, n2)
         spatial(self.queue, (vp // 16, b * n3), (1, 1) if self.cpu else None, t2, out, a1b, a2b, i32(vp), i32(vp),
                 i32(n3), i64(sl), i64(rp), i64(out_stride), i64(p * vp), i64(out_off))
-
-    def _to_canonical(self, dev: np.ndarray, dims: tuple[int, ...]) -> np.ndarray:
-        """(..., L, P, VP) device layout -> (..., n1, n2, L, V)."""
-        n1, n2, n3, n4 = dims
-        lead = dev.shape[:-3]
-        return np.ascontiguousarray(np.moveaxis(dev[..., :n4], -2, -3)).reshape(*lead, n1, n2, n3, n4)
 
     def _project_device(self, x: np.ndarray, ens: Ensemble, staged: tuple | None = None):
         """Enqueue the K projections of x (staged by :meth:`_stage`, else now); returns at once."""
@@ -400,24 +403,29 @@ class OpenCLBackend:
 
     def reconstruct(self, dictionary, counts, locations, values, ens: Ensemble) -> np.ndarray:
         b = len(counts)
-        dims = ens.dims
-        n1, n2, n3, n4 = dims
-        vp = -(-n4 // 32) * 32
-        dense = np.zeros((b, int(np.prod(dims))), np.float32)
-        dense[np.repeat(np.arange(b), counts), locations] = values
-        dense = dense.reshape((b,) + dims)
-        out = np.empty_like(dense)
+        n1, n2, n3, n4 = dims = ens.dims
+        p, vp = n1 * n2, -(-n4 // 32) * 32
+        out = np.empty((b, p, n3, n4), np.float32)
+        point = np.repeat(np.arange(b), counts)
+        # canonical flat index (texel, light, view) -> the padded input layout, same axis order
+        loc = np.asarray(locations, np.int64)
+        padded = (loc // n4) * vp + loc % n4
         for k in np.unique(dictionary):
             sel = np.flatnonzero(dictionary == k)
-            ob = self._buf("r", 4 * len(sel) * n3 * n1 * n2 * vp)
-            xs = dense[sel]
-            xb, ready = self._stage(xs)
+            host = self._staging_host(len(sel), dims, 0)
+            host.fill(0.0)  # the coefficients scatter straight into the zeroed staging buffer
+            rank = np.full(b, -1)
+            rank[sel] = np.arange(len(sel))
+            mine = rank[point] >= 0
+            host.reshape(len(sel), -1)[rank[point[mine]], padded[mine]] = values[mine]
+            xb, ready = self._send(host, 0)
             cl.enqueue_barrier(self.queue, wait_for=[ready])
-            self._pipeline(xb, xs.shape, self._factors(ens, transpose=False)[k], ob, 0, n3 * n1 * n2 * vp)
-            dev = np.empty((len(sel), n3, n1 * n2, vp), np.float32)
+            ob = self._buf("r", 4 * len(sel) * n3 * p * vp)
+            self._pipeline(xb, (len(sel),) + dims, self._factors(ens, transpose=False)[k], ob, 0, n3 * p * vp)
+            dev = np.empty((len(sel), n3, p, vp), np.float32)
             cl.enqueue_copy(self.queue, dev, ob)
-            out[sel] = self._to_canonical(dev, dims)
-        return out
+            out[sel] = np.moveaxis(dev[..., :n4], 1, 2)  # (l, p, v) -> (p, l, v): one copy
+        return out.reshape((b,) + dims)
 
     def _const(self, arr: np.ndarray, dtype) -> "cl.Buffer":
         """A small read-only device copy of ``arr`` (never zero-sized)."""
