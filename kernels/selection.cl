@@ -50,8 +50,8 @@ __kernel void hist_reduce(__global const int *hist_n, const int nchunks, __globa
     out_n[(long)t * NB + q] = n;
 }
 
-/* Gather every coefficient whose key is >= cut[t] (never 0: exact zeros are never needed) into slots claimed with an atomic counter
- * per tensor (the host orders them by magnitude, then index, so claim order does not matter;
+/* Gather every coefficient whose key is >= cut[t] (never 0: exact zeros are never needed) into
+ * slots claimed with an atomic counter per tensor (the host orders them by magnitude, then index, so claim order does not matter;
  * slots past cap[t] are counted, not written), and write the direct sum of squares of all the
  * other coefficients of the chunk to rest[t][c]. Rows are scanned 16 columns at a time; only a
  * block holding a candidate (rare: tau of millions) takes the scalar path.

@@ -8,7 +8,8 @@ a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
 
 with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 6x16 on CPUs,
-local size (1, 1, 1)) or, on GPUs, ``gemm_local`` (16 x 16 local-memory tiles; ``SPARSEBTF_OPENCL_GEMM``). Selection stays on the device: a histogram of the top 11 bits of the
+local size (1, 1, 1)) or, the GPU default, ``gemm_local`` (16 x 16 local-memory tiles;
+``SPARSEBTF_OPENCL_GEMM`` chooses). Selection stays on the device: a histogram of the top 11 bits of the
 magnitudes of every 32nd row of each tensor gives a cut aimed at about 2 tau candidates, and one
 compaction pass gathers the candidates at or above it and sums the squares of all the others
 directly (double where the device has fp64). Too few candidates (checked), or a sampled cut
@@ -20,7 +21,9 @@ candidates - merge sort by magnitude then index, tails summed from the discarded
 count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
 counts, locations and membership follow numpy's definition; only energy summation order differs.
 The host reads back the counts, tails, curves and the chosen patches' coefficients. Decoding
-(:meth:`OpenCLBackend.angular`) runs ``kernels/decode.cl``. One backend object is not
+(:meth:`OpenCLBackend.angular`) runs ``kernels/decode.cl``. Encoding runs in passes whose input
+is double-buffered and uploaded on a second queue, so a pass's upload overlaps the previous
+pass's kernels. The dictionaries go to the device once per ensemble. One backend object is not
 thread-safe (it reuses its buffers): use one per thread.
 
 Device: ``SPARSEBTF_OPENCL_DEVICE`` (``platform:device`` indices or a name substring), default a
@@ -46,8 +49,8 @@ from ..errors import BackendUnavailableError
 from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
-LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)
-LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
+LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
+LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
 
@@ -129,7 +132,7 @@ class OpenCLBackend:
             if (p1, p2) not in self._programs:
                 src = "\n".join(resources.files("kernels").joinpath(f).read_text() for f in KERNEL_FILES)
                 ab = max(d for d in (5, 4, 3, 2, 1) if p1 % d == 0 and p2 % d == 0)  # spatial register block
-                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DAB={ab}", f"-DNB={NB}", f"-DSHIFT={SHIFT}", f"-DTM={self.tile_rows}",
+                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DAB={ab}", f"-DNB={NB}", f"-DTM={self.tile_rows}",
                         f"-DTN={self.tile_vecs}", f"-DTS={LOCAL_TILE}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
                 self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
@@ -293,7 +296,7 @@ class OpenCLBackend:
 
     def _compact(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray,
                  cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Candidates at or above each tensor's cut bucket into the device buffers ``cv`` (values)
+        """Candidates at or above each tensor's cut key into the device buffers ``cv`` (values)
         and ``ci`` (device indices) from each tensor's slot base, and the direct energy of all the
         others, per chunk, into ``rest``. Returns how many candidates each tensor had, and the bases."""
         nchunks = -(-rows // CHUNK_ROWS)
