@@ -1,6 +1,7 @@
-"""A real uvicorn service in a child process on 127.0.0.1, for the service tests."""
+"""A real uvicorn service in a child process on 127.0.0.1, for the service tests and benchmarks."""
 from __future__ import annotations
 
+import asyncio
 import os
 import signal
 import socket
@@ -10,6 +11,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 
 def free_port() -> int:
@@ -85,3 +87,54 @@ def wait_job(client: httpx.Client, jid: str, until=("succeeded", "failed", "canc
             return j
         time.sleep(0.2)
     raise TimeoutError(f"job {jid} still {j}")
+
+
+def register_ensemble(client: httpx.Client, name: str, dims: tuple, k: int = 4) -> None:
+    """Upload a seeded random ensemble and register it: jobs that name it skip training."""
+    import io
+
+    from sparsebtf.ensemble import random_orthonormal, save_ensembles
+
+    rng = np.random.default_rng(7)
+    buf = io.BytesIO()
+    save_ensembles(buf, {c: random_orthonormal(rng, k, dims) for c in "YUV"})
+    u = upload(client, buf.getvalue(), kind="ensemble")
+    assert u["state"] == "ready" and u["format"] == "ensemble", u
+    r = client.post("/v1/ensembles", json={"name": name, "upload_id": u["id"]})
+    assert r.status_code == 201, r.text
+    assert name in [e["name"] for e in client.get("/v1/ensembles").json()]
+
+
+def start_encoding_job(client: httpx.Client, tmp: Path, name: str = "poll", size: int = 40) -> str:
+    """A job that encodes for a while (a ``size`` x ``size`` metal, 81 x 81 directions, batch 1: tens
+    of seconds at 40), returned once its encode stage has begun."""
+    from sparsebtf.directions import builtin
+    from sparsebtf.formats import write
+    from sparsebtf.synth import SynthSource
+
+    data = write(SynthSource("metal", size, builtin("ubo2003"), seed=1), tmp / "big.btf").read_bytes()
+    u = upload(client, data, chunk=1 << 20)
+    register_ensemble(client, name, (10, 10, 81, 81))
+    jid = client.post("/v1/jobs", json={"upload_id": u["id"], "tau": [400, 40, 40], "ensemble": name}).json()["id"]
+    wait_job(client, jid, until=("running",))
+    while client.get(f"/v1/jobs/{jid}").json()["stage"] != "encode":
+        time.sleep(0.1)
+    return jid
+
+
+def poll_burst(base_url: str | httpx.URL, path: str, n: int = 50) -> tuple[np.ndarray, list[dict]]:
+    """``n`` concurrent GETs of ``path`` (each on its own connection): latencies in seconds and the
+    JSON answers. Any status but 200 raises."""
+    async def one(c: httpx.AsyncClient) -> tuple[float, dict]:
+        t = time.perf_counter()
+        r = await c.get(path)
+        dt = time.perf_counter() - t
+        assert r.status_code == 200, r.text
+        return dt, r.json()
+
+    async def burst() -> list[tuple[float, dict]]:
+        async with httpx.AsyncClient(base_url=str(base_url), timeout=30) as c:
+            return await asyncio.gather(*(one(c) for _ in range(n)))
+
+    res = asyncio.run(burst())
+    return np.array([r[0] for r in res]), [r[1] for r in res]
