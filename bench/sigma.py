@@ -1,15 +1,15 @@
 """SparseBTF against the PCA baseline at equal storage on the synthetic materials (sigma = e / e_PCA).
 
-Per material: synthesise (UBO2014 sampling), encode at SparseBTF(32) with per-angular-image
+Per material: synthesise (UBO2014 sampling), encode at each SparseBTF(n) of ``--presets`` with per-angular-image
 normalisation, and report sigma twice: with the ensemble's bytes charged to this material (the
 seed's storage formula), and without them (the fair figure when one ensemble serves many
 materials, as the released one does). The ensemble is ``--ensemble released`` (trained on 18 real
 UBO2014 materials, from ../shared/reference-data) or ``trained``: Algorithm 1 (K = 8, 4 outer
 iterations) on 16 patches of another texture of the same material (seed 101, 40 x 40 texels),
-so the material encoded was never seen in training.
+at the preset's tau, so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
-                          [--ensemble released|trained]
+                          [--presets 32,256] [--ensemble released|trained]
 """
 from __future__ import annotations
 
@@ -32,47 +32,56 @@ from sparsebtf.train import TrainConfig, sample_points, train
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
+def ensembles(other, n: int, backend) -> dict:
+    """The released ensemble (``other`` is None) or one trained on ``other`` at SparseBTF(n)'s tau."""
+    if other is None:
+        return {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
+    pts = sample_points([other], 16, 0, normalisation_stats(other))
+    tau = dict(zip("YUV", Params.make(preset=n).tau))
+    return {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2), backend).ensemble for c in "YUV"}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", type=int, default=30)
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--materials", default="fabric,leather,metal,uniform")
+    ap.add_argument("--presets", default="32", help="SparseBTF(n) presets, comma-separated")
     ap.add_argument("--ensemble", choices=("released", "trained"), default="released")
     a = ap.parse_args()
     ds = builtin("ubo2014")
     backend = get_backend()
     released = a.ensemble == "released"
+    presets = [int(n) for n in a.presets.split(",")]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
-    print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, SparseBTF(32), normalised, backend {backend.name}, "
+    print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, normalised, backend {backend.name}, "
           f"ensemble: {'released (18 real materials)' if released else 'trained on another texture of each material'}")
-    print(f"{'material':<10}{'seed':>5}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}{'sigma*':>9}{'s':>7}")
+    print(f"{'material':<10}{'seed':>5}{'preset':>7}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}"
+          f"{'sigma*':>9}{'s':>7}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for m in a.materials.split(","):
+            other = None if released else ingest(SynthSource(m, 40, ds, ds, seed=101), Path(tmp) / f"{m}-train", 10)
             for seed in (int(s) for s in a.seeds.split(",")):
-                t0 = time.perf_counter()
                 st = ingest(SynthSource(m, a.size, ds, ds, seed=seed), Path(tmp) / f"{m}{seed}", 10)
-                if released:
-                    ens = {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
-                else:
-                    other = ingest(SynthSource(m, 40, ds, ds, seed=101), Path(tmp) / f"{m}-train", 10)
-                    pts = sample_points([other], 16, 0, normalisation_stats(other))
-                    tau = dict(zip("YUV", Params.make(preset=32).tau))
-                    ens = {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2), backend).ensemble
-                           for c in "YUV"}
-                    other.close()
-                arc, _ = compress(st, Path(tmp) / f"{m}{seed}.sbtf", ens, Params.make(preset=32, normalise=True), backend)
-                r = evaluate(Decoder(arc), st)
-                rows.append((m, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
-                print(f"{m:<10}{seed:>5}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
-                      f"{r['pca_shared_dictionaries']['mse']:>12.3e}{r['sigma_pca_shared_dictionaries']:>9.2f}"
-                      f"{time.perf_counter() - t0:>7.0f}")
+                for n in presets:
+                    t0 = time.perf_counter()
+                    arc, _ = compress(st, Path(tmp) / f"{m}{seed}-{n}.sbtf", ensembles(other, n, backend),
+                                      Params.make(preset=n, normalise=True), backend)
+                    r = evaluate(Decoder(arc), st)
+                    rows.append((m, n, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
+                    print(f"{m:<10}{seed:>5}{n:>7}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
+                          f"{r['pca_shared_dictionaries']['mse']:>12.3e}{r['sigma_pca_shared_dictionaries']:>9.2f}"
+                          f"{time.perf_counter() - t0:>7.0f}", flush=True)
                 st.close()
+            if other is not None:
+                other.close()
     print("* without the ensemble's bytes (shared by many materials)")
-    for m in dict.fromkeys(r[0] for r in rows):
-        s = [r for r in rows if r[0] == m]
-        print(f"median {m:<10} sigma {statistics.median(r[1] for r in s):.2f}, without dictionaries {statistics.median(r[2] for r in s):.2f}")
+    for m, n in dict.fromkeys(r[:2] for r in rows):
+        s = [r for r in rows if r[:2] == (m, n)]
+        print(f"median {m:<10} SparseBTF({n:<3}) sigma {statistics.median(r[2] for r in s):.2f}, "
+              f"without dictionaries {statistics.median(r[3] for r in s):.2f}")
 
 
 if __name__ == "__main__":
