@@ -106,6 +106,7 @@ class TrainIn(BaseModel):
     max_outer: int = Field(default=6, ge=1, le=200)
     max_inner: int = Field(default=2, ge=1, le=100)
     seed: int = Field(default=0, ge=0)
+    init: Literal["random", "hosvd"] = "random"
 
 
 class EnsembleImport(BaseModel):

@@ -5,6 +5,8 @@ import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+from sparsebtf.errors import ParameterError
+
 
 def _env(name: str, default: str) -> str:
     return os.environ.get(f"SPARSEBTF_{name}", default)
@@ -26,9 +28,12 @@ class Settings:
     train_samples: int = field(default_factory=lambda: int(_env("TRAIN_SAMPLES", "32")))
     train_outer: int = field(default_factory=lambda: int(_env("TRAIN_OUTER", "6")))
     train_inner: int = field(default_factory=lambda: int(_env("TRAIN_INNER", "2")))
+    train_init: str = field(default_factory=lambda: _env("TRAIN_INIT", "random"))
 
     def __post_init__(self) -> None:
         self.data_dir = Path(self.data_dir).resolve()
+        if self.train_init not in ("random", "hosvd"):
+            raise ParameterError(f"SPARSEBTF_TRAIN_INIT must be random or hosvd, got {self.train_init!r}")
 
     def to_env(self) -> dict[str, str]:
         """The settings as environment variables, for worker processes."""

@@ -80,7 +80,7 @@ def run_training(settings: Settings, db: JobStore, job: dict) -> None:
     for ci, (c, x) in enumerate(pts.items()):
         db.update_job(jid, stage=f"train {c}", progress=0.1 + 0.3 * ci)
         cfg = TrainConfig(k=p["dictionaries"], sparsity=min(p["train_sparsity"], x[0].size), max_outer=p["max_outer"],
-                          max_inner=p["max_inner"], seed=p["seed"])
+                          max_inner=p["max_inner"], seed=p["seed"], init=p.get("init", "random"))
         res = train(x, cfg, backend, progress=lambda r, ci=ci, m=cfg.max_outer: db.update_job(
             jid, progress=0.1 + 0.3 * ci + 0.3 * min(1.0, (r["outer"] + 1) / m), heartbeat=time.time()))
         ens[c], traces[c] = res.ensemble, {"stopped": res.stopped, "trace": res.trace}
@@ -145,7 +145,8 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
         ens, traces = {}, {}
         for c, x in pts.items():
             cfg = TrainConfig(k=8, sparsity=min(params.tau[0] if c == "Y" else params.tau[1], x[0].size),
-                              max_outer=settings.train_outer, max_inner=settings.train_inner, seed=0)
+                              max_outer=settings.train_outer, max_inner=settings.train_inner, seed=0,
+                              init=settings.train_init)
             res = train(x, cfg, backend)
             ens[c], traces[c] = res.ensemble, res.trace
         (d / "train_trace.json").write_text(json.dumps(traces))

@@ -118,17 +118,18 @@ def cmd_convert(a: argparse.Namespace) -> None:
     emit({"out": str(out)}, a.json, f"wrote {out}")
 
 
-def _train_ensembles(stores: list, k: int, sparsity: int, samples: int, seed: int, budget: float | None,
-                     max_outer: int, show: bool, backend) -> tuple[dict, dict]:
-    """Train one ensemble per channel on a seeded sample of the stores' patches."""
+def _train_ensembles(stores: list, a: argparse.Namespace, show: bool, backend) -> tuple[dict, dict]:
+    """Train one ensemble per channel on a seeded sample of the stores' patches, with the
+    training options of ``a`` (see ``training_args``)."""
     from .train import TrainConfig, sample_points, train
 
-    pts = sample_points(stores, samples, seed)
+    k = a.dictionaries
+    pts = sample_points(stores, a.samples, a.seed)
     ens, info = {}, {}
     for c, x in pts.items():
         bar = Bar(f"train {c}", show)
-        cfg = TrainConfig(k=k, sparsity=min(sparsity, int(np.prod(x.shape[1:]))), seed=seed,
-                          time_budget=budget, max_outer=max_outer)
+        cfg = TrainConfig(k=k, sparsity=min(a.train_sparsity, int(np.prod(x.shape[1:]))), seed=a.seed,
+                          time_budget=a.time_budget, max_outer=a.max_outer, init=a.init)
         res = train(x, cfg, backend, progress=lambda r, b=bar, m=cfg.max_outer: b(r["outer"] + 1, m))
         bar.close()
         ens[c] = res.ensemble
@@ -144,8 +145,7 @@ def cmd_train(a: argparse.Namespace) -> None:
     backend = get_backend(a.backend)
     with contextlib.ExitStack() as stack:
         stores = [stack.enter_context(opened_store(p, a.patch, not a.json)) for p in a.inputs]
-        ens, info = _train_ensembles(stores, a.dictionaries, a.train_sparsity, a.samples, a.seed,
-                                     a.time_budget, a.max_outer, not a.json, backend)
+        ens, info = _train_ensembles(stores, a, not a.json, backend)
     save_ensembles(a.output, ens, "float16" if a.float16 else "float32")
     emit({"out": a.output, "channels": info}, a.json, f"wrote {a.output}: K={a.dictionaries} per channel; " +
          "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()))
@@ -165,8 +165,7 @@ def cmd_compress(a: argparse.Namespace) -> None:
         if a.ensemble:
             ens = load_ensembles(a.ensemble)
         else:
-            ens, _ = _train_ensembles([st], a.dictionaries, a.train_sparsity, a.samples, a.seed, a.time_budget,
-                                      a.max_outer, not a.json, backend)
+            ens, _ = _train_ensembles([st], a, not a.json, backend)
         bar = Bar("encode patches", not a.json)
         out, _ = compress(st, a.output, ens, params, backend, bar)
         bar.close()
@@ -380,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"seconds of training per channel (default: {budget or 'none'})")
         sp.add_argument("--max-outer", type=int, default=12, help="annealing steps (beta doublings)")
         sp.add_argument("--seed", type=int, default=0)
+        sp.add_argument("--init", choices=("random", "hosvd"), default="random",
+                        help="training start: random orthonormal (the paper) or each dictionary the HOSVD of a "
+                             "random part of the training patches (lower error for the same time)")
 
     s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
     s.add_argument("inputs", nargs="+")

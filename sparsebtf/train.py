@@ -12,6 +12,11 @@ Numerically careful where the seed's literal text is not:
   the projection already computed (no second pass over the data), and polar(Z_j) = U_j polar(G_j);
 * a dictionary whose cluster empties (sum_i M_ik = 0) keeps its previous factors;
 * explicit tolerances and caps on both loops; every random draw comes from one seeded generator.
+
+The seed starts from random orthonormal dictionaries (``init="random"``, the default). With
+``init="hosvd"`` dictionary k starts from the HOSVD of a seeded random K-th of the training points
+(per mode, the eigenvectors of the unfolding's Gram matrix): the data's own principal axes, so a
+short time budget ends at lower error (BENCHMARKS.md, training start).
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ import numpy as np
 from .backends import Backend, NumpyBackend
 from .backends.numpy_backend import threshold
 from .ensemble import Ensemble, random_orthonormal
+from .errors import ParameterError
 
 
 @dataclass
@@ -37,6 +43,7 @@ class TrainConfig:
     binary_tol: float = 1e-3       # ||M - round(M)||_F^2 / N_l ending the outer loop
     time_budget: float | None = None  # seconds; training stops at the next iteration boundary
     seed: int = 0
+    init: str = "random"           # "random" (the seed) or "hosvd" (see the module docstring)
     snapshot_at: tuple[int, ...] = ()  # iteration counts at which to keep a copy of the ensemble
 
 
@@ -63,6 +70,32 @@ def memberships(err: np.ndarray, beta: float) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
+def hosvd_start(points: np.ndarray, k: int, rng: np.random.Generator) -> Ensemble:
+    """K dictionaries, each the HOSVD of one part of a seeded random split of ``points``.
+
+    Columns are in decreasing order of the energy they capture, signs fixed so each column's
+    largest-magnitude entry is positive (deterministic across LAPACK builds). A dictionary left
+    without points (fewer points than K) starts random orthonormal.
+    """
+    dims = points.shape[1:]
+    parts = np.array_split(rng.permutation(len(points)), k)
+    fallback = random_orthonormal(rng, k, dims)
+    mats = [f.astype(np.float64) for f in fallback.factors]
+    for kk, idx in enumerate(parts):
+        if idx.size == 0:
+            continue
+        for j, n in enumerate(dims):
+            gram = np.zeros((n, n))
+            for i in idx:
+                xm = np.moveaxis(points[i].astype(np.float64), j, 0).reshape(n, -1)
+                gram += xm @ xm.T
+            _, vec = np.linalg.eigh(gram)
+            vec = vec[:, ::-1]
+            lead = vec[np.abs(vec).argmax(axis=0), np.arange(n)]
+            mats[j][kk] = vec * np.where(lead < 0, -1.0, 1.0)
+    return Ensemble(tuple(mats))  # type: ignore[arg-type]
+
+
 def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
     """(len(loc), n_j): the mode-j fibre of tensor s through each flat location."""
     idx = np.unravel_index(loc, s.shape)
@@ -80,7 +113,9 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
     n_elem = int(np.prod(dims))
     tau = min(config.sparsity, n_elem)
     rng = np.random.default_rng(config.seed)
-    ens = random_orthonormal(rng, config.k, dims)
+    if config.init not in ("random", "hosvd"):
+        raise ParameterError(f"unknown training start {config.init!r}; choose random or hosvd")
+    ens = hosvd_start(x, config.k, rng) if config.init == "hosvd" else random_orthonormal(rng, config.k, dims)
     m = np.full((n_points, config.k), 1.0 / config.k)
     beta = config.beta0
     trace: list[dict] = []

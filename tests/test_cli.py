@@ -41,6 +41,19 @@ def test_info_and_report_json(workdir):
     assert rep["mse"] > 0 and rep["per_image"]["psnr"]["min"] <= rep["per_image"]["psnr"]["max"]
 
 
+def test_train_start_options(workdir):
+    """--init hosvd starts from the data's principal axes: after the same 2 annealing steps its
+    representation error is below the seed's random start's."""
+    args = ("train", "m.btf", "--patch", "4", "-K", "2", "--samples", "6", "--train-sparsity", "40", "--max-outer", "2",
+            "--json")
+    obj = {init: json.loads(run(*args, "-o", f"{init}.sbens", "--init", init, cwd=workdir).stdout)["channels"]
+           for init in ("random", "hosvd")}
+    for c in "YUV":
+        assert 0 <= obj["hosvd"][c]["objective"] < obj["random"][c]["objective"]
+    bad = run("train", "m.btf", "-o", "x.sbens", "--init", "pca", cwd=workdir, ok=False)
+    assert bad.returncode == 2 and "--init" in bad.stderr
+
+
 def test_decompress_outputs(workdir):
     import OpenEXR
 

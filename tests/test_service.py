@@ -149,7 +149,8 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
 def test_train_ensemble_as_a_job_then_use_it(client, material):
     u = upload(client, material)
     r = client.post("/v1/ensembles", json={"name": "learned", "train": {"upload_ids": [u["id"]], "dictionaries": 2,
-                                                                        "train_sparsity": 20, "samples": 2, "max_outer": 1, "max_inner": 1}})
+                                                                        "train_sparsity": 20, "samples": 2, "max_outer": 1, "max_inner": 1,
+                                                                        "init": "hosvd"}})
     assert r.status_code == 202, r.text
     t = wait_job(client, r.json()["id"])
     assert t["state"] == "succeeded", t
@@ -161,6 +162,9 @@ def test_train_ensemble_as_a_job_then_use_it(client, material):
     assert wait_job(client, j["id"])["state"] == "succeeded"
     bad = client.post("/v1/ensembles", json={"name": "x", "train": {"upload_ids": ["nope"]}})
     assert bad.status_code == 404
+    bad = client.post("/v1/ensembles", json={"name": "x", "train": {"upload_ids": [u["id"]], "init": "pca"}})
+    assert bad.status_code == 422 and bad.headers["content-type"].startswith("application/problem+json")
+    assert "init" in bad.json()["detail"]
 
 
 def test_limits_and_auth(tmp_path, material):

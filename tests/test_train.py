@@ -1,8 +1,10 @@
 import numpy as np
+import pytest
 
 from sparsebtf.backends.numpy_backend import mode_products
 from sparsebtf.ensemble import random_orthonormal
-from sparsebtf.train import TrainConfig, memberships, polar, train
+from sparsebtf.errors import ParameterError
+from sparsebtf.train import TrainConfig, hosvd_start, memberships, polar, train
 
 
 def test_memberships_survive_huge_beta():
@@ -51,6 +53,31 @@ def test_training_time_budget_and_empty_cluster():
     assert res.ensemble.orthonormality_error() < 1e-6 and np.all(np.isfinite(res.memberships))
     res = train(pts, TrainConfig(k=2, sparsity=4, time_budget=0.0, seed=1))
     assert res.stopped == "time_budget" and len(res.trace) == 1
+
+
+def test_hosvd_start_finds_the_datas_axes():
+    """Points in a 2 x 2 x 2 x 2 Tucker subspace: the HOSVD start represents them exactly with 16
+    coefficients from the first iteration on, where the seed's random start leaves most energy."""
+    rng = np.random.default_rng(3)
+    basis = tuple(f[0] for f in random_orthonormal(rng, 1, (4, 4, 6, 6)).factors)
+    cores = np.zeros((6, 4, 4, 6, 6), np.float32)
+    cores[:, :2, :2, :2, :2] = rng.standard_normal((6, 2, 2, 2, 2))
+    pts = mode_products(cores, basis, transpose=False)
+    energy = float(np.mean(pts.astype(np.float64) ** 2))
+    cfg = dict(k=2, sparsity=16, max_outer=1, max_inner=1, seed=0)
+    hos, rnd = train(pts, TrainConfig(init="hosvd", **cfg)), train(pts, TrainConfig(**cfg))
+    assert hos.trace[0]["objective"] < 1e-9 * energy
+    assert rnd.trace[0]["objective"] > 0.1 * energy
+    start = hosvd_start(pts, 2, np.random.default_rng(0))
+    again = hosvd_start(pts, 2, np.random.default_rng(0))
+    assert start.orthonormality_error() < 1e-6
+    assert all(np.array_equal(a, b) for a, b in zip(start.factors, again.factors))
+    lead = np.take_along_axis(start.factors[2], np.abs(start.factors[2]).argmax(axis=1)[:, None, :], axis=1)
+    assert np.all(lead > 0)  # the sign convention
+    few = hosvd_start(pts[:1], 3, np.random.default_rng(0))  # fewer points than dictionaries
+    assert few.k == 3 and few.orthonormality_error() < 1e-6
+    with pytest.raises(ParameterError, match="training start"):
+        train(pts, TrainConfig(init="pca", **cfg))
 
 
 def test_ensemble_files_float32_and_float16(tmp_path):
