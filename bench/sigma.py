@@ -9,7 +9,7 @@ iterations) on 16 patches of another texture of the same material (seed 101, 40 
 at the preset's tau, so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
-                          [--presets 32,256] [--ensemble released|trained]
+                          [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
 """
 from __future__ import annotations
 
@@ -32,13 +32,13 @@ from sparsebtf.train import TrainConfig, sample_points, train
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
-def ensembles(other, n: int, backend) -> dict:
+def ensembles(other, n: int, init: str, backend) -> dict:
     """The released ensemble (``other`` is None) or one trained on ``other`` at SparseBTF(n)'s tau."""
     if other is None:
         return {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
     pts = sample_points([other], 16, 0, normalisation_stats(other))
     tau = dict(zip("YUV", Params.make(preset=n).tau))
-    return {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2), backend).ensemble for c in "YUV"}
+    return {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2, init=init), backend).ensemble for c in "YUV"}
 
 
 def main() -> None:
@@ -48,6 +48,7 @@ def main() -> None:
     ap.add_argument("--materials", default="fabric,leather,metal,uniform")
     ap.add_argument("--presets", default="32", help="SparseBTF(n) presets, comma-separated")
     ap.add_argument("--ensemble", choices=("released", "trained"), default="released")
+    ap.add_argument("--init", choices=("random", "hosvd"), default="random", help="training start (--ensemble trained)")
     a = ap.parse_args()
     ds = builtin("ubo2014")
     backend = get_backend()
@@ -56,7 +57,7 @@ def main() -> None:
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
     print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, normalised, backend {backend.name}, "
-          f"ensemble: {'released (18 real materials)' if released else 'trained on another texture of each material'}")
+          f"ensemble: {'released (18 real materials)' if released else f'trained on another texture of each material, {a.init} start'}")
     print(f"{'material':<10}{'seed':>5}{'preset':>7}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}"
           f"{'sigma*':>9}{'s':>7}")
     rows = []
@@ -67,7 +68,7 @@ def main() -> None:
                 st = ingest(SynthSource(m, a.size, ds, ds, seed=seed), Path(tmp) / f"{m}{seed}", 10)
                 for n in presets:
                     t0 = time.perf_counter()
-                    arc, _ = compress(st, Path(tmp) / f"{m}{seed}-{n}.sbtf", ensembles(other, n, backend),
+                    arc, _ = compress(st, Path(tmp) / f"{m}{seed}-{n}.sbtf", ensembles(other, n, a.init, backend),
                                       Params.make(preset=n, normalise=True), backend)
                     r = evaluate(Decoder(arc), st)
                     rows.append((m, n, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
