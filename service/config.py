@@ -6,6 +6,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from sparsebtf.errors import ParameterError
+from sparsebtf.train import STARTS
 
 
 def _env(name: str, default: str) -> str:
@@ -32,8 +33,8 @@ class Settings:
 
     def __post_init__(self) -> None:
         self.data_dir = Path(self.data_dir).resolve()
-        if self.train_init not in ("random", "hosvd"):
-            raise ParameterError(f"SPARSEBTF_TRAIN_INIT must be random or hosvd, got {self.train_init!r}")
+        if self.train_init not in STARTS:
+            raise ParameterError(f"SPARSEBTF_TRAIN_INIT must be {' or '.join(STARTS)}, got {self.train_init!r}")
 
     def to_env(self) -> dict[str, str]:
         """The settings as environment variables, for worker processes."""

@@ -372,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("output")
 
     def training_args(sp: argparse.ArgumentParser, budget: float | None) -> None:
+        from .train import STARTS
+
         sp.add_argument("--dictionaries", "-K", type=int, default=8)
         sp.add_argument("--train-sparsity", type=int, default=885)
         sp.add_argument("--samples", type=int, default=64, help="training patches drawn")
@@ -379,7 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"seconds of training per channel (default: {budget or 'none'})")
         sp.add_argument("--max-outer", type=int, default=12, help="annealing steps (beta doublings)")
         sp.add_argument("--seed", type=int, default=0)
-        sp.add_argument("--init", choices=("random", "hosvd"), default="random",
+        sp.add_argument("--init", choices=STARTS, default="random",
                         help="training start: random orthonormal (the paper) or each dictionary the HOSVD of a "
                              "random part of the training patches (lower error for the same time)")
 

@@ -31,6 +31,8 @@ from .backends.numpy_backend import threshold
 from .ensemble import Ensemble, random_orthonormal
 from .errors import ParameterError
 
+STARTS = ("random", "hosvd")  # TrainConfig.init: the seed's random start, or HOSVD of the data
+
 
 @dataclass
 class TrainConfig:
@@ -113,8 +115,8 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
     n_elem = int(np.prod(dims))
     tau = min(config.sparsity, n_elem)
     rng = np.random.default_rng(config.seed)
-    if config.init not in ("random", "hosvd"):
-        raise ParameterError(f"unknown training start {config.init!r}; choose random or hosvd")
+    if config.init not in STARTS:
+        raise ParameterError(f"unknown training start {config.init!r}; choose {' or '.join(STARTS)}")
     ens = hosvd_start(x, config.k, rng) if config.init == "hosvd" else random_orthonormal(rng, config.k, dims)
     m = np.full((n_points, config.k), 1.0 / config.k)
     beta = config.beta0
