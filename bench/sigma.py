@@ -1,8 +1,8 @@
 """SparseBTF against the PCA baseline at equal storage on the synthetic materials (sigma = e / e_PCA).
 
-Per material: synthesise (UBO2014 sampling), encode at each SparseBTF(n) of ``--presets`` with per-angular-image
-normalisation, and report sigma twice: with the ensemble's bytes charged to this material (the
-seed's storage formula), and without them (the fair figure when one ensemble serves many
+Per material: synthesise (UBO2014 sampling), encode at each SparseBTF(n) of ``--presets`` (with
+per-angular-image normalisation unless ``--normalise off``), and report sigma twice: with the
+ensemble's bytes charged to this material (the seed's storage formula), and without them (the fair figure when one ensemble serves many
 materials, as the released one does). The ensemble is ``--ensemble released`` (trained on 18 real
 UBO2014 materials, from ../shared/reference-data) or ``trained``: Algorithm 1 (K = 8, 4 outer
 iterations) on 16 patches of another texture of the same material (seed 101, 40 x 40 texels),
@@ -10,6 +10,7 @@ at the preset's tau, so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
                           [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
+                          [--normalise on|off]
 """
 from __future__ import annotations
 
@@ -32,11 +33,12 @@ from sparsebtf.train import TrainConfig, sample_points, train
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
-def ensembles(other, n: int, init: str, backend) -> dict:
-    """The released ensemble (``other`` is None) or one trained on ``other`` at SparseBTF(n)'s tau."""
+def ensembles(other, n: int, init: str, normalise: bool, backend) -> dict:
+    """The released ensemble (``other`` is None) or one trained on ``other`` at SparseBTF(n)'s tau,
+    on patches normalised as the encoded material will be."""
     if other is None:
         return {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
-    pts = sample_points([other], 16, 0, normalisation_stats(other))
+    pts = sample_points([other], 16, 0, normalisation_stats(other) if normalise else None)
     tau = dict(zip("YUV", Params.make(preset=n).tau))
     return {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2, init=init), backend).ensemble for c in "YUV"}
 
@@ -49,14 +51,16 @@ def main() -> None:
     ap.add_argument("--presets", default="32", help="SparseBTF(n) presets, comma-separated")
     ap.add_argument("--ensemble", choices=("released", "trained"), default="released")
     ap.add_argument("--init", choices=("random", "hosvd"), default="random", help="training start (--ensemble trained)")
+    ap.add_argument("--normalise", choices=("on", "off"), default="on", help="per-angular-image mean/std normalisation")
     a = ap.parse_args()
+    normalise = a.normalise == "on"
     ds = builtin("ubo2014")
     backend = get_backend()
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
-    print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, normalised, backend {backend.name}, "
+    print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, backend {backend.name}, "
           f"ensemble: {'released (18 real materials)' if released else f'trained on another texture of each material, {a.init} start'}")
     print(f"{'material':<10}{'seed':>5}{'preset':>7}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}"
           f"{'sigma*':>9}{'s':>7}")
@@ -68,8 +72,8 @@ def main() -> None:
                 st = ingest(SynthSource(m, a.size, ds, ds, seed=seed), Path(tmp) / f"{m}{seed}", 10)
                 for n in presets:
                     t0 = time.perf_counter()
-                    arc, _ = compress(st, Path(tmp) / f"{m}{seed}-{n}.sbtf", ensembles(other, n, a.init, backend),
-                                      Params.make(preset=n, normalise=True), backend)
+                    arc, _ = compress(st, Path(tmp) / f"{m}{seed}-{n}.sbtf", ensembles(other, n, a.init, normalise, backend),
+                                      Params.make(preset=n, normalise=normalise), backend)
                     r = evaluate(Decoder(arc), st)
                     rows.append((m, n, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
                     print(f"{m:<10}{seed:>5}{n:>7}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
