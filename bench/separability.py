@@ -6,11 +6,19 @@ component once for the whole texture and one value per texel after that. A mater
 texels share a few angular images but whose tables are of high rank (a mirror-direction lobe)
 favours PCA; one whose texels vary much but whose tables are of low rank favours SparseBTF.
 
-Per material (Y channel of a crop; seed 1 for the synthetic ones): the number of singular values needed to leave relative
-residual energy under each threshold - of the texel x angle matrix (PCA's components) and of each
-texel's light x view table (median over texels, the separable bases' cost per texel).
+Per material (Y channel of a crop; seed 1 for the synthetic ones): the number of singular values
+needed to leave relative residual energy under each threshold - of the texel x angle matrix (PCA's
+components) and of each texel's light x view table (median over texels). Then, side by side at
+one storage point, the relative residual energy of PCA with ``--components`` components and of
+an oracle SparseBTF: each 10 x 10 patch coded with its best ``--tau`` coefficients in its own
+HOSVD basis (a dictionary fitted to that patch alone; not a strict bound - Algorithm 1 run on
+one leather patch alone from this start lowered its share from 0.19 to 0.15 - but no shared
+ensemble fits every patch as well).
+The defaults are SparseBTF(32)'s tau_Y and the number of PCA components the same bytes buy at
+400 x 400 texels (bench/sigma.py).
 
     python bench/separability.py [--materials fabric,leather,metal,uniform] [--size 40]
+                                 [--tau 885] [--components 9]
                                  [--input BTF]   (a crop of --size texels of any readable BTF)
 """
 from __future__ import annotations
@@ -19,10 +27,12 @@ import argparse
 
 import numpy as np
 
+from sparsebtf.backends.numpy_backend import mode_products
 from sparsebtf.color import RGB_TO_YUV
 from sparsebtf.directions import builtin
 from sparsebtf.formats import open_source
 from sparsebtf.synth import SynthSource
+from sparsebtf.train import hosvd_start
 
 THRESHOLDS = (1e-2, 1e-3, 1e-4)
 
@@ -34,34 +44,60 @@ def rank_at(s: np.ndarray, threshold: float) -> int:
     return int(np.argmax(np.append(tail, 0.0) <= threshold * e.sum()))
 
 
-def ranks(y: np.ndarray) -> tuple[list[int], list[float]]:
-    """(PCA ranks, median per-texel table ranks) of Y samples shaped (T, L, V)."""
+def tail_fraction(energies: np.ndarray, keep: int) -> float:
+    """Share of the energy outside the ``keep`` largest of ``energies``, the tail summed directly."""
+    e = np.sort(energies.ravel())
+    return float(e[: max(e.size - keep, 0)].sum() / e.sum()) if e.sum() > 0 else 0.0
+
+
+def oracle_residual(y: np.ndarray, patch: int, tau: int) -> float:
+    """Median over ``patch`` x ``patch`` blocks of y (h, w, L, V) of the residual energy share of
+    the best ``tau`` coefficients in the block's own HOSVD basis."""
+    h, w = y.shape[:2]
+    out = []
+    for r in range(0, h - patch + 1, patch):
+        for c in range(0, w - patch + 1, patch):
+            x = y[None, r: r + patch, c: c + patch].astype(np.float64)
+            basis = hosvd_start(x, 1, np.random.default_rng(0))
+            core = mode_products(x, tuple(f[0] for f in basis.factors), transpose=True)
+            out.append(tail_fraction(core ** 2, tau))
+    return float(np.median(out))
+
+
+def ranks(y: np.ndarray, components: int) -> tuple[list[int], list[float], float]:
+    """(PCA ranks, median per-texel table ranks, PCA residual share at ``components``) of Y (T, L, V)."""
     pca = np.linalg.svd(y.reshape(len(y), -1).astype(np.float64), compute_uv=False)
     tables = np.linalg.svd(y.astype(np.float64), compute_uv=False)  # (T, min(L, V))
     return ([rank_at(pca, t) for t in THRESHOLDS],
-            [float(np.median([rank_at(s, t) for s in tables])) for t in THRESHOLDS])
+            [float(np.median([rank_at(s, t) for s in tables])) for t in THRESHOLDS],
+            tail_fraction(pca ** 2, components))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--materials", default="fabric,leather,metal,uniform")
     ap.add_argument("--size", type=int, default=40, help="texels on each side of the crop")
+    ap.add_argument("--tau", type=int, default=885, help="coefficients per patch of the oracle SparseBTF")
+    ap.add_argument("--components", type=int, default=9, help="PCA components at the same storage")
     ap.add_argument("--input", default=None, help="a BTF file instead of the synthetic materials")
     a = ap.parse_args()
     ds = builtin("ubo2014")
     sources = ([open_source(a.input)] if a.input else
                [SynthSource(m, a.size, ds, ds, seed=1) for m in a.materials.split(",")])
-    head = "".join(f"{f'pca {t:g}':>11}" for t in THRESHOLDS) + "".join(f"{f'texel {t:g}':>13}" for t in THRESHOLDS)
-    print(f"Y channel, {a.size} x {a.size} texels; singular values needed for relative residual energy under each threshold")
+    head = ("".join(f"{f'pca {t:g}':>11}" for t in THRESHOLDS) + "".join(f"{f'texel {t:g}':>13}" for t in THRESHOLDS)
+            + f"{f'pca@{a.components}':>10}{f'oracle@{a.tau}':>12}")
+    print(f"Y channel, {a.size} x {a.size} texels: singular values needed for relative residual energy under each "
+          f"threshold; residual energy shares of PCA and an oracle SparseBTF at one storage point")
     print(f"{'material':<28}{head}")
     for src in sources:
         m = src.meta
         h, w = min(a.size, m.height), min(a.size, m.width)
         rgb = src.read_texels(0, h, 0, w)  # (h, w, L, V, 3)
-        y = np.tensordot(rgb, RGB_TO_YUV[0], axes=([4], [0])).reshape(h * w, m.n_light, m.n_view)
-        pca, texel = ranks(y)
-        print(f"{m.extra.get('material', src.name):<28}" + "".join(f"{r:>11d}" for r in pca) + "".join(f"{r:>13.0f}" for r in texel),
-              flush=True)
+        y = np.tensordot(rgb, RGB_TO_YUV[0], axes=([4], [0]))  # (h, w, L, V)
+        pca, texel, pca_res = ranks(y.reshape(h * w, m.n_light, m.n_view), a.components)
+        print(f"{m.extra.get('material', src.name):<28}" + "".join(f"{r:>11d}" for r in pca)
+              + "".join(f"{r:>13.0f}" for r in texel)
+              + f"{pca_res:>10.2e}{oracle_residual(y, 10, a.tau):>12.2e}", flush=True)
         src.close()
 
 
