@@ -118,13 +118,14 @@ def cmd_convert(a: argparse.Namespace) -> None:
     emit({"out": str(out)}, a.json, f"wrote {out}")
 
 
-def _train_ensembles(stores: list, a: argparse.Namespace, show: bool, backend) -> tuple[dict, dict]:
+def _train_ensembles(stores: list, a: argparse.Namespace, show: bool, backend,
+                     normalisation: np.ndarray | None = None) -> tuple[dict, dict]:
     """Train one ensemble per channel on a seeded sample of the stores' patches, with the
-    training options of ``a`` (see ``training_args``)."""
+    training options of ``a`` (see ``training_args``), normalised as they will be encoded."""
     from .train import TrainConfig, sample_points, train
 
     k = a.dictionaries
-    pts = sample_points(stores, a.samples, a.seed)
+    pts = sample_points(stores, a.samples, a.seed, normalisation)
     ens, info = {}, {}
     for c, x in pts.items():
         bar = Bar(f"train {c}", show)
@@ -154,7 +155,7 @@ def cmd_train(a: argparse.Namespace) -> None:
 def cmd_compress(a: argparse.Namespace) -> None:
     from .archive import Archive
     from .backends import get_backend
-    from .compress import Params, compress
+    from .compress import Params, compress, normalisation_stats
     from .ensemble import load_ensembles
 
     tau = parse_ints(a.tau, 3, "--tau") if a.tau else None
@@ -165,7 +166,8 @@ def cmd_compress(a: argparse.Namespace) -> None:
         if a.ensemble:
             ens = load_ensembles(a.ensemble)
         else:
-            ens, _ = _train_ensembles([st], a, not a.json, backend)
+            norm = normalisation_stats(st, params.batch) if params.normalise else None
+            ens, _ = _train_ensembles([st], a, not a.json, backend, norm)
         bar = Bar("encode patches", not a.json)
         out, _ = compress(st, a.output, ens, params, backend, bar)
         bar.close()

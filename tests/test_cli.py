@@ -54,6 +54,30 @@ def test_train_start_options(workdir):
     assert bad.returncode == 2 and "--init" in bad.stderr
 
 
+def test_compress_trains_on_normalised_patches(workdir):
+    """compress --normalise without --ensemble trains on the patches as they are encoded: its
+    archive holds the ensemble trained on normalised patches, not the one trained on raw ones."""
+    from sparsebtf.compress import normalisation_stats
+    from sparsebtf.formats import open_source
+    from sparsebtf.store import ingest
+    from sparsebtf.train import TrainConfig, sample_points, train
+
+    run("compress", "m.btf", "-o", "norm.sbtf", "--normalise", "--tau", "120,30,30", "--patch", "4", "-K", "2",
+        "--samples", "6", "--train-sparsity", "40", "--max-outer", "1", "--init", "hosvd", "--backend", "numpy",
+        cwd=workdir)
+    st = ingest(open_source(workdir / "m.btf"), workdir / "norm-store", 4)
+    cfg = TrainConfig(k=2, sparsity=40, max_outer=1, init="hosvd", time_budget=120.0)
+    trained = {name: train(sample_points([st], 6, 0, norm)["Y"], cfg).ensemble.rounded_float16()
+               for name, norm in (("normalised", normalisation_stats(st)), ("raw", None))}
+    st.close()
+    arc = Archive(workdir / "norm.sbtf")
+    assert arc.normalisation() is not None
+    stored = arc._ensemble("Y").factors
+    for f, g in zip(stored, trained["normalised"].factors):
+        np.testing.assert_allclose(f, g, atol=1e-3)
+    assert max(np.abs(f - g).max() for f, g in zip(stored, trained["raw"].factors)) > 0.05
+
+
 def test_decompress_outputs(workdir):
     import OpenEXR
 
