@@ -38,7 +38,7 @@ def ensembles(other, n: int, init: str, normalise: bool, backend) -> dict:
     on patches normalised as the encoded material will be."""
     if other is None:
         return {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
-    pts = sample_points([other], 16, 0, normalisation_stats(other) if normalise else None)
+    pts = sample_points([other], 16, 0, [normalisation_stats(other)] if normalise else None)
     tau = dict(zip("YUV", Params.make(preset=n).tau))
     return {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2, init=init), backend).ensemble for c in "YUV"}
 

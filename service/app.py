@@ -84,6 +84,7 @@ class JobIn(BaseModel):
     eps: float = Field(default=1e-5, ge=0, allow_inf_nan=False)
     ensemble: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     backend: Literal["numpy", "opencl"] | None = None
+    normalise: bool = False  # per-angular-image mean/std normalisation (and training on normalised patches)
 
 
 class JobOut(BaseModel):
@@ -107,6 +108,7 @@ class TrainIn(BaseModel):
     max_inner: int = Field(default=2, ge=1, le=100)
     seed: int = Field(default=0, ge=0)
     init: Literal["random", "hosvd"] = "random"
+    normalise: bool = False  # train on patches normalised per angular image, for jobs that normalise
 
 
 class EnsembleImport(BaseModel):
@@ -396,7 +398,8 @@ def _jobs(settings: Settings, db: JobStore) -> APIRouter:
         if body.ensemble and db.ensemble(body.ensemble) is None:
             raise Problem(404, "Unknown ensemble", f"no ensemble named {body.ensemble!r}")
         j = db.new_job(body.upload_id, {"preset": body.preset if body.tau is None else None, "tau": list(params.tau),
-                                        "eps": body.eps, "ensemble": body.ensemble, "backend": body.backend})
+                                        "eps": body.eps, "ensemble": body.ensemble, "backend": body.backend,
+                                        "normalise": body.normalise})
         response.headers["Location"] = f"/v1/jobs/{j['id']}"
         return _job_out(j)
 

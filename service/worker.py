@@ -63,6 +63,7 @@ def _store_for(settings: Settings, uid: str, path: Path, progress):
 def run_training(settings: Settings, db: JobStore, job: dict) -> None:
     """A training job: learn an ensemble from one or many uploads and register it by name."""
     from sparsebtf.backends import get_backend
+    from sparsebtf.compress import normalisation_stats
     from sparsebtf.ensemble import save_ensembles
     from sparsebtf.train import TrainConfig, sample_points, train
 
@@ -73,7 +74,8 @@ def run_training(settings: Settings, db: JobStore, job: dict) -> None:
     db.update_job(jid, stage="ingest", progress=0.0)
     stores = [_store_for(settings, uid, d / f"store-{i}", None) for i, uid in enumerate(p["upload_ids"])]
     t_ingest = time.perf_counter() - t0
-    pts = sample_points(stores, p["samples"], p["seed"])
+    norms = [normalisation_stats(st) for st in stores] if p.get("normalise") else None
+    pts = sample_points(stores, p["samples"], p["seed"], norms)
     ens, traces = {}, {}
     backend = get_backend(settings.backend)
     t0 = time.perf_counter()
@@ -101,7 +103,7 @@ def run_training(settings: Settings, db: JobStore, job: dict) -> None:
 
 def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     from sparsebtf.backends import get_backend
-    from sparsebtf.compress import Params, compress, sparsity_report
+    from sparsebtf.compress import Params, compress, normalisation_stats, sparsity_report
     from sparsebtf.decode import Decoder
     from sparsebtf.ensemble import load_ensembles, save_ensembles
     from sparsebtf.metrics import evaluate
@@ -127,7 +129,8 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
         timings[name] = timings.get(name, 0.0) + time.perf_counter() - t0
         db.update_job(jid, timings=json.dumps(timings))
 
-    params = Params.make(tau=tuple(p["tau"]), eps=p.get("eps", 1e-5), batch=settings.batch)  # tau resolved at submission
+    params = Params.make(tau=tuple(p["tau"]), eps=p.get("eps", 1e-5), normalise=p.get("normalise", False),
+                         batch=settings.batch)  # tau resolved at submission
     backend = get_backend(p.get("backend") or settings.backend)
     t0 = stage("ingest", 0.0)
     st = _store_for(settings, job["upload_id"], d / "store",
@@ -141,7 +144,7 @@ def run_job(settings: Settings, db: JobStore, job: dict) -> None:
     elif (d / "ensemble.sbens").exists():
         ens = load_ensembles(d / "ensemble.sbens")
     else:
-        pts = sample_points([st], settings.train_samples, 0)
+        pts = sample_points([st], settings.train_samples, 0, [normalisation_stats(st)] if params.normalise else None)
         ens, traces = {}, {}
         for c, x in pts.items():
             cfg = TrainConfig(k=8, sparsity=min(params.tau[0] if c == "Y" else params.tau[1], x[0].size),

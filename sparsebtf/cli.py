@@ -118,14 +118,15 @@ def cmd_convert(a: argparse.Namespace) -> None:
     emit({"out": str(out)}, a.json, f"wrote {out}")
 
 
-def _train_ensembles(stores: list, a: argparse.Namespace, show: bool, backend,
-                     normalisation: np.ndarray | None = None) -> tuple[dict, dict]:
+def _train_ensembles(stores: list, a: argparse.Namespace, show: bool, backend) -> tuple[dict, dict]:
     """Train one ensemble per channel on a seeded sample of the stores' patches, with the
     training options of ``a`` (see ``training_args``), normalised as they will be encoded."""
+    from .compress import normalisation_stats
     from .train import TrainConfig, sample_points, train
 
     k = a.dictionaries
-    pts = sample_points(stores, a.samples, a.seed, normalisation)
+    norms = [normalisation_stats(st) for st in stores] if a.normalise else None
+    pts = sample_points(stores, a.samples, a.seed, norms)
     ens, info = {}, {}
     for c, x in pts.items():
         bar = Bar(f"train {c}", show)
@@ -155,7 +156,7 @@ def cmd_train(a: argparse.Namespace) -> None:
 def cmd_compress(a: argparse.Namespace) -> None:
     from .archive import Archive
     from .backends import get_backend
-    from .compress import Params, compress, normalisation_stats
+    from .compress import Params, compress
     from .ensemble import load_ensembles
 
     tau = parse_ints(a.tau, 3, "--tau") if a.tau else None
@@ -166,8 +167,7 @@ def cmd_compress(a: argparse.Namespace) -> None:
         if a.ensemble:
             ens = load_ensembles(a.ensemble)
         else:
-            norm = normalisation_stats(st, params.batch) if params.normalise else None
-            ens, _ = _train_ensembles([st], a, not a.json, backend, norm)
+            ens, _ = _train_ensembles([st], a, not a.json, backend)
         bar = Bar("encode patches", not a.json)
         out, _ = compress(st, a.output, ens, params, backend, bar)
         bar.close()
@@ -386,6 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
         sp.add_argument("--init", choices=STARTS, default="random",
                         help="training start: random orthonormal (the paper) or each dictionary the HOSVD of a "
                              "random part of the training patches (lower error for the same time)")
+        sp.add_argument("--normalise", action="store_true",
+                        help="per-angular-image mean/std normalisation: train on normalised patches (compress: "
+                             "and encode them); helps nearly uniform materials, hurts shiny HDR ones")
 
     s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
     s.add_argument("inputs", nargs="+")
@@ -404,7 +407,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ensemble", default=None, help="dictionary file; without it one is trained first")
     s.add_argument("--backend", default=None, help="numpy or opencl (default: SPARSEBTF_BACKEND, else best)")
     s.add_argument("--patch", type=int, default=10)
-    s.add_argument("--normalise", action="store_true", help="per-angular-image mean/std normalisation")
     s.add_argument("--batch", type=int, default=4)
     s.add_argument("--workdir", default=None, help="where the temporary working store goes")
     training_args(s, 120.0)  # compress without --ensemble trains first, on a bounded budget

@@ -179,10 +179,18 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
     return TrainResult(ens, m, trace, stopped, snapshots)
 
 
-def sample_points(stores: list, n: int, seed: int = 0, normalisation: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """A seeded random subsample of patches from one or many stores, as YUV data points per channel."""
+def sample_points(stores: list, n: int, seed: int = 0,
+                  normalisations: list[np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """A seeded random subsample of patches from one or many stores, as YUV data points per channel.
+
+    ``normalisations`` (one :func:`~sparsebtf.compress.normalisation_stats` array per store)
+    normalises each store's patches by its own angular images' mean and std, as they will be
+    encoded: dictionaries trained on raw patches fit normalised ones badly.
+    """
     from .compress import to_yuv
 
+    if normalisations is not None and len(normalisations) != len(stores):
+        raise ParameterError(f"{len(normalisations)} normalisations for {len(stores)} stores")
     rng = np.random.default_rng(seed)
     pool = [(si, p) for si, st in enumerate(stores) for p in range(st.n_patches)]
     pick = sorted(rng.choice(len(pool), size=min(n, len(pool)), replace=False).tolist())
@@ -190,8 +198,9 @@ def sample_points(stores: list, n: int, seed: int = 0, normalisation: np.ndarray
     for idx in pick:
         si, p = pool[idx]
         yuv = to_yuv(stores[si].read_patches(p, 1))
-        if normalisation is not None:
-            yuv = (yuv - normalisation[0][:, None, None, None]) / normalisation[1][:, None, None, None]
+        if normalisations is not None:
+            mean, std = normalisations[si]
+            yuv = (yuv - mean[:, None, None, None]) / std[:, None, None, None]
         for ci, c in enumerate("YUV"):
             out[c].append(yuv[ci, 0])
     return {c: np.stack(v) for c, v in out.items()}

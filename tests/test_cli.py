@@ -68,7 +68,7 @@ def test_compress_trains_on_normalised_patches(workdir):
     st = ingest(open_source(workdir / "m.btf"), workdir / "norm-store", 4)
     cfg = TrainConfig(k=2, sparsity=40, max_outer=1, init="hosvd", time_budget=120.0)
     trained = {name: train(sample_points([st], 6, 0, norm)["Y"], cfg).ensemble.rounded_float16()
-               for name, norm in (("normalised", normalisation_stats(st)), ("raw", None))}
+               for name, norm in (("normalised", [normalisation_stats(st)]), ("raw", None))}
     st.close()
     arc = Archive(workdir / "norm.sbtf")
     assert arc.normalisation() is not None

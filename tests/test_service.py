@@ -7,6 +7,7 @@ import httpx
 import numpy as np
 import pytest
 
+from sparsebtf.archive import Archive
 from sparsebtf.directions import builtin, ring_set
 from sparsebtf.formats import write
 from sparsebtf.synth import SynthSource
@@ -71,6 +72,7 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     etag = arc.headers["etag"]
     assert client.get(f"/v1/jobs/{jid}/archive", headers={"If-None-Match": etag}).status_code == 304
     (tmp_path / "a.sbtf").write_bytes(arc.content)
+    assert Archive(tmp_path / "a.sbtf").normalisation() is None and job["params"]["normalise"] is False
     local = Decoder(tmp_path / "a.sbtf").angular_image(3, 7)
     img = client.get(f"/v1/jobs/{jid}/images", params={"light": 3, "view": 7, "format": "exr"})
     assert img.status_code == 200
@@ -146,11 +148,11 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     assert client.get(f"/v1/uploads/{good['id']}").status_code == 404
 
 
-def test_train_ensemble_as_a_job_then_use_it(client, material):
+def test_train_ensemble_as_a_job_then_use_it(client, material, tmp_path):
     u = upload(client, material)
     r = client.post("/v1/ensembles", json={"name": "learned", "train": {"upload_ids": [u["id"]], "dictionaries": 2,
                                                                         "train_sparsity": 20, "samples": 2, "max_outer": 1, "max_inner": 1,
-                                                                        "init": "hosvd"}})
+                                                                        "init": "hosvd", "normalise": True}})
     assert r.status_code == 202, r.text
     t = wait_job(client, r.json()["id"])
     assert t["state"] == "succeeded", t
@@ -158,8 +160,11 @@ def test_train_ensemble_as_a_job_then_use_it(client, material):
     rep = client.get(f"/v1/jobs/{t['id']}/report").json()
     assert rep["training_trace"]["Y"]["trace"] and rep["info"]["Y"]["k"] == 2
     assert client.get(f"/v1/jobs/{t['id']}/archive").status_code == 404
-    j = client.post("/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned"}).json()
-    assert wait_job(client, j["id"])["state"] == "succeeded"
+    j = client.post("/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned", "normalise": True}).json()
+    assert wait_job(client, j["id"])["state"] == "succeeded" and j["params"]["normalise"] is True
+    (tmp_path / "n.sbtf").write_bytes(client.get(f"/v1/jobs/{j['id']}/archive").content)
+    norm = Archive(tmp_path / "n.sbtf").normalisation()
+    assert norm is not None and norm.shape[:2] == (2, 3)
     bad = client.post("/v1/ensembles", json={"name": "x", "train": {"upload_ids": ["nope"]}})
     assert bad.status_code == 404
     bad = client.post("/v1/ensembles", json={"name": "x", "train": {"upload_ids": [u["id"]], "init": "pca"}})

@@ -90,3 +90,30 @@ def test_ensemble_files_float32_and_float16(tmp_path):
     assert all(np.array_equal(x, y) for c in "YUV" for x, y in zip(a[c].factors, e[c].factors))
     assert all(np.array_equal(x, y.astype(np.float16).astype(np.float32)) for c in "YUV" for x, y in zip(h[c].factors, e[c].factors))
     assert (tmp_path / "h.sbens").stat().st_size < 0.7 * (tmp_path / "a.sbens").stat().st_size
+
+
+def test_training_sample_normalised_per_store(tmp_path):
+    """Patches drawn from several stores are normalised by their own store's angular images:
+    with every patch drawn, each store's points have zero mean and unit std per channel and image."""
+    from sparsebtf.compress import normalisation_stats
+    from sparsebtf.directions import ring_set
+    from sparsebtf.store import ingest
+    from sparsebtf.synth import SynthSource
+    from sparsebtf.train import sample_points
+
+    ds = ring_set("rings", [0, 50], [1, 4])
+    stores = [ingest(SynthSource(m, 8, ds, ds, seed=2), tmp_path / m, 4) for m in ("fabric", "metal")]
+    norms = [normalisation_stats(st) for st in stores]
+    pts = sample_points(stores, 8, 0, norms)
+    raw = sample_points(stores, 8, 0)
+    for si in range(2):
+        for ci, c in enumerate("YUV"):
+            x = pts[c][4 * si: 4 * si + 4].astype(np.float64)  # the pool is ordered store by store
+            np.testing.assert_allclose(x.mean(axis=(0, 1, 2)), 0, atol=1e-5)
+            np.testing.assert_allclose(x.std(axis=(0, 1, 2)), 1, rtol=1e-4)
+            np.testing.assert_allclose(raw[c][4 * si: 4 * si + 4].mean(axis=(0, 1, 2)), norms[si][0, ci], rtol=1e-5)
+    assert abs(norms[0][1, 0].mean() / norms[1][1, 0].mean() - 1) > 0.5  # the two stores' scales differ
+    with pytest.raises(ParameterError, match="1 normalisations for 2 stores"):
+        sample_points(stores, 8, 0, norms[:1])
+    for st in stores:
+        st.close()
