@@ -388,8 +388,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "random part of the training patches (lower error for the same time)")
         sp.add_argument("--normalise", action="store_true",
                         help="per-angular-image mean/std normalisation: train on normalised patches (compress: "
-                             "and encode them; give an --ensemble trained with it); helps nearly uniform "
-                             "materials, costs shiny HDR ones linear-RGB accuracy")
+                             "and encode them; give an --ensemble trained with it); helps diffuse and nearly "
+                             "uniform materials, costs shiny HDR ones linear-RGB accuracy")
 
     s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
     s.add_argument("inputs", nargs="+")
