@@ -1,47 +1,47 @@
-"""Service settings: environment variables (``SPARSEBTF_*``), overridden by ``sparsebtf serve`` flags."""
+"""Service settings (pydantic-settings): ``SPARSEBTF_*`` environment variables, overridden by
+``sparsebtf serve`` flags. One object, built once at the edge and handed to the app and, pickled,
+to each worker process; nothing re-reads the environment after that."""
+
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from sparsebtf.errors import ParameterError
-from sparsebtf.train import STARTS
+from pydantic import AliasChoices, Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from sparsebtf import defaults
 
 
-def _env(name: str, default: str) -> str:
-    return os.environ.get(f"SPARSEBTF_{name}", default)
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="SPARSEBTF_", populate_by_name=True, extra="ignore")
 
+    data_dir: Path = Field(Path("./sparsebtf-data"), validation_alias=AliasChoices("data_dir", "SPARSEBTF_DATA"),
+                           description="uploads, jobs and jobs.sqlite")
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    workers: int = Field(1, ge=1, le=256, description="encoding worker processes")
+    token: str | None = Field(None, description="bearer token required on every route but /healthz")
+    max_upload_bytes: int = Field(64 * 2**30, ge=1)
+    max_json_bytes: int = Field(1 << 20, ge=1024, description="largest JSON request body")
+    max_members: int = Field(100_000, ge=1, description="members of a zip/tar image set")
+    max_unpacked_bytes: int = Field(64 * 2**30, ge=1, description="decompressed bytes of an image set")
+    max_image_pixels: int = Field(8192 * 8192, ge=1, description="pixels of one angular image")
+    batch: int = Field(defaults.BATCH, ge=1, le=4096, description="patches per encode batch (and checkpoint)")
+    backend: str | None = Field(None, description="jobs' backend when the job names none (numpy, opencl, auto)")
 
-@dataclass
-class Settings:
-    data_dir: Path = field(default_factory=lambda: Path(_env("DATA", "./sparsebtf-data")))
-    host: str = field(default_factory=lambda: _env("HOST", "127.0.0.1"))
-    port: int = field(default_factory=lambda: int(_env("PORT", "8000")))
-    workers: int = field(default_factory=lambda: int(_env("WORKERS", "1")))
-    token: str | None = field(default_factory=lambda: os.environ.get("SPARSEBTF_TOKEN") or None)
-    max_upload_bytes: int = field(default_factory=lambda: int(_env("MAX_UPLOAD_BYTES", str(64 * 2**30))))
-    max_members: int = field(default_factory=lambda: int(_env("MAX_MEMBERS", "100000")))
-    max_unpacked_bytes: int = field(default_factory=lambda: int(_env("MAX_UNPACKED_BYTES", str(64 * 2**30))))
-    max_image_pixels: int = field(default_factory=lambda: int(_env("MAX_IMAGE_PIXELS", str(8192 * 8192))))
-    batch: int = field(default_factory=lambda: int(_env("BATCH", "4")))
-    backend: str = field(default_factory=lambda: _env("BACKEND", "auto"))
-    train_samples: int = field(default_factory=lambda: int(_env("TRAIN_SAMPLES", "32")))
-    train_outer: int = field(default_factory=lambda: int(_env("TRAIN_OUTER", "6")))
-    train_inner: int = field(default_factory=lambda: int(_env("TRAIN_INNER", "2")))
-    train_init: str = field(default_factory=lambda: _env("TRAIN_INIT", "random"))
+    @field_validator("data_dir")
+    @classmethod
+    def _absolute(cls, v: Path) -> Path:
+        return Path(v).resolve()
 
-    def __post_init__(self) -> None:
-        self.data_dir = Path(self.data_dir).resolve()
-        if self.train_init not in STARTS:
-            raise ParameterError(f"SPARSEBTF_TRAIN_INIT must be {' or '.join(STARTS)}, got {self.train_init!r}")
+    @field_validator("token", "backend")
+    @classmethod
+    def _empty_is_none(cls, v: str | None) -> str | None:
+        return v or None
 
-    def to_env(self) -> dict[str, str]:
-        """The settings as environment variables, for worker processes."""
-        env = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if v is not None:
-                key = "DATA" if f.name == "data_dir" else f.name.upper()
-                env[f"SPARSEBTF_{key}"] = str(v)
-        return env
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, v: str | None) -> str | None:
+        from sparsebtf.spec import parse
+
+        return parse("backend", v)

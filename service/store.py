@@ -16,7 +16,7 @@ CREATE TABLE IF NOT EXISTS uploads (
 CREATE TABLE IF NOT EXISTS jobs (
     id TEXT PRIMARY KEY, created REAL, upload_id TEXT, params TEXT, state TEXT, stage TEXT,
     progress REAL DEFAULT 0, started REAL, finished REAL, timings TEXT DEFAULT '{}', error TEXT,
-    worker INTEGER, heartbeat REAL);
+    worker INTEGER, heartbeat REAL, fallbacks TEXT DEFAULT '{}');
 CREATE TABLE IF NOT EXISTS ensembles (name TEXT PRIMARY KEY, created REAL, path TEXT, info TEXT);
 """
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -29,6 +29,8 @@ class JobStore:
         c = self._conn()
         c.execute("PRAGMA journal_mode=WAL")
         c.executescript(SCHEMA)
+        if "fallbacks" not in {r["name"] for r in c.execute("PRAGMA table_info(jobs)")}:  # a data directory from before
+            c.execute("ALTER TABLE jobs ADD COLUMN fallbacks TEXT DEFAULT '{}'")
 
     def _conn(self) -> sqlite3.Connection:
         """One connection per thread (autocommit; WAL lets readers run beside the worker's writes)."""

@@ -5,7 +5,6 @@ import argparse
 import contextlib
 import json
 import re
-import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -13,7 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import directions
+from importlib.metadata import entry_points
+
+from . import defaults, directions, spec
 from .errors import ParameterError, SparseBTFError
 
 
@@ -63,29 +64,48 @@ def parse_ints(text: str, n: int | None = None, what: str = "value") -> tuple[in
 
 
 @contextlib.contextmanager
-def opened_store(path: str, patch: int, show: bool, workdir: str | None = None) -> Iterator:
-    """A working store for ``path``: the store itself, or a temporary one ingested from any format."""
-    from .formats import detect, open_source
-    from .store import BTFStore, ingest
+def opened_store(path: str, patch: int, show: bool) -> Iterator:
+    """A working store of ``path`` for commands that read a BTF whole (``report``): the store
+    itself, or a temporary ingest removed afterwards."""
+    from .pipeline import working_store
 
-    if detect(path).name == "store":
-        st = BTFStore(path)
-        if st.patch != patch:
-            raise ParameterError(f"store {path} uses {st.patch} x {st.patch} patches, not {patch}")
-        yield st
-        st.close()
-        return
-    tmp = tempfile.mkdtemp(prefix="sbtf-store-", dir=workdir)
-    try:
-        src = open_source(path)
+    with tempfile.TemporaryDirectory(prefix="sbtf-store-") as tmp:
         bar = Bar("ingest patches", show)
-        st = ingest(src, Path(tmp) / "store", patch, bar)
+        st = working_store(path, patch, Path(tmp) / "store", bar)
         bar.close()
-        src.close()
-        yield st
-        st.close()
+        try:
+            yield st
+        finally:
+            st.close()
+
+
+class StageBars:
+    """A pipeline ``progress`` callback: one bar per stage (see :class:`Bar`)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.bar, self.stage = enabled, None, ""
+
+    def __call__(self, step) -> None:
+        if step.stage != self.stage:
+            self.close()
+            self.stage, self.bar = step.stage, Bar(step.stage + (" patches" if step.stage in ("ingest", "encode") else ""),
+                                                   self.enabled)
+        self.bar(int(step.done), int(step.total))
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_job(job, show: bool):
+    """Run a pipeline job with progress bars on a terminal."""
+    from .pipeline import run
+
+    bars = StageBars(show)
+    try:
+        return run(job, progress=bars)
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        bars.close()
 
 
 def emit(obj: dict, as_json: bool, text: str | None = None) -> None:
@@ -118,77 +138,43 @@ def cmd_convert(a: argparse.Namespace) -> None:
     emit({"out": str(out)}, a.json, f"wrote {out}")
 
 
-def _train_ensembles(stores: list, a: argparse.Namespace, show: bool, backend) -> tuple[dict, dict]:
-    """Train one ensemble per channel on a seeded sample of the stores' patches, with the
-    training options of ``a`` (see ``training_args``), normalised as they will be encoded."""
-    from .compress import normalisation_stats
-    from .train import TrainConfig, sample_points, train
-
-    k = a.dictionaries
-    norms = [normalisation_stats(st) for st in stores] if a.normalise else None
-    pts = sample_points(stores, a.samples, a.seed, norms)
-    ens, info = {}, {}
-    for c, x in pts.items():
-        bar = Bar(f"train {c}", show)
-        cfg = TrainConfig(k=k, sparsity=min(a.train_sparsity, int(np.prod(x.shape[1:]))), seed=a.seed,
-                          time_budget=a.time_budget, max_outer=a.max_outer, init=a.init)
-        res = train(x, cfg, backend, progress=lambda r, b=bar, m=cfg.max_outer: b(r["outer"] + 1, m))
-        bar.close()
-        ens[c] = res.ensemble
-        info[c] = {"stopped": res.stopped, "iterations": len(res.trace),
-                   "objective": res.trace[-1]["objective"] if res.trace else None,
-                   "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=k).tolist()}
-    return ens, info
-
-
 def cmd_train(a: argparse.Namespace) -> None:
-    from .backends import get_backend
-    from .ensemble import save_ensembles
-    backend = get_backend(a.backend)
-    with contextlib.ExitStack() as stack:
-        stores = [stack.enter_context(opened_store(p, a.patch, not a.json)) for p in a.inputs]
-        ens, info = _train_ensembles(stores, a, not a.json, backend)
-    save_ensembles(a.output, ens, "float16" if a.float16 else "float32")
-    emit({"out": a.output, "channels": info}, a.json, f"wrote {a.output}: K={a.dictionaries} per channel; " +
+    from .spec import from_arguments
+
+    job = from_arguments(a, "train", inputs=a.inputs, output=a.output)
+    res = run_job(job, not a.json)
+    info = {c: {k: v for k, v in d.items() if k != "trace"} for c, d in (res.training or {}).items()}
+    emit({"out": str(res.output), "channels": info, "timings": res.timings}, a.json,
+         f"wrote {res.output}: K={job.dictionaries} per channel; " +
          "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()))
 
 
 def cmd_compress(a: argparse.Namespace) -> None:
     from .archive import Archive
-    from .backends import get_backend
-    from .compress import Params, compress
-    from .ensemble import load_ensembles
+    from .spec import from_arguments
 
-    tau = parse_ints(a.tau, 3, "--tau") if a.tau else None
-    params = Params.make(preset=a.preset if tau is None else None, tau=tau, eps=a.eps, normalise=a.normalise, batch=a.batch)
-    backend = get_backend(a.backend)
-    with opened_store(a.input, a.patch, not a.json, a.workdir) as st:
-        params.check(st.patch_values)
-        if a.ensemble:
-            ens = load_ensembles(a.ensemble)
-        else:
-            ens, _ = _train_ensembles([st], a, not a.json, backend)
-        bar = Bar("encode patches", not a.json)
-        out, _ = compress(st, a.output, ens, params, backend, bar)
-        bar.close()
-    s = Archive(out).storage()
-    emit({"out": str(out), "storage": s}, a.json, f"wrote {out}: {s['total_bytes']} bytes ({backend.name} backend)")
-
-
-def _crop(text: str | None) -> tuple[int, int, int, int] | None:
-    return parse_ints(text, 4, "--crop") if text else None  # type: ignore[return-value]
+    job = from_arguments(a, "compress", inputs=[a.input], output=a.output, report=a.report, workdir=a.workdir)
+    res = run_job(job, not a.json)
+    s = Archive(res.output).storage()
+    obj = {"out": str(res.output), "storage": s, "timings": res.timings, "backend": res.encode.backend,
+           "fallbacks": res.fallbacks}
+    text = f"wrote {res.output}: {s['total_bytes']} bytes ({res.encode.backend} backend)"
+    if res.report is not None:
+        obj["report"] = {k: res.report[k] for k in ("mse", "psnr", "pu2_psnr") if k in res.report}
+        text += f"; MSE {res.report['mse']:.4g}, PU2-PSNR {res.report['pu2_psnr']:.2f} dB (report {a.report})"
+    emit(obj, a.json, text)
 
 
 def cmd_decompress(a: argparse.Namespace) -> None:
     from .archive import CHANNELS
     from .backends import get_backend
     from .color import RGB_TO_YUV
-    from .decode import Decoder
+    from .decode import Decoder, parse_crop
     from .formats import write
     from .formats.images import write_exr, write_gray_png, write_png
 
     dec = Decoder(a.archive, get_backend(a.backend))
-    crop = _crop(a.crop)
+    crop = parse_crop(a.crop)
     single = a.light is not None or a.theta_l is not None
     if single:
         if a.light is not None:
@@ -223,11 +209,12 @@ def cmd_decompress(a: argparse.Namespace) -> None:
 def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
     """Rainer et al. (2020) store n latents per texel plus 38,269 network weights, 16 bits each:
     n * H * W * 2 + 76,538 (the seed's 320000 n + 76538 at 400 x 400). Gives the n with this
-    archive's payload, and the seed's preset table for 400 x 400."""
-    from .compress import PRESETS
+    archive's payload (0 when the payload does not even hold the network, as a small subset's may),
+    and the seed's preset table for 400 x 400."""
+    from .defaults import PRESETS
 
     return {
-        "latents_at_this_payload": (payload - 76538) / (2 * height * width),
+        "latents_at_this_payload": max(0.0, (payload - 76538) / (2 * height * width)),
         "presets_400x400": {n: {"rainer": 320000 * n + 76538, "sparsebtf_payload": 8000 * sum(t) + 2212896}
                             for n, t in PRESETS.items()},
     }
@@ -279,9 +266,7 @@ def cmd_report(a: argparse.Namespace) -> None:
 def cmd_sweep(a: argparse.Namespace) -> None:
     from .sweep import FIELDS, sweep
 
-    presets = list(parse_ints(a.presets, None, "--presets"))
-    backends = [b for b in a.backends.split(",") if b]
-    res = sweep(a.input, a.output, presets, backends, a.eps, list(parse_ints(a.train_iterations, None, "--train-iterations")), a.samples,
+    res = sweep(a.input, a.output, a.presets, a.backends, a.eps, a.train_iterations, a.samples, keep_store=a.keep_store,
                 progress=None if a.json else lambda r: print(f"  {r['backend']:>6} preset {r['preset']:>3} after {r['train_iterations']} steps: "
                                                              f"encode {r['encode_s']:.2f} s, MSE {r['mse']:.3g}, sigma {r['sigma_pca']:.3f}",
                                                              file=sys.stderr))
@@ -333,22 +318,6 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
          f"wrote {out}: channels {', '.join(sorted(coeffs))}" + (f" ({', '.join(absent)} absent: decode to the per-image mean)" if absent else ""))
 
 
-def cmd_serve(a: argparse.Namespace) -> None:
-    """Run the HTTP service (the library never imports the service; only this command does)."""
-    import uvicorn
-
-    from service.app import create_app
-    from service.config import Settings
-
-    s = Settings()
-    for key in ("host", "port", "workers", "token", "max_upload_bytes"):
-        if getattr(a, key) is not None:
-            setattr(s, key, getattr(a, key))
-    if a.data is not None:
-        s.data_dir = Path(a.data).resolve()
-    uvicorn.run(create_app(s), host=s.host, port=s.port, log_level="warning")
-
-
 # -- parser ---------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sparsebtf", description="SparseBTF compression of bidirectional texture functions")
@@ -373,44 +342,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("input")
     s.add_argument("output")
 
-    def training_args(sp: argparse.ArgumentParser, budget: float | None) -> None:
-        from .train import STARTS
-
-        sp.add_argument("--dictionaries", "-K", type=int, default=8)
-        sp.add_argument("--train-sparsity", type=int, default=885)
-        sp.add_argument("--samples", type=int, default=64, help="training patches drawn")
-        sp.add_argument("--time-budget", type=float, default=budget,
-                        help=f"seconds of training per channel (default: {budget or 'none'})")
-        sp.add_argument("--max-outer", type=int, default=12, help="annealing steps (beta doublings)")
-        sp.add_argument("--seed", type=int, default=0)
-        sp.add_argument("--init", choices=STARTS, default="random",
-                        help="training start: random orthonormal (the paper) or each dictionary the HOSVD of a "
-                             "random part of the training patches (lower error for the same time)")
-        sp.add_argument("--normalise", action="store_true",
-                        help="per-angular-image mean/std normalisation: train on normalised patches (compress: "
-                             "and encode them; give an --ensemble trained with it); helps diffuse and nearly "
-                             "uniform materials, costs shiny HDR ones linear-RGB accuracy")
-
     s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
     s.add_argument("inputs", nargs="+")
     s.add_argument("-o", "--output", required=True)
-    s.add_argument("--patch", type=int, default=10)
-    s.add_argument("--backend", default=None)
-    s.add_argument("--float16", action="store_true", help="export the dictionaries as float16")
-    training_args(s, None)
+    spec.add_arguments(s, "train")
 
-    s = add("compress", cmd_compress, "compress a BTF into a .sbtf archive (Algorithm 2)")
+    s = add("compress", cmd_compress, "compress a BTF into a .sbtf archive (Algorithm 2); without --ensemble it trains first")
     s.add_argument("input")
     s.add_argument("-o", "--output", required=True)
-    s.add_argument("--preset", type=int, default=32)
-    s.add_argument("--tau", default=None, help="Y,U,V coefficient caps (overrides --preset)")
-    s.add_argument("--eps", type=float, default=1e-5, help="per-element MSE target")
-    s.add_argument("--ensemble", default=None, help="dictionary file; without it one is trained first")
-    s.add_argument("--backend", default=None, help="numpy or opencl (default: SPARSEBTF_BACKEND, else best)")
-    s.add_argument("--patch", type=int, default=10)
-    s.add_argument("--batch", type=int, default=4)
+    s.add_argument("--report", default=None, help="also write the error report (JSON, and a PNG beside it) here")
     s.add_argument("--workdir", default=None, help="where the temporary working store goes")
-    training_args(s, 120.0)  # compress without --ensemble trains first, on a bounded budget
+    spec.add_arguments(s, "compress")
 
     s = add("decompress", cmd_decompress, "decode a whole BTF or one angular image")
     s.add_argument("archive")
@@ -419,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--view", type=int)
     for n in ("theta-l", "phi-l", "theta-v", "phi-v"):
         s.add_argument(f"--{n}", type=float)
-    s.add_argument("--interp", default="gaussian", choices=directions.INTERPOLATIONS)
+    s.add_argument("--interp", default="gaussian", help=f"interpolation: {', '.join(directions.INTERPOLATIONS)}")
     s.add_argument("--crop", default=None, help="x,y,w,h")
     s.add_argument("--half", action="store_true", help="half-float EXR")
     s.add_argument("--backend", default=None, help="numpy or opencl (default: SPARSEBTF_BACKEND, else best)")
@@ -439,9 +381,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--presets", default="16,32,64,128,256")
     s.add_argument("--backends", default="numpy,opencl")
-    s.add_argument("--eps", type=float, default=1e-5)
+    s.add_argument("--eps", default=str(defaults.EPS))
     s.add_argument("--train-iterations", default="1,3", help="training lengths (annealing steps) to compare, e.g. 1,2,4")
-    s.add_argument("--samples", type=int, default=8)
+    s.add_argument("--samples", default="8", help="training patches")
+    s.add_argument("--keep-store", action="store_true", help="keep the working store under OUTPUT/store")
 
     s = add("subset", cmd_subset, "write an archive holding only what a scene needs (texel rectangle, directions)")
     s.add_argument("archive")
@@ -454,13 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--coeffs", nargs="+", metavar="FILE", help="Coeffs_*_{Y,U,V}.bin (or C=FILE): write a decodable .sbtf")
     s.add_argument("--mean-std", help="the material's *_mean_std.bin (with --coeffs)")
     s.add_argument("-o", "--output", required=True, help="ensemble file, or OUT.sbtf with --coeffs")
-    s = add("serve", cmd_serve, "run the HTTP service (settings: SPARSEBTF_* environment variables)")
-    s.add_argument("--host", default=None)
-    s.add_argument("--port", type=int, default=None)
-    s.add_argument("--data", default=None, help="data directory (uploads, jobs, SQLite)")
-    s.add_argument("--workers", type=int, default=None)
-    s.add_argument("--token", default=None, help="bearer token required on every route but /healthz")
-    s.add_argument("--max-upload-bytes", type=int, default=None)
+    for ep in entry_points(group="sparsebtf.commands"):  # commands of other packages (the service's serve)
+        ep.load()(add)
     return p
 
 
@@ -473,6 +411,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"sparsebtf: error: {err}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as err:  # a missing input is bad input, as in every command
+        if args.debug:
+            raise
+        print(f"sparsebtf: error: {err.filename}: no such file or directory", file=sys.stderr)
         return 2
     except (OSError, MemoryError) as err:
         if args.debug:

@@ -11,18 +11,15 @@ from pathlib import Path
 import numpy as np
 
 from .archive import CHANNELS, ChannelData, write_archive
-from .backends import Backend, Declined, NumpyBackend
+from .backends import Backend, dispatch
 from .btf import BTFMeta
+from . import defaults
 from .color import RGB_TO_YUV
 from .ensemble import Ensemble
 from .errors import ParameterError
 from .store import BTFStore
 
-#: The seed's SparseBTF(n) testing sparsities (tau_Y, tau_U, tau_V), storage-matched to n latents.
-PRESETS: dict[int, tuple[int, int, int]] = {
-    16: (308, 32, 32), 32: (885, 64, 64), 64: (2037, 128, 128), 128: (4617, 256, 256), 256: (9226, 512, 512),
-}
-DEFAULT_EPS = 1e-5
+PRESETS = defaults.PRESETS
 
 
 @dataclass(frozen=True)
@@ -30,38 +27,29 @@ class Params:
     """Per-channel tau (coefficient cap) and eps (per-element MSE target) for Y, U, V."""
 
     tau: tuple[int, int, int]
-    eps: tuple[float, float, float] = (DEFAULT_EPS,) * 3
+    eps: tuple[float, float, float] = (defaults.EPS,) * 3
     normalise: bool = False
-    batch: int = 4
+    batch: int = defaults.BATCH
 
     @classmethod
-    def make(cls, preset: int | None = None, tau: tuple[int, ...] | None = None,
-             eps: float | tuple[float, ...] = DEFAULT_EPS, normalise: bool = False, batch: int = 4) -> "Params":
-        if (preset is None) == (tau is None):
-            raise ParameterError("give exactly one of a preset (16, 32, 64, 128, 256) or tau for Y, U, V")
-        if preset is not None:
-            if preset not in PRESETS:
-                raise ParameterError(f"unknown preset {preset}; presets are {', '.join(map(str, PRESETS))}")
-            tau = PRESETS[preset]
-        assert tau is not None
-        tau = tuple(int(t) for t in tau)
-        if len(tau) == 1:
-            tau = tau * 3
-        eps_t = (float(eps),) * 3 if np.isscalar(eps) else tuple(float(e) for e in eps)  # type: ignore[arg-type]
-        if len(tau) != 3 or len(eps_t) != 3:
-            raise ParameterError("tau and eps take one value, or three (Y, U, V)")
-        if any(t < 0 for t in tau):
-            raise ParameterError(f"tau must be non-negative, got {tau}")
-        if any(not np.isfinite(e) or e < 0 for e in eps_t):
-            raise ParameterError(f"eps must be finite and non-negative, got {eps_t}")
-        if batch < 1:
-            raise ParameterError("batch must be at least 1")
-        return cls(tau, eps_t, normalise, batch)  # type: ignore[arg-type]
+    def make(cls, preset: int | None = None, tau: tuple[int, ...] | None = None, eps: float = defaults.EPS,
+             normalise: bool = False, batch: int = defaults.BATCH) -> "Params":
+        """Parameters validated by the job specification's rules (:mod:`sparsebtf.spec`).
+
+        >>> Params.make(preset=16).tau, Params.make(tau=(100,)).tau
+        ((308, 32, 32), (100, 100, 100))
+        """
+        from .spec import Job
+
+        given = {"preset": preset, "tau": None if tau is None else list(tau), "eps": eps, "normalise": normalise,
+                 "batch": batch}
+        return Job.from_json({"kind": "compress", "inputs": ["-"], **given}).params()
 
     def check(self, data_point_elements: int) -> None:
         big = [t for t in self.tau if t > data_point_elements]
         if big:
-            raise ParameterError(f"tau {big[0]} is larger than the data point ({data_point_elements} coefficients)")
+            raise ParameterError(f"tau = {list(self.tau)}: {big[0]} is larger than the data point "
+                                 f"({data_point_elements} coefficients)")
 
 
 def to_yuv(block: np.ndarray) -> np.ndarray:
@@ -112,6 +100,7 @@ class EncodeResult:
     seconds: float
     backend: str
     fallbacks: int
+    write_seconds: float = 0.0  # writing the archive (set by :func:`compress`)
 
 
 def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params, backend: Backend,
@@ -123,8 +112,8 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
     killed at any point resumes from the batches done and gives byte-identical results.
     """
     params.check(store.patch_values)
-    fallback = NumpyBackend()
-    fallbacks = 0
+    backend = dispatch(backend)
+    fallbacks_before = backend.fallbacks["encode"]
     parts: dict[str, list] = {c: [] for c in CHANNELS}
     t0 = time.perf_counter()
     if checkpoint is not None:
@@ -163,11 +152,7 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
                 saved = {}
                 for ci, c in enumerate(CHANNELS):
                     x = np.ascontiguousarray(yuv[ci])
-                    try:
-                        enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
-                    except Declined:
-                        fallbacks += 1
-                        enc = fallback.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
+                    enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
                     part = (enc.dictionary.astype(np.int64), enc.counts.astype(np.int64),
                             enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64),
                             enc.curve.sum(axis=0))
@@ -189,6 +174,7 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
         channels[c] = ChannelData(*(np.concatenate(col) for col in cols[:4]))
         tails[c] = np.concatenate(cols[4])
         curves[c] = np.sum(cols[5], axis=0)
+    fallbacks = backend.fallbacks["encode"] - fallbacks_before
     return EncodeResult(channels, tails, curves, time.perf_counter() - t0, backend.name, fallbacks)
 
 
@@ -231,25 +217,34 @@ def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
             "coefficient_mse": {c: float(result.tails[c].sum() / n) for c in CHANNELS}}
 
 
-def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], params: Params,
-             backend: Backend, progress: Callable[[int, int], None] | None = None,
-             checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None) -> tuple[Path, EncodeResult]:
-    """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
-    (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes."""
+def check_ensembles(ensembles: dict[str, Ensemble], dims: tuple[int, int, int, int]) -> None:
+    """Dictionaries for every channel, of the data point's shape, at most 256 per channel."""
     for c in CHANNELS:
         if c not in ensembles:
             raise ParameterError(f"the ensemble has no dictionaries for channel {c}")
-        if ensembles[c].dims != (store.patch, store.patch, store.meta.n_light, store.meta.n_view):
-            raise ParameterError(
-                f"channel {c} dictionaries are {ensembles[c].dims} but the data points are "
-                f"{(store.patch, store.patch, store.meta.n_light, store.meta.n_view)}"
-            )
+        if ensembles[c].dims != tuple(dims):
+            raise ParameterError(f"ensemble: channel {c} dictionaries are {ensembles[c].dims} but the data points are "
+                                 f"{tuple(dims)}")
         if ensembles[c].k > 256:
             raise ParameterError(f"channel {c} has {ensembles[c].k} dictionaries; the archive's 1-byte index allows 256")
+
+
+def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], params: Params,
+             backend: Backend, progress: Callable[[int, int], None] | None = None,
+             checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None,
+             norm: np.ndarray | None = None) -> tuple[Path, EncodeResult]:
+    """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
+    (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes."""
+    check_ensembles(ensembles, (store.patch, store.patch, store.meta.n_light, store.meta.n_view))
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
-    norm = normalisation_stats(store, params.batch) if params.normalise else None
+    if params.normalise and norm is None:
+        norm = normalisation_stats(store, params.batch)
+    norm = norm if params.normalise else None
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
+    t0 = time.perf_counter()
     header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result))
-    return write_archive(out, header, ens16, result.channels, norm), result
+    path = write_archive(out, header, ens16, result.channels, norm)
+    result.write_seconds = time.perf_counter() - t0
+    return path, result
 

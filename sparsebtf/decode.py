@@ -12,10 +12,31 @@ import threading
 import numpy as np
 
 from .archive import CHANNELS, Archive
-from .backends import Backend, Mixes, NumpyBackend, PatchCoefficients
+from .backends import Backend, Mixes, PatchCoefficients, dispatch
 from .btf import BTFMeta
 from .color import YUV_TO_RGB
 from .errors import ParameterError
+
+
+def parse_crop(value: str | list | tuple | None) -> tuple[int, int, int, int] | None:
+    """A crop ``x,y,w,h`` (text or four integers) as a tuple; None stays None. Whether it fits
+    the texture is the decoder's check.
+
+    >>> parse_crop("0,0,64,32")
+    (0, 0, 64, 32)
+    """
+    if value is None:
+        return None
+    items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, (list, tuple)) else [value]
+    try:
+        if len(items) != 4 or any(isinstance(v, bool) or (isinstance(v, str) and not v.strip().isdigit()) for v in items):
+            raise ValueError
+        vals = tuple(int(v) for v in items)
+        if any(not isinstance(v, (int, str)) for v in items) or any(v < 0 or v >= 10**9 for v in vals):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ParameterError(f"crop = {value!r}: expected x,y,w,h (four non-negative integers)") from None
+    return vals  # type: ignore[return-value]
 
 
 class Decoder:
@@ -23,7 +44,7 @@ class Decoder:
 
     def __init__(self, archive: Archive | str, backend: Backend | None = None):
         self.archive = archive if isinstance(archive, Archive) else Archive(archive)
-        self.backend = backend or NumpyBackend()
+        self.backend = dispatch(backend)
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)
         self._norm = self.archive.normalisation()

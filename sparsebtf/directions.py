@@ -123,7 +123,8 @@ class DirectionSet:
         """
         n = {"nearest": 1, "bilinear": 2, "gaussian": 3}.get(method)
         if n is None:
-            raise ParameterError(f"unknown interpolation {method!r}; choose one of {', '.join(INTERPOLATIONS)}")
+            raise ParameterError(f"interp = {method!r}: must be one of {', '.join(INTERPOLATIONS)}")
+        check_angles(theta_deg, phi_deg)
         idx, d = self.neighbours(theta_deg, phi_deg, n)
         if method == "nearest" or idx.shape[1] == 1:
             w = np.ones_like(d[:, :1])
@@ -144,6 +145,25 @@ class DirectionSet:
             w[snap] = 0.0
             w[snap, 0] = 1.0
         return idx, w
+
+
+THETA_MAX = 90.0   # degrees from the normal: a direction below the horizon has no sample
+PHI_LIMIT = 360.0  # |phi| in degrees
+
+
+def check_angles(theta_deg: np.ndarray | float, phi_deg: np.ndarray | float) -> None:
+    """Query directions must be above the horizon (theta in [0, 90]) with |phi| <= 360, finite.
+
+    >>> check_angles(95.0, 0.0)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: theta = 95: must be between 0 and 90 degrees
+    """
+    for name, v, lo, hi in (("theta", theta_deg, 0.0, THETA_MAX), ("phi", phi_deg, -PHI_LIMIT, PHI_LIMIT)):
+        a = np.asarray(v, dtype=np.float64).reshape(-1)
+        bad = ~np.isfinite(a) | (a < lo) | (a > hi)
+        if bad.any():
+            raise ParameterError(f"{name} = {a[bad][0]:g}: must be between {lo:g} and {hi:g} degrees")
 
 
 def _rings(name: str, thetas: list[float], counts: list[int]) -> DirectionSet:

@@ -20,13 +20,61 @@ from pathlib import Path
 import numpy as np
 
 from .archive import CHANNELS, Archive, write_sections
+from .directions import INTERPOLATIONS, check_angles
 from .errors import ParameterError
+
+SCENE_KEYS = ("rect", "interp", "lights", "light_indices", "views", "view_indices")
+MAX_SCENE_DIRECTIONS = 100_000
+
+
+def check_scene(scene: object) -> dict:
+    """A scene's keys, types and angles checked (the CLI's file and the HTTP body alike); the
+    rectangle and indices are checked against the archive by :func:`subset`.
+
+    >>> check_scene({"rect": [0, 0, 8, 8], "light_indices": [1], "view_indices": [0]})["interp"]
+    'gaussian'
+    >>> check_scene({"rect": [0, 0, 8]})
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: scene rect = [0, 0, 8]: expected [x, y, w, h] (four integers)
+    """
+    if not isinstance(scene, dict):
+        raise ParameterError(f"a scene is a JSON object, not {type(scene).__name__}")
+    unknown = sorted(set(scene) - set(SCENE_KEYS))
+    if unknown:
+        raise ParameterError(f"scene {unknown[0]}: unknown key (keys: {', '.join(SCENE_KEYS)})")
+    out = dict(scene)
+    out["interp"] = scene.get("interp", "gaussian")
+    if out["interp"] not in INTERPOLATIONS:
+        raise ParameterError(f"scene interp = {out['interp']!r}: must be one of {', '.join(INTERPOLATIONS)}")
+    if "rect" in scene and not _ints(scene["rect"], 4):
+        raise ParameterError(f"scene rect = {scene['rect']!r}: expected [x, y, w, h] (four integers)")
+    for key in ("light_indices", "view_indices"):
+        if not _ints(scene.get(key, []), None):
+            raise ParameterError(f"scene {key} = {scene[key]!r}: expected a list of integers")
+    for key in ("lights", "views"):
+        pairs = scene.get(key, [])
+        ok = isinstance(pairs, list) and len(pairs) <= MAX_SCENE_DIRECTIONS and all(
+            isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+            for p in pairs)
+        if not ok:
+            raise ParameterError(f"scene {key}: expected a list of [theta, phi] pairs in degrees")
+        if pairs:
+            a = np.asarray(pairs, dtype=np.float64)
+            check_angles(a[:, 0], a[:, 1])
+    return out
+
+
+def _ints(v: object, n: int | None) -> bool:
+    return (isinstance(v, list) and (n is None or len(v) == n) and len(v) <= MAX_SCENE_DIRECTIONS
+            and all(isinstance(i, int) and not isinstance(i, bool) and abs(i) < 2**62 for i in v))
 
 
 def _rows(ds, pairs, indices, interp: str) -> set[int]:
     rows = {int(i) for i in indices}
-    if rows and (min(rows) < 0 or max(rows) >= len(ds)):
-        raise ParameterError(f"scene names direction index {max(rows)} of a set of {len(ds)}")
+    bad = [i for i in sorted(rows) if not 0 <= i < len(ds)]
+    if bad:
+        raise ParameterError(f"scene direction index {bad[0]}: outside 0..{len(ds) - 1}")
     for theta, phi in pairs:
         idx, _ = ds.weights(float(theta), float(phi), interp)
         rows |= {int(i) for i in idx[0]}
@@ -34,11 +82,13 @@ def _rows(ds, pairs, indices, interp: str) -> set[int]:
 
 
 def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
+    """Write the part of ``archive`` that ``scene`` needs to ``out`` (see the module docstring)."""
+    scene = check_scene(scene)
     arc = Archive(archive)
     if arc.subset:
-        raise ParameterError(f"{archive} is already a subset; subset the full archive")
+        raise ParameterError(f"{Path(archive).name} is already a subset; subset the full archive")
     m, P = arc.meta, arc.patch
-    interp = scene.get("interp", "gaussian")
+    interp = scene["interp"]
     lights = sorted(_rows(m.light, scene.get("lights", []), scene.get("light_indices", []), interp))
     views = sorted(_rows(m.view, scene.get("views", []), scene.get("view_indices", []), interp))
     if not lights or not views:
@@ -69,7 +119,10 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
 
 
 def load_scene(path: str | Path) -> dict:
+    """A scene JSON file, checked by :func:`check_scene`."""
     try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError) as err:
-        raise ParameterError(f"{path}: not a readable scene JSON ({err})") from err
+        return check_scene(json.loads(Path(path).read_text()))
+    except (OSError, ValueError, RecursionError) as err:
+        if isinstance(err, ParameterError):
+            raise
+        raise ParameterError(f"{Path(path).name}: not a readable scene JSON ({err})") from err

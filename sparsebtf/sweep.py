@@ -8,58 +8,61 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .archive import write_archive
-from .backends import get_backend
-from .compress import PRESETS, Params, archive_header, encode_store, encode_summary, sparsity_report
+from . import defaults
 from .decode import Decoder
-from .formats import open_source
-from .metrics import evaluate
-from .store import ingest
-from .train import TrainConfig, sample_points, train
+from .pipeline import run, working_store
+from .errors import ParameterError
+from .spec import Job, parse
 
 FIELDS = ("backend", "preset", "train_iterations", "total_s", "tau_y", "tau_u", "tau_v", "eps", "storage_bytes", "ingest_s", "train_s", "encode_s",
           "archive_s", "decode_image_s", "decode_full_s", "mse", "psnr", "pu2_psnr", "sigma_pca", "sigma_pca_shared_dictionaries")
 
 
-def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[str], eps: float = 1e-5,
-          train_iterations: list[int] | int = 3, samples: int = 8, k: int = 8, progress=None) -> dict:
-    """Every (training length, backend, preset): training is one run, snapshotted at each listed
-    iteration count, so 'run time' covers both how long the dictionaries were trained and how
-    many coefficients each patch keeps."""
-    iters = sorted({int(i) for i in np.atleast_1d(train_iterations)})
+def _listed(name: str, values: str | list) -> list:
+    """Comma-separated text or a list, each item checked as the job option ``name``."""
+    items = values.split(",") if isinstance(values, str) else list(values)
+    if not items:
+        raise ParameterError(f"{name}: give at least one value")
+    return [parse(name, v) for v in items]
+
+
+def sweep(path: str | Path, out: str | Path, presets: str | list[int], backends: str | list[str],
+          eps: float | str = defaults.EPS, train_iterations: str | list[int] | int = 3, samples: int | str = 8,
+          k: int = defaults.DICTIONARIES, progress=None, keep_store: bool = False) -> dict:
+    """Every (training length, backend, preset) through :func:`sparsebtf.pipeline.run`: one
+    ingest, one training job per length (train_s is what that training took), then one compress
+    job per backend and preset with its report, plus decoding one image and the whole BTF. Every
+    argument is checked before any work starts; the working store is removed at the end unless
+    ``keep_store``."""
+    presets = _listed("preset", presets)
+    backends = _listed("backend", backends)
+    iters = sorted(set(_listed("max_outer", [train_iterations] if isinstance(train_iterations, int) else train_iterations)))
+    eps, samples = parse("eps", eps), parse("samples", samples)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    src = open_source(path)
-    store = ingest(src, out / "store", 10)
-    src.close()
+    store = working_store(path, defaults.PATCH, out / "store")
     t_ingest = time.perf_counter() - t
-    t = time.perf_counter()
-    pts = sample_points([store], samples, 0)
-    snaps: dict[int, dict] = {i: {} for i in iters}
-    spent: dict[int, float] = {i: 0.0 for i in iters}
-    traces = {}
-    for c, x in pts.items():
-        cfg = TrainConfig(k=k, sparsity=min(PRESETS[min(presets)][0 if c == "Y" else 1], x[0].size),
-                          max_outer=max(iters), max_inner=1, seed=0, snapshot_at=tuple(iters))
-        res = train(x, cfg, get_backend(backends[0]))
-        traces[c] = res.trace
-        for i in iters:
-            e, secs = res.snapshots.get(i, (res.ensemble, res.trace[-1]["elapsed"]))
-            snaps[i][c] = e
-            spent[i] += secs
-    rows, curves = [], {}
-    for it_count in iters:
-        ens16 = {c: e.rounded_float16() for c, e in snaps[it_count].items()}
-        analysis = {c: e.analysis() for c, e in ens16.items()}
-        t_train = spent[it_count]
-        rows += _encode_rows(store, out, ens16, analysis, backends, presets, eps, it_count, t_ingest, t_train, curves, progress)
-    del t
+    try:
+        rows, curves, traces = [], {}, {}
+        train_tau = list(defaults.PRESETS[min(presets)])
+        for it_count in iters:
+            job = Job.from_json({"kind": "train", "inputs": [str(store.path)], "output": str(out / f"ensemble-it{it_count}.sbens"),
+                                 "dictionaries": k, "samples": samples, "train_sparsity": train_tau, "max_outer": it_count,
+                                 "max_inner": 1, "backend": backends[0]})
+            res = run(job)
+            traces = {c: v["trace"] for c, v in res.training.items()}
+            rows += _encode_rows(store, out, res.output, backends, presets, eps, it_count, t_ingest, res.timings["train"], curves, progress)
+    finally:
+        store.close()
+        if not keep_store:
+            shutil.rmtree(out / "store", ignore_errors=True)
     result = {"input": str(path), "rows": rows, "training_trace": traces, "sparsity": curves}
     (out / "sweep.json").write_text(json.dumps(result, indent=1))
     with open(out / "sweep.csv", "w", newline="") as f:
@@ -67,40 +70,33 @@ def sweep(path: str | Path, out: str | Path, presets: list[int], backends: list[
         w.writeheader()
         w.writerows(rows)
     plot(result, out / "sweep.png")
-    store.close()
     return result
 
 
-def _encode_rows(store, out: Path, ens16: dict, analysis: dict, backends: list[str], presets: list[int], eps: float,
+def _encode_rows(store, out: Path, ensemble: Path, backends: list[str], presets: list[int], eps: float,
                  it_count: int, t_ingest: float, t_train: float, curves: dict, progress) -> list[dict]:
     rows = []
     for name in backends:
-        be = get_backend(name)
         for preset in presets:
-            params = Params.make(preset=preset, eps=eps)
-            t = time.perf_counter()
-            res = encode_store(store, analysis, params, be)
-            t_enc = time.perf_counter() - t
             arc = out / f"{name}-{preset}-it{it_count}.sbtf"
-            t = time.perf_counter()
-            write_archive(arc, archive_header(store.meta, store.patch, params, ens16, encode_summary(store, res)), ens16, res.channels)
-            t_arc = time.perf_counter() - t
+            job = Job.from_json({"inputs": [str(store.path)], "output": str(arc), "report": str(arc.with_suffix(".json")),
+                                 "preset": preset, "eps": eps, "ensemble": str(ensemble), "backend": name})
+            res = run(job)
+            rep, params = res.report, job.params()
             dec = Decoder(arc)
-            t = time.perf_counter()
-            dec.angular_image(0, 0)
-            t_img = time.perf_counter() - t
             t = time.perf_counter()
             dec.patches(np.arange(dec.archive.n_patches))
             t_full = time.perf_counter() - t
-            rep = evaluate(dec, store)
+            dec.close()
+            t_enc, t_arc = res.encode.seconds, res.encode.write_seconds
             rows.append({"backend": name, "preset": preset, "train_iterations": it_count,
                          "total_s": t_ingest + t_train + t_enc + t_arc, "tau_y": params.tau[0], "tau_u": params.tau[1],
-                         "tau_v": params.tau[2], "eps": eps, "storage_bytes": dec.archive.storage()["total_bytes"],
+                         "tau_v": params.tau[2], "eps": eps, "storage_bytes": rep["storage"]["total_bytes"],
                          "ingest_s": t_ingest, "train_s": t_train, "encode_s": t_enc, "archive_s": t_arc,
-                         "decode_image_s": t_img, "decode_full_s": t_full, "mse": rep["mse"], "psnr": rep["psnr"],
-                         "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"],
+                         "decode_image_s": rep["timings"]["decode_one_image"], "decode_full_s": t_full, "mse": rep["mse"],
+                         "psnr": rep["psnr"], "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"],
                          "sigma_pca_shared_dictionaries": rep["sigma_pca_shared_dictionaries"]})
-            curves[f"{name}-{preset}-it{it_count}"] = sparsity_report(res, store, params)
+            curves[f"{name}-{preset}-it{it_count}"] = rep["sparsity"]
             if progress:
                 progress(rows[-1])
     return rows

@@ -26,26 +26,29 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .backends import Backend, NumpyBackend
-from .backends.numpy_backend import threshold
+from . import defaults
+from .backends import Backend, dispatch
 from .ensemble import Ensemble, random_orthonormal
 from .errors import ParameterError
 
-STARTS = ("random", "hosvd")  # TrainConfig.init: the seed's random start, or HOSVD of the data
+STARTS = defaults.STARTS  # TrainConfig.init: the seed's random start, or HOSVD of the data
 
 
 @dataclass
 class TrainConfig:
-    k: int = 8
-    sparsity: int = 885            # tau_l: coefficients kept per training point
+    """Algorithm 1's settings; defaults from :mod:`sparsebtf.defaults` (the job options'),
+    ``sparsity`` the default preset's tau_Y."""
+
+    k: int = defaults.DICTIONARIES
+    sparsity: int = defaults.PRESETS[defaults.PRESET][0]  # tau_l: coefficients kept per training point
     beta0: float = 0.01            # doubled before the first inner loop, as the seed
     inner_tol: float = 1e-4        # max |U_new - U_old| ending the inner loop
-    max_inner: int = 10
-    max_outer: int = 60
+    max_inner: int = defaults.MAX_INNER
+    max_outer: int = defaults.MAX_OUTER
     binary_tol: float = 1e-3       # ||M - round(M)||_F^2 / N_l ending the outer loop
     time_budget: float | None = None  # seconds; training stops at the next iteration boundary
-    seed: int = 0
-    init: str = "random"           # "random" (the seed) or "hosvd" (see the module docstring)
+    seed: int = defaults.SEED
+    init: str = defaults.START     # "random" (the seed) or "hosvd" (see the module docstring)
     snapshot_at: tuple[int, ...] = ()  # iteration counts at which to keep a copy of the ensemble
 
 
@@ -109,7 +112,7 @@ def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
 def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = None,
           progress: Callable[[dict], None] | None = None) -> TrainResult:
     """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4), one colour channel."""
-    backend = backend or NumpyBackend()
+    backend = dispatch(backend)
     x = np.ascontiguousarray(points, dtype=np.float32)
     n_points, dims = x.shape[0], x.shape[1:]
     n_elem = int(np.prod(dims))
@@ -129,13 +132,8 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
         beta *= 2.0
         for inner in range(config.max_inner):
             s = backend.project(x, ens)  # (N, K, ...)
-            err = np.empty((n_points, config.k))
-            kept: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-            for i in range(n_points):
-                for k in range(config.k):
-                    _, tail, loc, val, _ = threshold(s[i, k], tau, 0.0)
-                    err[i, k] = tail / n_elem
-                    kept[i, k] = (loc[:tau], val[:tau])
+            sel = backend.select(s, tau, 0.0)  # the tau largest per (point, dictionary), on the device too
+            err = sel.tails / n_elem
             m = memberships(err, beta)
             new = [f.astype(np.float64).copy() for f in ens.factors]
             for k in range(config.k):
@@ -148,9 +146,7 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
                     # its value times the mode-j fibre of S through it. polar(U_j G_j) = U_j polar(G_j).
                     g = np.zeros((dims[j], dims[j]))
                     for i in np.flatnonzero(w > 1e-12):
-                        loc, val = kept[i, k]
-                        if loc.size == 0:
-                            continue
+                        loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
                         fib = _fibers(s[i, k], loc, j).astype(np.float64)       # (tau, n_j)
                         col = np.unravel_index(loc, dims)[j]
                         np.add.at(g.T, col, w[i] * val[:, None].astype(np.float64) * fib)

@@ -31,7 +31,7 @@ class Service:
         return f"http://127.0.0.1:{self.port}"
 
     def start(self) -> "Service":
-        env = {**os.environ, "SPARSEBTF_BATCH": "1", "SPARSEBTF_TRAIN_SAMPLES": "4", "SPARSEBTF_TRAIN_OUTER": "2", **self.env}
+        env = {**os.environ, "SPARSEBTF_BATCH": "1", **self.env}
         self.proc = subprocess.Popen([sys.executable, "-m", "sparsebtf.cli", "serve", "--port", str(self.port),
                                       "--data", str(self.data), "--workers", "1"], env=env,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)

@@ -33,7 +33,8 @@ def test_info_and_report_json(workdir):
     assert info["storage"]["total_bytes"] == (workdir / "m.sbtf").stat().st_size
     rainer = info["rainer_equal_storage"]
     assert rainer["presets_400x400"]["32"] == {"rainer": 10316538, "sparsebtf_payload": 10316896}
-    assert np.isclose(rainer["latents_at_this_payload"], (info["storage"]["payload_bytes"] - 76538) / (2 * 9 * 9))
+    # this tiny archive's payload does not even hold Rainer et al.'s network: 0 latents, never a negative count
+    assert rainer["latents_at_this_payload"] == max(0.0, (info["storage"]["payload_bytes"] - 76538) / (2 * 9 * 9)) == 0.0
     assert info["compression_ratio"] == pytest.approx(9 * 9 * 6 * 6 * 3 * 2 / info["storage"]["total_bytes"])
     rep = json.loads(run("report", "m.sbtf", "--reference", "m.npy", "--json", cwd=workdir).stdout)
     for key in ("mse", "psnr", "pu2_psnr", "sigma_pca"):
@@ -51,7 +52,7 @@ def test_train_start_options(workdir):
     for c in "YUV":
         assert 0 <= obj["hosvd"][c]["objective"] < obj["random"][c]["objective"]
     bad = run("train", "m.btf", "-o", "x.sbens", "--init", "pca", cwd=workdir, ok=False)
-    assert bad.returncode == 2 and "--init" in bad.stderr
+    assert bad.returncode == 2 and "init = 'pca': must be one of random, hosvd" in bad.stderr
 
 
 def test_compress_trains_on_normalised_patches(workdir):
@@ -97,7 +98,7 @@ def test_errors_are_one_line(workdir):
     for args, pattern in [
         (("compress", "missing.btf", "-o", "x.sbtf"), "no such file"),
         (("compress", "m.btf", "-o", "x.sbtf", "--tau", "99999,1,1", "--patch", "4", "--ensemble", "e.sbens"), "larger than the data point"),
-        (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "unknown preset 17"),
+        (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "preset = 17: must be one of"),
         (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
         (("info", "m.npy"), "not a .sbtf archive"),
     ]:

@@ -55,5 +55,5 @@ def test_bad_sets():
         DirectionSet("x", np.array([0, 95.0]), np.array([0, 0.0]))
     with pytest.raises(ParameterError, match="unknown direction set"):
         builtin("nope")
-    with pytest.raises(ParameterError, match="unknown interpolation"):
+    with pytest.raises(ParameterError, match="interp = .cubic.: must be one of"):
         builtin("ubo2003").weights(0, 0, "cubic")

@@ -160,7 +160,7 @@ def test_quantisation_keeps_extremes():
 
 
 def test_parameters_rejected():
-    with pytest.raises(ParameterError, match="unknown preset 17"):
+    with pytest.raises(ParameterError, match="preset = 17: must be one of"):
         Params.make(preset=17)
     with pytest.raises(ParameterError, match="larger than the data point"):
         Params.make(tau=(500, 1, 1)).check(100)

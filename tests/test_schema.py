@@ -1,10 +1,13 @@
 """schemathesis against the served OpenAPI schema: the non-upload endpoints give no 5xx and conform.
 
 schemathesis' pytest plugin does not run under pytest 9 (it reads a removed private attribute),
-so each operation's hypothesis strategy is driven directly.
+so each operation's hypothesis strategy is driven directly. Its "schema-valid data is accepted"
+check is left out: a job's cross-field and data-dependent rules (preset or tau, tau within the
+data point, a known upload) cannot be written in JSON Schema, and refusing them is a 422 by design.
 """
 import pytest
 import schemathesis
+from schemathesis.checks import positive_data_acceptance
 from hypothesis import HealthCheck, given, settings
 
 from .service_helpers import Service
@@ -24,6 +27,6 @@ def test_api_conforms(api):
         @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck), database=None)
         @given(case=op.as_strategy())
         def check(case):
-            case.call_and_validate()
+            case.call_and_validate(excluded_checks=[positive_data_acceptance])
 
         check()

@@ -121,7 +121,7 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     problem(client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bytes 10-10/30"}), 400, "declared size")
     problem(client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bites 10-10/20"}), 400, "Content-Range")
     good = upload(client, material, chunk=4096)
-    problem(client.post("/v1/jobs", json={"upload_id": good["id"], "preset": 17}), 422, "unknown preset 17")
+    problem(client.post("/v1/jobs", json={"upload_id": good["id"], "preset": 17}), 422, "preset = 17: must be one of")
     problem(client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [10**7, 1, 1]}), 422, "larger than the data point")
     problem(client.post("/v1/jobs", json={"upload_id": good["id"], "eps": -1}), 422, "eps")
     bad_id = bad["instance"].rsplit("/", 1)[1]
@@ -218,7 +218,7 @@ def test_sigkill_and_restart_resumes_byte_identical(tmp_path):
             register_ensemble(c, "kill", (10, 10, 81, 81))
             uid = upload(c, data, chunk=1 << 20)["id"]
             jid = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
-            ck = tmp_path / "svc" / "jobs" / jid / "checkpoints"
+            ck = tmp_path / "svc" / "jobs" / jid / "work" / "batches"
             deadline = time.time() + 120
             while time.time() < deadline and len(list(ck.glob("batch-*.npz"))) < 5:
                 time.sleep(0.05)

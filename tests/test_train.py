@@ -36,7 +36,7 @@ def test_training_recovers_two_clusters_deterministically():
         s.reshape(-1)[rng.choice(225, 6, replace=False)] = rng.standard_normal(6) * 3
         pts.append(mode_products(s[None], tuple(f[i % 2] for f in true.factors), transpose=False)[0])
     pts = np.stack(pts)
-    cfg = TrainConfig(k=2, sparsity=6, max_outer=25, seed=0)
+    cfg = TrainConfig(k=2, sparsity=6, max_outer=25, max_inner=10, seed=0)
     a, b = train(pts, cfg), train(pts, cfg)
     labels = a.memberships.argmax(1)
     assert set(labels[::2]) != set(labels[1::2]) and len(set(labels[::2])) == 1
@@ -49,7 +49,7 @@ def test_training_recovers_two_clusters_deterministically():
 def test_training_time_budget_and_empty_cluster():
     rng = np.random.default_rng(2)
     pts = rng.standard_normal((3, 2, 2, 3, 3)).astype(np.float32)
-    res = train(pts, TrainConfig(k=5, sparsity=4, max_outer=40, seed=1))  # more dictionaries than points
+    res = train(pts, TrainConfig(k=5, sparsity=4, max_outer=40, max_inner=10, seed=1))  # more dictionaries than points
     assert res.ensemble.orthonormality_error() < 1e-6 and np.all(np.isfinite(res.memberships))
     res = train(pts, TrainConfig(k=2, sparsity=4, time_budget=0.0, seed=1))
     assert res.stopped == "time_budget" and len(res.trace) == 1

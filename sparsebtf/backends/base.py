@@ -44,6 +44,42 @@ class Encoded:
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
 
 
+@dataclass
+class Selection:
+    """Thresholding of B x K coefficient tensors (Algorithm 2's inner step), per tensor: ``counts``
+    (B, K) the smallest count within eps (at most tau), ``tails`` (B, K) its discarded energy
+    (float64), ``curves`` (B, K, tau + 1) the discarded energy for every count, and ``locations``
+    / ``values`` (B, K, tau) its tau largest coefficients in descending magnitude (ties: lower index
+    first), zero-padded where a tensor has fewer non-zero coefficients.
+
+    Algorithm 1 reads the kept coefficients of every dictionary; Algorithm 2 keeps one per point
+    (:meth:`encoded`).
+    """
+
+    counts: np.ndarray
+    tails: np.ndarray
+    curves: np.ndarray
+    locations: np.ndarray
+    values: np.ndarray
+
+    @classmethod
+    def empty(cls, b: int, k: int, tau: int) -> "Selection":
+        return cls(np.zeros((b, k), np.int64), np.zeros((b, k)), np.zeros((b, k, tau + 1)),
+                   np.zeros((b, k, tau), np.int64), np.zeros((b, k, tau), np.float32))
+
+    def encoded(self) -> "Encoded":
+        """The membership rule applied: per point the chosen dictionary's coefficients, compacted."""
+        b, _, tau = self.locations.shape
+        choice = choose_dictionary(self.counts, self.tails, tau)
+        rows = np.arange(b)
+        chosen = self.counts[rows, choice]
+        keep = np.arange(tau)[None, :] < chosen[:, None]
+        return Encoded(dictionary=choice, counts=chosen, tail=self.tails[rows, choice],
+                       locations=self.locations[rows, choice][keep].astype(np.int64),
+                       values=self.values[rows, choice][keep].astype(np.float32),
+                       all_counts=self.counts, all_tails=self.tails, curve=self.curves[rows, choice])
+
+
 @dataclass(eq=False)
 class PatchCoefficients:
     """One channel's coefficients of n patches as decoding wants them, built once per patch set
@@ -77,15 +113,18 @@ class Backend(Protocol):
         possibly a view of a buffer the backend reuses: valid until its next call."""
         ...
 
+    def select(self, s: np.ndarray, tau: int, eps: float) -> Selection:
+        """Threshold every (b, k) tensor of a projection ``s`` (B, K, n1..n4) at tau and eps."""
+        ...
+
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
-        """Algorithm 2 for a batch: project, threshold each (b, k), choose, compact."""
+        """Algorithm 2 for a batch: project, select, choose, compact (``select(project(x)).encoded()``)."""
         ...
 
     def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
                     values: np.ndarray, ens: Ensemble) -> np.ndarray:
         """Dense data points (B, n1..n4) from sparse coefficients (the inverse mode products)."""
         ...
-
 
     def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
         """(D, n, P1, P2) one channel's angular images of the patches, mixed in coefficient space."""

@@ -6,7 +6,7 @@ import weakref
 import numpy as np
 
 from ..ensemble import Ensemble
-from .base import Encoded, Mixes, PatchCoefficients, choose_dictionary
+from .base import Encoded, Mixes, PatchCoefficients, Selection
 
 
 def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
@@ -108,30 +108,20 @@ class NumpyBackend:
                 _rotations(out[i, kk], tuple(f[kk] for f in reversed(ens.factors[:3])), (w1, w2, out[i, kk]))
         return out
 
-    def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
-        s = self.project(x, ens)
+    def select(self, s: np.ndarray, tau: int, eps: float) -> Selection:
         b, k = s.shape[:2]
-        n = int(np.prod(s.shape[2:]))
-        eps_sum = eps * n
-        counts = np.zeros((b, k), np.int64)
-        tails = np.zeros((b, k), np.float64)
-        cands: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        eps_sum = eps * int(np.prod(s.shape[2:]))
+        out = Selection.empty(b, k, tau)
         for i in range(b):
             for j in range(k):
                 c, t, loc, val, curve = threshold(s[i, j], tau, eps_sum)
-                counts[i, j], tails[i, j] = c, t
-                cands[i, j] = (loc, val, curve)
-        choice = choose_dictionary(counts, tails, tau)
-        chosen = counts[np.arange(b), choice]
-        locs = [cands[i, int(choice[i])][0][: chosen[i]] for i in range(b)]
-        vals = [cands[i, int(choice[i])][1][: chosen[i]] for i in range(b)]
-        return Encoded(
-            dictionary=choice, counts=chosen, tail=tails[np.arange(b), choice],
-            curve=sparsity_curves([cands[i, int(choice[i])][2] for i in range(b)], tau),
-            locations=np.concatenate(locs).astype(np.int64) if b else np.empty(0, np.int64),
-            values=np.concatenate(vals).astype(np.float32) if b else np.empty(0, np.float32),
-            all_counts=counts, all_tails=tails,
-        )
+                out.counts[i, j], out.tails[i, j] = c, t
+                out.locations[i, j, : loc.size], out.values[i, j, : val.size] = loc, val
+                out.curves[i, j] = sparsity_curves([curve], tau)[0]
+        return out
+
+    def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
+        return self.select(self.project(x, ens), tau, eps).encoded()
 
     def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
                     values: np.ndarray, ens: Ensemble) -> np.ndarray:

@@ -32,9 +32,12 @@ Compiled programs are cached on disk by pyopencl (and PoCL), keyed by source and
 """
 from __future__ import annotations
 
+import functools
 import os
 import time
 import weakref
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
@@ -45,18 +48,19 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
     raise ImportError(f"pyopencl is not importable: {err}") from err
 
 from ..ensemble import Ensemble
-from ..errors import BackendUnavailableError
-from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients
+from ..errors import BackendUnavailableError, DeviceMemoryError
+from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients, Selection
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
+MEMORY_CODES = (cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE, cl.status_code.OUT_OF_RESOURCES, cl.status_code.OUT_OF_HOST_MEMORY)
 
 
-def pick_device(spec: str | None = None) -> "cl.Device":
-    spec = spec if spec is not None else os.environ.get("SPARSEBTF_OPENCL_DEVICE", "")
+def pick_device(spec: str = "") -> "cl.Device":
+    """The device named by ``spec`` (``platform:device`` or a name substring), else a GPU, else the first."""
     try:
         platforms = cl.get_platforms()
     except cl.Error as err:
@@ -78,11 +82,67 @@ def pick_device(spec: str | None = None) -> "cl.Device":
     return (gpus or [d for _, _, d in devices])[0]
 
 
+@dataclass(frozen=True)
+class OpenCLConfig:
+    """The OpenCL backend's settings, read once from ``SPARSEBTF_OPENCL_*`` (:meth:`from_env`).
+    ``None`` means the device's default (CPU and GPU defaults differ); README: Configuration."""
+
+    device: str = ""                # platform:device indices or a name substring
+    tile: str | None = None         # register tile ROWSxCOLS (6x16 on CPUs, 4x16 on GPUs)
+    gemm: str | None = None         # "register" (CPU default) or "local" (GPU default)
+    pass_points: int | None = None  # points per encode pass, 0 = no limit (CPU default; GPUs 2)
+    memory: int | None = None       # device bytes one encode pass may use (half the device's)
+    row_tiles: int | None = None    # row tiles per work-item, 0 = all (CPU default; GPUs 1)
+    pitch_pad: int = 16             # floats added to each intermediate row (see OpenCLBackend)
+    options: tuple[str, ...] = ()   # extra build options
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str] | None = None) -> "OpenCLConfig":
+        """The settings in ``env`` (default ``os.environ``); a malformed number is a clear error.
+
+        >>> OpenCLConfig.from_env({"SPARSEBTF_OPENCL_GEMM": "local", "SPARSEBTF_OPENCL_PASS_POINTS": "2"}).pass_points
+        2
+        """
+        env = os.environ if env is None else env
+
+        def num(key: str) -> int | None:
+            raw = env.get(f"SPARSEBTF_OPENCL_{key}")
+            if raw in (None, ""):
+                return None
+            try:
+                return int(raw)
+            except ValueError as err:
+                raise BackendUnavailableError(f"SPARSEBTF_OPENCL_{key}={raw!r}: expected an integer") from err
+
+        pad = num("PITCH_PAD")
+        return cls(device=env.get("SPARSEBTF_OPENCL_DEVICE", ""), tile=env.get("SPARSEBTF_OPENCL_TILE") or None,
+                   gemm=env.get("SPARSEBTF_OPENCL_GEMM") or None, pass_points=num("PASS_POINTS"), memory=num("MEMORY"),
+                   row_tiles=num("ROW_TILES"), pitch_pad=16 if pad is None else pad,
+                   options=tuple(env.get("SPARSEBTF_OPENCL_OPTIONS", "").split()))
+
+
+def device_errors(fn: Callable) -> Callable:
+    """pyopencl's out-of-memory errors as :class:`DeviceMemoryError` (the dispatcher then runs numpy)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except cl.Error as err:
+            if isinstance(err, cl.MemoryError) or getattr(err, "code", None) in MEMORY_CODES:
+                raise DeviceMemoryError(f"OpenCL device out of memory in {getattr(err, 'routine', '?')} ({err})") from err
+            raise
+
+    return wrapped
+
+
 class OpenCLBackend:
     name = "opencl"
 
-    def __init__(self, device: "cl.Device | None" = None):
-        self.device = device or pick_device()
+    def __init__(self, device: "cl.Device | None" = None, config: OpenCLConfig | None = None):
+        config = config or OpenCLConfig.from_env()
+        self.config = config
+        self.device = device or pick_device(config.device)
         self.ctx = cl.Context([self.device])
         self.queue = cl.CommandQueue(self.ctx)
         self.transfer_queue = cl.CommandQueue(self.ctx)  # uploads, overlapping the kernels of `queue`
@@ -96,7 +156,8 @@ class OpenCLBackend:
         self._ens_bufs: dict[tuple, tuple] = {}  # (id(ensemble), tag) -> (ensemble, device copies)
         self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
         self._staging: list = [None, None]  # per input slot: (point shape, padded host buffer)
-        tile = os.environ.get("SPARSEBTF_OPENCL_TILE", "6x16" if self.cpu else "4x16")
+        self._projected: tuple | None = None  # (last project() result, its device buffer, tensor size)
+        tile = config.tile or ("6x16" if self.cpu else "4x16")
         try:
             self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
         except ValueError as err:
@@ -105,10 +166,10 @@ class OpenCLBackend:
             raise BackendUnavailableError(f"SPARSEBTF_OPENCL_TILE={tile!r}: rows >= 1 and columns a multiple of 16")
         self.tile_vecs = cols // 16
         # GEMM kernel: register tiles (CPUs) or local-memory tiles (GPUs); SPARSEBTF_OPENCL_GEMM overrides.
-        self.gemm_variant = os.environ.get("SPARSEBTF_OPENCL_GEMM", "register" if self.cpu else "local")
+        self.gemm_variant = config.gemm or ("register" if self.cpu else "local")
         if self.gemm_variant not in ("register", "local"):
             raise BackendUnavailableError(f"SPARSEBTF_OPENCL_GEMM={self.gemm_variant!r}: expected register or local")
-        self.pass_points = int(os.environ.get("SPARSEBTF_OPENCL_PASS_POINTS", "0" if self.cpu else "2"))
+        self.pass_points = config.pass_points if config.pass_points is not None else (0 if self.cpu else 2)
         # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
         # histogram (counted in selection_fallbacks).
         self.sample_stride, self.selection_fallbacks = 32, 0
@@ -117,13 +178,13 @@ class OpenCLBackend:
         # full-histogram passes per level).
         self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
         self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
-        self.memory_budget = int(os.environ.get("SPARSEBTF_OPENCL_MEMORY", self.device.global_mem_size // 2))
+        self.memory_budget = config.memory if config.memory is not None else self.device.global_mem_size // 2
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
-        self.row_tiles = int(os.environ.get("SPARSEBTF_OPENCL_ROW_TILES", "0" if self.cpu else "1"))
+        self.row_tiles = config.row_tiles if config.row_tiles is not None else (0 if self.cpu else 1)
         # Rows of the mode-3 operand are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
         # multiple of 8 cache lines, so a GEMM column panel falls into a few L1 sets and thrashes.
         # One extra cache line per row spreads it over all sets.
-        self.pitch_pad = int(os.environ.get("SPARSEBTF_OPENCL_PITCH_PAD", "16"))
+        self.pitch_pad = config.pitch_pad
 
     # -- plumbing -------------------------------------------------------------------------------
     def _kernel(self, name: str, p1: int, p2: int) -> "cl.Kernel":
@@ -133,7 +194,7 @@ class OpenCLBackend:
                 src = "\n".join(resources.files("kernels").joinpath(f).read_text() for f in KERNEL_FILES)
                 ab = max(d for d in (5, 4, 3, 2, 1) if p1 % d == 0 and p2 % d == 0)  # spatial register block
                 opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DAB={ab}", f"-DNB={NB}", f"-DTM={self.tile_rows}",
-                        f"-DTN={self.tile_vecs}", f"-DTS={LOCAL_TILE}"] + os.environ.get("SPARSEBTF_OPENCL_OPTIONS", "").split() + (["-DUSE_DOUBLE"] if self.fp64 else [])
+                        f"-DTN={self.tile_vecs}", f"-DTS={LOCAL_TILE}"] + list(self.config.options) + (["-DUSE_DOUBLE"] if self.fp64 else [])
                 self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
         return self._kernels[key]
@@ -240,7 +301,10 @@ class OpenCLBackend:
         return s, tsize
 
     # -- the backend contract ------------------------------------------------------------------
+    @device_errors
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
+        """The K projections, read back to a reused host buffer; the device copy stays for a
+        :meth:`select` of the returned array (Algorithm 1 then thresholds without an upload)."""
         x = np.ascontiguousarray(x, dtype=np.float32)
         s, tsize = self._project_device(x, ens)
         b, n1, n2, n3, n4 = x.shape
@@ -251,7 +315,32 @@ class OpenCLBackend:
             self._host = np.empty(size, np.float32)
         dev = self._host[:size].reshape(shape)
         cl.enqueue_copy(self.queue, dev, s)
-        return np.moveaxis(dev[..., :n4], -2, -3).reshape(b, ens.k, n1, n2, n3, n4)  # a view, no copy
+        out = np.moveaxis(dev[..., :n4], -2, -3).reshape(b, ens.k, n1, n2, n3, n4)  # a view, no copy
+        self._projected = (out, s, tsize)
+        return out
+
+    @device_errors
+    def select(self, s: np.ndarray, tau: int, eps: float) -> Selection:
+        b, k, n1, n2, n3, n4 = s.shape
+        last = self._projected
+        if last is not None and last[0] is s:
+            buf, tsize = last[1], last[2]
+        else:  # a host array: upload it in the device layout (l, p, v padded)
+            vp = -(-n4 // 32) * 32
+            tsize = n3 * n1 * n2 * vp
+            host = np.zeros((b, k, n3, n1 * n2, vp), np.float32)
+            host[..., :n4] = np.moveaxis(s.reshape(b, k, n1 * n2, n3, n4), 3, 2)
+            buf = self._buf("s", host.nbytes)
+            cl.enqueue_copy(self.queue, buf, host)
+            self._projected = None
+        counts, tails, curves, _, cvals, cidx, base, got = self._threshold((b, n1, n2, n3, n4), buf, tsize, k, tau, eps, False)
+        out = Selection(counts, tails, curves.reshape(b, k, tau + 1).astype(np.float64),
+                        np.zeros((b, k, tau), np.int64), np.zeros((b, k, tau), np.float32))
+        for t in range(b * k):
+            m = min(int(got[t]), tau)
+            out.locations.reshape(-1, tau)[t, :m] = cidx[base[t]: base[t] + m]
+            out.values.reshape(-1, tau)[t, :m] = cvals[base[t]: base[t] + m]
+        return out
 
     def _histogram(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], stride: int,
                    prefix: np.ndarray, pshift: int, sshift: int) -> np.ndarray:
@@ -327,6 +416,7 @@ class OpenCLBackend:
         per = max(1, min(by_total, by_alloc))
         return int(min(per, self.pass_points) if self.pass_points > 0 else per)
 
+    @device_errors
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         """Encode in passes of :meth:`points_per_pass`; each pass's upload is started on the
         transfer queue while the previous pass computes (double-buffered input)."""
@@ -336,19 +426,34 @@ class OpenCLBackend:
         per = self.points_per_pass(x.shape[1:], ens.k)
         passes = [x[i: i + per] for i in range(0, x.shape[0], per)]
         staged, out = self._stage(passes[0], 0), []
+        self._projected = None  # the coefficient buffer is overwritten
         self.last_timings = {"projection": 0.0, "selection": 0.0, "points": 0, "passes": len(passes)}
         for j, xs in enumerate(passes):
             t0 = time.perf_counter()
             s, tsize = self._project_device(xs, ens, staged)
             if j + 1 < len(passes):  # slot (j + 1) % 2 was last read by pass j - 1, which has finished
                 staged = self._stage(passes[j + 1], (j + 1) % 2)
-            out.append(self._select(xs.shape, s, tsize, ens.k, tau, eps, t0))
+            self.queue.finish()
+            t1 = time.perf_counter()
+            b, k = xs.shape[0], ens.k
+            counts, tails, curves, choice, cvals, cidx, base, _ = self._threshold(xs.shape, s, tsize, k, tau, eps, True)
+            chosen_t = np.arange(b) * k + choice
+            chosen = counts[np.arange(b), choice]
+            locs = [cidx[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
+            vals = [cvals[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
+            self.last_timings["projection"] += t1 - t0
+            self.last_timings["selection"] += time.perf_counter() - t1
+            self.last_timings["points"] += b
+            out.append(Encoded(choice.astype(np.int64), chosen, tails[np.arange(b), choice],
+                               np.concatenate(locs).astype(np.int64), np.concatenate(vals).astype(np.float32),
+                               counts, tails, curves[chosen_t].astype(np.float64)))
         return out[0] if len(out) == 1 else Encoded.concat(out)
 
-    def _select(self, shape: tuple[int, ...], s, tsize: int, k: int, tau: int, eps: float, t0: float) -> Encoded:
-        """Algorithm 2's thresholding, finish and membership for one pass's projections ``s``."""
-        self.queue.finish()
-        t1 = time.perf_counter()
+    def _threshold(self, shape: tuple[int, ...], s, tsize: int, k: int, tau: int, eps: float, choose: bool) -> tuple:
+        """Algorithm 2's thresholding and finish (and with ``choose`` the membership) of the
+        projections ``s`` on the device. Returns counts and tails (b, k), curves (b k, tau + 1),
+        the choice (b,) or None, and the sorted candidates (values, canonical indices, each
+        tensor's base and count)."""
         b, (n1, n2, n3, n4) = shape[0], shape[1:]
         n = n1 * n2 * n3 * n4
         vp = tsize // (n3 * n1 * n2)
@@ -385,25 +490,20 @@ class OpenCLBackend:
             self._const(got, np.int32), self._bufs["rest"][1], i32(-(-rows // CHUNK_ROWS)), self._buf("sv", 4 * max(room, 1)),
             self._buf("si", 4 * max(room, 1)),
             i32(tau), acc(eps * n), i32(n1 * n2), i32(vp), i32(n3), i32(n4), cnt_b, tail_b, curve_b)
-        self._kernel("choose", *p)(self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(k),
-                                   acc(MEMBERSHIP_RTOL), choice_b)
+        if choose:
+            self._kernel("choose", *p)(self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(k),
+                                       acc(MEMBERSHIP_RTOL), choice_b)
         counts, tails = np.empty(nt, np.int32), np.empty(nt, acc)
         curves, choice = np.empty((nt, tau + 1), acc), np.empty(b, np.int32)
         cvals, cidx = np.empty(max(room, 1), np.float32), np.empty(max(room, 1), np.int32)
-        for dst, src in ((counts, cnt_b), (tails, tail_b), (curves, curve_b), (choice, choice_b), (cvals, vals_b), (cidx, idx_b)):
+        reads = [(counts, cnt_b), (tails, tail_b), (curves, curve_b), (cvals, vals_b), (cidx, idx_b)]
+        for dst, src in reads + ([(choice, choice_b)] if choose else []):
             cl.enqueue_copy(self.queue, dst, src)
         self.queue.finish()
         counts, tails = counts.reshape(b, k).astype(np.int64), tails.reshape(b, k).astype(np.float64)
-        chosen_t = np.arange(b) * k + choice
-        chosen = counts[np.arange(b), choice]
-        locs = [cidx[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
-        vals = [cvals[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
-        self.last_timings["projection"] += t1 - t0
-        self.last_timings["selection"] += time.perf_counter() - t1
-        self.last_timings["points"] += b
-        return Encoded(choice.astype(np.int64), chosen, tails[np.arange(b), choice], np.concatenate(locs).astype(np.int64),
-                       np.concatenate(vals).astype(np.float32), counts, tails, curves[chosen_t].astype(np.float64))
+        return counts, tails, curves, choice if choose else None, cvals, cidx, base, got
 
+    @device_errors
     def reconstruct(self, dictionary, counts, locations, values, ens: Ensemble) -> np.ndarray:
         b = len(counts)
         n1, n2, n3, n4 = dims = ens.dims
@@ -435,6 +535,7 @@ class OpenCLBackend:
         a = np.ascontiguousarray(arr, dtype=dtype)
         return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a if a.size else np.zeros(1, dtype))
 
+    @device_errors
     def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
         n, (p1, p2, n3, n4) = len(pc.dictionary), ens.dims
         if len(pc.values) >= 2**31:

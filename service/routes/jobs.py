@@ -1,0 +1,193 @@
+"""Compress jobs: submit (the job specification's body), list, poll, stream events, cancel or
+delete, and the results: archive (Range, ETag), report (JSON, PNG), scene subsets and angular images."""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Literal
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+
+from sparsebtf.errors import ParameterError
+from sparsebtf.spec import Job
+
+from ..deps import DB, JSONBody, Paths, row
+from ..paths import Layout
+from ..problems import Problem
+from ..schemas import JOB_BODY, PROBLEMS, SCENE_BODY, JobOut, body, job_out
+from ..store import TERMINAL, JobStore
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=PROBLEMS)
+
+
+def ready_btf(db: JobStore, uid: object) -> dict:
+    """The upload a job reads: it must exist and be a valid, complete BTF."""
+    if not isinstance(uid, str):
+        raise ParameterError(f"upload_id = {uid!r}: expected an upload id")
+    u = row(db.upload, "upload", uid)
+    if u["state"] != "ready" or u["format"] == "ensemble":
+        raise Problem(409, "Upload not usable",
+                      f"upload {uid} is {u['state']} ({u['format'] or 'no format'}); a job needs a complete, valid BTF")
+    return u
+
+
+def data_point_values(u: dict, patch: int) -> int:
+    meta = json.loads(u["meta"])
+    return patch * patch * meta["lights"] * meta["views"]
+
+
+@router.post("", status_code=202, response_model=JobOut, openapi_extra=body(JOB_BODY))
+def create(data: JSONBody, response: Response, db: DB) -> JobOut:
+    """Queue a compress job: the same options, checks and messages as ``sparsebtf compress``."""
+    if not isinstance(data, dict):
+        raise ParameterError(f"a job is a JSON object, not {type(data).__name__}")
+    rest = {k: v for k, v in data.items() if k != "upload_id"}
+    job = Job.from_json(rest, http_kind="compress")
+    u = ready_btf(db, data.get("upload_id"))
+    if job.ensemble is not None and db.ensemble(job.ensemble) is None:
+        raise Problem(404, "Unknown ensemble", f"no ensemble named {job.ensemble!r}")
+    job.check_data(data_point_values(u, job.patch))
+    params = {**job.options_json(), "kind": "compress", "upload_id": u["id"], "tau_resolved": list(job.tau_resolved)}
+    j = db.new_job(u["id"], params)
+    response.headers["Location"] = f"/v1/jobs/{j['id']}"
+    return job_out(j)
+
+
+@router.get("", response_model=list[JobOut])
+def list_jobs(db: DB) -> list[JobOut]:
+    return [job_out(j) for j in db.jobs()]
+
+
+@router.get("/{jid}", response_model=JobOut)
+async def get(jid: str, db: DB) -> JobOut:  # async: polls never wait for the thread pool
+    return job_out(row(db.job, "job", jid))
+
+
+@router.delete("/{jid}", status_code=204)
+def delete(jid: str, db: DB, layout: Paths) -> Response:
+    """Cancel a queued or running job; delete a finished one and its files."""
+    j = row(db.job, "job", jid)
+    if j["state"] in TERMINAL:
+        _decoder.cache_clear()  # no memory map may keep the deleted archive's disk space
+        shutil.rmtree(layout.job_dir(jid), ignore_errors=True)
+        db.delete_job(jid)
+    else:
+        db.update_job(jid, state="cancelled", finished=time.time())
+    return Response(status_code=204)
+
+
+@router.get("/{jid}/events")
+async def events(jid: str, request: Request, db: DB) -> StreamingResponse:
+    """Server-sent events: the job's state whenever it changes, until it ends."""
+    row(db.job, "job", jid)
+
+    async def stream():
+        last = None
+        while True:
+            j = db.job(jid)
+            if j is None:
+                return
+            out = job_out(j).model_dump_json()
+            if out != last:
+                yield f"data: {out}\n\n"
+                last = out
+            if j["state"] in TERMINAL or await request.is_disconnected():
+                return
+            await asyncio.sleep(0.5)
+
+    return StreamingResponse(stream(), media_type="text/event-stream")
+
+
+def result(db: JobStore, layout: Layout, jid: str, name: str) -> Path:
+    j = row(db.job, "job", jid)
+    if j["state"] != "succeeded":
+        raise Problem(409, "Job not finished", f"job {jid} is {j['state']}; results exist once it has succeeded")
+    path = layout.result(jid, name)
+    if not path.exists():
+        raise Problem(404, "No such result", f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}")
+    return path
+
+
+@router.get("/{jid}/archive", responses={206: {"description": "the requested byte range"}, 304: {"description": "not modified"}})
+def archive(jid: str, request: Request, db: DB, layout: Paths) -> Response:
+    """The .sbtf: Range requests (206), ETag and If-None-Match (304)."""
+    path = result(db, layout, jid, "archive.sbtf")
+    resp = FileResponse(path, media_type="application/octet-stream", filename=f"{jid}.sbtf", stat_result=path.stat())
+    tags = [t.strip() for t in request.headers.get("if-none-match", "").split(",")]
+    if resp.headers.get("etag") in tags or "*" in tags:
+        return Response(status_code=304, headers={"ETag": resp.headers["etag"]})
+    return resp
+
+
+@router.get("/{jid}/report")
+def report(jid: str, db: DB, layout: Paths) -> JSONResponse:
+    return JSONResponse(json.loads(result(db, layout, jid, "report.json").read_text()))
+
+
+@router.get("/{jid}/report.png")
+def report_png(jid: str, db: DB, layout: Paths) -> FileResponse:
+    return FileResponse(result(db, layout, jid, "report.png"), media_type="image/png")
+
+
+@router.post("/{jid}/subset", openapi_extra=body(SCENE_BODY))
+async def subset_archive(jid: str, scene: JSONBody, db: DB, layout: Paths) -> Response:
+    """The job's archive pruned to a scene, checked as ``sparsebtf subset`` checks a scene file."""
+    from sparsebtf.subset import check_scene, subset
+
+    path = result(db, layout, jid, "archive.sbtf")
+    scene = check_scene(scene)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = await run_in_threadpool(subset, path, scene, Path(tmp) / "subset.sbtf")
+        data = out.read_bytes()
+    return Response(data, media_type="application/octet-stream")
+
+
+@router.get("/{jid}/images")
+async def images(jid: str, db: DB, layout: Paths, light: int | None = Query(None, ge=0, lt=2**31),
+                 view: int | None = Query(None, ge=0, lt=2**31), theta_l: float | None = None, phi_l: float | None = None,
+                 theta_v: float | None = None, phi_v: float | None = None,
+                 interp: str = Query("gaussian", description="nearest, bilinear or gaussian"),
+                 crop: str | None = Query(None, description="x,y,w,h", max_length=64),
+                 format: Literal["exr", "png"] = "exr") -> Response:
+    """One angular image (sampled, or interpolated at any direction); directions, interpolation
+    and crop are checked by the library, as for ``sparsebtf decompress``."""
+    from sparsebtf.decode import parse_crop
+
+    path = result(db, layout, jid, "archive.sbtf")
+    box = parse_crop(crop)
+    if light is not None and view is not None:
+        args: tuple = ("sample", light, view)
+    elif None not in (theta_l, phi_l, theta_v, phi_v):
+        args = ("dirs", theta_l, phi_l, theta_v, phi_v)
+    else:
+        raise Problem(400, "Missing direction", "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees")
+    data = await run_in_threadpool(_render, path, args, interp, box, format)
+    return Response(data, media_type="image/x-exr" if format == "exr" else "image/png")
+
+
+@functools.lru_cache(maxsize=8)
+def _decoder(path: str, mtime_ns: int):
+    """Decoders of recently viewed archives: each keeps per-coefficient offsets prepared on its
+    first image, so further images of the same job decode about 4x faster."""
+    from sparsebtf.decode import Decoder
+
+    return Decoder(path)
+
+
+def _render(path: Path, args: tuple, interp: str, crop, fmt: str) -> bytes:
+    from sparsebtf.formats.images import write_exr, write_png
+
+    dec = _decoder(str(path), path.stat().st_mtime_ns)
+    img = dec.angular_image(args[1], args[2], crop) if args[0] == "sample" else dec.interpolated_image(*args[1:], interp, crop)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / f"img.{fmt}"
+        (write_exr if fmt == "exr" else write_png)(out, img)
+        return out.read_bytes()

@@ -1,0 +1,132 @@
+"""Uploads: create, then PUT the whole body or PATCH chunks (Content-Range, resumable from HEAD's
+offset); once complete the upload is checked (:mod:`..validation`) and becomes ready or invalid."""
+
+from __future__ import annotations
+
+import re
+import shutil
+
+from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from pydantic import ValidationError
+
+from ..config import Settings
+from ..deps import DB, JSONBody, Paths, SettingsDep, row
+from ..paths import Layout
+from ..problems import Problem
+from ..schemas import PROBLEMS, UploadIn, UploadOut, body, upload_out
+from ..store import TERMINAL, JobStore
+from ..validation import finalize
+
+router = APIRouter(prefix="/v1/uploads", tags=["uploads"], responses=PROBLEMS)
+CONTENT_RANGE = re.compile(r"^bytes (\d{1,19})-(\d{1,19})/(\d{1,19}|\*)$")
+
+
+@router.post("", status_code=201, response_model=UploadOut, openapi_extra=body(UploadIn.model_json_schema()))
+def create(response: Response, data: JSONBody, settings: SettingsDep, db: DB, layout: Paths) -> UploadOut:
+    try:
+        spec = UploadIn.model_validate(data or {})
+    except ValidationError as err:
+        raise Problem(422, "Invalid parameter", "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}"
+                                                          for e in err.errors())) from None
+    if spec.size is not None and spec.size > settings.max_upload_bytes:
+        raise Problem(413, "Upload too large", f"declared size {spec.size} exceeds the limit of {settings.max_upload_bytes} bytes")
+    u = db.new_upload(spec.filename, spec.size, spec.sha256.lower() if spec.sha256 else None)
+    layout.upload_dir(u["id"]).mkdir(parents=True)
+    layout.upload_data(u["id"]).touch()
+    layout.upload_kind(u["id"]).write_text(spec.kind)
+    response.headers["Location"] = f"/v1/uploads/{u['id']}"
+    return upload_out(u)
+
+
+async def receive(request: Request, settings: Settings, layout: Layout, db: JobStore, u: dict, start: int,
+                  limit: int | None) -> int:
+    """Append the request body at ``start``; returns the new offset (what arrived is kept)."""
+    got = start
+    with open(layout.upload_data(u["id"]), "r+b") as f:
+        f.seek(start)
+        f.truncate()
+        try:
+            async for chunk in request.stream():
+                if got + len(chunk) > settings.max_upload_bytes:
+                    raise Problem(413, "Upload too large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes")
+                if limit is not None and got + len(chunk) > limit:
+                    raise Problem(400, "Chunk larger than its range", f"more bytes than Content-Range announced (ends at {limit})")
+                f.write(chunk)
+                got += len(chunk)
+        finally:
+            f.flush()
+            db.update_upload(u["id"], received=got)
+    return got
+
+
+def _receiving(db: JobStore, uid: str) -> dict:
+    u = row(db.upload, "upload", uid)
+    if u["state"] != "receiving":
+        raise Problem(409, "Upload complete", f"upload {uid} is {u['state']}; create a new upload")
+    return u
+
+
+@router.put("/{uid}", response_model=UploadOut)
+async def put(uid: str, request: Request, settings: SettingsDep, db: DB, layout: Paths) -> UploadOut:
+    u = _receiving(db, uid)
+    await receive(request, settings, layout, db, u, 0, None)
+    return await run_in_threadpool(finalize, settings, layout, db, db.upload(uid))
+
+
+def _parse_range(header: str, u: dict, settings: Settings) -> tuple[int, int, int | None]:
+    m = CONTENT_RANGE.match(header)
+    if not m:
+        raise Problem(400, "Bad Content-Range", "PATCH needs 'Content-Range: bytes START-END/TOTAL'")
+    start, end = int(m[1]), int(m[2])
+    total = None if m[3] == "*" else int(m[3])
+    if end < start or (total is not None and end >= total):
+        raise Problem(400, "Bad Content-Range", f"range {start}-{end} is empty or past the total {total}")
+    if start != u["received"]:
+        kind = "a gap" if start > u["received"] else "an overlap"
+        raise Problem(409, "Content-Range mismatch",
+                      f"chunk starts at {start} but the upload holds {u['received']} bytes ({kind}); HEAD gives the offset")
+    if total is not None and u["size"] is not None and total != u["size"]:
+        raise Problem(400, "Size mismatch", f"Content-Range total {total} differs from the declared size {u['size']}")
+    if total is not None and total > settings.max_upload_bytes:
+        raise Problem(413, "Upload too large", f"total {total} exceeds the limit of {settings.max_upload_bytes} bytes")
+    return start, end, total
+
+
+@router.patch("/{uid}", response_model=UploadOut)
+async def patch(uid: str, request: Request, settings: SettingsDep, db: DB, layout: Paths) -> UploadOut:
+    u = _receiving(db, uid)
+    start, end, total = _parse_range(request.headers.get("content-range", ""), u, settings)
+    if total is not None and u["size"] is None:
+        db.update_upload(uid, size=total)
+    got = await receive(request, settings, layout, db, u, start, end + 1)
+    u = db.upload(uid)
+    if got != end + 1:
+        raise Problem(400, "Incomplete chunk", f"chunk {start}-{end} arrived with {got - start} bytes; resume at {got}")
+    if u["size"] is not None and got == u["size"]:
+        return await run_in_threadpool(finalize, settings, layout, db, u)
+    return upload_out(u)
+
+
+@router.head("/{uid}")
+def head(uid: str, db: DB) -> Response:
+    u = row(db.upload, "upload", uid)
+    h = {"Upload-Offset": str(u["received"]), "Cache-Control": "no-store"}
+    if u["size"] is not None:
+        h["Upload-Length"] = str(u["size"])
+    return Response(status_code=200, headers=h)
+
+
+@router.get("/{uid}", response_model=UploadOut)
+def get(uid: str, db: DB) -> UploadOut:
+    return upload_out(row(db.upload, "upload", uid))
+
+
+@router.delete("/{uid}", status_code=204)
+def delete(uid: str, db: DB, layout: Paths) -> Response:
+    row(db.upload, "upload", uid)
+    if any(j["upload_id"] == uid and j["state"] not in TERMINAL for j in db.jobs()):
+        raise Problem(409, "Upload in use", f"upload {uid} has an active job; cancel it first")
+    shutil.rmtree(layout.upload_dir(uid), ignore_errors=True)
+    db.delete_upload(uid)
+    return Response(status_code=204)

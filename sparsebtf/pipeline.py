@@ -1,0 +1,279 @@
+"""One pipeline behind every door: ingest -> train -> encode -> archive (-> report).
+
+The CLI, the service's workers, :mod:`sparsebtf.sweep` and the benchmarks build a
+:class:`~sparsebtf.spec.Job` and call :func:`run`; none of them assembles the stages itself.
+``checkpoint`` is a directory that makes a run resumable: the working store (reused once
+complete), the trained ensemble (written atomically) and one file per encoded batch live there,
+so a run killed at any point and started again with the same job and directory finishes with a
+byte-identical archive.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .backends import Dispatch, get_backend
+from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
+from .ensemble import Ensemble, load_ensembles, save_ensembles
+from .errors import ParameterError
+from .spec import Job
+from .store import BTFStore
+
+#: Stages of each kind of job and the share of the job's progress each one takes.
+STAGES: dict[str, tuple[tuple[str, float], ...]] = {
+    "compress": (("ingest", 0.1), ("train", 0.1), ("encode", 0.7), ("report", 0.1)),
+    "train": (("ingest", 0.2), ("train", 0.8)),
+}
+
+
+@dataclass
+class Step:
+    """What :func:`run` reports to its ``progress`` callback: the stage, its own progress
+    (``done`` of ``total``), the whole job's fraction, an ETA of the stage, and the seconds each
+    finished stage took."""
+
+    stage: str
+    done: float
+    total: float
+    fraction: float
+    eta: float | None
+    timings: dict[str, float]
+
+
+@dataclass
+class RunResult:
+    """What a run produced: the archive or ensemble file, seconds per stage, per channel the
+    training summary (None when an ensemble was given), the encode result and the report."""
+
+    output: Path
+    timings: dict[str, float]
+    training: dict | None = None
+    encode: EncodeResult | None = None
+    report: dict | None = None
+    fallbacks: dict[str, int] = field(default_factory=dict)
+
+
+class _Tracker:
+    """Turns stage progress into :class:`Step` calls and times each stage."""
+
+    def __init__(self, kind: str, progress: Callable[[Step], None] | None, cancelled: Callable[[], bool] | None):
+        self.stages, self.progress, self.cancelled = dict(STAGES[kind]), progress, cancelled
+        self.timings: dict[str, float] = {}
+        self.stage, self.t0 = "", 0.0
+
+    def begin(self, stage: str) -> None:
+        self.check()
+        self.stage, self.t0 = stage, time.perf_counter()
+        self(0, 1)
+
+    def end(self) -> None:
+        self.timings[self.stage] = self.timings.get(self.stage, 0.0) + time.perf_counter() - self.t0
+        self(1, 1)
+
+    def check(self) -> None:
+        if self.cancelled is not None and self.cancelled():
+            raise InterruptedError(f"job cancelled{f' during {self.stage}' if self.stage else ''}")
+
+    def __call__(self, done: float, total: float) -> None:
+        if self.progress is None:
+            return
+        frac = done / total if total else 1.0
+        names = list(self.stages)
+        start = sum(self.stages[s] for s in names[: names.index(self.stage)])
+        spent = time.perf_counter() - self.t0
+        eta = spent * (1 - frac) / frac if 0 < frac < 1 else None
+        self.progress(Step(self.stage, done, total, start + self.stages[self.stage] * frac, eta, dict(self.timings)))
+
+
+@contextlib.contextmanager
+def _workspace(checkpoint: str | Path | None, workdir: str | None) -> Iterator[Path]:
+    """The checkpoint directory, or a temporary one removed afterwards."""
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        path.mkdir(parents=True, exist_ok=True)
+        yield path
+        return
+    tmp = tempfile.mkdtemp(prefix="sbtf-run-", dir=workdir)
+    try:
+        yield Path(tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def data_point(path: str | Path, patch: int) -> tuple[int, int, int, int]:
+    """(P, P, L, V): a data point of a BTF file or working store, from its header alone."""
+    from .formats import open_source
+
+    src = open_source(path)
+    try:
+        return patch, patch, src.meta.n_light, src.meta.n_view
+    finally:
+        src.close()
+
+
+def working_store(path: str | Path, patch: int, where: Path,
+                  progress: Callable[[int, int], None] | None = None) -> BTFStore:
+    """The working store of ``path``: the store itself when ``path`` is one, else the complete
+    store already at ``where``, else a fresh ingest to ``where``.
+
+    >>> import tempfile, pathlib
+    >>> from sparsebtf.synth import SynthSource
+    >>> from sparsebtf.directions import ring_set
+    >>> from sparsebtf.formats import write
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> src = SynthSource("fabric", 6, ring_set("l", [0, 40], [1, 3]), seed=1)
+    >>> st = working_store(write(src, d / "m.npy"), 3, d / "store")
+    >>> st.n_patches, st.patch
+    (4, 3)
+    """
+    from .formats import detect, open_source
+    from .store import ingest
+
+    if detect(path).name == "store":
+        st = BTFStore(path)
+        if st.patch != patch:
+            st.close()
+            raise ParameterError(f"patch = {patch}: the store {Path(path).name} uses {st.patch} x {st.patch} patches")
+        return st
+    if (where / "meta.json").exists():
+        st = BTFStore(where)
+        if st.complete and st.patch == patch:
+            return st
+        st.close()
+    shutil.rmtree(where, ignore_errors=True)
+    src = open_source(path)
+    try:
+        return ingest(src, where, patch, progress)
+    finally:
+        src.close()
+
+
+def train_ensembles(job: Job, stores: list[BTFStore], backend: Dispatch,
+                    progress: Callable[[int, int], None] | None = None,
+                    norms: list[np.ndarray] | None = None) -> tuple[dict[str, Ensemble], dict]:
+    """Algorithm 1 per channel on a seeded sample of the stores' patches, normalised as they
+    will be encoded when the job normalises; returns the ensembles and a summary per channel."""
+    from .train import sample_points, train
+
+    if job.normalise and norms is None:
+        norms = [normalisation_stats(st, job.batch) for st in stores]
+    pts = sample_points(stores, job.samples, job.seed, norms if job.normalise else None)
+    ens, info = {}, {}
+    for ci, (c, x) in enumerate(pts.items()):
+        cfg = job.train_config(c, int(np.prod(x.shape[1:])))
+        steps = cfg.max_outer
+
+        def step(rec: dict, ci: int = ci, steps: int = steps) -> None:
+            if progress is not None:
+                progress(ci * steps + min(rec["outer"] + 1, steps), 3 * steps)
+
+        res = train(x, cfg, backend, progress=step)
+        ens[c] = res.ensemble
+        info[c] = {"stopped": res.stopped, "iterations": len(res.trace), "sparsity": cfg.sparsity,
+                   "objective": res.trace[-1]["objective"] if res.trace else None,
+                   "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=cfg.k).tolist(),
+                   "trace": res.trace}
+    return ens, info
+
+
+def _save_atomic(path: Path, ens: dict[str, Ensemble], dtype: str = "float32") -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        save_ensembles(f, ens, dtype)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def run(job: Job, progress: Callable[[Step], None] | None = None, checkpoint: str | Path | None = None,
+        cancelled: Callable[[], bool] | None = None, backend: Dispatch | None = None) -> RunResult:
+    """Run a compress or a train job end to end.
+
+    ``progress`` gets a :class:`Step` at each stage boundary and batch; ``checkpoint`` (a
+    directory) makes the run resumable; ``cancelled`` is polled between stages and batches, and a
+    True ends the run with :class:`InterruptedError`. ``backend`` overrides ``job.backend``.
+
+    >>> import tempfile, pathlib
+    >>> from sparsebtf.synth import SynthSource
+    >>> from sparsebtf.directions import ring_set
+    >>> from sparsebtf.formats import write
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> path = write(SynthSource("fabric", 6, ring_set("l", [0, 40], [1, 3]), seed=1), d / "m.npy")
+    >>> job = Job.from_json({"inputs": [str(path)], "output": str(d / "m.sbtf"), "tau": [20, 4, 4], "patch": 3,
+    ...                      "dictionaries": 2, "samples": 2, "max_outer": 1, "max_inner": 1, "backend": "numpy"})
+    >>> res = run(job)
+    >>> res.output.name, sorted(res.timings)
+    ('m.sbtf', ['encode', 'ingest', 'train'])
+    """
+    tracker = _Tracker(job.kind, progress, cancelled)
+    dims = [data_point(p, job.patch) for p in job.inputs]
+    for d in dims:
+        job.check_data(int(np.prod(d)))
+    if len(set(dims)) > 1:
+        raise ParameterError(f"inputs = {list(job.inputs)}: their data points differ ({', '.join(map(str, dims))})")
+    given = load_ensembles(job.ensemble) if job.kind == "compress" and job.ensemble is not None else None
+    if given is not None:
+        check_ensembles(given, dims[0])
+    backend = backend or get_backend(job.backend)
+    before = dict(backend.fallbacks)
+    with _workspace(checkpoint, job.workdir) as ws, contextlib.ExitStack() as stack:
+        tracker.begin("ingest")
+        stores = []
+        for i, path in enumerate(job.inputs):
+            st = working_store(path, job.patch, ws / ("store" if len(job.inputs) == 1 else f"store-{i}"),
+                               lambda a, b, i=i: tracker(i * b + a, len(job.inputs) * b))
+            stack.callback(st.close)
+            stores.append(st)
+        tracker.end()
+        tracker.begin("train")
+        norms = [normalisation_stats(st, job.batch) for st in stores] if job.normalise else None
+        ens, training = (given, None) if given is not None else _ensembles(job, stores, backend, ws, tracker, norms)
+        tracker.end()
+        if job.kind == "train":
+            out = Path(job.output)
+            _save_atomic(out, ens, "float16" if job.float16 else "float32")
+            return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before))
+        tracker.begin("encode")
+        out, result = compress(stores[0], job.output, ens, job.params(), backend, tracker, ws / "batches",
+                               cancelled, norm=norms[0] if norms else None)
+        tracker.end()
+        report = None
+        if job.report is not None:
+            from .report import write_report
+
+            tracker.begin("report")
+            report = write_report(job, out, stores[0], result, training, tracker.timings, backend)
+            tracker.end()
+        shutil.rmtree(ws / "batches", ignore_errors=True)
+        return RunResult(Path(out), tracker.timings, training, result, report, _delta(backend, before))
+
+
+def _delta(backend: Dispatch, before: dict[str, int]) -> dict[str, int]:
+    return {op: n - before.get(op, 0) for op, n in backend.fallbacks.items() if n - before.get(op, 0)}
+
+
+def _ensembles(job: Job, stores: list[BTFStore], backend: Dispatch, ws: Path, tracker: _Tracker,
+               norms: list[np.ndarray] | None) -> tuple[dict[str, Ensemble], dict | None]:
+    """The ensemble a killed run already trained, or a new one."""
+    saved, summary = ws / "ensemble.sbens", ws / "training.json"
+    if saved.exists() and summary.exists():
+        return load_ensembles(saved), json.loads(summary.read_text())
+
+    def step(a: int, b: int) -> None:
+        tracker.check()
+        tracker(a, b)
+
+    ens, info = train_ensembles(job, stores, backend, step, norms)
+    summary.write_text(json.dumps(info, default=float))
+    _save_atomic(saved, ens)
+    return ens, info

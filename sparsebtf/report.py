@@ -1,0 +1,80 @@
+"""A compress job's error report: metrics against the input, storage, timings, the training trace
+and the error-vs-sparsity curves, as JSON with a PNG beside it (error against run time and
+against sparsity, PSNR spread over the angular images)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from .backends import Dispatch
+from .compress import EncodeResult, sparsity_report
+from .decode import Decoder
+from .metrics import evaluate
+from .spec import Job
+from .store import BTFStore
+
+#: The PCA baseline keeps the texel x angle matrix's factors in memory: skipped above this many bytes.
+PCA_LIMIT_BYTES = 2**30
+
+
+def build_report(job: Job, archive: Path, store: BTFStore, result: EncodeResult, training: dict | None,
+                 timings: dict[str, float], backend: Dispatch) -> dict:
+    """The report of one compress job (see the module docstring); sigma against PCA when the
+    BTF is small enough for the baseline (:data:`PCA_LIMIT_BYTES`)."""
+    dec = Decoder(archive, backend)
+    t = time.perf_counter()
+    dec.angular_image(0, 0)
+    one_image = time.perf_counter() - t
+    m = store.meta
+    report = evaluate(dec, store, pca=m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES)
+    report["storage"] = dec.archive.storage()
+    report["sparsity"] = sparsity_report(result, store, job.params())
+    report["timings"] = {**timings, "decode_one_image": one_image, "write_archive": result.write_seconds}
+    report["job"] = {k: v for k, v in job.to_json().items() if k not in ("inputs", "output", "report", "workdir")}
+    report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}
+    if training is not None:
+        report["training_trace"] = {c: v["trace"] for c, v in training.items()}
+    dec.close()
+    return report
+
+
+def write_report(job: Job, archive: Path, store: BTFStore, result: EncodeResult, training: dict | None,
+                 timings: dict[str, float], backend: Dispatch) -> dict:
+    """:func:`build_report` written to ``job.report`` (JSON) and its ``.png`` beside it."""
+    report = build_report(job, archive, store, result, training, timings, backend)
+    path = Path(job.report)  # type: ignore[arg-type]
+    path.write_text(json.dumps(report, indent=1, default=float))
+    report_png(report, path.with_suffix(".png"))
+    return report
+
+
+def report_png(report: dict, path: Path) -> None:
+    """Three panels: PSNR per angular image, training objective against time, error against tau."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+    q = report["per_image"]["psnr"]
+    ax[0].boxplot([[q["min"], q["p25"], q["median"], q["p75"], q["max"]]], whis=(0, 100))
+    ax[0].set_title("PSNR per angular image (dB)")
+    tr = report.get("training_trace") or {}
+    for c, t in tr.items():
+        ax[1].plot([r["elapsed"] for r in t], [r["objective"] for r in t], label=f"training {c}")
+    ax[1].set_xlabel("seconds")
+    ax[1].set_ylabel("mean representation error")
+    ax[1].set_yscale("log")
+    ax[1].set_title(f"error vs run time (encode {report['timings'].get('encode', 0):.1f} s, MSE {report['mse']:.3g})")
+    if tr:
+        ax[1].legend()
+    for c, sp in report.get("sparsity", {}).items():
+        ax[2].plot(sp["tau"], sp["mse"], label=f"{c} (chosen tau {sp['chosen_tau']})")
+    ax[2].set(xlabel="coefficients per patch (tau)", ylabel="MSE per element", xscale="symlog", yscale="log",
+              title="error vs sparsity (this job's coefficients)")
+    ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

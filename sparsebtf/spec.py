@@ -1,0 +1,335 @@
+"""The job specification: every option of a compress or a train job, with its default, its help
+text and its validation, written once.
+
+The CLI builds its flags from :data:`OPTIONS` (:func:`add_arguments`), the HTTP API its request
+schema (:func:`json_schema`); both parse through :meth:`Job.from_json`, so they accept and refuse
+the same things with the same messages. :func:`sparsebtf.pipeline.run` takes the result.
+
+>>> job = Job.from_json({"kind": "compress", "inputs": ["m.btf"], "output": "m.sbtf", "preset": 16})
+>>> job.tau_resolved, job.eps
+((308, 32, 32), 1e-05)
+>>> Job.from_json({"kind": "compress", "inputs": ["m.btf"], "output": "m.sbtf", "eps": "abc"})
+Traceback (most recent call last):
+...
+sparsebtf.errors.ParameterError: eps = abc: expected a number
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+from . import defaults
+from .compress import Params
+from .errors import ParameterError
+from .train import TrainConfig
+
+KINDS = ("compress", "train")
+BACKENDS = ("numpy", "opencl", "auto")
+_INT = re.compile(r"[+-]?\d{1,19}")
+
+
+@dataclass(frozen=True)
+class Option:
+    """One job option: how it is parsed (``type``: int, float, bool, str, choice, ints), its
+    bounds, which job kinds take it, and whether the HTTP body may set it (``http``)."""
+
+    type: str
+    help: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple = ()
+    lengths: tuple[int, ...] = ()   # ints: allowed counts of values (1 = the same for Y, U, V)
+    kinds: tuple[str, ...] = KINDS
+    http: bool = True
+    flags: tuple[str, ...] = ()     # extra CLI spellings
+
+
+def _opt(default: Any, type: str, help: str, **kw: Any) -> Any:
+    return field(default=default, metadata={"option": Option(type, help, **kw)})
+
+
+COMPRESS = ("compress",)
+TRAIN = ("train",)
+
+
+@dataclass(frozen=True)
+class Job:
+    """A compress job (one input BTF -> one ``.sbtf``) or a train job (BTFs -> one ``.sbens``).
+
+    ``inputs``, ``output``, ``report`` and ``workdir`` are paths the door supplies (the CLI from
+    its arguments, the service from its data directory); every other field is an option of
+    :data:`OPTIONS`. Build one with :meth:`from_json`, which validates; the constructor does not.
+    """
+
+    kind: str = "compress"
+    inputs: tuple[str, ...] = ()
+    output: str = ""
+    report: str | None = None   # compress: write the error report (JSON and PNG) here
+    workdir: str | None = None  # where a temporary working store goes
+    preset: int | None = _opt(None, "int", f"SparseBTF(n) preset (default {defaults.PRESET} unless tau is given)",
+                              choices=tuple(defaults.PRESETS), kinds=COMPRESS)
+    tau: tuple[int, ...] | None = _opt(None, "ints", "coefficient caps: one value, or three (Y, U, V); instead of a preset",
+                                       lo=1, lengths=(1, 3), kinds=COMPRESS)
+    eps: float = _opt(defaults.EPS, "float", "per-element MSE target", lo=0.0, kinds=COMPRESS)
+    normalise: bool = _opt(False, "bool", "per-angular-image mean/std normalisation (training on normalised "
+                           "patches too); helps diffuse and nearly uniform materials, costs shiny HDR ones accuracy")
+    ensemble: str | None = _opt(None, "str", "dictionaries to encode with (CLI: a .sbens file; HTTP: a registered "
+                                "name); without one the job trains first", kinds=COMPRESS)
+    backend: str | None = _opt(None, "choice", "compute backend (default: SPARSEBTF_BACKEND, else the best available)",
+                               choices=BACKENDS)
+    patch: int = _opt(defaults.PATCH, "int", "texels per patch side", lo=1, hi=64)
+    batch: int = _opt(defaults.BATCH, "int", "patches per encode batch and checkpoint", lo=1, hi=4096,
+                      kinds=COMPRESS, http=False)
+    dictionaries: int = _opt(defaults.DICTIONARIES, "int", "dictionaries K per channel", lo=1, hi=256, flags=("-K",))
+    train_sparsity: tuple[int, ...] | None = _opt(None, "ints", "coefficients kept per training patch: one value or "
+                                                  "three (Y, U, V); default the job's tau, or the default preset's",
+                                                  lo=1, lengths=(1, 3))
+    samples: int = _opt(defaults.SAMPLES, "int", "training patches drawn (over all inputs)", lo=1, hi=100_000)
+    time_budget: float | None = _opt(None, "float", "seconds of training per channel, stopping at an iteration "
+                                     "boundary (default: no limit)", lo=1e-3, hi=7 * 86400.0)
+    max_outer: int = _opt(defaults.MAX_OUTER, "int", "annealing steps (beta doublings)", lo=1, hi=200)
+    max_inner: int = _opt(defaults.MAX_INNER, "int", "dictionary updates per annealing step", lo=1, hi=100)
+    seed: int = _opt(defaults.SEED, "int", "seed of the training sample and start", lo=0, hi=2**32 - 1)
+    init: str = _opt(defaults.START, "choice", "training start: random orthonormal (the paper) or the HOSVD of "
+                     "a random part of the training patches", choices=defaults.STARTS)
+    float16: bool = _opt(False, "bool", "store the dictionaries as float16", kinds=TRAIN, http=False)
+
+    # -- parsing ----------------------------------------------------------------------------
+    @classmethod
+    def from_json(cls, obj: dict, http_kind: str | None = None) -> "Job":
+        """Validate a JSON-like mapping (numbers may also be strings, as the CLI gives them):
+        unknown or misplaced fields, types, bounds and combinations. ``http_kind``: an HTTP body
+        of a job of that kind, which may set only the options marked ``http`` (the service
+        supplies the paths with :meth:`with_paths`)."""
+        if not isinstance(obj, dict):
+            raise ParameterError(f"a job is a JSON object, not {type(obj).__name__}")
+        http = http_kind is not None
+        kind = http_kind if http else obj.get("kind", "compress")
+        if kind not in KINDS:
+            raise ParameterError(f"kind = {kind!r}: must be one of {', '.join(KINDS)}")
+        allowed = {n for n, o in OPTIONS.items() if kind in o.kinds and (o.http or not http)}
+        if not http:
+            allowed |= {"kind", "inputs", "output", "report", "workdir"}
+        unknown = sorted(set(obj) - allowed)
+        if unknown:
+            raise ParameterError(f"{unknown[0]}: not an option of a {kind} job (options: {', '.join(sorted(allowed))})")
+        values: dict[str, Any] = {"kind": kind}
+        for name in sorted(allowed & set(obj) - {"kind"}):
+            values[name] = parse(name, obj[name]) if name in OPTIONS else _path_field(name, obj[name])
+        job = cls(**values)
+        if job.preset is not None and job.tau is not None:
+            raise ParameterError(f"preset = {job.preset} and tau = {list(job.tau)}: give one of them, not both")
+        if not http and (not job.inputs or (kind == "compress" and len(job.inputs) != 1)):
+            raise ParameterError(f"a {kind} job takes {'one input' if kind == 'compress' else 'one or more inputs'}")
+        return job
+
+    def to_json(self) -> dict:
+        """The job as JSON (what :meth:`from_json` reads back)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+    def options_json(self, http: bool = True) -> dict:
+        """The job's options (no paths), only those an HTTP body may set when ``http``: what the
+        service stores and its workers read back with ``from_json(..., http_kind=kind)``."""
+        return {k: v for k, v in self.to_json().items()
+                if k in OPTIONS and self.kind in OPTIONS[k].kinds and (OPTIONS[k].http or not http)}
+
+    def with_paths(self, **paths: Any) -> "Job":
+        """This job with door-supplied paths (inputs, output, report, workdir, ensemble) set."""
+        if "inputs" in paths:
+            paths["inputs"] = tuple(str(p) for p in paths["inputs"])
+        return replace(self, **{k: (str(v) if v is not None and k != "inputs" else v) for k, v in paths.items()})
+
+    # -- what the options resolve to ----------------------------------------------------------
+    @property
+    def tau_resolved(self) -> tuple[int, int, int]:
+        """(tau_Y, tau_U, tau_V): tau, else the preset's, else the default preset's."""
+        if self.tau is not None:
+            return self.tau  # type: ignore[return-value]
+        return defaults.PRESETS[self.preset if self.preset is not None else defaults.PRESET]
+
+    def training_tau(self, channel: str, elements: int) -> int:
+        """Coefficients kept per training patch of ``channel``: train_sparsity, else the job's tau
+        (a train job: the default preset's), at most the data point's size."""
+        taus = self.train_sparsity or (self.tau_resolved if self.kind == "compress" else defaults.PRESETS[defaults.PRESET])
+        return min(taus["YUV".index(channel)], elements)
+
+    def params(self) -> Params:
+        """Algorithm 2's parameters of a compress job."""
+        return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch)
+
+    def train_config(self, channel: str, elements: int) -> TrainConfig:
+        """Algorithm 1's configuration for one channel's training points of ``elements`` values."""
+        return TrainConfig(k=self.dictionaries, sparsity=self.training_tau(channel, elements), seed=self.seed,
+                           time_budget=self.time_budget, max_outer=self.max_outer, max_inner=self.max_inner,
+                           init=self.init)
+
+    def check_data(self, patch_values: int) -> None:
+        """The rules that need the data: tau and train_sparsity fit a data point of
+        ``patch_values`` (P x P x L x V) coefficients."""
+        if self.kind == "compress":
+            self.params().check(patch_values)
+        if self.train_sparsity and max(self.train_sparsity) > patch_values:
+            raise ParameterError(f"train_sparsity = {list(self.train_sparsity)}: {max(self.train_sparsity)} is larger "
+                                 f"than the data point ({patch_values} coefficients)")
+
+
+OPTIONS: dict[str, Option] = {f.name: f.metadata["option"] for f in fields(Job) if "option" in f.metadata}
+DEFAULTS: dict[str, Any] = {f.name: f.default for f in fields(Job) if f.name in OPTIONS}
+
+
+def _path_field(name: str, value: Any) -> Any:
+    if name == "inputs":
+        if isinstance(value, str) or not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            raise ParameterError(f"inputs = {value!r}: expected a list of paths")
+        return tuple(value)
+    if value is not None and not isinstance(value, str):
+        raise ParameterError(f"{name} = {value!r}: expected a path")
+    return value
+
+
+def parse(name: str, raw: Any) -> Any:
+    """One option's value from JSON or from CLI text, checked against its type and bounds.
+
+    >>> parse("tau", "885,64,64"), parse("tau", [300]), parse("eps", "1e-6")
+    ((885, 64, 64), (300, 300, 300), 1e-06)
+    >>> parse("dictionaries", 0)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: dictionaries = 0: must be at least 1
+    """
+    o = OPTIONS[name]
+    if raw is None:
+        if DEFAULTS[name] is None:
+            return None
+        raise ParameterError(f"{name} = null: expected {_expected(o)}")
+    if o.type == "bool":
+        if not isinstance(raw, bool):
+            raise ParameterError(f"{name} = {raw!r}: expected true or false")
+        return raw
+    if o.type in ("str", "choice"):
+        if not isinstance(raw, str) or not raw or len(raw) > 4096:
+            raise ParameterError(f"{name} = {raw!r}: expected {_expected(o)}")
+        if o.choices and raw not in o.choices:
+            raise ParameterError(f"{name} = {raw!r}: must be one of {', '.join(o.choices)}")
+        return raw
+    if o.type == "ints":
+        items = raw.split(",") if isinstance(raw, str) else raw if isinstance(raw, (list, tuple)) else [raw]
+        vals = tuple(_number(name, v, int, raw) for v in items)
+        if o.lengths and len(vals) not in o.lengths:
+            raise ParameterError(f"{name} = {list(vals)}: expected 1 or 3 values (Y, U, V)")
+        for v in vals:
+            _bounds(name, o, v, list(vals))
+        return vals * 3 if len(vals) == 1 else vals
+    value = _number(name, raw, int if o.type == "int" else float, raw)
+    if o.choices and value not in o.choices:
+        raise ParameterError(f"{name} = {value}: must be one of {', '.join(map(str, o.choices))}")
+    _bounds(name, o, value, value)
+    return value
+
+
+def _show(raw: Any) -> str:
+    """A value as a message shows it: text as typed (the CLI's '17' and JSON's 17 read alike)."""
+    return raw if isinstance(raw, str) else repr(list(raw)) if isinstance(raw, tuple) else repr(raw)
+
+
+def _expected(o: Option) -> str:
+    return {"int": "an integer", "float": "a number", "ints": "integers", "bool": "true or false",
+            "str": "a non-empty string", "choice": f"one of {', '.join(o.choices)}"}[o.type]
+
+
+def _number(name: str, v: Any, typ: type, raw: Any) -> Any:
+    """An int or a finite float from a JSON number or a CLI string (never a bool; at most 19 digits)."""
+    what = "an integer" if typ is int and not isinstance(raw, (list, tuple)) else "integers" if typ is int else "a number"
+    bad = ParameterError(f"{name} = {_show(raw)}: expected {what}")
+    if isinstance(v, bool):
+        raise bad
+    if isinstance(v, str):
+        v = v.strip()
+        if typ is int and _INT.fullmatch(v):
+            return int(v)
+        if len(v) > 64:
+            raise bad
+        try:
+            v = float(v)
+        except ValueError:
+            raise bad from None
+    if typ is int:  # JSON Schema's integers include 77.0
+        if isinstance(v, float) and v.is_integer() and abs(v) < 10**19:
+            v = int(v)
+        if not isinstance(v, int) or abs(v) >= 10**19:
+            raise bad
+        return v
+    if not isinstance(v, (int, float)) or (isinstance(v, int) and abs(v) >= 10**19):
+        raise bad
+    v = float(v)
+    if not math.isfinite(v):
+        raise ParameterError(f"{name} = {_show(raw)}: expected a finite number")
+    return v
+
+
+def _bounds(name: str, o: Option, v: float, shown: Any) -> None:
+    if o.lo is not None and v < o.lo:
+        raise ParameterError(f"{name} = {shown}: must be at least {o.lo:g}")
+    if o.hi is not None and v > o.hi:
+        raise ParameterError(f"{name} = {shown}: must be at most {o.hi:g}")
+
+
+# -- the doors --------------------------------------------------------------------------------
+def add_arguments(parser: Any, kind: str) -> None:
+    """Add the CLI flags of a ``kind`` job's options to an argparse parser. Values stay text (or
+    True for switches) so that :meth:`Job.from_json` parses and refuses them as it does JSON."""
+    for name, o in OPTIONS.items():
+        if kind not in o.kinds:
+            continue
+        flag = "--" + name.replace("_", "-")
+        default = DEFAULTS[name]
+        shown = f" (default: {list(default) if isinstance(default, tuple) else default})" if default not in (None, False) else ""
+        if o.type == "bool":
+            parser.add_argument(*o.flags, flag, dest=name, action="store_true", default=None, help=o.help)
+        else:
+            parser.add_argument(*o.flags, flag, dest=name, default=None, metavar=name.upper(), help=o.help + shown)
+
+
+def from_arguments(ns: Any, kind: str, **paths: Any) -> Job:
+    """The job of parsed CLI arguments (only the flags given, so defaults stay the spec's)."""
+    given = {n: getattr(ns, n) for n, o in OPTIONS.items() if kind in o.kinds and getattr(ns, n, None) is not None}
+    return Job.from_json({"kind": kind, **given, **paths})
+
+
+def json_schema(kind: str, extra: dict | None = None) -> dict:
+    """The JSON schema of a ``kind`` job's HTTP body (for the OpenAPI document); ``extra``
+    properties the service adds (upload ids, names) are required."""
+    props: dict[str, dict] = {}
+    for name, o in OPTIONS.items():
+        if kind not in o.kinds or not o.http:
+            continue
+        p: dict[str, Any] = {"description": o.help}
+        if o.type == "ints":
+            item: dict[str, Any] = {"type": "integer", "minimum": int(o.lo or 0)}
+            p.update(type="array", items=item, minItems=1, maxItems=3)
+        elif o.type in ("int", "float"):
+            p["type"] = "integer" if o.type == "int" else "number"
+            if o.choices:
+                p["enum"] = list(o.choices)
+            for key, bound in (("minimum", o.lo), ("maximum", o.hi)):
+                if bound is not None:
+                    p[key] = int(bound) if o.type == "int" else bound
+        elif o.type == "bool":
+            p["type"] = "boolean"
+        else:
+            p.update(type="string", minLength=1, maxLength=4096)
+            if o.choices:
+                p["enum"] = list(o.choices)
+        default = DEFAULTS[name]
+        if default is None:
+            p = {"anyOf": [p, {"type": "null"}], "description": o.help}
+        else:
+            p["default"] = default
+        props[name] = p
+    extra = extra or {}
+    return {"type": "object", "properties": {**extra, **props}, "required": sorted(extra),
+            "additionalProperties": False}
