@@ -19,7 +19,10 @@ $(VENV)/.installed: $(BIN)/activate pyproject.toml
 serve: $(VENV)/.installed
 	$(BIN)/sparsebtf serve --host $(HOST) --port $(PORT)
 
+# Lint and format checks, then the suite (tests/ and the library's docstring examples).
 test: $(VENV)/.installed
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q
 
 bench: $(VENV)/.installed

@@ -9,6 +9,7 @@ OpenCL side by side (ratio = numpy / OpenCL time), and per backend a data point'
 
     python bench/decode.py [--repeats 5]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,10 +44,20 @@ def main() -> None:
     for c, tau in zip("YUV", (885, 64, 64)):
         counts = np.full(1600, tau)
         locs = np.concatenate([np.sort(rng.choice(2280100, tau, replace=False)) for _ in range(1600)])
-        chans[c] = ChannelData(rng.integers(0, 8, 1600), counts, locs, rng.standard_normal(1600 * tau).astype(np.float32))
+        chans[c] = ChannelData(
+            rng.integers(0, 8, 1600), counts, locs, rng.standard_normal(1600 * tau).astype(np.float32)
+        )
     meta = BTFMeta(400, 400, ds, ds)
-    header = {"meta": meta.to_dict(), "patch": 10, "rows": 40, "cols": 40, "padding": [0, 0], "data_point": list(dims),
-              "params": {"tau": [885, 64, 64]}, "normalised": False}
+    header = {
+        "meta": meta.to_dict(),
+        "patch": 10,
+        "rows": 40,
+        "cols": 40,
+        "padding": [0, 0],
+        "data_point": list(dims),
+        "params": {"tau": [885, 64, 64]},
+        "normalised": False,
+    }
     with tempfile.TemporaryDirectory() as tmp:
         path = write_archive(Path(tmp) / "paper.sbtf", header, ens, chans)
         decoders = [Decoder(path, NumpyBackend())]
@@ -56,10 +67,15 @@ def main() -> None:
             print(f"opencl: not run ({err})")
         print(f"archive: {path.stat().st_size} bytes (paper configuration, SparseBTF(32))")
         print(f"{'operation':<52}" + "".join(f"{d.backend.name + ' ms':>12}" for d in decoders) + f"{'ratio':>8}")
-        dirs = np.column_stack([rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16), rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16)])
+        dirs = np.column_stack(
+            [rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16), rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16)]
+        )
         rows = [
             ("one sampled 400x400 RGB angular image", lambda d: d.angular_image(40, 100)),
-            ("one interpolated image (gaussian, 3x3 dirs)", lambda d: d.interpolated_image(33.0, 47.0, 61.0, -150.0, "gaussian")),
+            (
+                "one interpolated image (gaussian, 3x3 dirs)",
+                lambda d: d.interpolated_image(33.0, 47.0, 61.0, -150.0, "gaussian"),
+            ),
             ("16 interpolated images in one batch, per image", lambda d: d.interpolated_images(dirs, "gaussian")),
             ("one 100x100 crop of a sampled image", lambda d: d.angular_image(40, 100, (150, 150, 100, 100))),
             ("one texel's 151x151 table", lambda d: d.texel(123, 321)),
@@ -76,11 +92,21 @@ def main() -> None:
         for d in decoders:
             be, reps = d.backend, max(1, a.repeats // 2)
             tp = median_time(lambda: be.project(x, ens["Y"]), reps) / 4
-            tr = median_time(lambda: be.reconstruct(y.dictionary[:4], y.counts[:4], y.locations[: 4 * 885],
-                                                    y.values[: 4 * 885], ens["Y"]), reps) / 4
+            tr = (
+                median_time(
+                    lambda: be.reconstruct(
+                        y.dictionary[:4], y.counts[:4], y.locations[: 4 * 885], y.values[: 4 * 885], ens["Y"]
+                    ),
+                    reps,
+                )
+                / 4
+            )
             tf = median_time(lambda: d.patches(ids), reps) / 4
-            for name, t in ((f"projection, Y, K = 8, {be.name}", tp), (f"reconstruction, Y (tau 885), {be.name}", tr),
-                            (f"full decode, 3 channels to RGB, {be.name}", tf)):
+            for name, t in (
+                (f"projection, Y, K = 8, {be.name}", tp),
+                (f"reconstruction, Y (tau 885), {be.name}", tr),
+                (f"full decode, 3 channels to RGB, {be.name}", tf),
+            ):
                 print(f"{name:<52}{t * 1e3:>12.1f}{t / tp:>10.2f}")
 
 

@@ -6,6 +6,7 @@ Run side by side in one process; medians of repeated runs; ratios reported. Full
 
     python bench/encode.py [--batch 4] [--repeats 3]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,7 +28,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     ref = Path(__file__).resolve().parents[2] / "shared" / "reference-data" / "DictEnsOrth4DY.bin"
-    ens = import_reference_bin(ref) if ref.exists() else random_orthonormal(np.random.default_rng(0), 8, (10, 10, 151, 151))
+    ens = (
+        import_reference_bin(ref)
+        if ref.exists()
+        else random_orthonormal(np.random.default_rng(0), 8, (10, 10, 151, 151))
+    )
     rng = np.random.default_rng(0)
     x = rng.random((a.batch, 10, 10, 151, 151), dtype=np.float32)
     m = rng.random((4096, 4096), dtype=np.float32)
@@ -70,8 +75,10 @@ def main() -> None:
             times[name].append(time.perf_counter() - t)
     med = {name: statistics.median(v) for name, v in times.items()}
     gemm = 2 * 4096**3 / med["numpy sgemm 4096^2"] / 1e9
-    print(f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points; "
-          f"medians of {a.repeats} round-robin rounds")
+    print(
+        f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points; "
+        f"medians of {a.repeats} round-robin rounds"
+    )
     print(f"{'stage':<34}{'ms/point':>10}{'GFLOP/s':>10}{'vs sgemm':>10}")
     print(f"{'numpy sgemm 4096^2':<34}{'':>10}{gemm:>10.1f}{1.0:>10.2f}")
     for name, t in med.items():
@@ -80,19 +87,34 @@ def main() -> None:
         r = flop / t / 1e9
         print(f"{name:<34}{t / a.batch * 1e3:>10.1f}{r:>10.1f}{r / gemm:>10.2f}")
     if len(backends) > 1:
-        t_dev, en, eo, pn = (med[k] for k in ("opencl projection (on device)", "numpy encode tau=885",
-                                              "opencl encode tau=885", "numpy projection"))
+        t_dev, en, eo, pn = (
+            med[k]
+            for k in (
+                "opencl projection (on device)",
+                "numpy encode tau=885",
+                "opencl encode tau=885",
+                "numpy projection",
+            )
+        )
         print(f"opencl device: {backends[1].device.name.strip()}")
-        print(f"encode speed-up opencl vs numpy: {en / eo:.2f}x; device projection vs numpy projection: {pn / t_dev:.2f}x")
+        print(
+            f"encode speed-up opencl vs numpy: {en / eo:.2f}x; device projection vs numpy projection: {pn / t_dev:.2f}x"
+        )
         sp = [d["selection"] / d["projection"] for d in split[1:]]
         sel = statistics.median(d["selection"] for d in split[1:])
-        print(f"opencl selection (histograms, compaction, exact finish and membership on the device, read-back), timed inside each encode: "
-              f"{sel / a.batch * 1e3:.1f} ms/point = {statistics.median(sp):.0%} of that call's projection "
-              f"(range {min(sp):.0%}-{max(sp):.0%})")
-        print("(opencl 'projection' above includes reading all K coefficient tensors back and reordering them on the host)")
+        print(
+            f"opencl selection (histograms, compaction, exact finish and membership on the device, read-back), timed inside each encode: "
+            f"{sel / a.batch * 1e3:.1f} ms/point = {statistics.median(sp):.0%} of that call's projection "
+            f"(range {min(sp):.0%}-{max(sp):.0%})"
+        )
+        print(
+            "(opencl 'projection' above includes reading all K coefficient tensors back and reordering them on the host)"
+        )
     for be in backends:
-        print(f"projected full UBO2014 material (1600 patches x 3 channels), {be.name} encode: "
-              f"{med[f'{be.name} encode tau=885'] / a.batch * 4800 / 60:.1f} min")
+        print(
+            f"projected full UBO2014 material (1600 patches x 3 channels), {be.name} encode: "
+            f"{med[f'{be.name} encode tau=885'] / a.batch * 4800 / 60:.1f} min"
+        )
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ child's peak RSS (ru_maxrss) beside the input size.
 
     python bench/ingest_memory.py --gb 4 --dir /tmp/sbtf-bench
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,7 +52,9 @@ def main() -> None:
     print(f"input {src.name}: {side} x {side} texels, 151 x 151 directions, {size / 2**30:.2f} GiB")
     print(f"{'step':<16}{'seconds':>10}{'peak RSS MiB':>14}{'RSS / input':>13}")
     for mode in ("ingest", "iterate"):
-        out = subprocess.run([sys.executable, "-c", CHILD, mode, str(src), str(d / "store")], capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", CHILD, mode, str(src), str(d / "store")], capture_output=True, text=True, check=True
+        )
         secs, rss_kb = out.stdout.split()
         print(f"{mode:<16}{float(secs):>10.1f}{int(rss_kb) / 1024:>14.0f}{int(rss_kb) * 1024 / size:>13.3f}")
 

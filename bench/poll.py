@@ -7,6 +7,7 @@ process and the same machine load. The target (issue 5) is p99 < 200 ms with a j
 
     python bench/poll.py --bursts 10
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,17 +58,21 @@ def main() -> None:
             for w in workers:
                 os.kill(w, signal.SIGCONT)
             state = c.get(f"/v1/jobs/{jid}").json()
-            print(f"{a.polls} concurrent polls per burst; bursts inside the encode stage: "
-                  f"{len(stats['encoding'])} encoding, {len(stats['idle'])} idle; job then {state['state']} "
-                  f"({state['stage']}, progress {state['progress']:.2f})")
+            print(
+                f"{a.polls} concurrent polls per burst; bursts inside the encode stage: "
+                f"{len(stats['encoding'])} encoding, {len(stats['idle'])} idle; job then {state['state']} "
+                f"({state['stage']}, progress {state['progress']:.2f})"
+            )
             print(f"{'condition':<10}{'median ms':>11}{'p99 ms (median of bursts)':>28}{'p99 ms (worst)':>16}")
             rows = {}
             for cond, v in stats.items():
                 med, p99 = np.array(v).T
                 rows[cond] = float(np.median(p99))
                 print(f"{cond:<10}{np.median(med) * 1e3:>11.1f}{rows[cond] * 1e3:>28.1f}{p99.max() * 1e3:>16.1f}")
-            print(f"p99 encoding / idle: {rows['encoding'] / rows['idle']:.2f}; target p99 < 200 ms with a job "
-                  f"encoding: {'met' if rows['encoding'] < 0.2 else 'NOT met'} at the median burst")
+            print(
+                f"p99 encoding / idle: {rows['encoding'] / rows['idle']:.2f}; target p99 < 200 ms with a job "
+                f"encoding: {'met' if rows['encoding'] < 0.2 else 'NOT met'} at the median burst"
+            )
             c.delete(f"/v1/jobs/{jid}")
         finally:
             s.stop()

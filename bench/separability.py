@@ -21,6 +21,7 @@ The defaults are SparseBTF(32)'s tau_Y and the number of PCA components the same
                                  [--tau 885] [--components 9]
                                  [--input BTF]   (a crop of --size texels of any readable BTF)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,10 +58,10 @@ def oracle_residual(y: np.ndarray, patch: int, tau: int) -> float:
     out = []
     for r in range(0, h - patch + 1, patch):
         for c in range(0, w - patch + 1, patch):
-            x = y[None, r: r + patch, c: c + patch].astype(np.float64)
+            x = y[None, r : r + patch, c : c + patch].astype(np.float64)
             basis = hosvd_start(x, 1, np.random.default_rng(0))
             core = mode_products(x, tuple(f[0] for f in basis.factors), transpose=True)
-            out.append(tail_fraction(core ** 2, tau))
+            out.append(tail_fraction(core**2, tau))
     return float(np.median(out))
 
 
@@ -68,9 +69,11 @@ def ranks(y: np.ndarray, components: int) -> tuple[list[int], list[float], float
     """(PCA ranks, median per-texel table ranks, PCA residual share at ``components``) of Y (T, L, V)."""
     pca = np.linalg.svd(y.reshape(len(y), -1).astype(np.float64), compute_uv=False)
     tables = np.linalg.svd(y.astype(np.float64), compute_uv=False)  # (T, min(L, V))
-    return ([rank_at(pca, t) for t in THRESHOLDS],
-            [float(np.median([rank_at(s, t) for s in tables])) for t in THRESHOLDS],
-            tail_fraction(pca ** 2, components))
+    return (
+        [rank_at(pca, t) for t in THRESHOLDS],
+        [float(np.median([rank_at(s, t) for s in tables])) for t in THRESHOLDS],
+        tail_fraction(pca**2, components),
+    )
 
 
 def main() -> None:
@@ -82,12 +85,18 @@ def main() -> None:
     ap.add_argument("--input", default=None, help="a BTF file instead of the synthetic materials")
     a = ap.parse_args()
     ds = builtin("ubo2014")
-    sources = ([open_source(a.input)] if a.input else
-               [SynthSource(m, a.size, ds, ds, seed=1) for m in a.materials.split(",")])
-    head = ("".join(f"{f'pca {t:g}':>11}" for t in THRESHOLDS) + "".join(f"{f'texel {t:g}':>13}" for t in THRESHOLDS)
-            + f"{f'pca@{a.components}':>10}{f'oracle@{a.tau}':>12}")
-    print(f"Y channel, {a.size} x {a.size} texels: singular values needed for relative residual energy under each "
-          f"threshold; residual energy shares of PCA and an oracle SparseBTF at one storage point")
+    sources = (
+        [open_source(a.input)] if a.input else [SynthSource(m, a.size, ds, ds, seed=1) for m in a.materials.split(",")]
+    )
+    head = (
+        "".join(f"{f'pca {t:g}':>11}" for t in THRESHOLDS)
+        + "".join(f"{f'texel {t:g}':>13}" for t in THRESHOLDS)
+        + f"{f'pca@{a.components}':>10}{f'oracle@{a.tau}':>12}"
+    )
+    print(
+        f"Y channel, {a.size} x {a.size} texels: singular values needed for relative residual energy under each "
+        f"threshold; residual energy shares of PCA and an oracle SparseBTF at one storage point"
+    )
     print(f"{'material':<28}{head}")
     for src in sources:
         m = src.meta
@@ -95,9 +104,13 @@ def main() -> None:
         rgb = src.read_texels(0, h, 0, w)  # (h, w, L, V, 3)
         y = np.tensordot(rgb, RGB_TO_YUV[0], axes=([4], [0]))  # (h, w, L, V)
         pca, texel, pca_res = ranks(y.reshape(h * w, m.n_light, m.n_view), a.components)
-        print(f"{m.extra.get('material', src.name):<28}" + "".join(f"{r:>11d}" for r in pca)
-              + "".join(f"{r:>13.0f}" for r in texel)
-              + f"{pca_res:>10.2e}{oracle_residual(y, 10, a.tau):>12.2e}", flush=True)
+        print(
+            f"{m.extra.get('material', src.name):<28}"
+            + "".join(f"{r:>11d}" for r in pca)
+            + "".join(f"{r:>13.0f}" for r in texel)
+            + f"{pca_res:>10.2e}{oracle_residual(y, 10, a.tau):>12.2e}",
+            flush=True,
+        )
         src.close()
 
 

@@ -12,6 +12,7 @@ at the preset's tau, so the material encoded was never seen in training.
                           [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
                           [--normalise on|off]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,7 +41,10 @@ def ensembles(other, n: int, init: str, normalise: bool, backend) -> dict:
         return {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
     pts = sample_points([other], 16, 0, [normalisation_stats(other)] if normalise else None)
     tau = dict(zip("YUV", Params.make(preset=n).tau))
-    return {c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2, init=init), backend).ensemble for c in "YUV"}
+    return {
+        c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2, init=init), backend).ensemble
+        for c in "YUV"
+    }
 
 
 def main() -> None:
@@ -60,10 +64,14 @@ def main() -> None:
     presets = [int(n) for n in a.presets.split(",")]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
-    print(f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, backend {backend.name}, "
-          f"ensemble: {'released (18 real materials)' if released else f'trained on another texture of each material, {a.init} start'}")
-    print(f"{'material':<10}{'seed':>5}{'preset':>7}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}"
-          f"{'sigma*':>9}{'s':>7}")
+    print(
+        f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, backend {backend.name}, "
+        f"ensemble: {'released (18 real materials)' if released else f'trained on another texture of each material, {a.init} start'}"
+    )
+    print(
+        f"{'material':<10}{'seed':>5}{'preset':>7}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}"
+        f"{'sigma*':>9}{'s':>7}"
+    )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for m in a.materials.split(","):
@@ -72,21 +80,31 @@ def main() -> None:
                 st = ingest(SynthSource(m, a.size, ds, ds, seed=seed), Path(tmp) / f"{m}{seed}", 10)
                 for n in presets:
                     t0 = time.perf_counter()
-                    arc, _ = compress(st, Path(tmp) / f"{m}{seed}-{n}.sbtf", ensembles(other, n, a.init, normalise, backend),
-                                      Params.make(preset=n, normalise=normalise), backend)
+                    arc, _ = compress(
+                        st,
+                        Path(tmp) / f"{m}{seed}-{n}.sbtf",
+                        ensembles(other, n, a.init, normalise, backend),
+                        Params.make(preset=n, normalise=normalise),
+                        backend,
+                    )
                     r = evaluate(Decoder(arc), st)
                     rows.append((m, n, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
-                    print(f"{m:<10}{seed:>5}{n:>7}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
-                          f"{r['pca_shared_dictionaries']['mse']:>12.3e}{r['sigma_pca_shared_dictionaries']:>9.2f}"
-                          f"{time.perf_counter() - t0:>7.0f}", flush=True)
+                    print(
+                        f"{m:<10}{seed:>5}{n:>7}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
+                        f"{r['pca_shared_dictionaries']['mse']:>12.3e}{r['sigma_pca_shared_dictionaries']:>9.2f}"
+                        f"{time.perf_counter() - t0:>7.0f}",
+                        flush=True,
+                    )
                 st.close()
             if other is not None:
                 other.close()
     print("* without the ensemble's bytes (shared by many materials)")
     for m, n in dict.fromkeys(r[:2] for r in rows):
         s = [r for r in rows if r[:2] == (m, n)]
-        print(f"median {m:<10} SparseBTF({n:<3}) sigma {statistics.median(r[2] for r in s):.2f}, "
-              f"without dictionaries {statistics.median(r[3] for r in s):.2f}")
+        print(
+            f"median {m:<10} SparseBTF({n:<3}) sigma {statistics.median(r[2] for r in s):.2f}, "
+            f"without dictionaries {statistics.median(r[3] for r in s):.2f}"
+        )
 
 
 if __name__ == "__main__":

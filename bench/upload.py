@@ -7,6 +7,7 @@ the service process's peak RSS (VmHWM).
 
     python bench/upload.py --gb 2
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,11 +50,16 @@ def main() -> None:
                     sent += n
 
             t = time.perf_counter()
-            r = c.patch(f"/v1/uploads/{uid}", content=body(),
-                        headers={"Content-Range": f"bytes 0-{total - 1}/{total + 1}", "Content-Length": str(total)})
+            r = c.patch(
+                f"/v1/uploads/{uid}",
+                content=body(),
+                headers={"Content-Range": f"bytes 0-{total - 1}/{total + 1}", "Content-Length": str(total)},
+            )
             dt = time.perf_counter() - t
             print(f"{'upload':<10}{'MiB':>8}{'seconds':>9}{'MB/s':>8}{'service peak RSS MiB (before -> after)':>42}")
-            print(f"{'PATCH':<10}{total / 2**20:>8.0f}{dt:>9.1f}{total / dt / 1e6:>8.0f}{before:>30.0f} -> {peak_rss_mib(s.proc.pid):.0f}")
+            print(
+                f"{'PATCH':<10}{total / 2**20:>8.0f}{dt:>9.1f}{total / dt / 1e6:>8.0f}{before:>30.0f} -> {peak_rss_mib(s.proc.pid):.0f}"
+            )
             print(f"response: {r.status_code}, offset {r.json().get('offset')}")
         finally:
             s.stop()

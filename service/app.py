@@ -43,8 +43,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         for pr in workers:
             pr.join(5)
 
-    app = FastAPI(title="sparsebtf", version="0.1.0", lifespan=lifespan,
-                  description="SparseBTF compression of BTFs: uploads, jobs, archives, error reports, angular images.")
+    app = FastAPI(
+        title="sparsebtf",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="SparseBTF compression of BTFs: uploads, jobs, archives, error reports, angular images.",
+    )
     app.state.settings, app.state.db, app.state.layout, app.state.workers = settings, db, layout, workers
     problems.install(app)
     guarded = [Depends(auth)]

@@ -16,7 +16,9 @@ def cmd_serve(a: argparse.Namespace) -> None:
     from .app import create_app
     from .config import Settings
 
-    given = {k: getattr(a, k) for k in ("host", "port", "workers", "token", "max_upload_bytes") if getattr(a, k) is not None}
+    given = {
+        k: getattr(a, k) for k in ("host", "port", "workers", "token", "max_upload_bytes") if getattr(a, k) is not None
+    }
     if a.data is not None:
         given["data_dir"] = a.data
     try:

@@ -15,8 +15,11 @@ from sparsebtf import defaults
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="SPARSEBTF_", populate_by_name=True, extra="ignore")
 
-    data_dir: Path = Field(Path("./sparsebtf-data"), validation_alias=AliasChoices("data_dir", "SPARSEBTF_DATA"),
-                           description="uploads, jobs and jobs.sqlite")
+    data_dir: Path = Field(
+        Path("./sparsebtf-data"),
+        validation_alias=AliasChoices("data_dir", "SPARSEBTF_DATA"),
+        description="uploads, jobs and jobs.sqlite",
+    )
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     workers: int = Field(1, ge=1, le=256, description="encoding worker processes")

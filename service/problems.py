@@ -14,8 +14,16 @@ from sparsebtf.errors import SparseBTFError
 
 PROBLEM = "application/problem+json"
 log = logging.getLogger("sparsebtf.service")
-HTTP_TITLES = {400: "Bad request", 401: "Unauthorized", 404: "Not found", 405: "Method not allowed",
-               409: "Conflict", 413: "Request too large", 416: "Range not satisfiable", 422: "Invalid request"}
+HTTP_TITLES = {
+    400: "Bad request",
+    401: "Unauthorized",
+    404: "Not found",
+    405: "Method not allowed",
+    409: "Conflict",
+    413: "Request too large",
+    416: "Range not satisfiable",
+    422: "Invalid request",
+}
 
 
 class Problem(Exception):
@@ -47,8 +55,9 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException):
-        return problem_response(exc.status_code, HTTP_TITLES.get(exc.status_code, "HTTP error"), str(exc.detail),
-                                request.url.path)
+        return problem_response(
+            exc.status_code, HTTP_TITLES.get(exc.status_code, "HTTP error"), str(exc.detail), request.url.path
+        )
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
@@ -62,5 +71,6 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
         log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
-        return problem_response(500, "Internal error", "the service failed on this request; it has been logged",
-                                request.url.path)
+        return problem_response(
+            500, "Internal error", "the service failed on this request; it has been logged", request.url.path
+        )

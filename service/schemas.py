@@ -26,9 +26,14 @@ class ProblemOut(BaseModel):
     instance: str = ""
 
 
-PROBLEMS = {code: {"model": ProblemOut, "description": "problem details",
-                   "content": {PROBLEM: {"schema": ProblemOut.model_json_schema()}}}
-            for code in (400, 401, 404, 409, 413, 422)}
+PROBLEMS = {
+    code: {
+        "model": ProblemOut,
+        "description": "problem details",
+        "content": {PROBLEM: {"schema": ProblemOut.model_json_schema()}},
+    }
+    for code in (400, 401, 404, 409, 413, 422)
+}
 
 
 class UploadIn(BaseModel):
@@ -76,16 +81,33 @@ class EnsembleOut(BaseModel):
 
 
 def upload_out(u: dict) -> UploadOut:
-    return UploadOut(id=u["id"], state=u["state"], offset=u["received"], size=u["size"], filename=u["filename"],
-                     format=u["format"], meta=json.loads(u["meta"]) if u["meta"] else None, error=u["error"])
+    return UploadOut(
+        id=u["id"],
+        state=u["state"],
+        offset=u["received"],
+        size=u["size"],
+        filename=u["filename"],
+        format=u["format"],
+        meta=json.loads(u["meta"]) if u["meta"] else None,
+        error=u["error"],
+    )
 
 
 def job_out(j: dict) -> JobOut:
     t = json.loads(j["timings"] or "{}")
     eta = t.pop("encode_eta", None) if j["state"] == "running" else None
     t.pop("encode_eta", None)
-    return JobOut(id=j["id"], upload_id=j["upload_id"], state=j["state"], stage=j["stage"], progress=j["progress"],
-                  eta_seconds=eta, timings=t, params=json.loads(j["params"]), error=j["error"])
+    return JobOut(
+        id=j["id"],
+        upload_id=j["upload_id"],
+        state=j["state"],
+        stage=j["stage"],
+        progress=j["progress"],
+        eta_seconds=eta,
+        timings=t,
+        params=json.loads(j["params"]),
+        error=j["error"],
+    )
 
 
 def body(schema: dict) -> dict:
@@ -94,17 +116,36 @@ def body(schema: dict) -> dict:
 
 
 JOB_BODY = json_schema("compress", {"upload_id": {"type": "string", "pattern": ID_PATTERN}})
-TRAIN_BODY = json_schema("train", {"upload_ids": {"type": "array", "minItems": 1, "maxItems": 64,
-                                                  "items": {"type": "string", "pattern": ID_PATTERN}}})
-ENSEMBLE_BODY = {"oneOf": [
-    EnsembleImport.model_json_schema(),
-    {"type": "object", "additionalProperties": False, "required": ["name", "train"],
-     "properties": {"name": {"type": "string", "pattern": NAME_PATTERN}, "train": TRAIN_BODY}},
-]}
-SCENE_BODY = {"type": "object", "description": "rect [x, y, w, h], interp, lights/views [[theta, phi], ...], "
-              "light_indices/view_indices", "properties": {
-                  "rect": {"type": "array", "items": {"type": "integer", "minimum": 0}, "minItems": 4, "maxItems": 4},
-                  "interp": {"type": "string", "enum": ["nearest", "bilinear", "gaussian"]},
-                  "light_indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-                  "view_indices": {"type": "array", "items": {"type": "integer", "minimum": 0}}},
-              "additionalProperties": False}
+TRAIN_BODY = json_schema(
+    "train",
+    {
+        "upload_ids": {
+            "type": "array",
+            "minItems": 1,
+            "maxItems": 64,
+            "items": {"type": "string", "pattern": ID_PATTERN},
+        }
+    },
+)
+ENSEMBLE_BODY = {
+    "oneOf": [
+        EnsembleImport.model_json_schema(),
+        {
+            "type": "object",
+            "additionalProperties": False,
+            "required": ["name", "train"],
+            "properties": {"name": {"type": "string", "pattern": NAME_PATTERN}, "train": TRAIN_BODY},
+        },
+    ]
+}
+SCENE_BODY = {
+    "type": "object",
+    "description": "rect [x, y, w, h], interp, lights/views [[theta, phi], ...], light_indices/view_indices",
+    "properties": {
+        "rect": {"type": "array", "items": {"type": "integer", "minimum": 0}, "minItems": 4, "maxItems": 4},
+        "interp": {"type": "string", "enum": ["nearest", "bilinear", "gaussian"]},
+        "light_indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+        "view_indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+    },
+    "additionalProperties": False,
+}

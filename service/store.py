@@ -1,4 +1,5 @@
 """The job store: SQLite (WAL) with uploads, jobs and ensembles; one short transaction per call."""
+
 from __future__ import annotations
 
 import json
@@ -58,8 +59,10 @@ class JobStore:
     # uploads
     def new_upload(self, filename: str | None, size: int | None, sha256: str | None) -> dict:
         uid = uuid.uuid4().hex
-        self._exec("INSERT INTO uploads (id, created, filename, size, sha256, state) VALUES (?,?,?,?,?,?)",
-                   (uid, time.time(), filename, size, sha256, "receiving"))
+        self._exec(
+            "INSERT INTO uploads (id, created, filename, size, sha256, state) VALUES (?,?,?,?,?,?)",
+            (uid, time.time(), filename, size, sha256, "receiving"),
+        )
         return self.upload(uid)  # type: ignore[return-value]
 
     def upload(self, uid: str) -> dict | None:
@@ -74,8 +77,10 @@ class JobStore:
     # jobs
     def new_job(self, upload_id: str, params: dict) -> dict:
         jid = uuid.uuid4().hex
-        self._exec("INSERT INTO jobs (id, created, upload_id, params, state, stage) VALUES (?,?,?,?,?,?)",
-                   (jid, time.time(), upload_id, json.dumps(params), "queued", "queued"))
+        self._exec(
+            "INSERT INTO jobs (id, created, upload_id, params, state, stage) VALUES (?,?,?,?,?,?)",
+            (jid, time.time(), upload_id, json.dumps(params), "queued", "queued"),
+        )
         return self.job(jid)  # type: ignore[return-value]
 
     def job(self, jid: str) -> dict | None:
@@ -98,8 +103,10 @@ class JobStore:
             if row is None:
                 c.execute("COMMIT")
                 return None
-            c.execute("UPDATE jobs SET state='running', worker=?, heartbeat=?, started=COALESCE(started, ?) WHERE id=?",
-                      (worker, time.time(), time.time(), row["id"]))
+            c.execute(
+                "UPDATE jobs SET state='running', worker=?, heartbeat=?, started=COALESCE(started, ?) WHERE id=?",
+                (worker, time.time(), time.time(), row["id"]),
+            )
             c.execute("COMMIT")
         return self.job(row["id"])
 

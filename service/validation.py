@@ -21,14 +21,21 @@ def validate_btf(settings: Settings, path: Path) -> tuple[str, dict]:
 
     fmt = detect(path)
     if fmt.name == "images":
-        src = images.ImageSetSource(path, images.Limits(settings.max_members, settings.max_unpacked_bytes,
-                                                        settings.max_image_pixels))
+        src = images.ImageSetSource(
+            path, images.Limits(settings.max_members, settings.max_unpacked_bytes, settings.max_image_pixels)
+        )
     else:
         src = fmt.reader(path)
     m = src.meta
     src.close()
-    return fmt.name, {"height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view,
-                      "light_set": m.light.name, "view_set": m.view.name}
+    return fmt.name, {
+        "height": m.height,
+        "width": m.width,
+        "lights": m.n_light,
+        "views": m.n_view,
+        "light_set": m.light.name,
+        "view_set": m.view.name,
+    }
 
 
 def _sha256(path: Path) -> str:

@@ -41,14 +41,20 @@ def job_spec(settings: Settings, layout: Layout, job: dict) -> Job:
     """The stored job as a pipeline job, with the paths of this data directory."""
     p = json.loads(job["params"])
     kind = p["kind"]
-    spec = Job.from_json({k: v for k, v in p.items() if k not in ("kind", "upload_id", "upload_ids", "name", "tau_resolved")},
-                         http_kind=kind)
+    spec = Job.from_json(
+        {k: v for k, v in p.items() if k not in ("kind", "upload_id", "upload_ids", "name", "tau_resolved")},
+        http_kind=kind,
+    )
     d = layout.job_dir(job["id"])
     if kind == "train":
         return spec.with_paths(inputs=[layout.upload_data(u) for u in p["upload_ids"]], output=d / "ensemble.sbens")
     spec = replace(spec, batch=settings.batch, backend=spec.backend or settings.backend)
-    return spec.with_paths(inputs=[layout.upload_data(job["upload_id"])], output=d / "archive.sbtf",
-                           report=d / "report.json", ensemble=layout.ensemble(spec.ensemble) if spec.ensemble else None)
+    return spec.with_paths(
+        inputs=[layout.upload_data(job["upload_id"])],
+        output=d / "archive.sbtf",
+        report=d / "report.json",
+        ensemble=layout.ensemble(spec.ensemble) if spec.ensemble else None,
+    )
 
 
 def run_job(settings: Settings, layout: Layout, db: JobStore, job: dict) -> None:
@@ -74,8 +80,15 @@ def run_job(settings: Settings, layout: Layout, db: JobStore, job: dict) -> None
         p = json.loads(job["params"])
         _register(layout, db, p["name"], res, timings, layout.job_dir(jid))
     shutil.rmtree(layout.job_work(jid), ignore_errors=True)  # the store is the size of the BTF: not kept
-    db.update_job(jid, state="succeeded", stage="done", progress=1.0, finished=time.time(), timings=json.dumps(timings),
-                  fallbacks=json.dumps(res.fallbacks))
+    db.update_job(
+        jid,
+        state="succeeded",
+        stage="done",
+        progress=1.0,
+        finished=time.time(),
+        timings=json.dumps(timings),
+        fallbacks=json.dumps(res.fallbacks),
+    )
 
 
 def _register(layout: Layout, db: JobStore, name: str, res, timings: dict, d) -> None:
@@ -89,8 +102,9 @@ def _register(layout: Layout, db: JobStore, name: str, res, timings: dict, d) ->
     info = {c: {"k": e.k, "dims": list(e.dims)} for c, e in load_ensembles(dest).items()}
     db.add_ensemble(name, str(dest), info)
     traces = {c: {"stopped": v["stopped"], "trace": v["trace"]} for c, v in (res.training or {}).items()}
-    (d / "report.json").write_text(json.dumps({"ensemble": name, "info": info, "timings": timings,
-                                               "training_trace": traces}, default=float))
+    (d / "report.json").write_text(
+        json.dumps({"ensemble": name, "info": info, "timings": timings, "training_trace": traces}, default=float)
+    )
 
 
 def _finish(layout: Layout, db: JobStore, jid: str, state: str, error: str | None = None) -> None:
@@ -120,4 +134,10 @@ def worker_main(settings: Settings, index: int) -> None:
             _finish(layout, db, job["id"], "failed", msg)
         except Exception as err:  # never lose the worker: record the failure, keep serving
             log.error("job %s failed:\n%s", job["id"], traceback.format_exc())
-            _finish(layout, db, job["id"], "failed", f"internal error ({type(err).__name__}); the service log has the details")
+            _finish(
+                layout,
+                db,
+                job["id"],
+                "failed",
+                f"internal error ({type(err).__name__}); the service log has the details",
+            )

@@ -21,6 +21,7 @@ Patches are in row-major order over the patch grid; the patch index (where each 
 coefficients start) is the prefix sum of the counts, built on open, so any patch decodes without
 touching the others.
 """
+
 from __future__ import annotations
 
 import json
@@ -85,8 +86,13 @@ def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
     return b.view("<u4").reshape(-1).astype(np.int64)
 
 
-def write_archive(path: str | Path, header: dict, ensembles: dict[str, Ensemble],
-                  channels: dict[str, ChannelData], normalisation: np.ndarray | None = None) -> Path:
+def write_archive(
+    path: str | Path,
+    header: dict,
+    ensembles: dict[str, Ensemble],
+    channels: dict[str, ChannelData],
+    normalisation: np.ndarray | None = None,
+) -> Path:
     """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added."""
     path = Path(path)
     data_elems = int(np.prod(header["data_point"]))
@@ -167,7 +173,9 @@ class Archive:
                 raise CorruptFileError(f"{self.path}: header is not valid JSON ({err})") from err
         for name, (off, nbytes, _, _) in self.header["sections"].items():
             if off + nbytes > size:
-                raise CorruptFileError(f"{self.path}: section {name} at byte offset {off} runs past the end ({size} bytes)")
+                raise CorruptFileError(
+                    f"{self.path}: section {name} at byte offset {off} runs past the end ({size} bytes)"
+                )
         self._mm = np.memmap(self.path, dtype=np.uint8, mode="r")
         h = self.header
         self.meta = BTFMeta.from_dict(h["meta"])
@@ -182,11 +190,15 @@ class Archive:
         for c in CHANNELS:
             nnz = int(self.starts[c][-1])
             if self.section(f"{c}.values").size != nnz:
-                raise CorruptFileError(f"{self.path}: channel {c} counts sum to {nnz} but {self.section(f'{c}.values').size} values are stored")
+                raise CorruptFileError(
+                    f"{self.path}: channel {c} counts sum to {nnz} but {self.section(f'{c}.values').size} values are stored"
+                )
             d = self.section(f"{c}.dictionary")
             if d.size and int(d.max()) >= self.ensembles[c].k:
                 bad = int(np.argmax(d >= self.ensembles[c].k))
-                raise CorruptFileError(f"{self.path}: channel {c} patch {bad} names dictionary {int(d[bad])} of {self.ensembles[c].k}")
+                raise CorruptFileError(
+                    f"{self.path}: channel {c} patch {bad} names dictionary {int(d[bad])} of {self.ensembles[c].k}"
+                )
 
     def _ensemble(self, c: str) -> Ensemble:
         """The channel's dictionaries; in a subset archive the missing U3/U4 rows are zero."""
@@ -211,8 +223,10 @@ class Archive:
             from .errors import ParameterError
 
             bad = int(patches[~inside][0])
-            raise ParameterError(f"{self.path}: patch {bad} (grid row {bad // self.cols}, column {bad % self.cols}) "
-                                 "is not in this subset archive")
+            raise ParameterError(
+                f"{self.path}: patch {bad} (grid row {bad // self.cols}, column {bad % self.cols}) "
+                "is not in this subset archive"
+            )
         return (py - py0) * scols + (px - px0)
 
     def check_directions(self, lights: np.ndarray, views: np.ndarray) -> None:
@@ -228,7 +242,7 @@ class Archive:
 
     def section(self, name: str) -> np.ndarray:
         off, nbytes, dtype, shape = self.header["sections"][name]
-        return self._mm[off: off + nbytes].view(np.dtype(dtype)).reshape(shape)
+        return self._mm[off : off + nbytes].view(np.dtype(dtype)).reshape(shape)
 
     @property
     def n_patches(self) -> int:
@@ -247,7 +261,9 @@ class Archive:
         if not self.subset:
             return norm
         full = np.zeros(norm.shape[:2] + tuple(self.dims[2:]), np.float32)
-        full[np.ix_(range(norm.shape[0]), range(norm.shape[1]), self.subset["light_rows"], self.subset["view_rows"])] = norm
+        full[
+            np.ix_(range(norm.shape[0]), range(norm.shape[1]), self.subset["light_rows"], self.subset["view_rows"])
+        ] = norm
         return full
 
     def coefficients(self, c: str, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

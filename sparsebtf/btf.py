@@ -3,6 +3,7 @@
 Every reader exposes a :class:`Source`: metadata plus lazy access by texel rectangle and by
 angular image, so nothing ever needs the whole BTF in memory.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ class BTFMeta:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "BTFMeta":
+    def from_dict(cls, d: dict) -> BTFMeta:
         return cls(
             int(d["height"]),
             int(d["width"]),
@@ -71,13 +72,18 @@ class Source(Protocol):
         """One angular image, shape (H, W, 3)."""
         ...
 
-    def close(self) -> None:
-        ...
+    def close(self) -> None: ...
 
 
 def check_samples(
-    arr: np.ndarray, source: str, y0: int = 0, x0: int = 0, *, light: int | None = None,
-    view: int | None = None, allow_negative: bool = False,
+    arr: np.ndarray,
+    source: str,
+    y0: int = 0,
+    x0: int = 0,
+    *,
+    light: int | None = None,
+    view: int | None = None,
+    allow_negative: bool = False,
 ) -> None:
     """Raise :class:`InvalidDataError` naming the first NaN, Inf or negative sample.
 

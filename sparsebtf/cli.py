@@ -1,4 +1,5 @@
 """The ``sparsebtf`` command line. Errors print one line and exit non-zero (``--debug``: traceback)."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,11 +9,10 @@ import re
 import sys
 import tempfile
 from collections.abc import Iterator
+from importlib.metadata import entry_points
 from pathlib import Path
 
 import numpy as np
-
-from importlib.metadata import entry_points
 
 from . import defaults, directions, spec
 from .errors import ParameterError, SparseBTFError
@@ -31,7 +31,13 @@ class Bar:
         if self._bar is None:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=self.desc, unit="patch" if "patch" in self.desc else "it", file=sys.stderr, leave=False)
+            self._bar = tqdm(
+                total=total,
+                desc=self.desc,
+                unit="patch" if "patch" in self.desc else "it",
+                file=sys.stderr,
+                leave=False,
+            )
         self._bar.n = done
         self._bar.refresh()
 
@@ -88,8 +94,10 @@ class StageBars:
     def __call__(self, step) -> None:
         if step.stage != self.stage:
             self.close()
-            self.stage, self.bar = step.stage, Bar(step.stage + (" patches" if step.stage in ("ingest", "encode") else ""),
-                                                   self.enabled)
+            self.stage, self.bar = (
+                step.stage,
+                Bar(step.stage + (" patches" if step.stage in ("ingest", "encode") else ""), self.enabled),
+            )
         self.bar(int(step.done), int(step.total))
 
     def close(self) -> None:
@@ -124,8 +132,11 @@ def cmd_synth(a: argparse.Namespace) -> None:
     out = write(src, a.out, progress=bar)
     bar.close()
     m = src.meta
-    emit({"out": str(out), "height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view}, a.json,
-         f"wrote {out}: {m.width} x {m.height} texels, {m.n_light} lights x {m.n_view} views ({a.material}, seed {a.seed})")
+    emit(
+        {"out": str(out), "height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view},
+        a.json,
+        f"wrote {out}: {m.width} x {m.height} texels, {m.n_light} lights x {m.n_view} views ({a.material}, seed {a.seed})",
+    )
 
 
 def cmd_convert(a: argparse.Namespace) -> None:
@@ -144,9 +155,12 @@ def cmd_train(a: argparse.Namespace) -> None:
     job = from_arguments(a, "train", inputs=a.inputs, output=a.output)
     res = run_job(job, not a.json)
     info = {c: {k: v for k, v in d.items() if k != "trace"} for c, d in (res.training or {}).items()}
-    emit({"out": str(res.output), "channels": info, "timings": res.timings}, a.json,
-         f"wrote {res.output}: K={job.dictionaries} per channel; " +
-         "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()))
+    emit(
+        {"out": str(res.output), "channels": info, "timings": res.timings},
+        a.json,
+        f"wrote {res.output}: K={job.dictionaries} per channel; "
+        + "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()),
+    )
 
 
 def cmd_compress(a: argparse.Namespace) -> None:
@@ -156,8 +170,13 @@ def cmd_compress(a: argparse.Namespace) -> None:
     job = from_arguments(a, "compress", inputs=[a.input], output=a.output, report=a.report, workdir=a.workdir)
     res = run_job(job, not a.json)
     s = Archive(res.output).storage()
-    obj = {"out": str(res.output), "storage": s, "timings": res.timings, "backend": res.encode.backend,
-           "fallbacks": res.fallbacks}
+    obj = {
+        "out": str(res.output),
+        "storage": s,
+        "timings": res.timings,
+        "backend": res.encode.backend,
+        "fallbacks": res.fallbacks,
+    }
     text = f"wrote {res.output}: {s['total_bytes']} bytes ({res.encode.backend} backend)"
     if res.report is not None:
         obj["report"] = {k: res.report[k] for k in ("mse", "psnr", "pu2_psnr") if k in res.report}
@@ -199,7 +218,9 @@ def cmd_decompress(a: argparse.Namespace) -> None:
         emit({"out": str(out), "shape": list(img.shape)}, a.json, f"wrote {out}: {img.shape[1]} x {img.shape[0]}")
         return
     if crop is not None or a.channel:
-        raise ParameterError(f"{'--crop' if crop is not None else '--channel'} applies to one angular image (--light/--view or directions)")
+        raise ParameterError(
+            f"{'--crop' if crop is not None else '--channel'} applies to one angular image (--light/--view or directions)"
+        )
     bar = Bar("decode", not a.json)
     out = write(dec, a.output, progress=bar)
     bar.close()
@@ -215,8 +236,9 @@ def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
 
     return {
         "latents_at_this_payload": max(0.0, (payload - 76538) / (2 * height * width)),
-        "presets_400x400": {n: {"rainer": 320000 * n + 76538, "sparsebtf_payload": 8000 * sum(t) + 2212896}
-                            for n, t in PRESETS.items()},
+        "presets_400x400": {
+            n: {"rainer": 320000 * n + 76538, "sparsebtf_payload": 8000 * sum(t) + 2212896} for n, t in PRESETS.items()
+        },
     }
 
 
@@ -241,11 +263,13 @@ def cmd_info(a: argparse.Namespace) -> None:
         "subset": h.get("subset"),
         "rainer_equal_storage": rainer_equal_storage(s["payload_bytes"], m.height, m.width),
     }
-    text = (f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
-            f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
-            f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
-            f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
-            f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents")
+    text = (
+        f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
+        f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
+        f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
+        f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
+        f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents"
+    )
     emit(info, a.json, text)
 
 
@@ -258,19 +282,35 @@ def cmd_report(a: argparse.Namespace) -> None:
     with opened_store(a.reference, arc.patch, not a.json) as st:
         res = evaluate(Decoder(arc), st, pca=not a.no_pca)
     res["storage"] = arc.storage()
-    text = (f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  PU2-PSNR {res['pu2_psnr']:.2f} dB"
-            + (f"  sigma vs PCA {res['sigma_pca']:.3f}" if "sigma_pca" in res else ""))
+    text = f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  PU2-PSNR {res['pu2_psnr']:.2f} dB" + (
+        f"  sigma vs PCA {res['sigma_pca']:.3f}" if "sigma_pca" in res else ""
+    )
     emit(res, a.json, text)
 
 
 def cmd_sweep(a: argparse.Namespace) -> None:
     from .sweep import FIELDS, sweep
 
-    res = sweep(a.input, a.output, a.presets, a.backends, a.eps, a.train_iterations, a.samples, keep_store=a.keep_store,
-                progress=None if a.json else lambda r: print(f"  {r['backend']:>6} preset {r['preset']:>3} after {r['train_iterations']} steps: "
-                                                             f"encode {r['encode_s']:.2f} s, MSE {r['mse']:.3g}, sigma {r['sigma_pca']:.3f}",
-                                                             file=sys.stderr))
-    table = "\n".join(" | ".join(f"{r[f]:.4g}" if isinstance(r[f], float) else str(r[f]) for f in FIELDS) for r in res["rows"])
+    res = sweep(
+        a.input,
+        a.output,
+        a.presets,
+        a.backends,
+        a.eps,
+        a.train_iterations,
+        a.samples,
+        keep_store=a.keep_store,
+        progress=None
+        if a.json
+        else lambda r: print(
+            f"  {r['backend']:>6} preset {r['preset']:>3} after {r['train_iterations']} steps: "
+            f"encode {r['encode_s']:.2f} s, MSE {r['mse']:.3g}, sigma {r['sigma_pca']:.3f}",
+            file=sys.stderr,
+        ),
+    )
+    table = "\n".join(
+        " | ".join(f"{r[f]:.4g}" if isinstance(r[f], float) else str(r[f]) for f in FIELDS) for r in res["rows"]
+    )
     emit(res, a.json, " | ".join(FIELDS) + "\n" + table + f"\nwrote {a.output}/sweep.json, sweep.csv, sweep.png")
 
 
@@ -280,8 +320,11 @@ def cmd_subset(a: argparse.Namespace) -> None:
 
     out = subset(a.archive, load_scene(a.scene), a.output)
     full, sub = Archive(a.archive).storage()["total_bytes"], Archive(out).storage()["total_bytes"]
-    emit({"out": str(out), "full_bytes": full, "subset_bytes": sub}, a.json,
-         f"wrote {out}: {sub} bytes, {sub / full:.1%} of the full archive ({full} bytes)")
+    emit(
+        {"out": str(out), "full_bytes": full, "subset_bytes": sub},
+        a.json,
+        f"wrote {out}: {sub} bytes, {sub / full:.1%} of the full archive ({full} bytes)",
+    )
 
 
 def cmd_import_reference(a: argparse.Namespace) -> None:
@@ -296,7 +339,11 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
         if a.output.endswith(".sbtf"):
             raise ParameterError("an .sbtf output needs --coeffs (the released Coeffs_*_U.bin / _V.bin) and --mean-std")
         save_ensembles(a.output, ens)
-        emit({"out": a.output, "orthonormality_error": errors}, a.json, f"wrote {a.output}: K={ens['Y'].k}, dims {ens['Y'].dims}")
+        emit(
+            {"out": a.output, "orthonormality_error": errors},
+            a.json,
+            f"wrote {a.output}: K={ens['Y'].k}, dims {ens['Y'].dims}",
+        )
         return
     if not a.output.endswith(".sbtf") or not a.mean_std:
         raise ParameterError("with --coeffs, give --mean-std and an -o ending in .sbtf")
@@ -314,13 +361,19 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
         coeffs[c] = path
     out = import_encoded(coeffs, a.mean_std, ens, a.output)
     absent = [c for c in "YUV" if c not in coeffs]
-    emit({"out": str(out), "channels": sorted(coeffs), "absent_channels": absent, "orthonormality_error": errors}, a.json,
-         f"wrote {out}: channels {', '.join(sorted(coeffs))}" + (f" ({', '.join(absent)} absent: decode to the per-image mean)" if absent else ""))
+    emit(
+        {"out": str(out), "channels": sorted(coeffs), "absent_channels": absent, "orthonormality_error": errors},
+        a.json,
+        f"wrote {out}: channels {', '.join(sorted(coeffs))}"
+        + (f" ({', '.join(absent)} absent: decode to the per-image mean)" if absent else ""),
+    )
 
 
 # -- parser ---------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sparsebtf", description="SparseBTF compression of bidirectional texture functions")
+    p = argparse.ArgumentParser(
+        prog="sparsebtf", description="SparseBTF compression of bidirectional texture functions"
+    )
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -347,7 +400,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     spec.add_arguments(s, "train")
 
-    s = add("compress", cmd_compress, "compress a BTF into a .sbtf archive (Algorithm 2); without --ensemble it trains first")
+    s = add(
+        "compress",
+        cmd_compress,
+        "compress a BTF into a .sbtf archive (Algorithm 2); without --ensemble it trains first",
+    )
     s.add_argument("input")
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--report", default=None, help="also write the error report (JSON, and a PNG beside it) here")
@@ -365,8 +422,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--crop", default=None, help="x,y,w,h")
     s.add_argument("--half", action="store_true", help="half-float EXR")
     s.add_argument("--backend", default=None, help="numpy or opencl (default: SPARSEBTF_BACKEND, else best)")
-    s.add_argument("--channel", choices=("Y", "U", "V"),
-                   help="one YUV channel of the angular image (e.g. the chroma of an imported reference material)")
+    s.add_argument(
+        "--channel",
+        choices=("Y", "U", "V"),
+        help="one YUV channel of the angular image (e.g. the chroma of an imported reference material)",
+    )
 
     s = add("info", cmd_info, "storage breakdown of an archive")
     s.add_argument("archive")
@@ -382,7 +442,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--presets", default="16,32,64,128,256")
     s.add_argument("--backends", default="numpy,opencl")
     s.add_argument("--eps", default=str(defaults.EPS))
-    s.add_argument("--train-iterations", default="1,3", help="training lengths (annealing steps) to compare, e.g. 1,2,4")
+    s.add_argument(
+        "--train-iterations", default="1,3", help="training lengths (annealing steps) to compare, e.g. 1,2,4"
+    )
     s.add_argument("--samples", default="8", help="training patches")
     s.add_argument("--keep-store", action="store_true", help="keep the working store under OUTPUT/store")
 
@@ -391,10 +453,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scene", required=True, help="scene JSON: rect, interp, lights/light_indices, views/view_indices")
     s.add_argument("-o", "--output", required=True)
 
-    s = add("import-reference", cmd_import_reference,
-            "import the original SparseBTF dictionaries (Y U V files), and optionally its encoded materials")
+    s = add(
+        "import-reference",
+        cmd_import_reference,
+        "import the original SparseBTF dictionaries (Y U V files), and optionally its encoded materials",
+    )
     s.add_argument("files", nargs=3, metavar="FILE", help="DictEnsOrth4D{Y,U,V}.mat or .bin")
-    s.add_argument("--coeffs", nargs="+", metavar="FILE", help="Coeffs_*_{Y,U,V}.bin (or C=FILE): write a decodable .sbtf")
+    s.add_argument(
+        "--coeffs", nargs="+", metavar="FILE", help="Coeffs_*_{Y,U,V}.bin (or C=FILE): write a decodable .sbtf"
+    )
     s.add_argument("--mean-std", help="the material's *_mean_std.bin (with --coeffs)")
     s.add_argument("-o", "--output", required=True, help="ensemble file, or OUT.sbtf with --coeffs")
     for ep in entry_points(group="sparsebtf.commands"):  # commands of other packages (the service's serve)
@@ -428,8 +495,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:  # a bug, not bad input: still one line, the traceback behind --debug
         if args.debug:
             raise
-        print(f"sparsebtf: internal error: {type(err).__name__}: {err} (rerun with --debug for the traceback; please report it)",
-              file=sys.stderr)
+        print(
+            f"sparsebtf: internal error: {type(err).__name__}: {err} (rerun with --debug for the traceback; please report it)",
+            file=sys.stderr,
+        )
         return 3
     return 0
 

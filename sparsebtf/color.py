@@ -1,4 +1,5 @@
 """RGB <-> YUV (BT.601 analog, as the original SparseBTF code) and its exact inverse."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """Algorithm 2 over a whole BTF: stream patches, encode every channel, write the archive."""
+
 from __future__ import annotations
 
 import os
@@ -10,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import defaults
 from .archive import CHANNELS, ChannelData, write_archive
 from .backends import Backend, dispatch
 from .btf import BTFMeta
-from . import defaults
 from .color import RGB_TO_YUV
 from .ensemble import Ensemble
 from .errors import ParameterError
@@ -32,8 +33,14 @@ class Params:
     batch: int = defaults.BATCH
 
     @classmethod
-    def make(cls, preset: int | None = None, tau: tuple[int, ...] | None = None, eps: float = defaults.EPS,
-             normalise: bool = False, batch: int = defaults.BATCH) -> "Params":
+    def make(
+        cls,
+        preset: int | None = None,
+        tau: tuple[int, ...] | None = None,
+        eps: float = defaults.EPS,
+        normalise: bool = False,
+        batch: int = defaults.BATCH,
+    ) -> Params:
         """Parameters validated by the job specification's rules (:mod:`sparsebtf.spec`).
 
         >>> Params.make(preset=16).tau, Params.make(tau=(100,)).tau
@@ -41,15 +48,21 @@ class Params:
         """
         from .spec import Job
 
-        given = {"preset": preset, "tau": None if tau is None else list(tau), "eps": eps, "normalise": normalise,
-                 "batch": batch}
+        given = {
+            "preset": preset,
+            "tau": None if tau is None else list(tau),
+            "eps": eps,
+            "normalise": normalise,
+            "batch": batch,
+        }
         return Job.from_json({"kind": "compress", "inputs": ["-"], **given}).params()
 
     def check(self, data_point_elements: int) -> None:
         big = [t for t in self.tau if t > data_point_elements]
         if big:
-            raise ParameterError(f"tau = {list(self.tau)}: {big[0]} is larger than the data point "
-                                 f"({data_point_elements} coefficients)")
+            raise ParameterError(
+                f"tau = {list(self.tau)}: {big[0]} is larger than the data point ({data_point_elements} coefficients)"
+            )
 
 
 def to_yuv(block: np.ndarray) -> np.ndarray:
@@ -68,12 +81,12 @@ def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
     total = valid.sum()
     mean = np.zeros((3, meta.n_light, meta.n_view))
     for first, blk in store.iter_batches(batch):
-        w = valid[first: first + len(blk)]
+        w = valid[first : first + len(blk)]
         mean += np.einsum("cnijlv,nij->clv", to_yuv(blk).astype(np.float64), w)
     mean /= total
     var = np.zeros_like(mean)
     for first, blk in store.iter_batches(batch):
-        w = valid[first: first + len(blk)]
+        w = valid[first : first + len(blk)]
         d = to_yuv(blk).astype(np.float64) - mean[:, None, None, None]
         var += np.einsum("cnijlv,nij->clv", d * d, w)
     std = np.sqrt(var / total)
@@ -95,17 +108,24 @@ FIELDS = ("dictionary", "counts", "locations", "values", "tail", "curve")
 @dataclass
 class EncodeResult:
     channels: dict[str, ChannelData]
-    tails: dict[str, np.ndarray]       # discarded energy per patch (float64)
-    curves: dict[str, np.ndarray]      # discarded energy of the whole BTF for every count 0..tau
+    tails: dict[str, np.ndarray]  # discarded energy per patch (float64)
+    curves: dict[str, np.ndarray]  # discarded energy of the whole BTF for every count 0..tau
     seconds: float
     backend: str
     fallbacks: int
     write_seconds: float = 0.0  # writing the archive (set by :func:`compress`)
 
 
-def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params, backend: Backend,
-                 norm: np.ndarray | None = None, progress: Callable[[int, int], None] | None = None,
-                 checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None) -> EncodeResult:
+def encode_store(
+    store: BTFStore,
+    ensembles: dict[str, Ensemble],
+    params: Params,
+    backend: Backend,
+    norm: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    checkpoint: Path | None = None,
+    cancelled: Callable[[], bool] | None = None,
+) -> EncodeResult:
     """Encode every patch of every channel; batches already in ``checkpoint`` are reused.
 
     Each finished batch is written to ``checkpoint`` atomically (temp file + rename), so a run
@@ -153,9 +173,14 @@ def encode_store(store: BTFStore, ensembles: dict[str, Ensemble], params: Params
                 for ci, c in enumerate(CHANNELS):
                     x = np.ascontiguousarray(yuv[ci])
                     enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
-                    part = (enc.dictionary.astype(np.int64), enc.counts.astype(np.int64),
-                            enc.locations.astype(np.int64), enc.values.astype(np.float32), enc.tail.astype(np.float64),
-                            enc.curve.sum(axis=0))
+                    part = (
+                        enc.dictionary.astype(np.int64),
+                        enc.counts.astype(np.int64),
+                        enc.locations.astype(np.int64),
+                        enc.values.astype(np.float32),
+                        enc.tail.astype(np.float64),
+                        enc.curve.sum(axis=0),
+                    )
                     parts[c].append(part)
                     for f, a in zip(FIELDS, part):
                         saved[f"{c}.{f}"] = a
@@ -187,8 +212,12 @@ def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, point
         curve = result.curves[c]
         z = np.unique(np.round(np.geomspace(1, max(1, curve.size - 1), points)).astype(int))
         z = np.concatenate([[0], z])
-        out[c] = {"tau": z.tolist(), "mse": (curve[z] / n).tolist(),
-                  "payload_bytes": (5 * z * store.n_patches + 3 * store.n_patches).tolist(), "chosen_tau": params.tau[ci]}
+        out[c] = {
+            "tau": z.tolist(),
+            "mse": (curve[z] / n).tolist(),
+            "payload_bytes": (5 * z * store.n_patches + 3 * store.n_patches).tolist(),
+            "chosen_tau": params.tau[ci],
+        }
     return out
 
 
@@ -213,8 +242,11 @@ def archive_header(meta: BTFMeta, patch: int, params: Params, ensembles: dict[st
 
 def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
     n = store.patch_values * store.n_patches
-    return {"backend": result.backend, "fallback_batches": result.fallbacks,
-            "coefficient_mse": {c: float(result.tails[c].sum() / n) for c in CHANNELS}}
+    return {
+        "backend": result.backend,
+        "fallback_batches": result.fallbacks,
+        "coefficient_mse": {c: float(result.tails[c].sum() / n) for c in CHANNELS},
+    }
 
 
 def check_ensembles(ensembles: dict[str, Ensemble], dims: tuple[int, int, int, int]) -> None:
@@ -223,16 +255,26 @@ def check_ensembles(ensembles: dict[str, Ensemble], dims: tuple[int, int, int, i
         if c not in ensembles:
             raise ParameterError(f"the ensemble has no dictionaries for channel {c}")
         if ensembles[c].dims != tuple(dims):
-            raise ParameterError(f"ensemble: channel {c} dictionaries are {ensembles[c].dims} but the data points are "
-                                 f"{tuple(dims)}")
+            raise ParameterError(
+                f"ensemble: channel {c} dictionaries are {ensembles[c].dims} but the data points are {tuple(dims)}"
+            )
         if ensembles[c].k > 256:
-            raise ParameterError(f"channel {c} has {ensembles[c].k} dictionaries; the archive's 1-byte index allows 256")
+            raise ParameterError(
+                f"channel {c} has {ensembles[c].k} dictionaries; the archive's 1-byte index allows 256"
+            )
 
 
-def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], params: Params,
-             backend: Backend, progress: Callable[[int, int], None] | None = None,
-             checkpoint: Path | None = None, cancelled: Callable[[], bool] | None = None,
-             norm: np.ndarray | None = None) -> tuple[Path, EncodeResult]:
+def compress(
+    store: BTFStore,
+    out: str | Path,
+    ensembles: dict[str, Ensemble],
+    params: Params,
+    backend: Backend,
+    progress: Callable[[int, int], None] | None = None,
+    checkpoint: Path | None = None,
+    cancelled: Callable[[], bool] | None = None,
+    norm: np.ndarray | None = None,
+) -> tuple[Path, EncodeResult]:
     """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes."""
     check_ensembles(ensembles, (store.patch, store.patch, store.meta.n_light, store.meta.n_view))
@@ -247,4 +289,3 @@ def compress(store: BTFStore, out: str | Path, ensembles: dict[str, Ensemble], p
     path = write_archive(out, header, ens16, result.channels, norm)
     result.write_seconds = time.perf_counter() - t0
     return path, result
-

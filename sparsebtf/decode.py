@@ -5,6 +5,7 @@ equation (1) applied to the patch's few coefficients. Interpolation happens in c
 by mixing U3/U4 rows (the product is bilinear in them, so this equals mixing decoded samples);
 with per-image normalisation the mix runs over decoded sample pairs instead, which is exact too.
 """
+
 from __future__ import annotations
 
 import threading
@@ -29,7 +30,9 @@ def parse_crop(value: str | list | tuple | None) -> tuple[int, int, int, int] | 
         return None
     items = value.split(",") if isinstance(value, str) else list(value) if isinstance(value, (list, tuple)) else [value]
     try:
-        if len(items) != 4 or any(isinstance(v, bool) or (isinstance(v, str) and not v.strip().isdigit()) for v in items):
+        if len(items) != 4 or any(
+            isinstance(v, bool) or (isinstance(v, str) and not v.strip().isdigit()) for v in items
+        ):
             raise ValueError
         vals = tuple(int(v) for v in items)
         if any(not isinstance(v, (int, str)) for v in items) or any(v < 0 or v >= 10**9 for v in vals):
@@ -81,7 +84,7 @@ class Decoder:
         blk = self.patches(ids).reshape(py1 - py0, px1 - px0, 3, P, P, *self.archive.dims[2:])
         # (py, px, c, i, j, l, v) -> (py, i, px, j, l, v, c)
         img = blk.transpose(0, 3, 1, 4, 5, 6, 2).reshape((py1 - py0) * P, (px1 - px0) * P, *self.archive.dims[2:], 3)
-        return img[y0 - py0 * P: y1 - py0 * P, x0 - px0 * P: x1 - px0 * P]
+        return img[y0 - py0 * P : y1 - py0 * P, x0 - px0 * P : x1 - px0 * P]
 
     def texel(self, y: int, x: int) -> np.ndarray:
         """One texel's full light x view table (L, V, 3): per channel one (L x n) (n x V) product
@@ -107,25 +110,41 @@ class Decoder:
         """The sampled angular image (light index, view index), optionally a crop (x, y, w, h)."""
         m = self.meta
         if not (0 <= light < m.n_light and 0 <= view < m.n_view):
-            raise ParameterError(f"angular image (light {light}, view {view}) outside 0..{m.n_light - 1} x 0..{m.n_view - 1}")
+            raise ParameterError(
+                f"angular image (light {light}, view {view}) outside 0..{m.n_light - 1} x 0..{m.n_view - 1}"
+            )
         one = np.ones(1)
         return self.mixed_image(np.array([light]), one, np.array([view]), one, crop)
 
-    def interpolated_image(self, theta_l: float, phi_l: float, theta_v: float, phi_v: float,
-                           interp: str = "gaussian", crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    def interpolated_image(
+        self,
+        theta_l: float,
+        phi_l: float,
+        theta_v: float,
+        phi_v: float,
+        interp: str = "gaussian",
+        crop: tuple[int, int, int, int] | None = None,
+    ) -> np.ndarray:
         """The angular image at arbitrary directions (degrees), interpolated in coefficient space."""
         return self.interpolated_images(np.array([[theta_l, phi_l, theta_v, phi_v]]), interp, crop)[0]
 
-    def interpolated_images(self, directions: np.ndarray, interp: str = "gaussian",
-                            crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    def interpolated_images(
+        self, directions: np.ndarray, interp: str = "gaussian", crop: tuple[int, int, int, int] | None = None
+    ) -> np.ndarray:
         """(D, h, w, 3) images for a batch of (theta_l, phi_l, theta_v, phi_v) rows in degrees."""
         d = np.asarray(directions, dtype=np.float64).reshape(-1, 4)
         li, lw = self.meta.light.weights(d[:, 0], d[:, 1], interp)
         vi, vw = self.meta.view.weights(d[:, 2], d[:, 3], interp)
         return self.mixed_images(Mixes(li, lw, vi, vw), crop)
 
-    def mixed_image(self, lidx: np.ndarray, lw: np.ndarray, vidx: np.ndarray, vw: np.ndarray,
-                    crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+    def mixed_image(
+        self,
+        lidx: np.ndarray,
+        lw: np.ndarray,
+        vidx: np.ndarray,
+        vw: np.ndarray,
+        crop: tuple[int, int, int, int] | None = None,
+    ) -> np.ndarray:
         """sum_ij lw_i vw_j * image(lidx_i, vidx_j), for all texels or a crop (x, y, w, h)."""
         return self.mixed_images(Mixes(*(np.asarray(v)[None] for v in (lidx, lw, vidx, vw))), crop)[0]
 
@@ -154,11 +173,13 @@ class Decoder:
         rgb = np.tensordot(YUV_TO_RGB.astype(np.float32), yuv, axes=([1], [0]))  # (3, D, n, P, P)
         img = rgb.reshape(3, n_mix, py1 - py0, px1 - px0, P, P).transpose(1, 2, 4, 3, 5, 0)
         img = img.reshape(n_mix, (py1 - py0) * P, (px1 - px0) * P, 3)
-        return np.ascontiguousarray(img[:, y - py0 * P: y - py0 * P + h, x - px0 * P: x - px0 * P + w])
+        return np.ascontiguousarray(img[:, y - py0 * P : y - py0 * P + h, x - px0 * P : x - px0 * P + w])
 
     def _coefficient_space(self, ids: np.ndarray, mixes: Mixes) -> np.ndarray:
         """(3, D, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""
-        return np.stack([self.backend.angular(self._prepare(c, ids), self.archive.ensembles[c], mixes) for c in CHANNELS])
+        return np.stack(
+            [self.backend.angular(self._prepare(c, ids), self.archive.ensembles[c], mixes) for c in CHANNELS]
+        )
 
     def _default_rect(self) -> tuple[int, int, int, int]:
         """All texels, or in a subset archive the texels it holds."""
@@ -190,7 +211,9 @@ class Decoder:
     def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
         m = self.meta
         if not (0 <= y0 < y1 <= m.height and 0 <= x0 < x1 <= m.width):
-            raise ParameterError(f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {m.width} x {m.height} texture")
+            raise ParameterError(
+                f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {m.width} x {m.height} texture"
+            )
 
     def close(self) -> None:
         self.archive.close()

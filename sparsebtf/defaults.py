@@ -5,16 +5,20 @@ from __future__ import annotations
 
 #: The seed's SparseBTF(n) testing sparsities (tau_Y, tau_U, tau_V), storage-matched to n latents.
 PRESETS: dict[int, tuple[int, int, int]] = {
-    16: (308, 32, 32), 32: (885, 64, 64), 64: (2037, 128, 128), 128: (4617, 256, 256), 256: (9226, 512, 512),
+    16: (308, 32, 32),
+    32: (885, 64, 64),
+    64: (2037, 128, 128),
+    128: (4617, 256, 256),
+    256: (9226, 512, 512),
 }
-PRESET = 32            # SparseBTF(32) when neither a preset nor tau is given
-EPS = 1e-5             # per-element MSE target of Algorithm 2 (the original's)
-PATCH = 10             # texels per patch side
-BATCH = 4              # patches per encode batch (and checkpoint)
-DICTIONARIES = 8       # K
-SAMPLES = 32           # training patches drawn
-MAX_OUTER = 6          # annealing steps (beta doublings)
-MAX_INNER = 2          # dictionary updates per annealing step
+PRESET = 32  # SparseBTF(32) when neither a preset nor tau is given
+EPS = 1e-5  # per-element MSE target of Algorithm 2 (the original's)
+PATCH = 10  # texels per patch side
+BATCH = 4  # patches per encode batch (and checkpoint)
+DICTIONARIES = 8  # K
+SAMPLES = 32  # training patches drawn
+MAX_OUTER = 6  # annealing steps (beta doublings)
+MAX_INNER = 2  # dictionary updates per annealing step
 SEED = 0
 STARTS = ("random", "hosvd")  # training starts: the seed's random orthonormal, or HOSVD of the data
 START = "random"

@@ -4,6 +4,7 @@ Directions are stored as polar angle theta (from the surface normal) and azimuth
 All neighbour searches work on 3-D unit vectors, so the pole (where phi is undefined), the
 phi = +-180 degree seam and directions below the last sampled ring need no special cases.
 """
+
 from __future__ import annotations
 
 import json
@@ -56,8 +57,7 @@ class DirectionSet:
         if np.any(theta < 0) or np.any(theta > 90):
             bad = int(np.flatnonzero((theta < 0) | (theta > 90))[0])
             raise ParameterError(
-                f"direction set {self.name!r}: direction {bad} has theta {theta[bad]} degrees, "
-                "outside [0, 90]"
+                f"direction set {self.name!r}: direction {bad} has theta {theta[bad]} degrees, outside [0, 90]"
             )
         object.__setattr__(self, "theta_deg", theta)
         object.__setattr__(self, "phi_deg", phi)
@@ -83,7 +83,7 @@ class DirectionSet:
         return {"name": self.name, "theta_deg": self.theta_deg.tolist(), "phi_deg": self.phi_deg.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DirectionSet":
+    def from_dict(cls, d: dict) -> DirectionSet:
         return cls(str(d.get("name", "custom")), np.asarray(d["theta_deg"]), np.asarray(d["phi_deg"]))
 
     def index_of(self, theta_deg: float, phi_deg: float, tol_deg: float = 0.05) -> int | None:
@@ -147,7 +147,7 @@ class DirectionSet:
         return idx, w
 
 
-THETA_MAX = 90.0   # degrees from the normal: a direction below the horizon has no sample
+THETA_MAX = 90.0  # degrees from the normal: a direction below the horizon has no sample
 PHI_LIMIT = 360.0  # |phi| in degrees
 
 

@@ -6,6 +6,7 @@ dictionaries as four arrays of shape (K, n_j, n_j). The project format (``.sbens
 ``.npz`` with ``format = "sparsebtf-ensemble"``, ``version``, ``channels`` and, per channel C and
 mode j, the float32 (or, exported, float16) array ``C/U{j}`` of shape (K, n_j, n_j).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -41,11 +42,11 @@ class Ensemble:
     def dims(self) -> tuple[int, int, int, int]:
         return tuple(int(f.shape[1]) for f in self.factors)  # type: ignore[return-value]
 
-    def rounded_float16(self) -> "Ensemble":
+    def rounded_float16(self) -> Ensemble:
         """The ensemble as the archive stores it (float16), back in float32 for computation."""
         return Ensemble(tuple(f.astype(np.float16).astype(np.float32) for f in self.factors))  # type: ignore[arg-type]
 
-    def analysis(self) -> "Ensemble":
+    def analysis(self) -> Ensemble:
         """Matrices A with A^T = U^-1, so projecting with A inverts decoding with U exactly.
 
         For orthonormal U this is U itself; for the float16-rounded dictionaries an archive stores
@@ -62,7 +63,7 @@ class Ensemble:
             worst = max(worst, float(np.abs(g).max()))
         return worst
 
-    def select(self, keep: list[int]) -> "Ensemble":
+    def select(self, keep: list[int]) -> Ensemble:
         return Ensemble(tuple(f[keep] for f in self.factors))  # type: ignore[arg-type]
 
 
@@ -81,7 +82,9 @@ def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32")
     """Write ``ensembles`` to a path or a binary file object; ``dtype="float16"`` exports them at
     half size (what an archive stores; loading gives them back as float32)."""
     arrays: dict[str, np.ndarray] = {
-        "format": np.array(FORMAT), "version": np.array(VERSION), "channels": np.array(list(ensembles)),
+        "format": np.array(FORMAT),
+        "version": np.array(VERSION),
+        "channels": np.array(list(ensembles)),
     }
     for c, e in ensembles.items():
         for j, f in enumerate(e.factors):
@@ -116,7 +119,9 @@ def import_reference_mat(path: str | Path) -> Ensemble:
 
     try:
         with h5py.File(path, "r") as h:
-            return Ensemble(tuple(np.transpose(np.asarray(h[f"DictDim{j}"], dtype=np.float64), (0, 2, 1)) for j in range(1, 5)))
+            return Ensemble(
+                tuple(np.transpose(np.asarray(h[f"DictDim{j}"], dtype=np.float64), (0, 2, 1)) for j in range(1, 5))
+            )
     except (OSError, KeyError) as err:
         raise FormatError(f"{path}: not a SparseBTF dictionary .mat file ({err})") from err
 
@@ -129,7 +134,7 @@ def import_reference_bin(path: str | Path, k: int = 8, dims: tuple[int, ...] = (
         raise CorruptFileError(f"{path}: {raw.size * 2} bytes, expected {need * 2} for K={k} and dims {dims}")
     mats, off = [], 0
     for n in dims:
-        block = raw[off: off + k * n * n].reshape(k, n, n)  # C-order of a column-major matrix = U^T
+        block = raw[off : off + k * n * n].reshape(k, n, n)  # C-order of a column-major matrix = U^T
         mats.append(np.transpose(block, (0, 2, 1)).astype(np.float32))
         off += k * n * n
     return Ensemble(tuple(mats))  # type: ignore[arg-type]

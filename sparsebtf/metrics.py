@@ -14,6 +14,7 @@
   dictionaries' bytes (``sigma_pca_shared_dictionaries``), the fair figure when one
   ensemble serves many materials.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -45,7 +46,9 @@ def pu2_encode(lum_cdm2: np.ndarray) -> np.ndarray:
 def psnr(mse: np.ndarray | float, peak: np.ndarray | float) -> np.ndarray:
     mse = np.asarray(mse, dtype=np.float64)
     with np.errstate(divide="ignore"):
-        return np.where(mse > 0, 10 * np.log10(np.asarray(peak, dtype=np.float64) ** 2 / np.where(mse > 0, mse, 1)), np.inf)
+        return np.where(
+            mse > 0, 10 * np.log10(np.asarray(peak, dtype=np.float64) ** 2 / np.where(mse > 0, mse, 1)), np.inf
+        )
 
 
 def _quartiles(v: np.ndarray) -> dict:
@@ -71,15 +74,15 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
     for first, ref in reference.iter_batches(batch):
         ids = np.arange(first, first + len(ref))
         dec = decoder.patches(ids)
-        w = valid[first: first + len(ref)][:, None, :, :, None, None]
+        w = valid[first : first + len(ref)][:, None, :, :, None, None]
         d = (dec.astype(np.float64) - ref) * w
         sq_rgb += (d * d).sum(axis=(0, 1, 2, 3))
         dy = to_yuv(dec) - to_yuv(ref)
-        sq_yuv += np.einsum("cnijlv,nij->c", dy.astype(np.float64) ** 2, valid[first: first + len(ref)])
+        sq_yuv += np.einsum("cnijlv,nij->c", dy.astype(np.float64) ** 2, valid[first : first + len(ref)])
         peak_img = np.maximum(peak_img, (ref * w).max(axis=(0, 1, 2, 3)))
         lum_r = np.tensordot(RGB_TO_YUV[0], ref, axes=([0], [1])) * (100.0 / white)
         lum_d = np.tensordot(RGB_TO_YUV[0], dec, axes=([0], [1])) * (100.0 / white)
-        dp = (pu2_encode(lum_d) - pu2_encode(lum_r)) * valid[first: first + len(ref)][:, :, :, None, None]
+        dp = (pu2_encode(lum_d) - pu2_encode(lum_r)) * valid[first : first + len(ref)][:, :, :, None, None]
         sq_pu += (dp * dp).sum(axis=(0, 1, 2))
         lg = (np.log(np.maximum(dec, 0) + 1e-5) - np.log(ref + 1e-5)) * w
         sq_log += float((lg * lg).sum())
@@ -121,7 +124,9 @@ def _white_luminance(store: BTFStore) -> float:
     """99th percentile of reference luminance over a seeded sample of samples."""
     rng = np.random.default_rng(0)
     picks = rng.choice(store.n_patches, size=min(store.n_patches, 32), replace=False)
-    lum = [np.tensordot(RGB_TO_YUV[0], store.read_patches(int(p), 1)[0], axes=([0], [0])).reshape(-1)[::7] for p in picks]
+    lum = [
+        np.tensordot(RGB_TO_YUV[0], store.read_patches(int(p), 1)[0], axes=([0], [0])).reshape(-1)[::7] for p in picks
+    ]
     w = float(np.percentile(np.concatenate(lum), 99))
     return w if w > 0 else 1.0
 
@@ -130,8 +135,8 @@ def _texel_rows(store: BTFStore, valid: np.ndarray, batch: int):
     """Stream the texel x angle matrix: (t, A, 3) float64 RGB rows of the real texels, batch by batch."""
     A = store.meta.n_light * store.meta.n_view
     for first, ref in store.iter_batches(batch):
-        keep = valid[first: first + len(ref)].astype(bool)  # (n, P, P)
-        rows = np.moveaxis(ref, 1, -1)[keep]                 # (t, L, V, 3)
+        keep = valid[first : first + len(ref)].astype(bool)  # (n, P, P)
+        rows = np.moveaxis(ref, 1, -1)[keep]  # (t, L, V, 3)
         yield rows.reshape(len(rows), A, 3).astype(np.float64)
 
 

@@ -121,8 +121,9 @@ def data_point(path: str | Path, patch: int) -> tuple[int, int, int, int]:
         src.close()
 
 
-def working_store(path: str | Path, patch: int, where: Path,
-                  progress: Callable[[int, int], None] | None = None) -> BTFStore:
+def working_store(
+    path: str | Path, patch: int, where: Path, progress: Callable[[int, int], None] | None = None
+) -> BTFStore:
     """The working store of ``path``: the store itself when ``path`` is one, else the complete
     store already at ``where``, else a fresh ingest to ``where``.
 
@@ -158,9 +159,13 @@ def working_store(path: str | Path, patch: int, where: Path,
         src.close()
 
 
-def train_ensembles(job: Job, stores: list[BTFStore], backend: Dispatch,
-                    progress: Callable[[int, int], None] | None = None,
-                    norms: list[np.ndarray] | None = None) -> tuple[dict[str, Ensemble], dict]:
+def train_ensembles(
+    job: Job,
+    stores: list[BTFStore],
+    backend: Dispatch,
+    progress: Callable[[int, int], None] | None = None,
+    norms: list[np.ndarray] | None = None,
+) -> tuple[dict[str, Ensemble], dict]:
     """Algorithm 1 per channel on a seeded sample of the stores' patches, normalised as they
     will be encoded when the job normalises; returns the ensembles and a summary per channel."""
     from .train import sample_points, train
@@ -179,10 +184,14 @@ def train_ensembles(job: Job, stores: list[BTFStore], backend: Dispatch,
 
         res = train(x, cfg, backend, progress=step)
         ens[c] = res.ensemble
-        info[c] = {"stopped": res.stopped, "iterations": len(res.trace), "sparsity": cfg.sparsity,
-                   "objective": res.trace[-1]["objective"] if res.trace else None,
-                   "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=cfg.k).tolist(),
-                   "trace": res.trace}
+        info[c] = {
+            "stopped": res.stopped,
+            "iterations": len(res.trace),
+            "sparsity": cfg.sparsity,
+            "objective": res.trace[-1]["objective"] if res.trace else None,
+            "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=cfg.k).tolist(),
+            "trace": res.trace,
+        }
     return ens, info
 
 
@@ -195,8 +204,13 @@ def _save_atomic(path: Path, ens: dict[str, Ensemble], dtype: str = "float32") -
     os.replace(tmp, path)
 
 
-def run(job: Job, progress: Callable[[Step], None] | None = None, checkpoint: str | Path | None = None,
-        cancelled: Callable[[], bool] | None = None, backend: Dispatch | None = None) -> RunResult:
+def run(
+    job: Job,
+    progress: Callable[[Step], None] | None = None,
+    checkpoint: str | Path | None = None,
+    cancelled: Callable[[], bool] | None = None,
+    backend: Dispatch | None = None,
+) -> RunResult:
     """Run a compress or a train job end to end.
 
     ``progress`` gets a :class:`Step` at each stage boundary and batch; ``checkpoint`` (a
@@ -230,8 +244,12 @@ def run(job: Job, progress: Callable[[Step], None] | None = None, checkpoint: st
         tracker.begin("ingest")
         stores = []
         for i, path in enumerate(job.inputs):
-            st = working_store(path, job.patch, ws / ("store" if len(job.inputs) == 1 else f"store-{i}"),
-                               lambda a, b, i=i: tracker(i * b + a, len(job.inputs) * b))
+            st = working_store(
+                path,
+                job.patch,
+                ws / ("store" if len(job.inputs) == 1 else f"store-{i}"),
+                lambda a, b, i=i: tracker(i * b + a, len(job.inputs) * b),
+            )
             stack.callback(st.close)
             stores.append(st)
         tracker.end()
@@ -244,8 +262,17 @@ def run(job: Job, progress: Callable[[Step], None] | None = None, checkpoint: st
             _save_atomic(out, ens, "float16" if job.float16 else "float32")
             return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before))
         tracker.begin("encode")
-        out, result = compress(stores[0], job.output, ens, job.params(), backend, tracker, ws / "batches",
-                               cancelled, norm=norms[0] if norms else None)
+        out, result = compress(
+            stores[0],
+            job.output,
+            ens,
+            job.params(),
+            backend,
+            tracker,
+            ws / "batches",
+            cancelled,
+            norm=norms[0] if norms else None,
+        )
         tracker.end()
         report = None
         if job.report is not None:
@@ -262,8 +289,9 @@ def _delta(backend: Dispatch, before: dict[str, int]) -> dict[str, int]:
     return {op: n - before.get(op, 0) for op, n in backend.fallbacks.items() if n - before.get(op, 0)}
 
 
-def _ensembles(job: Job, stores: list[BTFStore], backend: Dispatch, ws: Path, tracker: _Tracker,
-               norms: list[np.ndarray] | None) -> tuple[dict[str, Ensemble], dict | None]:
+def _ensembles(
+    job: Job, stores: list[BTFStore], backend: Dispatch, ws: Path, tracker: _Tracker, norms: list[np.ndarray] | None
+) -> tuple[dict[str, Ensemble], dict | None]:
     """The ensemble a killed run already trained, or a new one."""
     saved, summary = ws / "ensemble.sbens", ws / "training.json"
     if saved.exists() and summary.exists():

@@ -19,6 +19,7 @@ renderer):
 Only U and V were released (the Y files were too large), so an imported archive carries zero Y
 coefficients: Y decodes to the per-image mean and only the chroma channels are real data.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,13 +32,16 @@ from .btf import BTFMeta
 from .ensemble import Ensemble
 from .errors import CorruptFileError, ParameterError
 
+
 @dataclass
 class ReferenceChannel:
     dims: tuple[int, int, int, int]
     data: ChannelData
 
 
-def read_coeffs(path: str | Path, texture: tuple[int, int] = (400, 400), grid_order: str = "column") -> ReferenceChannel:
+def read_coeffs(
+    path: str | Path, texture: tuple[int, int] = (400, 400), grid_order: str = "column"
+) -> ReferenceChannel:
     """One channel's coefficients, reordered to this package's conventions: patches row-major over
     the grid, each patch's coefficients in descending magnitude, flat C-order locations.
 
@@ -61,15 +65,19 @@ def read_coeffs(path: str | Path, texture: tuple[int, int] = (400, 400), grid_or
     loc4 = np.frombuffer(raw, "<i2", 4 * nnz, off).reshape(nnz, 4).astype(np.int64)
     bad = np.nonzero(((loc4 < 0) | (loc4 >= np.array(dims))).any(axis=1))[0]
     if bad.size:
-        raise CorruptFileError(f"{path}: coefficient {bad[0]} (byte offset {off + 8 * bad[0]}) has location "
-                               f"{loc4[bad[0]].tolist()} outside {dims}")
+        raise CorruptFileError(
+            f"{path}: coefficient {bad[0]} (byte offset {off + 8 * bad[0]}) has location "
+            f"{loc4[bad[0]].tolist()} outside {dims}"
+        )
     off += 8 * nnz
     dic = np.frombuffer(raw, "<i2", n, off).astype(np.int64)
     cnt = np.frombuffer(raw, "<i2", n, off + 2 * n).astype(np.int64)
     vals = np.frombuffer(raw, "<f2", nnz, off + 4 * n).astype(np.float32)
     if (cnt < 0).any() or cnt.sum() != nnz:
-        raise CorruptFileError(f"{path}: per-patch counts at byte offset {off + 2 * n} sum to {cnt.sum()}, "
-                               f"but {nnz} coefficients are stored")
+        raise CorruptFileError(
+            f"{path}: per-patch counts at byte offset {off + 2 * n} sum to {cnt.sum()}, "
+            f"but {nnz} coefficients are stored"
+        )
     if (dic < 0).any():
         raise CorruptFileError(f"{path}: patch {int(np.argmax(dic < 0))} names a negative dictionary index")
     flat = np.ravel_multi_index(tuple(loc4.T), dims)
@@ -93,8 +101,14 @@ def read_mean_std(path: str | Path, n_light: int = 151, n_view: int = 151) -> np
     return v.reshape(2, n_view, n_light).transpose(0, 2, 1)
 
 
-def import_encoded(coeffs: dict[str, str | Path], mean_std: str | Path, ensembles: dict[str, Ensemble],
-                   out: str | Path, texture: tuple[int, int] = (400, 400), eps: float = 1e-5) -> Path:
+def import_encoded(
+    coeffs: dict[str, str | Path],
+    mean_std: str | Path,
+    ensembles: dict[str, Ensemble],
+    out: str | Path,
+    texture: tuple[int, int] = (400, 400),
+    eps: float = 1e-5,
+) -> Path:
     """Released ``Coeffs_*`` channels (+ the material's mean/std) -> a decodable ``.sbtf``.
 
     Channels not given (the release has no Y) get zero coefficients, so they decode to the
@@ -111,15 +125,21 @@ def import_encoded(coeffs: dict[str, str | Path], mean_std: str | Path, ensemble
     channels = {}
     for c in CHANNELS:
         if ensembles[c].dims != dims:
-            raise ParameterError(f"channel {c} dictionaries are {ensembles[c].dims}, the coefficients' data points {dims}")
+            raise ParameterError(
+                f"channel {c} dictionaries are {ensembles[c].dims}, the coefficients' data points {dims}"
+            )
         if c in read:
             ch = read[c].data
             if read[c].dims != dims:
                 raise ParameterError(f"{coeffs[c]}: data points {read[c].dims}, other channels {dims}")
             if ch.dictionary.size and int(ch.dictionary.max()) >= ensembles[c].k:
-                raise ParameterError(f"{coeffs[c]}: names dictionary {int(ch.dictionary.max())}, the ensemble has {ensembles[c].k}")
+                raise ParameterError(
+                    f"{coeffs[c]}: names dictionary {int(ch.dictionary.max())}, the ensemble has {ensembles[c].k}"
+                )
         else:
-            ch = ChannelData(np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+            ch = ChannelData(
+                np.zeros(n, np.int64), np.zeros(n, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+            )
         channels[c] = ch
     ds = builtin("ubo2014")
     if dims[2:] != (len(ds), len(ds)):
@@ -127,8 +147,13 @@ def import_encoded(coeffs: dict[str, str | Path], mean_std: str | Path, ensemble
     ms = read_mean_std(mean_std, len(ds), len(ds)).astype(np.float32)
     norm = np.repeat(ms[:, None], 3, axis=1)  # one mean/std for Y, U and V
     absent = [c for c in CHANNELS if c not in read]
-    meta = BTFMeta(texture[0], texture[1], ds, ds, {"imported_from": {c: Path(p).name for c, p in coeffs.items()},
-                                                     "absent_channels": absent})
+    meta = BTFMeta(
+        texture[0],
+        texture[1],
+        ds,
+        ds,
+        {"imported_from": {c: Path(p).name for c, p in coeffs.items()}, "absent_channels": absent},
+    )
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
     params = Params(tuple(int(channels[c].counts.max(initial=0)) for c in CHANNELS), (eps,) * 3, True)  # type: ignore[arg-type]
     header = archive_header(meta, dims[0], params, ens16, {"backend": "original SparseBTF release"})

@@ -19,8 +19,15 @@ from .store import BTFStore
 PCA_LIMIT_BYTES = 2**30
 
 
-def build_report(job: Job, archive: Path, store: BTFStore, result: EncodeResult, training: dict | None,
-                 timings: dict[str, float], backend: Dispatch) -> dict:
+def build_report(
+    job: Job,
+    archive: Path,
+    store: BTFStore,
+    result: EncodeResult,
+    training: dict | None,
+    timings: dict[str, float],
+    backend: Dispatch,
+) -> dict:
     """The report of one compress job (see the module docstring); sigma against PCA when the
     BTF is small enough for the baseline (:data:`PCA_LIMIT_BYTES`)."""
     dec = Decoder(archive, backend)
@@ -40,8 +47,15 @@ def build_report(job: Job, archive: Path, store: BTFStore, result: EncodeResult,
     return report
 
 
-def write_report(job: Job, archive: Path, store: BTFStore, result: EncodeResult, training: dict | None,
-                 timings: dict[str, float], backend: Dispatch) -> dict:
+def write_report(
+    job: Job,
+    archive: Path,
+    store: BTFStore,
+    result: EncodeResult,
+    training: dict | None,
+    timings: dict[str, float],
+    backend: Dispatch,
+) -> dict:
     """:func:`build_report` written to ``job.report`` (JSON) and its ``.png`` beside it."""
     report = build_report(job, archive, store, result, training, timings, backend)
     path = Path(job.report)  # type: ignore[arg-type]
@@ -72,8 +86,13 @@ def report_png(report: dict, path: Path) -> None:
         ax[1].legend()
     for c, sp in report.get("sparsity", {}).items():
         ax[2].plot(sp["tau"], sp["mse"], label=f"{c} (chosen tau {sp['chosen_tau']})")
-    ax[2].set(xlabel="coefficients per patch (tau)", ylabel="MSE per element", xscale="symlog", yscale="log",
-              title="error vs sparsity (this job's coefficients)")
+    ax[2].set(
+        xlabel="coefficients per patch (tau)",
+        ylabel="MSE per element",
+        xscale="symlog",
+        yscale="log",
+        title="error vs sparsity (this job's coefficients)",
+    )
     ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=80)

@@ -41,10 +41,10 @@ class Option:
     lo: float | None = None
     hi: float | None = None
     choices: tuple = ()
-    lengths: tuple[int, ...] = ()   # ints: allowed counts of values (1 = the same for Y, U, V)
+    lengths: tuple[int, ...] = ()  # ints: allowed counts of values (1 = the same for Y, U, V)
     kinds: tuple[str, ...] = KINDS
     http: bool = True
-    flags: tuple[str, ...] = ()     # extra CLI spellings
+    flags: tuple[str, ...] = ()  # extra CLI spellings
 
 
 def _opt(default: Any, type: str, help: str, **kw: Any) -> Any:
@@ -67,39 +67,74 @@ class Job:
     kind: str = "compress"
     inputs: tuple[str, ...] = ()
     output: str = ""
-    report: str | None = None   # compress: write the error report (JSON and PNG) here
+    report: str | None = None  # compress: write the error report (JSON and PNG) here
     workdir: str | None = None  # where a temporary working store goes
-    preset: int | None = _opt(None, "int", f"SparseBTF(n) preset (default {defaults.PRESET} unless tau is given)",
-                              choices=tuple(defaults.PRESETS), kinds=COMPRESS)
-    tau: tuple[int, ...] | None = _opt(None, "ints", "coefficient caps: one value, or three (Y, U, V); instead of a preset",
-                                       lo=1, lengths=(1, 3), kinds=COMPRESS)
+    preset: int | None = _opt(
+        None,
+        "int",
+        f"SparseBTF(n) preset (default {defaults.PRESET} unless tau is given)",
+        choices=tuple(defaults.PRESETS),
+        kinds=COMPRESS,
+    )
+    tau: tuple[int, ...] | None = _opt(
+        None,
+        "ints",
+        "coefficient caps: one value, or three (Y, U, V); instead of a preset",
+        lo=1,
+        lengths=(1, 3),
+        kinds=COMPRESS,
+    )
     eps: float = _opt(defaults.EPS, "float", "per-element MSE target", lo=0.0, kinds=COMPRESS)
-    normalise: bool = _opt(False, "bool", "per-angular-image mean/std normalisation (training on normalised "
-                           "patches too); helps diffuse and nearly uniform materials, costs shiny HDR ones accuracy")
-    ensemble: str | None = _opt(None, "str", "dictionaries to encode with (CLI: a .sbens file; HTTP: a registered "
-                                "name); without one the job trains first", kinds=COMPRESS)
-    backend: str | None = _opt(None, "choice", "compute backend (default: SPARSEBTF_BACKEND, else the best available)",
-                               choices=BACKENDS)
+    normalise: bool = _opt(
+        False,
+        "bool",
+        "per-angular-image mean/std normalisation (training on normalised "
+        "patches too); helps diffuse and nearly uniform materials, costs shiny HDR ones accuracy",
+    )
+    ensemble: str | None = _opt(
+        None,
+        "str",
+        "dictionaries to encode with (CLI: a .sbens file; HTTP: a registered name); without one the job trains first",
+        kinds=COMPRESS,
+    )
+    backend: str | None = _opt(
+        None, "choice", "compute backend (default: SPARSEBTF_BACKEND, else the best available)", choices=BACKENDS
+    )
     patch: int = _opt(defaults.PATCH, "int", "texels per patch side", lo=1, hi=64)
-    batch: int = _opt(defaults.BATCH, "int", "patches per encode batch and checkpoint", lo=1, hi=4096,
-                      kinds=COMPRESS, http=False)
+    batch: int = _opt(
+        defaults.BATCH, "int", "patches per encode batch and checkpoint", lo=1, hi=4096, kinds=COMPRESS, http=False
+    )
     dictionaries: int = _opt(defaults.DICTIONARIES, "int", "dictionaries K per channel", lo=1, hi=256, flags=("-K",))
-    train_sparsity: tuple[int, ...] | None = _opt(None, "ints", "coefficients kept per training patch: one value or "
-                                                  "three (Y, U, V); default the job's tau, or the default preset's",
-                                                  lo=1, lengths=(1, 3))
+    train_sparsity: tuple[int, ...] | None = _opt(
+        None,
+        "ints",
+        "coefficients kept per training patch: one value or "
+        "three (Y, U, V); default the job's tau, or the default preset's",
+        lo=1,
+        lengths=(1, 3),
+    )
     samples: int = _opt(defaults.SAMPLES, "int", "training patches drawn (over all inputs)", lo=1, hi=100_000)
-    time_budget: float | None = _opt(None, "float", "seconds of training per channel, stopping at an iteration "
-                                     "boundary (default: no limit)", lo=1e-3, hi=7 * 86400.0)
+    time_budget: float | None = _opt(
+        None,
+        "float",
+        "seconds of training per channel, stopping at an iteration boundary (default: no limit)",
+        lo=1e-3,
+        hi=7 * 86400.0,
+    )
     max_outer: int = _opt(defaults.MAX_OUTER, "int", "annealing steps (beta doublings)", lo=1, hi=200)
     max_inner: int = _opt(defaults.MAX_INNER, "int", "dictionary updates per annealing step", lo=1, hi=100)
     seed: int = _opt(defaults.SEED, "int", "seed of the training sample and start", lo=0, hi=2**32 - 1)
-    init: str = _opt(defaults.START, "choice", "training start: random orthonormal (the paper) or the HOSVD of "
-                     "a random part of the training patches", choices=defaults.STARTS)
+    init: str = _opt(
+        defaults.START,
+        "choice",
+        "training start: random orthonormal (the paper) or the HOSVD of a random part of the training patches",
+        choices=defaults.STARTS,
+    )
     float16: bool = _opt(False, "bool", "store the dictionaries as float16", kinds=TRAIN, http=False)
 
     # -- parsing ----------------------------------------------------------------------------
     @classmethod
-    def from_json(cls, obj: dict, http_kind: str | None = None) -> "Job":
+    def from_json(cls, obj: dict, http_kind: str | None = None) -> Job:
         """Validate a JSON-like mapping (numbers may also be strings, as the CLI gives them):
         unknown or misplaced fields, types, bounds and combinations. ``http_kind``: an HTTP body
         of a job of that kind, which may set only the options marked ``http`` (the service
@@ -134,10 +169,13 @@ class Job:
     def options_json(self, http: bool = True) -> dict:
         """The job's options (no paths), only those an HTTP body may set when ``http``: what the
         service stores and its workers read back with ``from_json(..., http_kind=kind)``."""
-        return {k: v for k, v in self.to_json().items()
-                if k in OPTIONS and self.kind in OPTIONS[k].kinds and (OPTIONS[k].http or not http)}
+        return {
+            k: v
+            for k, v in self.to_json().items()
+            if k in OPTIONS and self.kind in OPTIONS[k].kinds and (OPTIONS[k].http or not http)
+        }
 
-    def with_paths(self, **paths: Any) -> "Job":
+    def with_paths(self, **paths: Any) -> Job:
         """This job with door-supplied paths (inputs, output, report, workdir, ensemble) set."""
         if "inputs" in paths:
             paths["inputs"] = tuple(str(p) for p in paths["inputs"])
@@ -154,7 +192,9 @@ class Job:
     def training_tau(self, channel: str, elements: int) -> int:
         """Coefficients kept per training patch of ``channel``: train_sparsity, else the job's tau
         (a train job: the default preset's), at most the data point's size."""
-        taus = self.train_sparsity or (self.tau_resolved if self.kind == "compress" else defaults.PRESETS[defaults.PRESET])
+        taus = self.train_sparsity or (
+            self.tau_resolved if self.kind == "compress" else defaults.PRESETS[defaults.PRESET]
+        )
         return min(taus["YUV".index(channel)], elements)
 
     def params(self) -> Params:
@@ -163,9 +203,15 @@ class Job:
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:
         """Algorithm 1's configuration for one channel's training points of ``elements`` values."""
-        return TrainConfig(k=self.dictionaries, sparsity=self.training_tau(channel, elements), seed=self.seed,
-                           time_budget=self.time_budget, max_outer=self.max_outer, max_inner=self.max_inner,
-                           init=self.init)
+        return TrainConfig(
+            k=self.dictionaries,
+            sparsity=self.training_tau(channel, elements),
+            seed=self.seed,
+            time_budget=self.time_budget,
+            max_outer=self.max_outer,
+            max_inner=self.max_inner,
+            init=self.init,
+        )
 
     def check_data(self, patch_values: int) -> None:
         """The rules that need the data: tau and train_sparsity fit a data point of
@@ -173,8 +219,10 @@ class Job:
         if self.kind == "compress":
             self.params().check(patch_values)
         if self.train_sparsity and max(self.train_sparsity) > patch_values:
-            raise ParameterError(f"train_sparsity = {list(self.train_sparsity)}: {max(self.train_sparsity)} is larger "
-                                 f"than the data point ({patch_values} coefficients)")
+            raise ParameterError(
+                f"train_sparsity = {list(self.train_sparsity)}: {max(self.train_sparsity)} is larger "
+                f"than the data point ({patch_values} coefficients)"
+            )
 
 
 OPTIONS: dict[str, Option] = {f.name: f.metadata["option"] for f in fields(Job) if "option" in f.metadata}
@@ -237,13 +285,21 @@ def _show(raw: Any) -> str:
 
 
 def _expected(o: Option) -> str:
-    return {"int": "an integer", "float": "a number", "ints": "integers", "bool": "true or false",
-            "str": "a non-empty string", "choice": f"one of {', '.join(o.choices)}"}[o.type]
+    return {
+        "int": "an integer",
+        "float": "a number",
+        "ints": "integers",
+        "bool": "true or false",
+        "str": "a non-empty string",
+        "choice": f"one of {', '.join(o.choices)}",
+    }[o.type]
 
 
 def _number(name: str, v: Any, typ: type, raw: Any) -> Any:
     """An int or a finite float from a JSON number or a CLI string (never a bool; at most 19 digits)."""
-    what = "an integer" if typ is int and not isinstance(raw, (list, tuple)) else "integers" if typ is int else "a number"
+    what = (
+        "an integer" if typ is int and not isinstance(raw, (list, tuple)) else "integers" if typ is int else "a number"
+    )
     bad = ParameterError(f"{name} = {_show(raw)}: expected {what}")
     if isinstance(v, bool):
         raise bad
@@ -287,7 +343,11 @@ def add_arguments(parser: Any, kind: str) -> None:
             continue
         flag = "--" + name.replace("_", "-")
         default = DEFAULTS[name]
-        shown = f" (default: {list(default) if isinstance(default, tuple) else default})" if default not in (None, False) else ""
+        shown = (
+            f" (default: {list(default) if isinstance(default, tuple) else default})"
+            if default not in (None, False)
+            else ""
+        )
         if o.type == "bool":
             parser.add_argument(*o.flags, flag, dest=name, action="store_true", default=None, help=o.help)
         else:
@@ -331,5 +391,9 @@ def json_schema(kind: str, extra: dict | None = None) -> dict:
             p["default"] = default
         props[name] = p
     extra = extra or {}
-    return {"type": "object", "properties": {**extra, **props}, "required": sorted(extra),
-            "additionalProperties": False}
+    return {
+        "type": "object",
+        "properties": {**extra, **props},
+        "required": sorted(extra),
+        "additionalProperties": False,
+    }

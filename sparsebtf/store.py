@@ -6,6 +6,7 @@ multiple of P by edge replication. One patch (the data point of Algorithm 2, all
 one contiguous run of bytes, so patch batches are read with a single ``pread`` and never through a
 long-lived memory map: resident memory stays bounded by the batch, not by the BTF.
 """
+
 from __future__ import annotations
 
 import json
@@ -61,15 +62,21 @@ class BTFStore:
 
     # -- creation -------------------------------------------------------------------------------
     @classmethod
-    def create(cls, path: str | Path, meta: BTFMeta, patch: int = 10) -> "BTFStore":
+    def create(cls, path: str | Path, meta: BTFMeta, patch: int = 10) -> BTFStore:
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         rows, cols = -(-meta.height // patch), -(-meta.width // patch)
         shape = (rows, cols, 3, patch, patch, meta.n_light, meta.n_view)
         arr = np.lib.format.open_memmap(path / "data.npy", mode="w+", dtype=np.float32, shape=shape)
         del arr  # a sparse file of the right size; data is written with pwrite below
-        info = {"version": STORE_VERSION, "patch": patch, "rows": rows, "cols": cols,
-                "meta": meta.to_dict(), "complete": False}
+        info = {
+            "version": STORE_VERSION,
+            "patch": patch,
+            "rows": rows,
+            "cols": cols,
+            "meta": meta.to_dict(),
+            "complete": False,
+        }
         (path / "meta.json").write_text(json.dumps(info))
         return cls(path)
 
@@ -110,7 +117,7 @@ class BTFStore:
             blk = self.read_patches(py * self.cols + px0, px1 - px0)  # (n, 3, P, P, L, V)
             rows = blk.transpose(2, 0, 3, 4, 5, 1).reshape(P, (px1 - px0) * P, *blk.shape[4:], 3)
             ya, yb = max(y0, py * P), min(y1, py * P + P)
-            out[ya - y0: yb - y0] = rows[ya - py * P: yb - py * P, x0 - px0 * P: x1 - px0 * P]
+            out[ya - y0 : yb - y0] = rows[ya - py * P : yb - py * P, x0 - px0 * P : x1 - px0 * P]
         return out
 
     def angular_image(self, light: int, view: int) -> np.ndarray:
@@ -126,7 +133,7 @@ class BTFStore:
     def close(self) -> None:
         self._file.close()
 
-    def __enter__(self) -> "BTFStore":
+    def __enter__(self) -> BTFStore:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -134,7 +141,9 @@ class BTFStore:
 
 
 def ingest(
-    source: Source, path: str | Path, patch: int = 10,
+    source: Source,
+    path: str | Path,
+    patch: int = 10,
     progress: Callable[[int, int], None] | None = None,
 ) -> BTFStore:
     """Convert ``source`` into a store at ``path``, chunk by chunk, validating every sample.

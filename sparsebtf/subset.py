@@ -12,6 +12,7 @@ The subset keeps the patches covering ``rect`` and the U3/U4 rows (and any norma
 listed directions and of their interpolation neighbours; everything is copied byte for byte, so decoding the scene's
 directions from the subset gives bit-identical results to the full archive.
 """
+
 from __future__ import annotations
 
 import json
@@ -54,9 +55,16 @@ def check_scene(scene: object) -> dict:
             raise ParameterError(f"scene {key} = {scene[key]!r}: expected a list of integers")
     for key in ("lights", "views"):
         pairs = scene.get(key, [])
-        ok = isinstance(pairs, list) and len(pairs) <= MAX_SCENE_DIRECTIONS and all(
-            isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
-            for p in pairs)
+        ok = (
+            isinstance(pairs, list)
+            and len(pairs) <= MAX_SCENE_DIRECTIONS
+            and all(
+                isinstance(p, list)
+                and len(p) == 2
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+                for p in pairs
+            )
+        )
         if not ok:
             raise ParameterError(f"scene {key}: expected a list of [theta, phi] pairs in degrees")
         if pairs:
@@ -66,8 +74,12 @@ def check_scene(scene: object) -> dict:
 
 
 def _ints(v: object, n: int | None) -> bool:
-    return (isinstance(v, list) and (n is None or len(v) == n) and len(v) <= MAX_SCENE_DIRECTIONS
-            and all(isinstance(i, int) and not isinstance(i, bool) and abs(i) < 2**62 for i in v))
+    return (
+        isinstance(v, list)
+        and (n is None or len(v) == n)
+        and len(v) <= MAX_SCENE_DIRECTIONS
+        and all(isinstance(i, int) and not isinstance(i, bool) and abs(i) < 2**62 for i in v)
+    )
 
 
 def _rows(ds, pairs, indices, interp: str) -> set[int]:
@@ -101,20 +113,31 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
     lb = int(arc.header["location_bytes"])
     blobs = []
     for c in CHANNELS:
-        blobs += [(f"{c}.U1", arc.raw(f"{c}.U1")), (f"{c}.U2", arc.raw(f"{c}.U2")),
-                  (f"{c}.U3", arc.raw(f"{c}.U3")[:, lights]), (f"{c}.U4", arc.raw(f"{c}.U4")[:, views])]
+        blobs += [
+            (f"{c}.U1", arc.raw(f"{c}.U1")),
+            (f"{c}.U2", arc.raw(f"{c}.U2")),
+            (f"{c}.U3", arc.raw(f"{c}.U3")[:, lights]),
+            (f"{c}.U4", arc.raw(f"{c}.U4")[:, views]),
+        ]
         st, cnt = arc.starts[c], arc.counts[c]
         take = np.concatenate([np.arange(st[p], st[p] + cnt[p]) for p in ids]).astype(np.int64)
-        blobs += [(f"{c}.dictionary", arc.raw(f"{c}.dictionary")[ids]),
-                  (f"{c}.count", arc.raw(f"{c}.count")[ids]),
-                  (f"{c}.locations", arc.raw(f"{c}.locations").reshape(-1, lb)[take].reshape(-1)),
-                  (f"{c}.values", arc.raw(f"{c}.values")[take]),
-                  (f"{c}.scale", arc.raw(f"{c}.scale")[ids])]
+        blobs += [
+            (f"{c}.dictionary", arc.raw(f"{c}.dictionary")[ids]),
+            (f"{c}.count", arc.raw(f"{c}.count")[ids]),
+            (f"{c}.locations", arc.raw(f"{c}.locations").reshape(-1, lb)[take].reshape(-1)),
+            (f"{c}.values", arc.raw(f"{c}.values")[take]),
+            (f"{c}.scale", arc.raw(f"{c}.scale")[ids]),
+        ]
     if arc.normalisation() is not None:  # only the kept (light, view) pairs' mean and std
         blobs.append(("normalisation", np.ascontiguousarray(arc.raw("normalisation")[:, :, lights][:, :, :, views])))
     header = {k: v for k, v in arc.header.items() if k not in ("sections", "format", "version", "channels")}
-    header["subset"] = {"patch_origin": [py0, px0], "patch_grid": [py1 - py0, px1 - px0],
-                        "light_rows": lights, "view_rows": views, "scene": scene}
+    header["subset"] = {
+        "patch_origin": [py0, px0],
+        "patch_grid": [py1 - py0, px1 - px0],
+        "light_rows": lights,
+        "view_rows": views,
+        "scene": scene,
+    }
     return write_sections(out, header, blobs)
 
 

@@ -4,6 +4,7 @@ One ingest and one training per input (timed, with the training trace); then, fo
 and preset, encoding, archive writing, decoding one angular image and a full decode, each timed,
 with the archive's storage and the error figures of :func:`sparsebtf.metrics.evaluate`.
 """
+
 from __future__ import annotations
 
 import csv
@@ -16,12 +17,32 @@ import numpy as np
 
 from . import defaults
 from .decode import Decoder
-from .pipeline import run, working_store
 from .errors import ParameterError
+from .pipeline import data_point, run, working_store
 from .spec import Job, parse
 
-FIELDS = ("backend", "preset", "train_iterations", "total_s", "tau_y", "tau_u", "tau_v", "eps", "storage_bytes", "ingest_s", "train_s", "encode_s",
-          "archive_s", "decode_image_s", "decode_full_s", "mse", "psnr", "pu2_psnr", "sigma_pca", "sigma_pca_shared_dictionaries")
+FIELDS = (
+    "backend",
+    "preset",
+    "train_iterations",
+    "total_s",
+    "tau_y",
+    "tau_u",
+    "tau_v",
+    "eps",
+    "storage_bytes",
+    "ingest_s",
+    "train_s",
+    "encode_s",
+    "archive_s",
+    "decode_image_s",
+    "decode_full_s",
+    "mse",
+    "psnr",
+    "pu2_psnr",
+    "sigma_pca",
+    "sigma_pca_shared_dictionaries",
+)
 
 
 def _listed(name: str, values: str | list) -> list:
@@ -32,9 +53,18 @@ def _listed(name: str, values: str | list) -> list:
     return [parse(name, v) for v in items]
 
 
-def sweep(path: str | Path, out: str | Path, presets: str | list[int], backends: str | list[str],
-          eps: float | str = defaults.EPS, train_iterations: str | list[int] | int = 3, samples: int | str = 8,
-          k: int = defaults.DICTIONARIES, progress=None, keep_store: bool = False) -> dict:
+def sweep(
+    path: str | Path,
+    out: str | Path,
+    presets: str | list[int],
+    backends: str | list[str],
+    eps: float | str = defaults.EPS,
+    train_iterations: str | list[int] | int = 3,
+    samples: int | str = 8,
+    k: int = defaults.DICTIONARIES,
+    progress=None,
+    keep_store: bool = False,
+) -> dict:
     """Every (training length, backend, preset) through :func:`sparsebtf.pipeline.run`: one
     ingest, one training job per length (train_s is what that training took), then one compress
     job per backend and preset with its report, plus decoding one image and the whole BTF. Every
@@ -42,8 +72,13 @@ def sweep(path: str | Path, out: str | Path, presets: str | list[int], backends:
     ``keep_store``."""
     presets = _listed("preset", presets)
     backends = _listed("backend", backends)
-    iters = sorted(set(_listed("max_outer", [train_iterations] if isinstance(train_iterations, int) else train_iterations)))
+    iters = sorted(
+        set(_listed("max_outer", [train_iterations] if isinstance(train_iterations, int) else train_iterations))
+    )
     eps, samples = parse("eps", eps), parse("samples", samples)
+    values = int(np.prod(data_point(path, defaults.PATCH)))
+    for preset in presets:
+        Job.from_json({"inputs": [str(path)], "preset": preset}).check_data(values)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
@@ -53,12 +88,34 @@ def sweep(path: str | Path, out: str | Path, presets: str | list[int], backends:
         rows, curves, traces = [], {}, {}
         train_tau = list(defaults.PRESETS[min(presets)])
         for it_count in iters:
-            job = Job.from_json({"kind": "train", "inputs": [str(store.path)], "output": str(out / f"ensemble-it{it_count}.sbens"),
-                                 "dictionaries": k, "samples": samples, "train_sparsity": train_tau, "max_outer": it_count,
-                                 "max_inner": 1, "backend": backends[0]})
+            job = Job.from_json(
+                {
+                    "kind": "train",
+                    "inputs": [str(store.path)],
+                    "output": str(out / f"ensemble-it{it_count}.sbens"),
+                    "dictionaries": k,
+                    "samples": samples,
+                    "train_sparsity": train_tau,
+                    "max_outer": it_count,
+                    "max_inner": 1,
+                    "backend": backends[0],
+                }
+            )
             res = run(job)
             traces = {c: v["trace"] for c, v in res.training.items()}
-            rows += _encode_rows(store, out, res.output, backends, presets, eps, it_count, t_ingest, res.timings["train"], curves, progress)
+            rows += _encode_rows(
+                store,
+                out,
+                res.output,
+                backends,
+                presets,
+                eps,
+                it_count,
+                t_ingest,
+                res.timings["train"],
+                curves,
+                progress,
+            )
     finally:
         store.close()
         if not keep_store:
@@ -73,14 +130,34 @@ def sweep(path: str | Path, out: str | Path, presets: str | list[int], backends:
     return result
 
 
-def _encode_rows(store, out: Path, ensemble: Path, backends: list[str], presets: list[int], eps: float,
-                 it_count: int, t_ingest: float, t_train: float, curves: dict, progress) -> list[dict]:
+def _encode_rows(
+    store,
+    out: Path,
+    ensemble: Path,
+    backends: list[str],
+    presets: list[int],
+    eps: float,
+    it_count: int,
+    t_ingest: float,
+    t_train: float,
+    curves: dict,
+    progress,
+) -> list[dict]:
     rows = []
     for name in backends:
         for preset in presets:
             arc = out / f"{name}-{preset}-it{it_count}.sbtf"
-            job = Job.from_json({"inputs": [str(store.path)], "output": str(arc), "report": str(arc.with_suffix(".json")),
-                                 "preset": preset, "eps": eps, "ensemble": str(ensemble), "backend": name})
+            job = Job.from_json(
+                {
+                    "inputs": [str(store.path)],
+                    "output": str(arc),
+                    "report": str(arc.with_suffix(".json")),
+                    "preset": preset,
+                    "eps": eps,
+                    "ensemble": str(ensemble),
+                    "backend": name,
+                }
+            )
             res = run(job)
             rep, params = res.report, job.params()
             dec = Decoder(arc)
@@ -89,13 +166,30 @@ def _encode_rows(store, out: Path, ensemble: Path, backends: list[str], presets:
             t_full = time.perf_counter() - t
             dec.close()
             t_enc, t_arc = res.encode.seconds, res.encode.write_seconds
-            rows.append({"backend": name, "preset": preset, "train_iterations": it_count,
-                         "total_s": t_ingest + t_train + t_enc + t_arc, "tau_y": params.tau[0], "tau_u": params.tau[1],
-                         "tau_v": params.tau[2], "eps": eps, "storage_bytes": rep["storage"]["total_bytes"],
-                         "ingest_s": t_ingest, "train_s": t_train, "encode_s": t_enc, "archive_s": t_arc,
-                         "decode_image_s": rep["timings"]["decode_one_image"], "decode_full_s": t_full, "mse": rep["mse"],
-                         "psnr": rep["psnr"], "pu2_psnr": rep["pu2_psnr"], "sigma_pca": rep["sigma_pca"],
-                         "sigma_pca_shared_dictionaries": rep["sigma_pca_shared_dictionaries"]})
+            rows.append(
+                {
+                    "backend": name,
+                    "preset": preset,
+                    "train_iterations": it_count,
+                    "total_s": t_ingest + t_train + t_enc + t_arc,
+                    "tau_y": params.tau[0],
+                    "tau_u": params.tau[1],
+                    "tau_v": params.tau[2],
+                    "eps": eps,
+                    "storage_bytes": rep["storage"]["total_bytes"],
+                    "ingest_s": t_ingest,
+                    "train_s": t_train,
+                    "encode_s": t_enc,
+                    "archive_s": t_arc,
+                    "decode_image_s": rep["timings"]["decode_one_image"],
+                    "decode_full_s": t_full,
+                    "mse": rep["mse"],
+                    "psnr": rep["psnr"],
+                    "pu2_psnr": rep["pu2_psnr"],
+                    "sigma_pca": rep["sigma_pca"],
+                    "sigma_pca_shared_dictionaries": rep["sigma_pca_shared_dictionaries"],
+                }
+            )
             curves[f"{name}-{preset}-it{it_count}"] = rep["sparsity"]
             if progress:
                 progress(rows[-1])
@@ -124,12 +218,20 @@ def plot(result: dict, path: Path) -> None:
             rs = sorted((r for r in rows if r["backend"] == name and r["preset"] == preset), key=lambda r: r["total_s"])
             ax[0].plot([r["total_s"] for r in rs], [r["mse"] for r in rs], "o-", label=f"{name} SparseBTF({preset})")
         last = max(r["train_iterations"] for r in rows)
-        rs = sorted((r for r in rows if r["backend"] == name and r["train_iterations"] == last), key=lambda r: r["preset"])
-        ax[1].plot([r["storage_bytes"] / 1e6 for r in rs], [r["mse"] for r in rs], "o-", label=f"{name}, {last} training steps")
+        rs = sorted(
+            (r for r in rows if r["backend"] == name and r["train_iterations"] == last), key=lambda r: r["preset"]
+        )
+        ax[1].plot(
+            [r["storage_bytes"] / 1e6 for r in rs], [r["mse"] for r in rs], "o-", label=f"{name}, {last} training steps"
+        )
     front = pareto([(r["total_s"], r["mse"]) for r in rows])
     ax[0].plot([rows[i]["total_s"] for i in front], [rows[i]["mse"] for i in front], "k*", ms=12, label="Pareto front")
-    ax[0].set(xlabel="run time: ingest + training + encode + write (s)", ylabel="MSE", yscale="log",
-              title="error against run time (points: training steps)")
+    ax[0].set(
+        xlabel="run time: ingest + training + encode + write (s)",
+        ylabel="MSE",
+        yscale="log",
+        title="error against run time (points: training steps)",
+    )
     ax[1].set(xlabel="archive size (MB)", ylabel="MSE", yscale="log", title="error against storage")
     for c, tr in result["training_trace"].items():
         ax[2].plot([x["elapsed"] for x in tr], [x["objective"] for x in tr], "o-", label=f"training {c}")

@@ -6,6 +6,7 @@ the view direction). Reflectance is Lambert plus a GGX microfacet lobe with Smit
 Schlick Fresnel, with spatially varying albedo, roughness and specular colour. Presets stress the
 method differently; everything is deterministic per seed and vectorised over lights and texels.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -20,20 +21,28 @@ from .errors import ParameterError
 @dataclass(frozen=True)
 class Material:
     name: str
-    bump: float          # height amplitude in texels
-    feature: float       # noise feature size in texels
-    weave: float         # weight of a woven (sinusoidal) pattern in the height
+    bump: float  # height amplitude in texels
+    feature: float  # noise feature size in texels
+    weave: float  # weight of a woven (sinusoidal) pattern in the height
     albedo: tuple[tuple[float, float, float], tuple[float, float, float]]  # two colours mixed by noise
     roughness: tuple[float, float]  # GGX roughness range
     specular: tuple[float, float, float]  # F0
-    variation: float     # albedo noise strength
+    variation: float  # albedo noise strength
 
 
 MATERIALS: dict[str, Material] = {
-    "fabric": Material("fabric", 1.2, 3.0, 0.8, ((0.55, 0.12, 0.10), (0.80, 0.55, 0.25)), (0.7, 0.9), (0.03, 0.03, 0.03), 0.6),
-    "leather": Material("leather", 0.8, 2.5, 0.0, ((0.30, 0.16, 0.08), (0.45, 0.26, 0.14)), (0.25, 0.45), (0.05, 0.05, 0.05), 0.4),
-    "metal": Material("metal", 0.5, 5.0, 0.0, ((0.02, 0.02, 0.02), (0.05, 0.04, 0.03)), (0.06, 0.15), (0.95, 0.75, 0.45), 0.3),
-    "uniform": Material("uniform", 0.05, 8.0, 0.0, ((0.50, 0.50, 0.48), (0.52, 0.51, 0.49)), (0.5, 0.55), (0.04, 0.04, 0.04), 0.05),
+    "fabric": Material(
+        "fabric", 1.2, 3.0, 0.8, ((0.55, 0.12, 0.10), (0.80, 0.55, 0.25)), (0.7, 0.9), (0.03, 0.03, 0.03), 0.6
+    ),
+    "leather": Material(
+        "leather", 0.8, 2.5, 0.0, ((0.30, 0.16, 0.08), (0.45, 0.26, 0.14)), (0.25, 0.45), (0.05, 0.05, 0.05), 0.4
+    ),
+    "metal": Material(
+        "metal", 0.5, 5.0, 0.0, ((0.02, 0.02, 0.02), (0.05, 0.04, 0.03)), (0.06, 0.15), (0.95, 0.75, 0.45), 0.3
+    ),
+    "uniform": Material(
+        "uniform", 0.05, 8.0, 0.0, ((0.50, 0.50, 0.48), (0.52, 0.51, 0.49)), (0.5, 0.55), (0.04, 0.04, 0.04), 0.05
+    ),
 }
 
 
@@ -83,8 +92,14 @@ def _occlusion(height: np.ndarray, ds: DirectionSet, steps: int = 10) -> np.ndar
 class SynthSource:
     """A :class:`~sparsebtf.btf.Source` computing a synthetic material on demand."""
 
-    def __init__(self, material: str, size: int | tuple[int, int], light: DirectionSet,
-                 view: DirectionSet | None = None, seed: int = 0):
+    def __init__(
+        self,
+        material: str,
+        size: int | tuple[int, int],
+        light: DirectionSet,
+        view: DirectionSet | None = None,
+        seed: int = 0,
+    ):
         if material not in MATERIALS:
             raise ParameterError(f"unknown material {material!r}; choose one of {', '.join(MATERIALS)}")
         m = MATERIALS[material]

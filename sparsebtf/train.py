@@ -18,6 +18,7 @@ The seed starts from random orthonormal dictionaries (``init="random"``, the def
 (per mode, the eigenvectors of the unfolding's Gram matrix): the data's own principal axes, so a
 short time budget ends at lower error (BENCHMARKS.md, training start).
 """
+
 from __future__ import annotations
 
 import time
@@ -41,14 +42,14 @@ class TrainConfig:
 
     k: int = defaults.DICTIONARIES
     sparsity: int = defaults.PRESETS[defaults.PRESET][0]  # tau_l: coefficients kept per training point
-    beta0: float = 0.01            # doubled before the first inner loop, as the seed
-    inner_tol: float = 1e-4        # max |U_new - U_old| ending the inner loop
+    beta0: float = 0.01  # doubled before the first inner loop, as the seed
+    inner_tol: float = 1e-4  # max |U_new - U_old| ending the inner loop
     max_inner: int = defaults.MAX_INNER
     max_outer: int = defaults.MAX_OUTER
-    binary_tol: float = 1e-3       # ||M - round(M)||_F^2 / N_l ending the outer loop
+    binary_tol: float = 1e-3  # ||M - round(M)||_F^2 / N_l ending the outer loop
     time_budget: float | None = None  # seconds; training stops at the next iteration boundary
     seed: int = defaults.SEED
-    init: str = defaults.START     # "random" (the seed) or "hosvd" (see the module docstring)
+    init: str = defaults.START  # "random" (the seed) or "hosvd" (see the module docstring)
     snapshot_at: tuple[int, ...] = ()  # iteration counts at which to keep a copy of the ensemble
 
 
@@ -109,8 +110,12 @@ def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
     return moved[other]
 
 
-def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = None,
-          progress: Callable[[dict], None] | None = None) -> TrainResult:
+def train(
+    points: np.ndarray,
+    config: TrainConfig,
+    backend: Backend | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> TrainResult:
     """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4), one colour channel."""
     backend = dispatch(backend)
     x = np.ascontiguousarray(points, dtype=np.float32)
@@ -147,7 +152,7 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
                     g = np.zeros((dims[j], dims[j]))
                     for i in np.flatnonzero(w > 1e-12):
                         loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
-                        fib = _fibers(s[i, k], loc, j).astype(np.float64)       # (tau, n_j)
+                        fib = _fibers(s[i, k], loc, j).astype(np.float64)  # (tau, n_j)
                         col = np.unravel_index(loc, dims)[j]
                         np.add.at(g.T, col, w[i] * val[:, None].astype(np.float64) * fib)
                     if np.linalg.norm(g) > 0:
@@ -156,8 +161,15 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
             ens = Ensemble(tuple(new))  # type: ignore[arg-type]
             it += 1
             objective = float((m * err).sum(axis=1).mean())
-            rec = {"iteration": it, "outer": outer, "inner": inner, "beta": beta, "objective": objective,
-                   "change": change, "elapsed": time.perf_counter() - t0}
+            rec = {
+                "iteration": it,
+                "outer": outer,
+                "inner": inner,
+                "beta": beta,
+                "objective": objective,
+                "change": change,
+                "elapsed": time.perf_counter() - t0,
+            }
             trace.append(rec)
             if it in config.snapshot_at:
                 snapshots[it] = (ens, rec["elapsed"])
@@ -175,8 +187,9 @@ def train(points: np.ndarray, config: TrainConfig, backend: Backend | None = Non
     return TrainResult(ens, m, trace, stopped, snapshots)
 
 
-def sample_points(stores: list, n: int, seed: int = 0,
-                  normalisations: list[np.ndarray] | None = None) -> dict[str, np.ndarray]:
+def sample_points(
+    stores: list, n: int, seed: int = 0, normalisations: list[np.ndarray] | None = None
+) -> dict[str, np.ndarray]:
     """A seeded random subsample of patches from one or many stores, as YUV data points per channel.
 
     ``normalisations`` (one :func:`~sparsebtf.compress.normalisation_stats` array per store)

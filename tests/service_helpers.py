@@ -1,4 +1,5 @@
 """A real uvicorn service in a child process on 127.0.0.1, for the service tests and benchmarks."""
+
 from __future__ import annotations
 
 import asyncio
@@ -30,11 +31,26 @@ class Service:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self) -> "Service":
+    def start(self) -> Service:
         env = {**os.environ, "SPARSEBTF_BATCH": "1", **self.env}
-        self.proc = subprocess.Popen([sys.executable, "-m", "sparsebtf.cli", "serve", "--port", str(self.port),
-                                      "--data", str(self.data), "--workers", "1"], env=env,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "sparsebtf.cli",
+                "serve",
+                "--port",
+                str(self.port),
+                "--data",
+                str(self.data),
+                "--workers",
+                "1",
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
         deadline = time.time() + 60
         while time.time() < deadline:
             try:
@@ -73,8 +89,11 @@ def upload(client: httpx.Client, data: bytes, chunk: int | None = None, **meta) 
     else:
         for start in range(0, len(data), chunk):
             end = min(len(data), start + chunk) - 1
-            r = client.patch(f"/v1/uploads/{uid}", content=data[start: end + 1],
-                             headers={"Content-Range": f"bytes {start}-{end}/{len(data)}"})
+            r = client.patch(
+                f"/v1/uploads/{uid}",
+                content=data[start : end + 1],
+                headers={"Content-Range": f"bytes {start}-{end}/{len(data)}"},
+            )
             assert r.status_code == 200, r.text
     return r.json() | {"status": r.status_code}
 
@@ -125,6 +144,7 @@ def start_encoding_job(client: httpx.Client, tmp: Path, name: str = "poll", size
 def poll_burst(base_url: str | httpx.URL, path: str, n: int = 50) -> tuple[np.ndarray, list[dict]]:
     """``n`` concurrent GETs of ``path`` (each on its own connection): latencies in seconds and the
     JSON answers. Any status but 200 raises."""
+
     async def one(c: httpx.AsyncClient) -> tuple[float, dict]:
         t = time.perf_counter()
         r = await c.get(path)

@@ -1,4 +1,5 @@
 """The command line as a user runs it: real processes, one-line errors, non-zero exits."""
+
 import json
 import subprocess
 import sys
@@ -10,7 +11,9 @@ from sparsebtf.archive import Archive
 
 
 def run(*args, cwd, ok=True):
-    p = subprocess.run([sys.executable, "-m", "sparsebtf.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    p = subprocess.run(
+        [sys.executable, "-m", "sparsebtf.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
     if ok:
         assert p.returncode == 0, p.stderr
     return p
@@ -21,10 +24,38 @@ def workdir(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
     run("synth", "m.npy", "--material", "leather", "--size", "9", "--sampling", "rings:0/40:1/5", "--seed", "1", cwd=d)
     run("convert", "m.npy", "m.btf", cwd=d)
-    run("train", "m.btf", "-o", "e.sbens", "--patch", "4", "-K", "2", "--samples", "6", "--train-sparsity", "40",
-        "--max-outer", "3", cwd=d)
-    run("compress", "m.btf", "-o", "m.sbtf", "--tau", "120,30,30", "--patch", "4", "--ensemble", "e.sbens",
-        "--backend", "numpy", cwd=d)
+    run(
+        "train",
+        "m.btf",
+        "-o",
+        "e.sbens",
+        "--patch",
+        "4",
+        "-K",
+        "2",
+        "--samples",
+        "6",
+        "--train-sparsity",
+        "40",
+        "--max-outer",
+        "3",
+        cwd=d,
+    )
+    run(
+        "compress",
+        "m.btf",
+        "-o",
+        "m.sbtf",
+        "--tau",
+        "120,30,30",
+        "--patch",
+        "4",
+        "--ensemble",
+        "e.sbens",
+        "--backend",
+        "numpy",
+        cwd=d,
+    )
     return d
 
 
@@ -34,7 +65,9 @@ def test_info_and_report_json(workdir):
     rainer = info["rainer_equal_storage"]
     assert rainer["presets_400x400"]["32"] == {"rainer": 10316538, "sparsebtf_payload": 10316896}
     # this tiny archive's payload does not even hold Rainer et al.'s network: 0 latents, never a negative count
-    assert rainer["latents_at_this_payload"] == max(0.0, (info["storage"]["payload_bytes"] - 76538) / (2 * 9 * 9)) == 0.0
+    assert (
+        rainer["latents_at_this_payload"] == max(0.0, (info["storage"]["payload_bytes"] - 76538) / (2 * 9 * 9)) == 0.0
+    )
     assert info["compression_ratio"] == pytest.approx(9 * 9 * 6 * 6 * 3 * 2 / info["storage"]["total_bytes"])
     rep = json.loads(run("report", "m.sbtf", "--reference", "m.npy", "--json", cwd=workdir).stdout)
     for key in ("mse", "psnr", "pu2_psnr", "sigma_pca"):
@@ -45,10 +78,25 @@ def test_info_and_report_json(workdir):
 def test_train_start_options(workdir):
     """--init hosvd starts from the data's principal axes: after the same 2 annealing steps its
     representation error is below the seed's random start's."""
-    args = ("train", "m.btf", "--patch", "4", "-K", "2", "--samples", "6", "--train-sparsity", "40", "--max-outer", "2",
-            "--json")
-    obj = {init: json.loads(run(*args, "-o", f"{init}.sbens", "--init", init, cwd=workdir).stdout)["channels"]
-           for init in ("random", "hosvd")}
+    args = (
+        "train",
+        "m.btf",
+        "--patch",
+        "4",
+        "-K",
+        "2",
+        "--samples",
+        "6",
+        "--train-sparsity",
+        "40",
+        "--max-outer",
+        "2",
+        "--json",
+    )
+    obj = {
+        init: json.loads(run(*args, "-o", f"{init}.sbens", "--init", init, cwd=workdir).stdout)["channels"]
+        for init in ("random", "hosvd")
+    }
     for c in "YUV":
         assert 0 <= obj["hosvd"][c]["objective"] < obj["random"][c]["objective"]
     bad = run("train", "m.btf", "-o", "x.sbens", "--init", "pca", cwd=workdir, ok=False)
@@ -63,13 +111,36 @@ def test_compress_trains_on_normalised_patches(workdir):
     from sparsebtf.store import ingest
     from sparsebtf.train import TrainConfig, sample_points, train
 
-    run("compress", "m.btf", "-o", "norm.sbtf", "--normalise", "--tau", "120,30,30", "--patch", "4", "-K", "2",
-        "--samples", "6", "--train-sparsity", "40", "--max-outer", "1", "--init", "hosvd", "--backend", "numpy",
-        cwd=workdir)
+    run(
+        "compress",
+        "m.btf",
+        "-o",
+        "norm.sbtf",
+        "--normalise",
+        "--tau",
+        "120,30,30",
+        "--patch",
+        "4",
+        "-K",
+        "2",
+        "--samples",
+        "6",
+        "--train-sparsity",
+        "40",
+        "--max-outer",
+        "1",
+        "--init",
+        "hosvd",
+        "--backend",
+        "numpy",
+        cwd=workdir,
+    )
     st = ingest(open_source(workdir / "m.btf"), workdir / "norm-store", 4)
     cfg = TrainConfig(k=2, sparsity=40, max_outer=1, init="hosvd", time_budget=120.0)
-    trained = {name: train(sample_points([st], 6, 0, norm)["Y"], cfg).ensemble.rounded_float16()
-               for name, norm in (("normalised", [normalisation_stats(st)]), ("raw", None))}
+    trained = {
+        name: train(sample_points([st], 6, 0, norm)["Y"], cfg).ensemble.rounded_float16()
+        for name, norm in (("normalised", [normalisation_stats(st)]), ("raw", None))
+    }
     st.close()
     arc = Archive(workdir / "norm.sbtf")
     assert arc.normalisation() is not None
@@ -88,8 +159,23 @@ def test_decompress_outputs(workdir):
     run("decompress", "m.sbtf", "-o", "all.npy", cwd=workdir)
     full = np.load(workdir / "all.npy")
     np.testing.assert_allclose(img, full[:, :, 2, 3], atol=1e-6)
-    run("decompress", "m.sbtf", "-o", "crop.npy", "--theta-l", "40", "--phi-l", "72", "--theta-v", "0",
-        "--phi-v", "0", "--crop", "1,2,4,3", cwd=workdir)
+    run(
+        "decompress",
+        "m.sbtf",
+        "-o",
+        "crop.npy",
+        "--theta-l",
+        "40",
+        "--phi-l",
+        "72",
+        "--theta-v",
+        "0",
+        "--phi-v",
+        "0",
+        "--crop",
+        "1,2,4,3",
+        cwd=workdir,
+    )
     assert np.load(workdir / "crop.npy").shape == (3, 4, 3)
     assert Archive(workdir / "m.sbtf").meta.n_light == 6
 
@@ -97,7 +183,10 @@ def test_decompress_outputs(workdir):
 def test_errors_are_one_line(workdir):
     for args, pattern in [
         (("compress", "missing.btf", "-o", "x.sbtf"), "no such file"),
-        (("compress", "m.btf", "-o", "x.sbtf", "--tau", "99999,1,1", "--patch", "4", "--ensemble", "e.sbens"), "larger than the data point"),
+        (
+            ("compress", "m.btf", "-o", "x.sbtf", "--tau", "99999,1,1", "--patch", "4", "--ensemble", "e.sbens"),
+            "larger than the data point",
+        ),
         (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "preset = 17: must be one of"),
         (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
         (("info", "m.npy"), "not a .sbtf archive"),

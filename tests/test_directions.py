@@ -34,6 +34,7 @@ def test_weights_sum_to_one_and_extremes(method):
     for theta, phi in [(0.0, 123.0), (23.5, 179.999), (23.5, -180.0), (89.0, 7.0), (5.0, 0.0)]:
         idx, w = ds.weights(theta, phi, method)
         assert np.isclose(w.sum(), 1.0) and np.all(w >= 0)
+
     # phi = 180 and phi = -180 are the same direction
     def dense(theta, phi):
         idx, w = ds.weights(theta, phi, method)

@@ -61,7 +61,9 @@ def doors(tmp_path_factory):
 
 
 def cli(cwd, *args):
-    p = subprocess.run([sys.executable, "-m", "sparsebtf.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "sparsebtf.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=120
+    )
     lines = [ln for ln in p.stderr.splitlines() if ln.startswith("sparsebtf: error: ")]
     assert "Traceback" not in p.stderr and len(lines) == 1, p.stderr
     return p.returncode, lines[0].removeprefix("sparsebtf: error: ")
@@ -98,11 +100,21 @@ def test_images_and_scenes_refused_alike(doors):
     c, d, jid = doors["client"], doors["dir"], doors["job"]
     (d / "a.sbtf").write_bytes(c.get(f"/v1/jobs/{jid}/archive").content)
     image_cases = [
-        (["--theta-l", "95", "--phi-l", "0", "--theta-v", "0", "--phi-v", "0"],
-         {"theta_l": 95, "phi_l": 0, "theta_v": 0, "phi_v": 0}, "theta = 95: must be between 0 and 90 degrees"),
-        (["--theta-l", "10", "--phi-l", "0", "--theta-v", "0", "--phi-v", "0", "--interp", "cubic"],
-         {"theta_l": 10, "phi_l": 0, "theta_v": 0, "phi_v": 0, "interp": "cubic"}, "interp = 'cubic': must be one of"),
-        (["--light", "1", "--view", "1", "--crop", "1,2,3"], {"light": 1, "view": 1, "crop": "1,2,3"}, "crop = '1,2,3'"),
+        (
+            ["--theta-l", "95", "--phi-l", "0", "--theta-v", "0", "--phi-v", "0"],
+            {"theta_l": 95, "phi_l": 0, "theta_v": 0, "phi_v": 0},
+            "theta = 95: must be between 0 and 90 degrees",
+        ),
+        (
+            ["--theta-l", "10", "--phi-l", "0", "--theta-v", "0", "--phi-v", "0", "--interp", "cubic"],
+            {"theta_l": 10, "phi_l": 0, "theta_v": 0, "phi_v": 0, "interp": "cubic"},
+            "interp = 'cubic': must be one of",
+        ),
+        (
+            ["--light", "1", "--view", "1", "--crop", "1,2,3"],
+            {"light": 1, "view": 1, "crop": "1,2,3"},
+            "crop = '1,2,3'",
+        ),
     ]
     for flags, query, words in image_cases:
         code, message = cli(d, "decompress", "a.sbtf", "-o", "i.png", *flags)
@@ -127,12 +139,25 @@ def test_subset_info_and_missing_files(doors):
     d = doors["dir"]
     (d / "a.sbtf").write_bytes(doors["client"].get(f"/v1/jobs/{doors['job']}/archive").content)
     (d / "scene.json").write_text(json.dumps({"rect": [0, 0, 3, 3], "light_indices": [0], "view_indices": [0]}))
-    subprocess.run([sys.executable, "-m", "sparsebtf.cli", "subset", "a.sbtf", "--scene", "scene.json", "-o", "s.sbtf"],
-                   cwd=d, check=True, capture_output=True)
-    out = subprocess.run([sys.executable, "-m", "sparsebtf.cli", "info", "s.sbtf", "--json"], cwd=d, check=True,
-                         capture_output=True, text=True).stdout
+    subprocess.run(
+        [sys.executable, "-m", "sparsebtf.cli", "subset", "a.sbtf", "--scene", "scene.json", "-o", "s.sbtf"],
+        cwd=d,
+        check=True,
+        capture_output=True,
+    )
+    out = subprocess.run(
+        [sys.executable, "-m", "sparsebtf.cli", "info", "s.sbtf", "--json"],
+        cwd=d,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
     assert json.loads(out)["rainer_equal_storage"]["latents_at_this_payload"] == 0.0
-    for args in (("info", "gone.sbtf"), ("compress", "gone.btf", "-o", "x.sbtf"), ("report", "gone.sbtf", "--reference", "m.btf"),
-                 ("decompress", "gone.sbtf", "-o", "x.png", "--light", "0", "--view", "0")):
+    for args in (
+        ("info", "gone.sbtf"),
+        ("compress", "gone.btf", "-o", "x.sbtf"),
+        ("report", "gone.sbtf", "--reference", "m.btf"),
+        ("decompress", "gone.sbtf", "-o", "x.png", "--light", "0", "--view", "0"),
+    ):
         code, message = cli(d, *args)
         assert code == 2 and "gone." in message and "no such file" in message, (args, message)

@@ -1,4 +1,5 @@
 """One conformance suite over every reader/writer pair, and the bad-input list."""
+
 import json
 import struct
 import zipfile
@@ -163,13 +164,13 @@ def test_btf_unequal_light_lists_and_colour_model(tmp_path, tiny_source):
     # view 1's first light direction, after view 0's record (8 + 4 + 11 * 8 bytes)
     first_light_v1 = meta_end + 4 + (8 + 4 + 88) + 8 + 4
     bad = bytearray(data)
-    bad[first_light_v1: first_light_v1 + 4] = struct.pack("<f", 0.3)
+    bad[first_light_v1 : first_light_v1 + 4] = struct.pack("<f", 0.3)
     (tmp_path / "lights.btf").write_bytes(bytes(bad))
     with pytest.raises(FormatError, match="view 1 .* light list different"):
         DFMFSource(tmp_path / "lights.btf")
     model_at = meta_end + 4 + 6 * (8 + 4 + 88) + 8 + 4 + 4
     bad = bytearray(data)
-    bad[model_at: model_at + 4] = struct.pack("<i", 7)
+    bad[model_at : model_at + 4] = struct.pack("<i", 7)
     (tmp_path / "model.btf").write_bytes(bytes(bad))
     with pytest.raises(FormatError, match="colour model 7 .* not supported"):
         DFMFSource(tmp_path / "model.btf")

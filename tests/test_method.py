@@ -1,4 +1,5 @@
 """Algorithm 2, the archive and decoding, checked against float64 references."""
+
 import numpy as np
 import pytest
 
@@ -66,7 +67,7 @@ def test_lossless_round_trip_to_float16(tmp_path, tiny_source, ens):
     dec = Decoder(tmp_path / "a.sbtf")
     ref = tiny_source.read_texels(0, 7, 0, 9)
     out = dec.read_texels(0, 7, 0, 9)
-    assert np.abs(out - ref).max() <= 2 ** -10 * ref.max()
+    assert np.abs(out - ref).max() <= 2**-10 * ref.max()
     np.testing.assert_allclose(dec.angular_image(5, 3), out[:, :, 5, 3], atol=1e-6)
     np.testing.assert_allclose(dec.angular_image(5, 3, crop=(2, 1, 5, 4)), out[1:5, 2:7, 5, 3], atol=1e-6)
     np.testing.assert_allclose(dec.texel(6, 8), out[6, 8], atol=1e-6)
@@ -81,7 +82,9 @@ def test_error_is_what_decodes(tmp_path, tiny_source, ens):
     from sparsebtf.compress import to_yuv
 
     dec = Decoder(arc)
-    err_y = ((to_yuv(dec.patches(np.arange(st.n_patches)))[0] - to_yuv(st.read_patches(0, st.n_patches))[0]) ** 2).mean()
+    err_y = (
+        (to_yuv(dec.patches(np.arange(st.n_patches)))[0] - to_yuv(st.read_patches(0, st.n_patches))[0]) ** 2
+    ).mean()
     assert np.isclose(err_y, arc.header["encode"]["coefficient_mse"]["Y"], rtol=0.02)
 
 
@@ -107,7 +110,7 @@ def test_normalised_archive(tmp_path, tiny_source, ens):
     compress(st, tmp_path / "n.sbtf", ens, Params.make(tau=(n, n, n), eps=0.0, normalise=True), NumpyBackend())
     dec = Decoder(tmp_path / "n.sbtf")
     ref = tiny_source.read_texels(0, 7, 0, 9)
-    assert np.abs(dec.read_texels(0, 7, 0, 9) - ref).max() <= 2 ** -9 * ref.max()
+    assert np.abs(dec.read_texels(0, 7, 0, 9) - ref).max() <= 2**-9 * ref.max()
     assert Archive(tmp_path / "n.sbtf").storage()["normalisation_bytes"] == 2 * 3 * 11 * 6 * 4
 
 
@@ -133,9 +136,20 @@ def test_paper_storage_formula_to_the_byte(tmp_path):
         chans = {}
         for c, t in zip("YUV", tau):
             counts = np.full(1600, t)
-            chans[c] = ChannelData(rng.integers(0, 8, 1600), counts, rng.integers(0, 2280100, 1600 * t),
-                                   rng.standard_normal(1600 * t).astype(np.float32))
-        header = {"meta": {}, "patch": 10, "rows": 40, "cols": 40, "data_point": list(dims), "params": {"tau": list(tau)}}
+            chans[c] = ChannelData(
+                rng.integers(0, 8, 1600),
+                counts,
+                rng.integers(0, 2280100, 1600 * t),
+                rng.standard_normal(1600 * t).astype(np.float32),
+            )
+        header = {
+            "meta": {},
+            "patch": 10,
+            "rows": 40,
+            "cols": 40,
+            "data_point": list(dims),
+            "params": {"tau": list(tau)},
+        }
         write_archive(tmp_path / "p.sbtf", header, {c: e for c in "YUV"}, chans)
         s = Archive.__new__(Archive)
         s.path = tmp_path / "p.sbtf"
@@ -143,7 +157,7 @@ def test_paper_storage_formula_to_the_byte(tmp_path):
         import struct
 
         raw = (tmp_path / "p.sbtf").read_bytes()
-        s.header = json.loads(raw[16: 16 + struct.unpack("<Q", raw[8:16])[0]])
+        s.header = json.loads(raw[16 : 16 + struct.unpack("<Q", raw[8:16])[0]])
         st = Archive.storage(s)
         assert st["payload_bytes"] == 8000 * sum(tau) + 2212896
         assert st["scales_bytes"] == 3 * 1600
@@ -156,7 +170,7 @@ def test_quantisation_keeps_extremes():
     counts = np.array([3, 2, 2])
     e = scale_exponents(vals, counts)
     back = dequantise(quantise(vals, counts, e), np.repeat(e, counts))
-    np.testing.assert_allclose(back, vals, rtol=2 ** -11)
+    np.testing.assert_allclose(back, vals, rtol=2**-11)
 
 
 def test_parameters_rejected():
@@ -174,14 +188,25 @@ def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise):
     from sparsebtf.subset import subset
     from sparsebtf.synth import SynthSource
 
-    src = SynthSource("leather", (13, 17), ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=3)
+    src = SynthSource(
+        "leather", (13, 17), ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=3
+    )
     st = ingest(src, tmp_path / "st", 4)
     compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(80, 20, 20), eps=0.0, normalise=normalise), NumpyBackend())
-    scene = {"rect": [5, 2, 7, 6], "interp": "gaussian", "lights": [[40, 20]], "light_indices": [2], "views": [[20, 100]]}
+    scene = {
+        "rect": [5, 2, 7, 6],
+        "interp": "gaussian",
+        "lights": [[40, 20]],
+        "light_indices": [2],
+        "views": [[20, 100]],
+    }
     subset(tmp_path / "a.sbtf", scene, tmp_path / "s.sbtf")
     full, sub = Decoder(tmp_path / "a.sbtf"), Decoder(tmp_path / "s.sbtf")
     box = (5, 2, 7, 6)
-    assert np.array_equal(full.interpolated_image(40, 20, 20, 100, "gaussian", box), sub.interpolated_image(40, 20, 20, 100, "gaussian", box))
+    assert np.array_equal(
+        full.interpolated_image(40, 20, 20, 100, "gaussian", box),
+        sub.interpolated_image(40, 20, 20, 100, "gaussian", box),
+    )
     vi = int(full.meta.view.weights(20, 100, "gaussian")[0][0][0])
     assert np.array_equal(full.angular_image(2, vi, box), sub.angular_image(2, vi, box))
     sizes = Archive(tmp_path / "s.sbtf").storage(), Archive(tmp_path / "a.sbtf").storage()

@@ -1,10 +1,11 @@
 """Error figures and the PCA baseline, against direct float64 computations."""
+
 import numpy as np
 import pytest
 
+from sparsebtf.backends import NumpyBackend
 from sparsebtf.color import RGB_TO_YUV, YUV_TO_RGB
 from sparsebtf.compress import Params, compress
-from sparsebtf.backends import NumpyBackend
 from sparsebtf.decode import Decoder
 from sparsebtf.ensemble import random_orthonormal
 from sparsebtf.metrics import evaluate, pca_baseline

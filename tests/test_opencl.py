@@ -1,4 +1,5 @@
 """The OpenCL backend on a real device (PoCL's CPU device in CI) against the numpy reference."""
+
 import numpy as np
 import pytest
 
@@ -6,7 +7,6 @@ from sparsebtf.backends import NumpyBackend, get_backend
 from sparsebtf.backends.opencl import OpenCLBackend, pick_device
 from sparsebtf.ensemble import Ensemble, import_reference_bin, random_orthonormal
 from sparsebtf.errors import BackendUnavailableError
-
 
 
 @pytest.fixture(scope="module")

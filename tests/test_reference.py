@@ -1,4 +1,5 @@
 """The original implementation's released dictionaries and encoded materials (../shared)."""
+
 import json
 import subprocess
 import sys
@@ -94,7 +95,9 @@ def _coherence(img, P=10, seed=0):
     g = img.shape[0] // P
     blocks = img.reshape(g, P, g, P).transpose(0, 2, 1, 3).reshape(g * g, P, P)
     shuffled = blocks[np.random.default_rng(seed).permutation(g * g)]
-    return _border_jump(img, P) / _border_jump(shuffled.reshape(g, g, P, P).transpose(0, 2, 1, 3).reshape(g * P, g * P), P)
+    return _border_jump(img, P) / _border_jump(
+        shuffled.reshape(g, g, P, P).transpose(0, 2, 1, 3).reshape(g * P, g * P), P
+    )
 
 
 @pytest.mark.parametrize("mat", MATERIALS)
@@ -121,19 +124,56 @@ def test_released_materials_decode_coherently(reference_dir, mat, tmp_path):
 def test_import_reference_cli_writes_decodable_archive(reference_dir, tmp_path):
     r = reference_dir
     out = tmp_path / "felt05.sbtf"
-    cmd = [sys.executable, "-m", "sparsebtf.cli", "import-reference", *(str(r / f"DictEnsOrth4D{c}.bin") for c in "YUV"),
-           "--coeffs", str(r / "Coeffs_BTF_felt05_1e-05_U.bin"), f"V={r / 'Coeffs_BTF_felt05_1e-05_V.bin'}",
-           "--mean-std", str(r / "felt05_mean_std.bin"), "-o", str(out), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sparsebtf.cli",
+        "import-reference",
+        *(str(r / f"DictEnsOrth4D{c}.bin") for c in "YUV"),
+        "--coeffs",
+        str(r / "Coeffs_BTF_felt05_1e-05_U.bin"),
+        f"V={r / 'Coeffs_BTF_felt05_1e-05_V.bin'}",
+        "--mean-std",
+        str(r / "felt05_mean_std.bin"),
+        "-o",
+        str(out),
+        "--json",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     assert json.loads(done.stdout)["absent_channels"] == ["Y"]
-    info = json.loads(subprocess.run([sys.executable, "-m", "sparsebtf.cli", "info", str(out), "--json"],
-                                     capture_output=True, text=True, check=True).stdout)
+    info = json.loads(
+        subprocess.run(
+            [sys.executable, "-m", "sparsebtf.cli", "info", str(out), "--json"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
     # the seed's payload formula at tau = (0, 64, 64): every patch of U and V holds 64 coefficients
     assert info["storage"]["payload_bytes"] == 8000 * 128 + 2212896
     png = tmp_path / "v.png"
-    subprocess.run([sys.executable, "-m", "sparsebtf.cli", "decompress", str(out), "--light", "3", "--view", "5",
-                    "--channel", "V", "-o", str(png)], capture_output=True, text=True, check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sparsebtf.cli",
+            "decompress",
+            str(out),
+            "--light",
+            "3",
+            "--view",
+            "5",
+            "--channel",
+            "V",
+            "-o",
+            str(png),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     from PIL import Image
+
     assert np.asarray(Image.open(png)).std() > 10  # a real picture, not a flat one
     bad = subprocess.run(cmd[:-5] + ["-o", str(tmp_path / "x.sbtf")], capture_output=True, text=True)
     assert bad.returncode != 0 and "--mean-std" in bad.stderr and "Traceback" not in bad.stderr

@@ -5,10 +5,11 @@ so each operation's hypothesis strategy is driven directly. Its "schema-valid da
 check is left out: a job's cross-field and data-dependent rules (preset or tau, tau within the
 data point, a known upload) cannot be written in JSON Schema, and refusing them is a 422 by design.
 """
+
 import pytest
 import schemathesis
-from schemathesis.checks import positive_data_acceptance
 from hypothesis import HealthCheck, given, settings
+from schemathesis.checks import positive_data_acceptance
 
 from .service_helpers import Service
 
@@ -24,6 +25,7 @@ def test_api_conforms(api):
     ops = [r.ok() for r in api.get_all_operations()]
     assert len(ops) >= 10
     for op in ops:
+
         @settings(max_examples=20, deadline=None, suppress_health_check=list(HealthCheck), database=None)
         @given(case=op.as_strategy())
         def check(case):

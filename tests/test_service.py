@@ -1,4 +1,5 @@
 """The service through real HTTP against a real uvicorn on 127.0.0.1, with real SQLite and processes."""
+
 import hashlib
 import json
 import time
@@ -42,22 +43,39 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     from sparsebtf.decode import Decoder
 
     data = material
-    r = client.post("/v1/uploads", json={"size": len(data), "sha256": hashlib.sha256(data).hexdigest(), "filename": "m.btf"})
+    r = client.post(
+        "/v1/uploads", json={"size": len(data), "sha256": hashlib.sha256(data).hexdigest(), "filename": "m.btf"}
+    )
     assert r.status_code == 201 and r.headers["location"] == f"/v1/uploads/{r.json()['id']}"
     uid = r.json()["id"]
     third = len(data) // 3
-    r = client.patch(f"/v1/uploads/{uid}", content=data[:third], headers={"Content-Range": f"bytes 0-{third - 1}/{len(data)}"})
+    r = client.patch(
+        f"/v1/uploads/{uid}", content=data[:third], headers={"Content-Range": f"bytes 0-{third - 1}/{len(data)}"}
+    )
     assert r.status_code == 200 and r.json()["offset"] == third
     # an interrupted chunk: it announces two thirds but only part arrives
-    r = client.patch(f"/v1/uploads/{uid}", content=data[third: third + 100],
-                     headers={"Content-Range": f"bytes {third}-{2 * third - 1}/{len(data)}"})
+    r = client.patch(
+        f"/v1/uploads/{uid}",
+        content=data[third : third + 100],
+        headers={"Content-Range": f"bytes {third}-{2 * third - 1}/{len(data)}"},
+    )
     assert r.status_code == 400 and "resume at" in r.json()["detail"]
     offset = int(client.head(f"/v1/uploads/{uid}").headers["upload-offset"])
     assert offset == third + 100
     # a gap is refused and named
-    r = client.patch(f"/v1/uploads/{uid}", content=data[offset + 5:], headers={"Content-Range": f"bytes {offset + 5}-{len(data) - 1}/{len(data)}"})
-    assert r.status_code == 409 and "gap" in r.json()["detail"] and r.headers["content-type"] == "application/problem+json"
-    r = client.patch(f"/v1/uploads/{uid}", content=data[offset:], headers={"Content-Range": f"bytes {offset}-{len(data) - 1}/{len(data)}"})
+    r = client.patch(
+        f"/v1/uploads/{uid}",
+        content=data[offset + 5 :],
+        headers={"Content-Range": f"bytes {offset + 5}-{len(data) - 1}/{len(data)}"},
+    )
+    assert (
+        r.status_code == 409 and "gap" in r.json()["detail"] and r.headers["content-type"] == "application/problem+json"
+    )
+    r = client.patch(
+        f"/v1/uploads/{uid}",
+        content=data[offset:],
+        headers={"Content-Range": f"bytes {offset}-{len(data) - 1}/{len(data)}"},
+    )
     assert r.status_code == 200 and r.json()["state"] == "ready" and r.json()["format"] == "btf"
     r = client.post("/v1/jobs", json={"upload_id": uid, "tau": [60, 12, 12], "eps": 1e-6})
     assert r.status_code == 202
@@ -80,15 +98,37 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     f = OpenEXR.File(str(tmp_path / "i.exr"), separate_channels=True)
     served = np.stack([f.channels()[c].pixels for c in "RGB"], -1)
     np.testing.assert_allclose(served, local, rtol=1e-6, atol=1e-7)
-    crop = client.get(f"/v1/jobs/{jid}/images", params={"theta_l": 20, "phi_l": 45, "theta_v": 0, "phi_v": 0,
-                                                        "interp": "bilinear", "crop": "2,3,5,4", "format": "png"})
+    crop = client.get(
+        f"/v1/jobs/{jid}/images",
+        params={
+            "theta_l": 20,
+            "phi_l": 45,
+            "theta_v": 0,
+            "phi_v": 0,
+            "interp": "bilinear",
+            "crop": "2,3,5,4",
+            "format": "png",
+        },
+    )
     assert crop.status_code == 200 and crop.content[:8] == b"\x89PNG\r\n\x1a\n"
-    sub = client.post(f"/v1/jobs/{jid}/subset", json={"rect": [0, 0, 10, 10], "light_indices": [3], "view_indices": [7]})
+    sub = client.post(
+        f"/v1/jobs/{jid}/subset", json={"rect": [0, 0, 10, 10], "light_indices": [3], "view_indices": [7]}
+    )
     assert sub.status_code == 200 and len(sub.content) < len(arc.content)
     (tmp_path / "s.sbtf").write_bytes(sub.content)
     assert np.array_equal(Decoder(tmp_path / "s.sbtf").angular_image(3, 7, (0, 0, 10, 10)), local[:10, :10])
     rep = client.get(f"/v1/jobs/{jid}/report").json()
-    for key in ("mse", "psnr", "pu2_psnr", "sigma_pca", "storage", "timings", "per_image", "sparsity", "training_trace"):
+    for key in (
+        "mse",
+        "psnr",
+        "pu2_psnr",
+        "sigma_pca",
+        "storage",
+        "timings",
+        "per_image",
+        "sparsity",
+        "training_trace",
+    ):
         assert key in rep
     sp = rep["sparsity"]["Y"]
     assert sp["tau"][-1] == 60 and np.all(np.diff(sp["mse"]) <= 0)
@@ -116,13 +156,28 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     uid = client.post("/v1/uploads", json={"size": 100}).json()["id"]
     problem(client.put(f"/v1/uploads/{uid}", content=b"x" * 50), 422, "received 50 bytes, declared 100")
     uid = client.post("/v1/uploads", json={"size": 20}).json()["id"]
-    assert client.patch(f"/v1/uploads/{uid}", content=b"a" * 10, headers={"Content-Range": "bytes 0-9/20"}).status_code == 200
-    problem(client.patch(f"/v1/uploads/{uid}", content=b"b" * 5, headers={"Content-Range": "bytes 5-9/20"}), 409, "overlap")
-    problem(client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bytes 10-10/30"}), 400, "declared size")
-    problem(client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bites 10-10/20"}), 400, "Content-Range")
+    assert (
+        client.patch(f"/v1/uploads/{uid}", content=b"a" * 10, headers={"Content-Range": "bytes 0-9/20"}).status_code
+        == 200
+    )
+    problem(
+        client.patch(f"/v1/uploads/{uid}", content=b"b" * 5, headers={"Content-Range": "bytes 5-9/20"}), 409, "overlap"
+    )
+    problem(
+        client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bytes 10-10/30"}),
+        400,
+        "declared size",
+    )
+    problem(
+        client.patch(f"/v1/uploads/{uid}", content=b"b", headers={"Content-Range": "bites 10-10/20"}),
+        400,
+        "Content-Range",
+    )
     good = upload(client, material, chunk=4096)
     problem(client.post("/v1/jobs", json={"upload_id": good["id"], "preset": 17}), 422, "preset = 17: must be one of")
-    problem(client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [10**7, 1, 1]}), 422, "larger than the data point")
+    problem(
+        client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [10**7, 1, 1]}), 422, "larger than the data point"
+    )
     problem(client.post("/v1/jobs", json={"upload_id": good["id"], "eps": -1}), 422, "eps")
     bad_id = bad["instance"].rsplit("/", 1)[1]
     assert client.get(f"/v1/uploads/{bad_id}").json()["state"] == "invalid"
@@ -150,9 +205,22 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
 
 def test_train_ensemble_as_a_job_then_use_it(client, material, tmp_path):
     u = upload(client, material)
-    r = client.post("/v1/ensembles", json={"name": "learned", "train": {"upload_ids": [u["id"]], "dictionaries": 2,
-                                                                        "train_sparsity": 20, "samples": 2, "max_outer": 1, "max_inner": 1,
-                                                                        "init": "hosvd", "normalise": True}})
+    r = client.post(
+        "/v1/ensembles",
+        json={
+            "name": "learned",
+            "train": {
+                "upload_ids": [u["id"]],
+                "dictionaries": 2,
+                "train_sparsity": 20,
+                "samples": 2,
+                "max_outer": 1,
+                "max_inner": 1,
+                "init": "hosvd",
+                "normalise": True,
+            },
+        },
+    )
     assert r.status_code == 202, r.text
     t = wait_job(client, r.json()["id"])
     assert t["state"] == "succeeded", t
@@ -160,7 +228,9 @@ def test_train_ensemble_as_a_job_then_use_it(client, material, tmp_path):
     rep = client.get(f"/v1/jobs/{t['id']}/report").json()
     assert rep["training_trace"]["Y"]["trace"] and rep["info"]["Y"]["k"] == 2
     assert client.get(f"/v1/jobs/{t['id']}/archive").status_code == 404
-    j = client.post("/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned", "normalise": True}).json()
+    j = client.post(
+        "/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned", "normalise": True}
+    ).json()
     assert wait_job(client, j["id"])["state"] == "succeeded" and j["params"]["normalise"] is True
     (tmp_path / "n.sbtf").write_bytes(client.get(f"/v1/jobs/{j['id']}/archive").content)
     norm = Archive(tmp_path / "n.sbtf").normalisation()
@@ -200,8 +270,10 @@ def test_polls_answered_while_encoding(client, tmp_path):
     jid = start_encoding_job(client, tmp_path)
     lat, answers = poll_burst(client.base_url, f"/v1/jobs/{jid}")
     still = client.get(f"/v1/jobs/{jid}").json()
-    print(f"poll latency with a job encoding: median {np.median(lat) * 1e3:.1f} ms, "
-          f"p99 {np.percentile(lat, 99) * 1e3:.1f} ms")
+    print(
+        f"poll latency with a job encoding: median {np.median(lat) * 1e3:.1f} ms, "
+        f"p99 {np.percentile(lat, 99) * 1e3:.1f} ms"
+    )
     assert still["state"] == "running" and still["stage"] == "encode", "the burst must overlap the encoding"
     assert len(answers) == 50 and all(a["id"] == jid and a["state"] == "running" for a in answers)
     assert np.all(np.isfinite(lat)) and np.all(lat > 0)
@@ -234,6 +306,33 @@ def test_sigkill_and_restart_resumes_byte_identical(tmp_path):
             assert wait_job(c, jid2)["state"] == "succeeded"
             fresh = c.get(f"/v1/jobs/{jid2}/archive").content
         assert resumed == fresh
-        assert json.loads(resumed[16: 16 + int.from_bytes(resumed[8:16], "little")])["rows"] == 5
+        assert json.loads(resumed[16 : 16 + int.from_bytes(resumed[8:16], "little")])["rows"] == 5
+    finally:
+        s.stop()
+
+
+def test_backend_fallbacks_reach_metrics(tmp_path, material):
+    """A device that declines (here an allocation cap below any batch) still encodes, on numpy;
+    the job succeeds and /metrics counts the fallbacks per operation."""
+    s = Service(tmp_path / "svc", SPARSEBTF_OPENCL_MAX_ALLOC="4096").start()
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            u = upload(c, material)
+            register_ensemble(c, "fb", (10, 10, 11, 11), k=2)
+            j = c.post(
+                "/v1/jobs", json={"upload_id": u["id"], "tau": [40, 8, 8], "ensemble": "fb", "backend": "opencl"}
+            )
+            assert wait_job(c, j.json()["id"])["state"] == "succeeded"
+            text = c.get("/metrics").text
+            counts = {
+                ln.split('"')[1]: float(ln.rsplit(" ", 1)[1])
+                for ln in text.splitlines()
+                if ln.startswith("sparsebtf_backend_fallbacks_total{")
+            }
+            assert counts["encode"] == 3 * 4 and counts["project"] == 0  # 3 channels x 4 batches of one patch
+            assert c.get(f"/v1/jobs/{j.json()['id']}/report").json()["backend"] == {
+                "name": "opencl",
+                "fallback_batches": 12,
+            }
     finally:
         s.stop()

@@ -13,13 +13,16 @@ def test_sweep_writes_tables_and_picture(tmp_path):
     res = sweep(path, tmp_path / "out", [16, 32], ["numpy", "opencl"], eps=0.0, train_iterations=[1, 2], samples=1, k=2)
     rows = res["rows"]
     assert [(r["train_iterations"], r["backend"], r["preset"]) for r in rows] == [
-        (i, b, p) for i in (1, 2) for b in ("numpy", "opencl") for p in (16, 32)]
+        (i, b, p) for i in (1, 2) for b in ("numpy", "opencl") for p in (16, 32)
+    ]
     assert all(r2["train_s"] > r1["train_s"] for r1, r2 in zip(rows[:4], rows[4:]))
     rows = [r for r in rows if r["train_iterations"] == 1]
     for b in ("numpy", "opencl"):
         r16, r32 = (r for r in rows if r["backend"] == b)
         assert r32["storage_bytes"] > r16["storage_bytes"] and r32["mse"] < r16["mse"]
-        assert all(r16[k] > 0 for k in ("encode_s", "archive_s", "decode_image_s", "decode_full_s", "train_s", "ingest_s"))
+        assert all(
+            r16[k] > 0 for k in ("encode_s", "archive_s", "decode_image_s", "decode_full_s", "train_s", "ingest_s")
+        )
     # both backends encode the same coefficients, hence the same error
     assert abs(rows[0]["mse"] - rows[2]["mse"]) <= 1e-6 * rows[0]["mse"]
     assert len(list(csv.DictReader(open(tmp_path / "out" / "sweep.csv")))) == 8
@@ -27,6 +30,30 @@ def test_sweep_writes_tables_and_picture(tmp_path):
     assert (tmp_path / "out" / "sweep.png").read_bytes()[:4] == b"\x89PNG"
     curve = res["sparsity"]["numpy-32-it2"]["Y"]
     assert curve["tau"][0] == 0 and curve["tau"][-1] == 885 and curve["mse"][0] >= curve["mse"][-1]
+
+
+def test_sweep_checks_everything_first(tmp_path):
+    """Bad arguments stop a sweep before it ingests or trains anything; by default the working
+    store is removed at the end."""
+    import pytest
+
+    from sparsebtf.errors import ParameterError
+
+    src = SynthSource("fabric", 10, ring_set("l", [0, 40], [1, 4]), seed=1)
+    path = write(src, tmp_path / "f.npy")
+    for kw, words in [
+        ({"presets": "16,17"}, "preset = 17"),
+        ({"backends": "numpy,cuda"}, "backend = 'cuda'"),
+        ({"train_iterations": "1,0"}, "max_outer = 0"),
+        ({"samples": "x"}, "samples = x"),
+        ({"eps": -1.0}, "eps = -1.0"),
+    ]:
+        args = {"presets": "16", "backends": "numpy", "train_iterations": "1", "samples": 1, **kw}
+        with pytest.raises(ParameterError, match=words):
+            sweep(path, tmp_path / "bad", **args)
+        assert not (tmp_path / "bad").exists()
+    sweep(path, tmp_path / "ok", "16", "numpy", 0.0, "1", 1, k=2)
+    assert not (tmp_path / "ok" / "store").exists() and (tmp_path / "ok" / "sweep.csv").exists()
 
 
 def test_pareto_front():

@@ -88,7 +88,11 @@ def test_ensemble_files_float32_and_float16(tmp_path):
     save_ensembles(tmp_path / "h.sbens", e, "float16")
     a, h = load_ensembles(tmp_path / "a.sbens"), load_ensembles(tmp_path / "h.sbens")
     assert all(np.array_equal(x, y) for c in "YUV" for x, y in zip(a[c].factors, e[c].factors))
-    assert all(np.array_equal(x, y.astype(np.float16).astype(np.float32)) for c in "YUV" for x, y in zip(h[c].factors, e[c].factors))
+    assert all(
+        np.array_equal(x, y.astype(np.float16).astype(np.float32))
+        for c in "YUV"
+        for x, y in zip(h[c].factors, e[c].factors)
+    )
     assert (tmp_path / "h.sbens").stat().st_size < 0.7 * (tmp_path / "a.sbens").stat().st_size
 
 
@@ -108,10 +112,10 @@ def test_training_sample_normalised_per_store(tmp_path):
     raw = sample_points(stores, 8, 0)
     for si in range(2):
         for ci, c in enumerate("YUV"):
-            x = pts[c][4 * si: 4 * si + 4].astype(np.float64)  # the pool is ordered store by store
+            x = pts[c][4 * si : 4 * si + 4].astype(np.float64)  # the pool is ordered store by store
             np.testing.assert_allclose(x.mean(axis=(0, 1, 2)), 0, atol=1e-5)
             np.testing.assert_allclose(x.std(axis=(0, 1, 2)), 1, rtol=1e-4)
-            np.testing.assert_allclose(raw[c][4 * si: 4 * si + 4].mean(axis=(0, 1, 2)), norms[si][0, ci], rtol=1e-5)
+            np.testing.assert_allclose(raw[c][4 * si : 4 * si + 4].mean(axis=(0, 1, 2)), norms[si][0, ci], rtol=1e-5)
     assert abs(norms[0][1, 0].mean() / norms[1][1, 0].mean() - 1) > 0.5  # the two stores' scales differ
     with pytest.raises(ParameterError, match="1 normalisations for 2 stores"):
         sample_points(stores, 8, 0, norms[:1])

@@ -15,6 +15,7 @@ Building btf-extractor 1.7.0 (its sdist wants poetry): unpack the sdist, then in
 ``pip install "cython<3" "numpy<2" setuptools "imageio<3" simplejpeg "nptyping<2"`` run
 ``python setup.py build_ext --inplace`` in the unpacked folder; BUILD is that folder.
 """
+
 from __future__ import annotations
 
 import sys
@@ -25,7 +26,8 @@ import numpy as np
 
 def write(d: Path) -> None:
     from sparsebtf.directions import ring_set
-    from sparsebtf.formats import open_source, write as write_any
+    from sparsebtf.formats import open_source
+    from sparsebtf.formats import write as write_any
     from sparsebtf.synth import SynthSource
 
     ds = ring_set("check", [0, 30, 60], [1, 5, 7])  # btflib needs as many views as lights
@@ -50,8 +52,10 @@ def read(d: Path, build: Path) -> int:
             theirs = btf._angleindex_to_image_unsafe(l, v)[..., ::-1]  # BGR -> RGB
             worst = max(worst, float(np.abs(theirs[::-1] - exp[l, v]).max()))
             unflipped = max(unflipped, float(np.abs(theirs - exp[l, v]).max()))
-    print(f"max |difference| over {L * V} angular images of {exp.shape[2]} x {exp.shape[3]} texels: "
-          f"{worst:.3g} with btf-extractor's rows flipped, {unflipped:.3g} without")
+    print(
+        f"max |difference| over {L * V} angular images of {exp.shape[2]} x {exp.shape[3]} texels: "
+        f"{worst:.3g} with btf-extractor's rows flipped, {unflipped:.3g} without"
+    )
     return 0 if worst <= 1e-6 else 1
 
 

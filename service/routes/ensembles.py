@@ -34,9 +34,16 @@ def _name(data: dict) -> str:
         raise ParameterError(f"name = {name!r}: expected {NAME_RULE}") from None
 
 
-@router.post("", status_code=201, response_model=EnsembleOut | JobOut, openapi_extra=body(ENSEMBLE_BODY),
-             responses={201: {"model": EnsembleOut, "description": "ensemble registered"},
-                        202: {"model": JobOut, "description": "training job queued"}})
+@router.post(
+    "",
+    status_code=201,
+    response_model=EnsembleOut | JobOut,
+    openapi_extra=body(ENSEMBLE_BODY),
+    responses={
+        201: {"model": EnsembleOut, "description": "ensemble registered"},
+        202: {"model": JobOut, "description": "training job queued"},
+    },
+)
 def create(data: JSONBody, response: Response, db: DB, layout: Paths):
     """``{"name", "upload_id"}`` registers an uploaded ensemble (201); ``{"name", "train": {...}}``
     queues a training job (202 and its Location)."""
@@ -44,15 +51,20 @@ def create(data: JSONBody, response: Response, db: DB, layout: Paths):
         raise ParameterError(f"an ensemble request is a JSON object, not {type(data).__name__}")
     extra = sorted(set(data) - {"name", "upload_id", "train"})
     if extra or ("train" in data) == ("upload_id" in data):
-        raise ParameterError("give {\"name\", \"upload_id\"} to register an uploaded ensemble, or {\"name\", \"train\"} "
-                             "to train one" + (f" (unknown field {extra[0]!r})" if extra else ""))
+        raise ParameterError(
+            'give {"name", "upload_id"} to register an uploaded ensemble, or {"name", "train"} '
+            "to train one" + (f" (unknown field {extra[0]!r})" if extra else "")
+        )
     name = _name(data)
     if "train" in data:
         return _train(name, data["train"], response, db)
     u = row(db.upload, "upload", str(data["upload_id"]))
     if u["state"] != "ready" or u["format"] != "ensemble":
-        raise Problem(409, "Upload not an ensemble",
-                      f"upload {u['id']} is {u['state']} ({u['format']}); upload a .sbens with kind 'ensemble'")
+        raise Problem(
+            409,
+            "Upload not an ensemble",
+            f"upload {u['id']} is {u['state']} ({u['format']}); upload a .sbens with kind 'ensemble'",
+        )
     shutil.copyfile(layout.upload_data(u["id"]), layout.ensemble(name))
     db.add_ensemble(name, str(layout.ensemble(name)), json.loads(u["meta"]))
     response.headers["Location"] = f"/v1/ensembles/{name}"

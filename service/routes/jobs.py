@@ -34,8 +34,11 @@ def ready_btf(db: JobStore, uid: object) -> dict:
         raise ParameterError(f"upload_id = {uid!r}: expected an upload id")
     u = row(db.upload, "upload", uid)
     if u["state"] != "ready" or u["format"] == "ensemble":
-        raise Problem(409, "Upload not usable",
-                      f"upload {uid} is {u['state']} ({u['format'] or 'no format'}); a job needs a complete, valid BTF")
+        raise Problem(
+            409,
+            "Upload not usable",
+            f"upload {uid} is {u['state']} ({u['format'] or 'no format'}); a job needs a complete, valid BTF",
+        )
     return u
 
 
@@ -112,11 +115,15 @@ def result(db: JobStore, layout: Layout, jid: str, name: str) -> Path:
         raise Problem(409, "Job not finished", f"job {jid} is {j['state']}; results exist once it has succeeded")
     path = layout.result(jid, name)
     if not path.exists():
-        raise Problem(404, "No such result", f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}")
+        raise Problem(
+            404, "No such result", f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}"
+        )
     return path
 
 
-@router.get("/{jid}/archive", responses={206: {"description": "the requested byte range"}, 304: {"description": "not modified"}})
+@router.get(
+    "/{jid}/archive", responses={206: {"description": "the requested byte range"}, 304: {"description": "not modified"}}
+)
 def archive(jid: str, request: Request, db: DB, layout: Paths) -> Response:
     """The .sbtf: Range requests (206), ETag and If-None-Match (304)."""
     path = result(db, layout, jid, "archive.sbtf")
@@ -151,12 +158,20 @@ async def subset_archive(jid: str, scene: JSONBody, db: DB, layout: Paths) -> Re
 
 
 @router.get("/{jid}/images")
-async def images(jid: str, db: DB, layout: Paths, light: int | None = Query(None, ge=0, lt=2**31),
-                 view: int | None = Query(None, ge=0, lt=2**31), theta_l: float | None = None, phi_l: float | None = None,
-                 theta_v: float | None = None, phi_v: float | None = None,
-                 interp: str = Query("gaussian", description="nearest, bilinear or gaussian"),
-                 crop: str | None = Query(None, description="x,y,w,h", max_length=64),
-                 format: Literal["exr", "png"] = "exr") -> Response:
+async def images(
+    jid: str,
+    db: DB,
+    layout: Paths,
+    light: int | None = Query(None, ge=0, lt=2**31),
+    view: int | None = Query(None, ge=0, lt=2**31),
+    theta_l: float | None = None,
+    phi_l: float | None = None,
+    theta_v: float | None = None,
+    phi_v: float | None = None,
+    interp: str = Query("gaussian", description="nearest, bilinear or gaussian"),
+    crop: str | None = Query(None, description="x,y,w,h", max_length=64),
+    format: Literal["exr", "png"] = "exr",
+) -> Response:
     """One angular image (sampled, or interpolated at any direction); directions, interpolation
     and crop are checked by the library, as for ``sparsebtf decompress``."""
     from sparsebtf.decode import parse_crop
@@ -168,7 +183,9 @@ async def images(jid: str, db: DB, layout: Paths, light: int | None = Query(None
     elif None not in (theta_l, phi_l, theta_v, phi_v):
         args = ("dirs", theta_l, phi_l, theta_v, phi_v)
     else:
-        raise Problem(400, "Missing direction", "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees")
+        raise Problem(
+            400, "Missing direction", "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees"
+        )
     data = await run_in_threadpool(_render, path, args, interp, box, format)
     return Response(data, media_type="image/x-exr" if format == "exr" else "image/png")
 
@@ -186,7 +203,11 @@ def _render(path: Path, args: tuple, interp: str, crop, fmt: str) -> bytes:
     from sparsebtf.formats.images import write_exr, write_png
 
     dec = _decoder(str(path), path.stat().st_mtime_ns)
-    img = dec.angular_image(args[1], args[2], crop) if args[0] == "sample" else dec.interpolated_image(*args[1:], interp, crop)
+    img = (
+        dec.angular_image(args[1], args[2], crop)
+        if args[0] == "sample"
+        else dec.interpolated_image(*args[1:], interp, crop)
+    )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"img.{fmt}"
         (write_exr if fmt == "exr" else write_png)(out, img)

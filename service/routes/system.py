@@ -23,8 +23,11 @@ def healthz(request: Request) -> dict:
 def metrics(db: DB, layout: Paths) -> str:
     """Prometheus text: queue depth, jobs per state, encode rate, backend fallbacks per operation."""
     counts = db.counts()
-    lines = ["# TYPE sparsebtf_queue_depth gauge", f"sparsebtf_queue_depth {counts.get('queued', 0)}",
-             "# TYPE sparsebtf_jobs gauge"]
+    lines = [
+        "# TYPE sparsebtf_queue_depth gauge",
+        f"sparsebtf_queue_depth {counts.get('queued', 0)}",
+        "# TYPE sparsebtf_jobs gauge",
+    ]
     for state in ("queued", "running", "succeeded", "failed", "cancelled"):
         lines.append(f'sparsebtf_jobs{{state="{state}"}} {counts.get(state, 0)}')
     rates, fallbacks = [], {}
@@ -37,9 +40,11 @@ def metrics(db: DB, layout: Paths) -> str:
             info = json.loads(rep.read_text())
             if "storage" in info:
                 rates.append(info["storage"]["total_bytes"] / t["encode"])
-    lines += ["# TYPE sparsebtf_encode_archive_bytes_per_second gauge",
-              f"sparsebtf_encode_archive_bytes_per_second {sum(rates) / len(rates) if rates else 0}",
-              "# TYPE sparsebtf_backend_fallbacks_total counter"]
+    lines += [
+        "# TYPE sparsebtf_encode_archive_bytes_per_second gauge",
+        f"sparsebtf_encode_archive_bytes_per_second {sum(rates) / len(rates) if rates else 0}",
+        "# TYPE sparsebtf_backend_fallbacks_total counter",
+    ]
     for op in ("project", "select", "encode", "reconstruct", "angular"):
         lines.append(f'sparsebtf_backend_fallbacks_total{{operation="{op}"}} {fallbacks.get(op, 0)}')
     return "\n".join(lines) + "\n"

@@ -27,10 +27,15 @@ def create(response: Response, data: JSONBody, settings: SettingsDep, db: DB, la
     try:
         spec = UploadIn.model_validate(data or {})
     except ValidationError as err:
-        raise Problem(422, "Invalid parameter", "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}"
-                                                          for e in err.errors())) from None
+        raise Problem(
+            422,
+            "Invalid parameter",
+            "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}" for e in err.errors()),
+        ) from None
     if spec.size is not None and spec.size > settings.max_upload_bytes:
-        raise Problem(413, "Upload too large", f"declared size {spec.size} exceeds the limit of {settings.max_upload_bytes} bytes")
+        raise Problem(
+            413, "Upload too large", f"declared size {spec.size} exceeds the limit of {settings.max_upload_bytes} bytes"
+        )
     u = db.new_upload(spec.filename, spec.size, spec.sha256.lower() if spec.sha256 else None)
     layout.upload_dir(u["id"]).mkdir(parents=True)
     layout.upload_data(u["id"]).touch()
@@ -39,8 +44,9 @@ def create(response: Response, data: JSONBody, settings: SettingsDep, db: DB, la
     return upload_out(u)
 
 
-async def receive(request: Request, settings: Settings, layout: Layout, db: JobStore, u: dict, start: int,
-                  limit: int | None) -> int:
+async def receive(
+    request: Request, settings: Settings, layout: Layout, db: JobStore, u: dict, start: int, limit: int | None
+) -> int:
     """Append the request body at ``start``; returns the new offset (what arrived is kept)."""
     got = start
     with open(layout.upload_data(u["id"]), "r+b") as f:
@@ -49,9 +55,13 @@ async def receive(request: Request, settings: Settings, layout: Layout, db: JobS
         try:
             async for chunk in request.stream():
                 if got + len(chunk) > settings.max_upload_bytes:
-                    raise Problem(413, "Upload too large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes")
+                    raise Problem(
+                        413, "Upload too large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes"
+                    )
                 if limit is not None and got + len(chunk) > limit:
-                    raise Problem(400, "Chunk larger than its range", f"more bytes than Content-Range announced (ends at {limit})")
+                    raise Problem(
+                        400, "Chunk larger than its range", f"more bytes than Content-Range announced (ends at {limit})"
+                    )
                 f.write(chunk)
                 got += len(chunk)
         finally:
@@ -84,8 +94,11 @@ def _parse_range(header: str, u: dict, settings: Settings) -> tuple[int, int, in
         raise Problem(400, "Bad Content-Range", f"range {start}-{end} is empty or past the total {total}")
     if start != u["received"]:
         kind = "a gap" if start > u["received"] else "an overlap"
-        raise Problem(409, "Content-Range mismatch",
-                      f"chunk starts at {start} but the upload holds {u['received']} bytes ({kind}); HEAD gives the offset")
+        raise Problem(
+            409,
+            "Content-Range mismatch",
+            f"chunk starts at {start} but the upload holds {u['received']} bytes ({kind}); HEAD gives the offset",
+        )
     if total is not None and u["size"] is not None and total != u["size"]:
         raise Problem(400, "Size mismatch", f"Content-Range total {total} differs from the declared size {u['size']}")
     if total is not None and total > settings.max_upload_bytes:

@@ -21,8 +21,21 @@ from ..errors import BackendUnavailableError, DeviceMemoryError, ParameterError
 from .base import Backend, Declined, Encoded, Mixes, PatchCoefficients, Selection, choose_dictionary
 from .numpy_backend import NumpyBackend
 
-__all__ = ["Backend", "BackendFallbackWarning", "Declined", "Dispatch", "Encoded", "Mixes", "NAMES",
-           "PatchCoefficients", "Selection", "choose_dictionary", "dispatch", "get_backend", "NumpyBackend"]
+__all__ = [
+    "Backend",
+    "BackendFallbackWarning",
+    "Declined",
+    "Dispatch",
+    "Encoded",
+    "Mixes",
+    "NAMES",
+    "PatchCoefficients",
+    "Selection",
+    "choose_dictionary",
+    "dispatch",
+    "get_backend",
+    "NumpyBackend",
+]
 NAMES = ("numpy", "opencl", "auto")
 
 
@@ -54,8 +67,9 @@ class Dispatch:
             self.fallbacks[op] += 1
             if (op, str(err)) not in self._warned:
                 self._warned.add((op, str(err)))
-                warnings.warn(f"{self.name} backend declined {op} ({err}); numpy ran it", BackendFallbackWarning,
-                              stacklevel=3)
+                warnings.warn(
+                    f"{self.name} backend declined {op} ({err}); numpy ran it", BackendFallbackWarning, stacklevel=3
+                )
             return getattr(self.reference, op)(*args)
 
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
@@ -67,8 +81,9 @@ class Dispatch:
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         return self._call("encode", x, ens, tau, eps)
 
-    def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray, values: np.ndarray,
-                    ens: Ensemble) -> np.ndarray:
+    def reconstruct(
+        self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray, values: np.ndarray, ens: Ensemble
+    ) -> np.ndarray:
         return self._call("reconstruct", dictionary, counts, locations, values, ens)
 
     def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:

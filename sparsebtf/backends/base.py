@@ -3,6 +3,7 @@
 numpy (:mod:`.numpy_backend`) is complete and defines the results; OpenCL is the fast path and may
 decline a case by raising :class:`Declined`, in which case the caller runs numpy and says so.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -39,7 +40,7 @@ class Encoded:
     curve: np.ndarray
 
     @classmethod
-    def concat(cls, parts: list["Encoded"]) -> "Encoded":
+    def concat(cls, parts: list[Encoded]) -> Encoded:
         """The result of consecutive sub-batches as one batch."""
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
 
@@ -63,21 +64,32 @@ class Selection:
     values: np.ndarray
 
     @classmethod
-    def empty(cls, b: int, k: int, tau: int) -> "Selection":
-        return cls(np.zeros((b, k), np.int64), np.zeros((b, k)), np.zeros((b, k, tau + 1)),
-                   np.zeros((b, k, tau), np.int64), np.zeros((b, k, tau), np.float32))
+    def empty(cls, b: int, k: int, tau: int) -> Selection:
+        return cls(
+            np.zeros((b, k), np.int64),
+            np.zeros((b, k)),
+            np.zeros((b, k, tau + 1)),
+            np.zeros((b, k, tau), np.int64),
+            np.zeros((b, k, tau), np.float32),
+        )
 
-    def encoded(self) -> "Encoded":
+    def encoded(self) -> Encoded:
         """The membership rule applied: per point the chosen dictionary's coefficients, compacted."""
         b, _, tau = self.locations.shape
         choice = choose_dictionary(self.counts, self.tails, tau)
         rows = np.arange(b)
         chosen = self.counts[rows, choice]
         keep = np.arange(tau)[None, :] < chosen[:, None]
-        return Encoded(dictionary=choice, counts=chosen, tail=self.tails[rows, choice],
-                       locations=self.locations[rows, choice][keep].astype(np.int64),
-                       values=self.values[rows, choice][keep].astype(np.float32),
-                       all_counts=self.counts, all_tails=self.tails, curve=self.curves[rows, choice])
+        return Encoded(
+            dictionary=choice,
+            counts=chosen,
+            tail=self.tails[rows, choice],
+            locations=self.locations[rows, choice][keep].astype(np.int64),
+            values=self.values[rows, choice][keep].astype(np.float32),
+            all_counts=self.counts,
+            all_tails=self.tails,
+            curve=self.curves[rows, choice],
+        )
 
 
 @dataclass(eq=False)
@@ -121,8 +133,9 @@ class Backend(Protocol):
         """Algorithm 2 for a batch: project, select, choose, compact (``select(project(x)).encoded()``)."""
         ...
 
-    def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
-                    values: np.ndarray, ens: Ensemble) -> np.ndarray:
+    def reconstruct(
+        self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray, values: np.ndarray, ens: Ensemble
+    ) -> np.ndarray:
         """Dense data points (B, n1..n4) from sparse coefficients (the inverse mode products)."""
         ...
 

@@ -1,4 +1,5 @@
 """The numpy reference backend: mode products as large BLAS products, exact thresholding."""
+
 from __future__ import annotations
 
 import weakref
@@ -9,8 +10,13 @@ from ..ensemble import Ensemble
 from .base import Encoded, Mixes, PatchCoefficients, Selection
 
 
-def mode_products(x: np.ndarray, mats: tuple[np.ndarray, ...], transpose: bool,
-                  out: np.ndarray | None = None, work: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+def mode_products(
+    x: np.ndarray,
+    mats: tuple[np.ndarray, ...],
+    transpose: bool,
+    out: np.ndarray | None = None,
+    work: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
     """x (B, n1, n2, n3, n4) times the four matrices (transposed for projection) along modes 1..4.
 
     Each mode is one large GEMM per data point that contracts the last axis of the current
@@ -36,13 +42,14 @@ def _rotations(src: np.ndarray, steps: tuple[np.ndarray, ...], dsts: tuple[np.nd
         src = dst
 
 
-def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
-              index: np.ndarray | None = None) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray]:
+def threshold(
+    s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0, index: np.ndarray | None = None
+) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray]:
     """Smallest count c <= tau whose discarded energy is <= eps_sum, for one coefficient tensor.
 
-    Returns (count, discarded energy, the tau candidate locations and their float32 values in
-    descending magnitude, lower index first among equals, and the discarded energy for every count
-    0..tau - the error-vs-sparsity curve, free once the candidates are sorted). The discarded energy is always a direct
+    Returns (count, discarded energy, the (at most) tau non-zero candidate locations and their
+    float32 values in descending magnitude, lower index first among equals, and the discarded
+    energy for every count 0..tau - the error-vs-sparsity curve, free once the candidates are sorted). The discarded energy is always a direct
     float64 sum of the discarded squares, never total minus kept. A fast backend passes only the
     candidates it kept, with ``rest`` the energy of those it left out and ``index`` their locations.
     """
@@ -50,7 +57,7 @@ def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
     mag = np.abs(flat)  # exact in float32: ordering and ties use it, sums use float64 squares
     n = flat.size
     total = rest + float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
-    if total <= eps_sum or tau == 0:
+    if tau == 0:
         return 0, total, np.empty(0, np.int64), np.empty(0, np.float32), np.full(1, total)
     if tau >= n:
         cand = np.arange(n)
@@ -62,12 +69,15 @@ def threshold(s: np.ndarray, tau: int, eps_sum: float, rest: float = 0.0,
         dropped = flat.astype(np.float64)
         dropped[cand] = 0.0
         rest += float(np.dot(dropped, dropped))
+    cand = cand[mag[cand] > 0]  # exact zeros are never candidates (as on the device)
     where = np.arange(n) if index is None else np.asarray(index, dtype=np.int64)
     order = np.lexsort((where[cand], -mag[cand]))
     cand = cand[order]
     csq = flat[cand].astype(np.float64) ** 2
     # tails[c] = rest + sum(csq[c:]) for c = 0..tau: a suffix sum of the discarded part only.
     tails = rest + np.concatenate([np.cumsum(csq[::-1])[::-1], [0.0]])
+    if total <= eps_sum:  # the whole tensor is within eps: nothing kept, the candidates still ranked
+        return 0, total, where[cand], flat[cand], np.full(cand.size + 1, total)
     ok = np.flatnonzero(tails <= eps_sum)
     count = int(ok[0]) if ok.size else cand.size
     return count, float(tails[count]), where[cand], flat[cand], tails
@@ -79,7 +89,7 @@ def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
     out = np.empty((len(curves), tau + 1))
     for i, c in enumerate(curves):
         out[i, : c.size] = c
-        out[i, c.size:] = c[-1]
+        out[i, c.size :] = c[-1]
     return out
 
 
@@ -87,7 +97,7 @@ class NumpyBackend:
     name = "numpy"
 
     def __init__(self) -> None:
-        self._flat: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
+        self._flat: weakref.WeakKeyDictionary[PatchCoefficients, tuple] = weakref.WeakKeyDictionary()
         self._s: np.ndarray | None = None  # projection buffer, reused across calls
 
     def project(self, x: np.ndarray, ens: Ensemble) -> np.ndarray:
@@ -100,7 +110,7 @@ class NumpyBackend:
         if self._s is None or self._s.size < (k * b + 2) * m:
             self._s = np.empty((k * b + 2) * m, np.float32)
         out = self._s[: k * b * m].reshape((b, k) + x.shape[1:])
-        w1, w2 = self._s[k * b * m: (k * b + 1) * m], self._s[(k * b + 1) * m: (k * b + 2) * m]
+        w1, w2 = self._s[k * b * m : (k * b + 1) * m], self._s[(k * b + 1) * m : (k * b + 2) * m]
         u4t = ens.factors[3].transpose(0, 2, 1).reshape(k * n4, n4).astype(np.float32)
         for i in range(b):
             np.matmul(u4t, x[i].reshape(-1, n4).T, out=out[i].reshape(k * n4, -1))
@@ -123,8 +133,9 @@ class NumpyBackend:
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         return self.select(self.project(x, ens), tau, eps).encoded()
 
-    def reconstruct(self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray,
-                    values: np.ndarray, ens: Ensemble) -> np.ndarray:
+    def reconstruct(
+        self, dictionary: np.ndarray, counts: np.ndarray, locations: np.ndarray, values: np.ndarray, ens: Ensemble
+    ) -> np.ndarray:
         b = len(counts)
         dims = ens.dims
         n = int(np.prod(dims))
@@ -153,6 +164,10 @@ class NumpyBackend:
         for d in range(len(mixes.light)):
             a = sum(np.float32(w) * f3[base3 + int(i) * n3] for i, w in zip(mixes.light[d], mixes.light_w[d]) if w)
             b = sum(np.float32(w) * f4[base4 + int(j) * n4] for j, w in zip(mixes.view[d], mixes.view_w[d]) if w)
-            core = np.bincount(cell, weights=pc.values * a * b, minlength=n * p1 * p2).reshape(n, p1, p2).astype(np.float32)
+            core = (
+                np.bincount(cell, weights=pc.values * a * b, minlength=n * p1 * p2)
+                .reshape(n, p1, p2)
+                .astype(np.float32)
+            )
             out[d] = np.einsum("nia,nab,njb->nij", u1[pc.dictionary], core, u2[pc.dictionary], optimize=True)
         return out

@@ -30,6 +30,7 @@ Device: ``SPARSEBTF_OPENCL_DEVICE`` (``platform:device`` indices or a name subst
 GPU if present, else the first device. A batch too large for the device is declined (numpy runs it).
 Compiled programs are cached on disk by pyopencl (and PoCL), keyed by source and options.
 """
+
 from __future__ import annotations
 
 import functools
@@ -56,10 +57,14 @@ LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
-MEMORY_CODES = (cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE, cl.status_code.OUT_OF_RESOURCES, cl.status_code.OUT_OF_HOST_MEMORY)
+MEMORY_CODES = (
+    cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE,
+    cl.status_code.OUT_OF_RESOURCES,
+    cl.status_code.OUT_OF_HOST_MEMORY,
+)
 
 
-def pick_device(spec: str = "") -> "cl.Device":
+def pick_device(spec: str = "") -> cl.Device:
     """The device named by ``spec`` (``platform:device`` or a name substring), else a GPU, else the first."""
     try:
         platforms = cl.get_platforms()
@@ -87,17 +92,18 @@ class OpenCLConfig:
     """The OpenCL backend's settings, read once from ``SPARSEBTF_OPENCL_*`` (:meth:`from_env`).
     ``None`` means the device's default (CPU and GPU defaults differ); README: Configuration."""
 
-    device: str = ""                # platform:device indices or a name substring
-    tile: str | None = None         # register tile ROWSxCOLS (6x16 on CPUs, 4x16 on GPUs)
-    gemm: str | None = None         # "register" (CPU default) or "local" (GPU default)
+    device: str = ""  # platform:device indices or a name substring
+    tile: str | None = None  # register tile ROWSxCOLS (6x16 on CPUs, 4x16 on GPUs)
+    gemm: str | None = None  # "register" (CPU default) or "local" (GPU default)
     pass_points: int | None = None  # points per encode pass, 0 = no limit (CPU default; GPUs 2)
-    memory: int | None = None       # device bytes one encode pass may use (half the device's)
-    row_tiles: int | None = None    # row tiles per work-item, 0 = all (CPU default; GPUs 1)
-    pitch_pad: int = 16             # floats added to each intermediate row (see OpenCLBackend)
-    options: tuple[str, ...] = ()   # extra build options
+    memory: int | None = None  # device bytes one encode pass may use (half the device's)
+    max_alloc: int | None = None  # largest single buffer (the device's limit); a call needing more is declined
+    row_tiles: int | None = None  # row tiles per work-item, 0 = all (CPU default; GPUs 1)
+    pitch_pad: int = 16  # floats added to each intermediate row (see OpenCLBackend)
+    options: tuple[str, ...] = ()  # extra build options
 
     @classmethod
-    def from_env(cls, env: Mapping[str, str] | None = None) -> "OpenCLConfig":
+    def from_env(cls, env: Mapping[str, str] | None = None) -> OpenCLConfig:
         """The settings in ``env`` (default ``os.environ``); a malformed number is a clear error.
 
         >>> OpenCLConfig.from_env({"SPARSEBTF_OPENCL_GEMM": "local", "SPARSEBTF_OPENCL_PASS_POINTS": "2"}).pass_points
@@ -115,10 +121,17 @@ class OpenCLConfig:
                 raise BackendUnavailableError(f"SPARSEBTF_OPENCL_{key}={raw!r}: expected an integer") from err
 
         pad = num("PITCH_PAD")
-        return cls(device=env.get("SPARSEBTF_OPENCL_DEVICE", ""), tile=env.get("SPARSEBTF_OPENCL_TILE") or None,
-                   gemm=env.get("SPARSEBTF_OPENCL_GEMM") or None, pass_points=num("PASS_POINTS"), memory=num("MEMORY"),
-                   row_tiles=num("ROW_TILES"), pitch_pad=16 if pad is None else pad,
-                   options=tuple(env.get("SPARSEBTF_OPENCL_OPTIONS", "").split()))
+        return cls(
+            device=env.get("SPARSEBTF_OPENCL_DEVICE", ""),
+            tile=env.get("SPARSEBTF_OPENCL_TILE") or None,
+            gemm=env.get("SPARSEBTF_OPENCL_GEMM") or None,
+            pass_points=num("PASS_POINTS"),
+            memory=num("MEMORY"),
+            max_alloc=num("MAX_ALLOC"),
+            row_tiles=num("ROW_TILES"),
+            pitch_pad=16 if pad is None else pad,
+            options=tuple(env.get("SPARSEBTF_OPENCL_OPTIONS", "").split()),
+        )
 
 
 def device_errors(fn: Callable) -> Callable:
@@ -130,7 +143,9 @@ def device_errors(fn: Callable) -> Callable:
             return fn(*args, **kwargs)
         except cl.Error as err:
             if isinstance(err, cl.MemoryError) or getattr(err, "code", None) in MEMORY_CODES:
-                raise DeviceMemoryError(f"OpenCL device out of memory in {getattr(err, 'routine', '?')} ({err})") from err
+                raise DeviceMemoryError(
+                    f"OpenCL device out of memory in {getattr(err, 'routine', '?')} ({err})"
+                ) from err
             raise
 
     return wrapped
@@ -139,7 +154,7 @@ def device_errors(fn: Callable) -> Callable:
 class OpenCLBackend:
     name = "opencl"
 
-    def __init__(self, device: "cl.Device | None" = None, config: OpenCLConfig | None = None):
+    def __init__(self, device: cl.Device | None = None, config: OpenCLConfig | None = None):
         config = config or OpenCLConfig.from_env()
         self.config = config
         self.device = device or pick_device(config.device)
@@ -148,11 +163,11 @@ class OpenCLBackend:
         self.transfer_queue = cl.CommandQueue(self.ctx)  # uploads, overlapping the kernels of `queue`
         self.fp64 = "cl_khr_fp64" in self.device.extensions
         self.cpu = bool(self.device.type & cl.device_type.CPU)
-        self._programs: dict[tuple[int, int], "cl.Program"] = {}
-        self._kernels: dict[tuple, "cl.Kernel"] = {}
-        self._bufs: dict[str, tuple[int, "cl.Buffer"]] = {}
+        self._programs: dict[tuple[int, int], cl.Program] = {}
+        self._kernels: dict[tuple, cl.Kernel] = {}
+        self._bufs: dict[str, tuple[int, cl.Buffer]] = {}
         # decode inputs kept on the device while their host objects live (one upload per patch set)
-        self._coeff_bufs: "weakref.WeakKeyDictionary[PatchCoefficients, tuple]" = weakref.WeakKeyDictionary()
+        self._coeff_bufs: weakref.WeakKeyDictionary[PatchCoefficients, tuple] = weakref.WeakKeyDictionary()
         self._ens_bufs: dict[tuple, tuple] = {}  # (id(ensemble), tag) -> (ensemble, device copies)
         self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
         self._staging: list = [None, None]  # per input slot: (point shape, padded host buffer)
@@ -179,6 +194,7 @@ class OpenCLBackend:
         self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
         self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
         self.memory_budget = config.memory if config.memory is not None else self.device.global_mem_size // 2
+        self.max_alloc = min(config.max_alloc or self.device.max_mem_alloc_size, self.device.max_mem_alloc_size)
         # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
         self.row_tiles = config.row_tiles if config.row_tiles is not None else (0 if self.cpu else 1)
         # Rows of the mode-3 operand are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
@@ -187,43 +203,77 @@ class OpenCLBackend:
         self.pitch_pad = config.pitch_pad
 
     # -- plumbing -------------------------------------------------------------------------------
-    def _kernel(self, name: str, p1: int, p2: int) -> "cl.Kernel":
+    def _kernel(self, name: str, p1: int, p2: int) -> cl.Kernel:
         key = (name, p1, p2)
         if key not in self._kernels:
             if (p1, p2) not in self._programs:
                 src = "\n".join(resources.files("kernels").joinpath(f).read_text() for f in KERNEL_FILES)
                 ab = max(d for d in (5, 4, 3, 2, 1) if p1 % d == 0 and p2 % d == 0)  # spatial register block
-                opts = [f"-DP1={p1}", f"-DP2={p2}", f"-DAB={ab}", f"-DNB={NB}", f"-DTM={self.tile_rows}",
-                        f"-DTN={self.tile_vecs}", f"-DTS={LOCAL_TILE}"] + list(self.config.options) + (["-DUSE_DOUBLE"] if self.fp64 else [])
-                self._programs[p1, p2] = cl.Program(self.ctx, src).build(options=opts)  # pyopencl caches binaries on disk
+                opts = (
+                    [
+                        f"-DP1={p1}",
+                        f"-DP2={p2}",
+                        f"-DAB={ab}",
+                        f"-DNB={NB}",
+                        f"-DTM={self.tile_rows}",
+                        f"-DTN={self.tile_vecs}",
+                        f"-DTS={LOCAL_TILE}",
+                    ]
+                    + list(self.config.options)
+                    + (["-DUSE_DOUBLE"] if self.fp64 else [])
+                )
+                self._programs[p1, p2] = cl.Program(self.ctx, src).build(
+                    options=opts
+                )  # pyopencl caches binaries on disk
             self._kernels[key] = cl.Kernel(self._programs[p1, p2], name)
         return self._kernels[key]
 
-    def _buf(self, name: str, nbytes: int) -> "cl.Buffer":
+    def _buf(self, name: str, nbytes: int) -> cl.Buffer:
         """A device buffer reused across batches, grown when needed."""
         have = self._bufs.get(name)
         if have is None or have[0] < nbytes:
-            if nbytes > self.device.max_mem_alloc_size:
-                raise Declined(f"buffer {name} of {nbytes} bytes exceeds the device's allocation limit")
+            if nbytes > self.max_alloc:
+                raise Declined(
+                    f"buffer {name} of {nbytes} bytes exceeds the allocation limit of {self.max_alloc} bytes"
+                )
             self._bufs[name] = (nbytes, cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, max(nbytes, 4)))
         return self._bufs[name][1]
 
     def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
-        args = (a, b, c, *(i64(o) for o in offs), i32(m), i32(n), i32(k), i32(lda), i32(ldb), i32(ldc), i32(inner),
-                *(i64(v) for v in (*sa, *sb, *sc)))
+        args = (
+            a,
+            b,
+            c,
+            *(i64(o) for o in offs),
+            i32(m),
+            i32(n),
+            i32(k),
+            i32(lda),
+            i32(ldb),
+            i32(ldc),
+            i32(inner),
+            *(i64(v) for v in (*sa, *sb, *sc)),
+        )
         if self.gemm_variant == "local":
             ts = LOCAL_TILE
-            self._kernel("gemm_local", *p)(self.queue, (-(-n // ts) * ts, -(-m // ts) * ts, batch), (ts, ts, 1), *args, i32(0))
+            self._kernel("gemm_local", *p)(
+                self.queue, (-(-n // ts) * ts, -(-m // ts) * ts, batch), (ts, ts, 1), *args, i32(0)
+            )
             return
         tiles = -(-m // self.tile_rows)
         mt = min(tiles, self.row_tiles) if self.row_tiles > 0 else tiles
         if n % (16 * self.tile_vecs):
             raise Declined(f"{n} columns are not a multiple of the {16 * self.tile_vecs}-column tile")
-        self._kernel("gemm", *p)(self.queue, (-(-tiles // mt), n // (16 * self.tile_vecs), batch),
-                                 (1, 1, 1) if self.cpu else None, *args, i32(mt))
+        self._kernel("gemm", *p)(
+            self.queue,
+            (-(-tiles // mt), n // (16 * self.tile_vecs), batch),
+            (1, 1, 1) if self.cpu else None,
+            *args,
+            i32(mt),
+        )
 
     # -- the pipeline of four mode products ----------------------------------------------------
-    def _stage(self, x: np.ndarray, slot: int = 0) -> tuple["cl.Buffer", "cl.Event"]:
+    def _stage(self, x: np.ndarray, slot: int = 0) -> tuple[cl.Buffer, cl.Event]:
         """Start copying data points (b, n1, n2, n3, n4), view axis zero-padded to a multiple of
         32, to device input buffer ``slot`` on the transfer queue; returns the buffer and the
         copy's event. Two slots let the next pass's upload overlap this pass's kernels."""
@@ -242,14 +292,15 @@ class OpenCLBackend:
             self._staging[slot] = have = (point, np.zeros(size, np.float32))
         return have[1][:size].reshape((b,) + point)
 
-    def _send(self, host: np.ndarray, slot: int) -> tuple["cl.Buffer", "cl.Event"]:
+    def _send(self, host: np.ndarray, slot: int) -> tuple[cl.Buffer, cl.Event]:
         buf = self._buf(f"x{slot}", host.nbytes)
         return buf, cl.enqueue_copy(self.transfer_queue, buf, host, is_blocking=False)
 
-    def _factors(self, ens: Ensemble, transpose: bool) -> list[tuple["cl.Buffer", ...]]:
+    def _factors(self, ens: Ensemble, transpose: bool) -> list[tuple[cl.Buffer, ...]]:
         """Per dictionary the device matrices (A1, A2, A3, padded A4^T) of :meth:`_pipeline`,
         uploaded once per ensemble: no host round trip between the K dictionaries' kernels."""
-        def build() -> list[tuple["cl.Buffer", ...]]:
+
+        def build() -> list[tuple[cl.Buffer, ...]]:
             n4, vp = ens.dims[3], -(-ens.dims[3] // 32) * 32
             out = []
             for k in range(ens.k):
@@ -258,6 +309,7 @@ class OpenCLBackend:
                 a4p[:n4, :n4] = a4.T  # right product: row v of X times column d = sum_v X[v] A4[d, v]
                 out.append(tuple(self._const(a, np.float32) for a in (a1, a2, a3, a4p)))
             return out
+
         return self._per_ensemble(ens, ("factors", transpose), build)
 
     def _per_ensemble(self, ens: Ensemble, tag, build):
@@ -270,7 +322,9 @@ class OpenCLBackend:
             have = self._ens_bufs[key] = (ens, build())
         return have[1]
 
-    def _pipeline(self, xb, shape: tuple[int, ...], mats: tuple["cl.Buffer", ...], out, out_off: int, out_stride: int) -> None:
+    def _pipeline(
+        self, xb, shape: tuple[int, ...], mats: tuple[cl.Buffer, ...], out, out_off: int, out_stride: int
+    ) -> None:
         """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
         A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i]), ``mats`` one
         entry of :meth:`_factors`; ``xb`` from :meth:`_stage`."""
@@ -285,8 +339,23 @@ class OpenCLBackend:
         self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
         self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
         spatial = self._kernel("spatial", n1, n2)
-        spatial(self.queue, (vp // 16, b * n3), (1, 1) if self.cpu else None, t2, out, a1b, a2b, i32(vp), i32(vp),
-                i32(n3), i64(sl), i64(rp), i64(out_stride), i64(p * vp), i64(out_off))
+        spatial(
+            self.queue,
+            (vp // 16, b * n3),
+            (1, 1) if self.cpu else None,
+            t2,
+            out,
+            a1b,
+            a2b,
+            i32(vp),
+            i32(vp),
+            i32(n3),
+            i64(sl),
+            i64(rp),
+            i64(out_stride),
+            i64(p * vp),
+            i64(out_off),
+        )
 
     def _project_device(self, x: np.ndarray, ens: Ensemble, staged: tuple | None = None):
         """Enqueue the K projections of x (staged by :meth:`_stage`, else now); returns at once."""
@@ -333,33 +402,64 @@ class OpenCLBackend:
             buf = self._buf("s", host.nbytes)
             cl.enqueue_copy(self.queue, buf, host)
             self._projected = None
-        counts, tails, curves, _, cvals, cidx, base, got = self._threshold((b, n1, n2, n3, n4), buf, tsize, k, tau, eps, False)
-        out = Selection(counts, tails, curves.reshape(b, k, tau + 1).astype(np.float64),
-                        np.zeros((b, k, tau), np.int64), np.zeros((b, k, tau), np.float32))
+        counts, tails, curves, _, cvals, cidx, base, got = self._threshold(
+            (b, n1, n2, n3, n4), buf, tsize, k, tau, eps, False
+        )
+        out = Selection(
+            counts,
+            tails,
+            curves.reshape(b, k, tau + 1).astype(np.float64),
+            np.zeros((b, k, tau), np.int64),
+            np.zeros((b, k, tau), np.float32),
+        )
         for t in range(b * k):
             m = min(int(got[t]), tau)
-            out.locations.reshape(-1, tau)[t, :m] = cidx[base[t]: base[t] + m]
-            out.values.reshape(-1, tau)[t, :m] = cvals[base[t]: base[t] + m]
+            out.locations.reshape(-1, tau)[t, :m] = cidx[base[t] : base[t] + m]
+            out.values.reshape(-1, tau)[t, :m] = cvals[base[t] : base[t] + m]
         return out
 
-    def _histogram(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], stride: int,
-                   prefix: np.ndarray, pshift: int, sshift: int) -> np.ndarray:
+    def _histogram(
+        self,
+        s,
+        nt: int,
+        rows: int,
+        vp: int,
+        n4: int,
+        p: tuple[int, int],
+        stride: int,
+        prefix: np.ndarray,
+        pshift: int,
+        sshift: int,
+    ) -> np.ndarray:
         """(nt, NB) counts, per tensor, of the keys with ``key >> pshift == prefix[t]`` by the
         11-bit field at ``sshift``, over every ``stride``-th row (see ``kernels/selection.cl``)."""
         chunk = CHUNK_ROWS if stride == 1 else rows  # an estimate: one work-item per tensor
         nchunks = -(-rows // chunk)
         hn = self._buf("hn", 4 * nt * nchunks * NB)
-        self._kernel("histogram", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
-                                     i32(chunk), i32(stride), i32(vp), i32(n4), self._const(prefix, np.uint32),
-                                     np.uint32(pshift), np.uint32(sshift), hn)
+        self._kernel("histogram", *p)(
+            self.queue,
+            (nchunks, nt),
+            (1, 1) if self.cpu else None,
+            s,
+            i32(rows),
+            i32(chunk),
+            i32(stride),
+            i32(vp),
+            i32(n4),
+            self._const(prefix, np.uint32),
+            np.uint32(pshift),
+            np.uint32(sshift),
+            hn,
+        )
         on = self._buf("on", 8 * nt * NB)
         self._kernel("hist_reduce", *p)(self.queue, (NB, nt), None, hn, i32(nchunks), on)
         counts = np.empty((nt, NB), np.int64)
         cl.enqueue_copy(self.queue, counts, on)
         return counts
 
-    def _exact_cuts(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], need: int,
-                    allowance: int) -> tuple[np.ndarray, np.ndarray]:
+    def _exact_cuts(
+        self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], need: int, allowance: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Per tensor the largest cut key with at least ``need`` coefficients at or above it, and
         how many those are, from full histograms: a cut bucket that would give more than
         ``allowance`` candidates is split by the next 11 key bits, then by the last 9 (exact:
@@ -383,8 +483,9 @@ class OpenCLBackend:
             pshift = sshift
         return np.maximum(cut, 1), cap  # key 0 (exact zeros) is never a candidate
 
-    def _compact(self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray,
-                 cap: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _compact(
+        self, s, nt: int, rows: int, vp: int, n4: int, p: tuple[int, int], cut: np.ndarray, cap: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Candidates at or above each tensor's cut key into the device buffers ``cv`` (values)
         and ``ci`` (device indices) from each tensor's slot base, and the direct energy of all the
         others, per chunk, into ``rest``. Returns how many candidates each tensor had, and the bases."""
@@ -395,11 +496,23 @@ class OpenCLBackend:
             raise Declined("too many selection candidates")
         acc = np.float64 if self.fp64 else np.float32
         fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
-        self._kernel("compact", *p)(self.queue, (nchunks, nt), (1, 1) if self.cpu else None, s, i32(rows),
-                                   i32(CHUNK_ROWS), i32(vp), i32(n4), self._const(cut, np.uint32),
-                                   self._const(cap, np.int32), self._const(base, np.int64), fill,
-                                   self._buf("cv", 4 * max(room, 1)), self._buf("ci", 4 * max(room, 1)),
-                                   self._buf("rest", acc().itemsize * nt * nchunks))
+        self._kernel("compact", *p)(
+            self.queue,
+            (nchunks, nt),
+            (1, 1) if self.cpu else None,
+            s,
+            i32(rows),
+            i32(CHUNK_ROWS),
+            i32(vp),
+            i32(n4),
+            self._const(cut, np.uint32),
+            self._const(cap, np.int32),
+            self._const(base, np.int64),
+            fill,
+            self._buf("cv", 4 * max(room, 1)),
+            self._buf("ci", 4 * max(room, 1)),
+            self._buf("rest", acc().itemsize * nt * nchunks),
+        )
         got = np.empty(nt, np.int32)
         cl.enqueue_copy(self.queue, got, fill)
         return got.astype(np.int64), base
@@ -412,7 +525,7 @@ class OpenCLBackend:
         n1, n2, n3, n4 = dims
         tensor = 4 * n3 * (n1 * n2 * (-(-n4 // 32) * 32) + self.pitch_pad)
         by_total = self.memory_budget // ((k + 4) * tensor)
-        by_alloc = self.device.max_mem_alloc_size // (k * tensor)
+        by_alloc = self.max_alloc // (k * tensor)
         per = max(1, min(by_total, by_alloc))
         return int(min(per, self.pass_points) if self.pass_points > 0 else per)
 
@@ -424,7 +537,7 @@ class OpenCLBackend:
         if int(np.prod(x.shape[1:])) >= 2**31:
             raise Declined("data point too large for 32-bit device indices")
         per = self.points_per_pass(x.shape[1:], ens.k)
-        passes = [x[i: i + per] for i in range(0, x.shape[0], per)]
+        passes = [x[i : i + per] for i in range(0, x.shape[0], per)]
         staged, out = self._stage(passes[0], 0), []
         self._projected = None  # the coefficient buffer is overwritten
         self.last_timings = {"projection": 0.0, "selection": 0.0, "points": 0, "passes": len(passes)}
@@ -439,14 +552,23 @@ class OpenCLBackend:
             counts, tails, curves, choice, cvals, cidx, base, _ = self._threshold(xs.shape, s, tsize, k, tau, eps, True)
             chosen_t = np.arange(b) * k + choice
             chosen = counts[np.arange(b), choice]
-            locs = [cidx[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
-            vals = [cvals[base[t]: base[t] + c] for t, c in zip(chosen_t, chosen)]
+            locs = [cidx[base[t] : base[t] + c] for t, c in zip(chosen_t, chosen)]
+            vals = [cvals[base[t] : base[t] + c] for t, c in zip(chosen_t, chosen)]
             self.last_timings["projection"] += t1 - t0
             self.last_timings["selection"] += time.perf_counter() - t1
             self.last_timings["points"] += b
-            out.append(Encoded(choice.astype(np.int64), chosen, tails[np.arange(b), choice],
-                               np.concatenate(locs).astype(np.int64), np.concatenate(vals).astype(np.float32),
-                               counts, tails, curves[chosen_t].astype(np.float64)))
+            out.append(
+                Encoded(
+                    choice.astype(np.int64),
+                    chosen,
+                    tails[np.arange(b), choice],
+                    np.concatenate(locs).astype(np.int64),
+                    np.concatenate(vals).astype(np.float32),
+                    counts,
+                    tails,
+                    curves[chosen_t].astype(np.float64),
+                )
+            )
         return out[0] if len(out) == 1 else Encoded.concat(out)
 
     def _threshold(self, shape: tuple[int, ...], s, tsize: int, k: int, tau: int, eps: float, choose: bool) -> tuple:
@@ -486,13 +608,31 @@ class OpenCLBackend:
         cnt_b, tail_b = self._buf("count", 4 * nt), self._buf("tail", acc().itemsize * nt)
         curve_b, choice_b = self._buf("curve", acc().itemsize * nt * (tau + 1)), self._buf("choice", 4 * b)
         self._kernel("finish", *p)(
-            self.queue, (nt,), (1,) if self.cpu else None, vals_b, idx_b, self._const(base, np.int64),
-            self._const(got, np.int32), self._bufs["rest"][1], i32(-(-rows // CHUNK_ROWS)), self._buf("sv", 4 * max(room, 1)),
+            self.queue,
+            (nt,),
+            (1,) if self.cpu else None,
+            vals_b,
+            idx_b,
+            self._const(base, np.int64),
+            self._const(got, np.int32),
+            self._bufs["rest"][1],
+            i32(-(-rows // CHUNK_ROWS)),
+            self._buf("sv", 4 * max(room, 1)),
             self._buf("si", 4 * max(room, 1)),
-            i32(tau), acc(eps * n), i32(n1 * n2), i32(vp), i32(n3), i32(n4), cnt_b, tail_b, curve_b)
+            i32(tau),
+            acc(eps * n),
+            i32(n1 * n2),
+            i32(vp),
+            i32(n3),
+            i32(n4),
+            cnt_b,
+            tail_b,
+            curve_b,
+        )
         if choose:
-            self._kernel("choose", *p)(self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(k),
-                                       acc(MEMBERSHIP_RTOL), choice_b)
+            self._kernel("choose", *p)(
+                self.queue, (b,), (1,) if self.cpu else None, cnt_b, tail_b, i32(k), acc(MEMBERSHIP_RTOL), choice_b
+            )
         counts, tails = np.empty(nt, np.int32), np.empty(nt, acc)
         curves, choice = np.empty((nt, tau + 1), acc), np.empty(b, np.int32)
         cvals, cidx = np.empty(max(room, 1), np.float32), np.empty(max(room, 1), np.int32)
@@ -530,10 +670,12 @@ class OpenCLBackend:
             out[sel] = np.moveaxis(dev[..., :n4], 1, 2)  # (l, p, v) -> (p, l, v): one copy
         return out.reshape((b,) + dims)
 
-    def _const(self, arr: np.ndarray, dtype) -> "cl.Buffer":
+    def _const(self, arr: np.ndarray, dtype) -> cl.Buffer:
         """A small read-only device copy of ``arr`` (never zero-sized)."""
         a = np.ascontiguousarray(arr, dtype=dtype)
-        return cl.Buffer(self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a if a.size else np.zeros(1, dtype))
+        return cl.Buffer(
+            self.ctx, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a if a.size else np.zeros(1, dtype)
+        )
 
     @device_errors
     def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
@@ -542,17 +684,38 @@ class OpenCLBackend:
             raise Declined("too many coefficients for 32-bit device indices")
         coeffs = self._coeff_bufs.get(pc)
         if coeffs is None:
-            coeffs = tuple(self._const(a, t) for a, t in ((pc.dictionary, np.int32), (pc.starts, np.int32), (pc.cell, np.int32),
-                                                          (pc.l3, np.int32), (pc.l4, np.int32), (pc.values, np.float32)))
+            coeffs = tuple(
+                self._const(a, t)
+                for a, t in (
+                    (pc.dictionary, np.int32),
+                    (pc.starts, np.int32),
+                    (pc.cell, np.int32),
+                    (pc.l3, np.int32),
+                    (pc.l4, np.int32),
+                    (pc.values, np.float32),
+                )
+            )
             self._coeff_bufs[pc] = coeffs
         facs = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors))
         nd, ml, mv = len(mixes.light), np.shape(mixes.light)[1], np.shape(mixes.view)[1]
         out = self._buf("angular", 4 * max(nd * n * p1 * p2, 1))
         if n and nd:
             self._kernel("angular", p1, p2)(
-                self.queue, (n, nd), (1, 1) if self.cpu else None, *facs, i32(n3), i32(n4), *coeffs,
-                self._const(mixes.light, np.int32), self._const(mixes.light_w, np.float32), i32(ml),
-                self._const(mixes.view, np.int32), self._const(mixes.view_w, np.float32), i32(mv), out)
+                self.queue,
+                (n, nd),
+                (1, 1) if self.cpu else None,
+                *facs,
+                i32(n3),
+                i32(n4),
+                *coeffs,
+                self._const(mixes.light, np.int32),
+                self._const(mixes.light_w, np.float32),
+                i32(ml),
+                self._const(mixes.view, np.int32),
+                self._const(mixes.view_w, np.float32),
+                i32(mv),
+                out,
+            )
         res = np.empty((nd, n, p1, p2), np.float32)
         if res.size:
             cl.enqueue_copy(self.queue, res, out)

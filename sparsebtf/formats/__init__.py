@@ -1,4 +1,5 @@
 """The table of BTF formats: detection by signature, then by name; one reader and writer each."""
+
 from __future__ import annotations
 
 from collections.abc import Callable

@@ -11,6 +11,7 @@ Y = exp(c0) - 1e-5, U = c1 Y + 1e-5, V = c2 Y + 1e-5, then YUV -> RGB). Others a
 Factorised data reconstructs with small negative ringing; those samples are clamped to zero and
 counted in ``meta.extra["clamped_negative"]``.
 """
+
 from __future__ import annotations
 
 import os
@@ -54,8 +55,7 @@ class _Reader:
         pos = self.pos
         if n < 0 or pos + n > self.size:
             raise CorruptFileError(
-                f"{self.path}: truncated at byte offset {pos} reading {what} "
-                f"({n} bytes needed, {self.size - pos} left)"
+                f"{self.path}: truncated at byte offset {pos} reading {what} ({n} bytes needed, {self.size - pos} left)"
             )
         return self.f.read(n)
 
@@ -108,7 +108,9 @@ class DFMFSource:
             extra["xml"] = r.read(r.u32("XML size"), "XML string").decode("utf-8", "replace")
         if version > 3:
             n_ch = r.u32("channel count")
-            extra["channel_names"] = [r.read(r.u32("channel name size"), "channel name").decode("latin-1") for _ in range(n_ch)]
+            extra["channel_names"] = [
+                r.read(r.u32("channel name size"), "channel name").decode("latin-1") for _ in range(n_ch)
+            ]
             if n_ch != 3:
                 raise FormatError(f"{self.path}: {n_ch} colour channels, only 3 are supported")
         if r.pos != start + meta_size:
@@ -159,7 +161,9 @@ class DFMFSource:
             pos = r.pos
             scalar = r.read(1, f"channel {c} scalar size")[0]
             if scalar not in SCALAR:
-                raise CorruptFileError(f"{self.path}: channel {c} scalar size {scalar} at byte offset {pos} (expected 2, 4 or 8)")
+                raise CorruptFileError(
+                    f"{self.path}: channel {c} scalar size {scalar} at byte offset {pos} (expected 2, 4 or 8)"
+                )
             dt = SCALAR[scalar]
             k = r.u32(f"channel {c} component count")
             nr = r.u32(f"channel {c} row count")

@@ -6,6 +6,7 @@ allowed, ``_`` or space separators). EXR goes through the OpenEXR library (half 
 absolute paths and ``..`` are rejected, and member count, decompressed bytes and image size are
 capped before anything is decoded.
 """
+
 from __future__ import annotations
 
 import io
@@ -104,7 +105,9 @@ class _Container:
                 raise FormatError(f"{path}: member {n!r} has an absolute or parent-relative path")
         total = sum(sizes.values())
         if total > limits.max_total_bytes:
-            raise FormatError(f"{path}: members decompress to {total} bytes, over the limit of {limits.max_total_bytes}")
+            raise FormatError(
+                f"{path}: members decompress to {total} bytes, over the limit of {limits.max_total_bytes}"
+            )
         self.names = names
 
     def read(self, name: str) -> bytes:
@@ -160,7 +163,9 @@ def read_8bit(data: bytes, where: str, limits: Limits) -> np.ndarray:
     try:
         with Image.open(io.BytesIO(data)) as im:
             if im.width * im.height > limits.max_image_pixels:
-                raise FormatError(f"{where}: image of {im.width} x {im.height} exceeds the limit of {limits.max_image_pixels} pixels")
+                raise FormatError(
+                    f"{where}: image of {im.width} x {im.height} exceeds the limit of {limits.max_image_pixels} pixels"
+                )
             arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
     except FormatError:
         raise
@@ -187,7 +192,9 @@ class ImageSetSource:
                 raise FormatError(f"{self.path}: duplicated angular image {key} ({entries[key]!r} and {n!r})")
             entries[key] = n
         if not entries:
-            raise FormatError(f"{self.path}: no member is named like tl{{theta}}_pl{{phi}}_tv{{theta}}_pv{{phi}}.exr|png|jpg")
+            raise FormatError(
+                f"{self.path}: no member is named like tl{{theta}}_pl{{phi}}_tv{{theta}}_pv{{phi}}.exr|png|jpg"
+            )
         light = self._directions({(k[0], k[1]) for k in entries}, "light")
         view = self._directions({(k[2], k[3]) for k in entries}, "view")
         self._files = np.empty((len(light), len(view)), dtype=object)
@@ -302,7 +309,7 @@ def write_gray_png(path: str | Path, img: np.ndarray) -> None:
     """8-bit preview of one signed channel: the 1st..99th percentiles stretched to 0..255."""
     from PIL import Image
 
-    lo, hi = (np.percentile(img, [1, 99]) if img.size else (0.0, 1.0))
+    lo, hi = np.percentile(img, [1, 99]) if img.size else (0.0, 1.0)
     scaled = np.clip((np.asarray(img, np.float64) - lo) / (hi - lo if hi > lo else 1.0), 0, 1)
     Image.fromarray((scaled * 255 + 0.5).astype(np.uint8)).save(str(path))
 

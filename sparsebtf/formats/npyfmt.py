@@ -3,6 +3,7 @@
 The sidecar ``NAME.json`` beside ``NAME.npy`` holds ``{"light": SET, "view": SET}`` where SET is
 a built-in name (``"ubo2014"``) or ``{"theta_deg": [...], "phi_deg": [...]}``.
 """
+
 from __future__ import annotations
 
 import json
@@ -82,7 +83,9 @@ class NpySource:
                 try:
                     spec = json.loads(side.read_text())
                 except (ValueError, UnicodeDecodeError) as err:
-                    raise CorruptFileError(f"{side}: the sidecar of {self.path.name} is not valid JSON ({err})") from err
+                    raise CorruptFileError(
+                        f"{side}: the sidecar of {self.path.name} is not valid JSON ({err})"
+                    ) from err
                 if not isinstance(spec, dict):
                     raise CorruptFileError(f"{side}: the sidecar of {self.path.name} must be a JSON object")
                 light = light or _direction_set(spec.get("light"), "light", side)
@@ -92,8 +95,7 @@ class NpySource:
                 view = view or sampling_for(V, self.path, "view")
         if len(light) != L or len(view) != V:
             raise FormatError(
-                f"{self.path}: array has {L} lights x {V} views but the direction sets have "
-                f"{len(light)} x {len(view)}"
+                f"{self.path}: array has {L} lights x {V} views but the direction sets have {len(light)} x {len(view)}"
             )
         self.meta = BTFMeta(H, W, light, view, {"format": "npy"})
         self._texel = L * V * 3

@@ -4,6 +4,7 @@ Bound stated: the discarded energy agrees with an exact float64 (math.fsum) sum 
 relative on both backends (numpy sums float64 squares; OpenCL accumulates squares in double when
 the device has fp64, as PoCL's CPU device does). A plain float32 running sum is shown to miss it.
 """
+
 import math
 
 import numpy as np
@@ -26,7 +27,7 @@ def test_tail_sum_over_full_data_point(backend):
     naive32 = np.float32(0)
     for chunk in np.array_split(s[mask] ** 2, 64):
         naive32 = np.float32(naive32 + np.cumsum(chunk, dtype=np.float32)[-1])
-    assert abs(float(naive32) - exact) > 1e-9 * exact   # what summing in float32 would cost
+    assert abs(float(naive32) - exact) > 1e-9 * exact  # what summing in float32 would cost
     # the backend's own figure on a full-size data point (projection with the identity dictionaries)
     eye = random_orthonormal(rng, 1, dims)
     eye = type(eye)(tuple(np.eye(n, dtype=np.float32)[None] for n in dims))

@@ -1,4 +1,5 @@
 """Interpolation at the pole, at phi = +-180, below the lowest ring and at sampled directions."""
+
 import numpy as np
 import pytest
 
@@ -24,12 +25,17 @@ def decoder(tmp_path_factory):
 def _mix64(dec, tl, pl, tv, pv, interp):
     li, lw = dec.meta.light.weights(tl, pl, interp)
     vi, vw = dec.meta.view.weights(tv, pv, interp)
-    return sum(a * b * dec.angular_image(int(i), int(j)).astype(np.float64)
-               for i, a in zip(li[0], lw[0]) for j, b in zip(vi[0], vw[0]))
+    return sum(
+        a * b * dec.angular_image(int(i), int(j)).astype(np.float64)
+        for i, a in zip(li[0], lw[0])
+        for j, b in zip(vi[0], vw[0])
+    )
 
 
 @pytest.mark.parametrize("interp", ["nearest", "bilinear", "gaussian"])
-@pytest.mark.parametrize("light", [(0.0, 0.0), (0.0, 137.0), (30.0, 180.0), (30.0, -180.0), (30.0, 179.99), (88.0, 10.0), (76.0, -90.0)])
+@pytest.mark.parametrize(
+    "light", [(0.0, 0.0), (0.0, 137.0), (30.0, 180.0), (30.0, -180.0), (30.0, 179.99), (88.0, 10.0), (76.0, -90.0)]
+)
 def test_extreme_directions(decoder, interp, light):
     img = decoder.interpolated_image(*light, 45.0, -180.0, interp)
     assert np.all(np.isfinite(img))

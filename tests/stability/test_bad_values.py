@@ -1,4 +1,5 @@
 """NaN, Inf and negative radiance are rejected with their location; nothing yields NaN silently."""
+
 import json
 
 import numpy as np
@@ -11,7 +12,9 @@ from sparsebtf.formats.images import write_exr
 from sparsebtf.store import ingest
 
 
-@pytest.mark.parametrize("value,word", [(np.nan, "non-finite"), (np.inf, "non-finite"), (-np.inf, "non-finite"), (-1e-3, "negative")])
+@pytest.mark.parametrize(
+    "value,word", [(np.nan, "non-finite"), (np.inf, "non-finite"), (-np.inf, "non-finite"), (-1e-3, "negative")]
+)
 def test_npy_bad_values_located(tmp_path, value, word):
     ls, vs = ring_set("l", [0, 40], [1, 3]), ring_set("v", [0], [1])
     a = np.ones((5, 6, 4, 1, 3), np.float32)

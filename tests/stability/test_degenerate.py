@@ -1,4 +1,5 @@
 """Degenerate data and parameters, numpy and OpenCL alike."""
+
 import numpy as np
 import pytest
 
@@ -18,11 +19,11 @@ def ens():
 def data():
     rng = np.random.default_rng(4)
     x = np.zeros((6,) + DIMS, np.float32)
-    x[1] = 0.7                                   # constant patch
-    x[2, 1, 1, 3, 2] = 1e3                       # a single bright sample
-    x[3, :, :, 2, :] = 50.0                      # one angular image saturated
+    x[1] = 0.7  # constant patch
+    x[2, 1, 1, 3, 2] = 1e3  # a single bright sample
+    x[3, :, :, 2, :] = 50.0  # one angular image saturated
     x[4] = rng.random(DIMS)
-    x[5] = x[4]                                  # identical to the previous one
+    x[5] = x[4]  # identical to the previous one
     return x
 
 
@@ -33,11 +34,11 @@ def test_degenerate_points_agree_with_numpy(backend, ens, tau, eps):
     assert np.array_equal(got.counts, ref.counts) and np.array_equal(got.dictionary, ref.dictionary)
     assert np.array_equal(got.locations, ref.locations)
     np.testing.assert_allclose(got.values, ref.values, rtol=1e-4, atol=1e-6)
-    assert got.counts[0] == 0                     # all-zero patch: nothing to keep
+    assert got.counts[0] == 0  # all-zero patch: nothing to keep
     if eps >= 1e9:
-        assert np.all(got.counts == 0)            # eps above the data's energy
+        assert np.all(got.counts == 0)  # eps above the data's energy
     if eps == 0.0:
-        assert np.all(got.counts[1:] == tau)      # eps = 0 keeps tau
+        assert np.all(got.counts[1:] == tau)  # eps = 0 keeps tau
     assert np.array_equal(got.counts[4], got.counts[5]) and got.dictionary[4] == got.dictionary[5]
     rec = backend.reconstruct(got.dictionary, got.counts, got.locations, got.values, ens)
     assert np.all(np.isfinite(rec))
@@ -57,5 +58,5 @@ def test_training_with_fewer_points_than_dimensions_and_duplicates():
     assert res.ensemble.orthonormality_error() < 1e-6
     assert np.all(np.isfinite(res.memberships)) and np.allclose(res.memberships.sum(1), 1)
     labels = res.memberships.argmax(1)
-    assert labels[1] == labels[2] == labels[3]    # identical points share a dictionary
+    assert labels[1] == labels[2] == labels[3]  # identical points share a dictionary
     assert all(np.isfinite(r["objective"]) for r in res.trace)

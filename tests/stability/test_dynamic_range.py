@@ -1,4 +1,5 @@
 """Radiance from 1e-6 to 1e5 in one BTF, and values near float16's limits."""
+
 import numpy as np
 
 from sparsebtf.archive import dequantise, quantise, scale_exponents
@@ -13,7 +14,7 @@ def test_projection_relative_error_over_eleven_decades(backend):
     rng = np.random.default_rng(0)
     ens = random_orthonormal(rng, 2, DIMS)
     x = np.full((2,) + DIMS, 1e-6, np.float32)
-    x[0, 1, 2, 3, 4] = 1e5          # a tight specular highlight beside deep shadow
+    x[0, 1, 2, 3, 4] = 1e5  # a tight specular highlight beside deep shadow
     x[1] = np.exp(rng.uniform(np.log(1e-6), np.log(1e5), DIMS)).astype(np.float32)
     s = backend.project(x, ens)
     for b in range(2):
@@ -56,7 +57,7 @@ def test_decoded_output_near_float16_limits(tmp_path):
     rng = np.random.default_rng(2)
     ls, vs = ring_set("l", [0, 40], [1, 8]), ring_set("v", [0, 40], [1, 7])
     x = np.exp(rng.uniform(np.log(1e-5), np.log(6e4), (4, 4, 9, 8, 3))).astype(np.float32)
-    x[0, 0, 0, 0] = 70000.0          # beyond float16's max
+    x[0, 0, 0, 0] = 70000.0  # beyond float16's max
     import json
 
     np.save(tmp_path / "x.npy", x)

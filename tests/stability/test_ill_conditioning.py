@@ -1,4 +1,5 @@
 """Orthonormalisation of singular and ill-conditioned Z, huge beta, and exact ties."""
+
 import numpy as np
 
 from sparsebtf.backends import NumpyBackend
@@ -18,7 +19,7 @@ def test_polar_when_ztz_is_singular_or_cond_above_1e12():
     assert np.linalg.cond(z.T @ z) > 1e12
     u = polar(z)
     assert np.abs(u.T @ u - np.eye(10)).max() < 1e-12
-    assert np.allclose(u, q1 @ q2.T, atol=1e-8)   # the polar factor is unique for full rank
+    assert np.allclose(u, q1 @ q2.T, atol=1e-8)  # the polar factor is unique for full rank
     # the literal Z (Z^T Z)^(-1/2) is not even orthonormal here
     w, v = np.linalg.eigh(z.T @ z)
     literal = z @ (v @ np.diag(np.abs(w) ** -0.5) @ v.T)
@@ -41,5 +42,5 @@ def test_tied_dictionaries_break_to_lower_index_on_both_backends(backend):
     for tau, eps in ((30, 0.0), (30, 1e-2)):
         got, ref = backend.encode(x, twin, tau, eps), NumpyBackend().encode(x, twin, tau, eps)
         assert np.array_equal(got.dictionary, ref.dictionary)
-        assert np.all(got.dictionary != 1)       # never the second of two equal dictionaries
+        assert np.all(got.dictionary != 1)  # never the second of two equal dictionaries
         assert np.array_equal(got.all_counts[:, 0], got.all_counts[:, 1])
