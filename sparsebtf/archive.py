@@ -53,7 +53,11 @@ class ChannelData:
 
 
 def scale_exponents(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Per-patch power-of-two exponents putting each patch's max |value| in [2^14, 2^15)."""
+    """Per-patch power-of-two exponents putting each patch's max |value| in [2^14, 2^15).
+
+    >>> scale_exponents(np.array([1.0, 3.0, 70000.0], np.float32), np.array([2, 1]))
+    array([-13,   2], dtype=int8)
+    """
     n = len(counts)
     peak = np.zeros(n, np.float64)
     if values.size:
@@ -66,21 +70,43 @@ def scale_exponents(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
 
 
 def quantise(values: np.ndarray, counts: np.ndarray, exps: np.ndarray) -> np.ndarray:
-    """float16 values scaled by 2^-e (exact scaling: only the float16 rounding is lossy)."""
+    """float16 values scaled by 2^-e (exact scaling: only the float16 rounding is lossy).
+
+    >>> v, c = np.array([1.0, 3.0], np.float32), np.array([2])
+    >>> e = scale_exponents(v, c)
+    >>> dequantise(quantise(v, c, e), np.repeat(e, c))
+    array([1., 3.], dtype=float32)
+    """
     e = np.repeat(exps.astype(np.int64), counts)
     return np.ldexp(values.astype(np.float64), -e).astype(np.float16)
 
 
 def dequantise(stored: np.ndarray, exps_per_value: np.ndarray) -> np.ndarray:
+    """Stored float16 values back to float32, scaled by 2^e each (the inverse of :func:`quantise`).
+
+    >>> dequantise(np.array([16384.0], np.float16), np.array([-14]))
+    array([1.], dtype=float32)
+    """
     return np.ldexp(stored.astype(np.float32), exps_per_value.astype(np.int32)).astype(np.float32)
 
 
 def pack_locations(loc: np.ndarray, nbytes: int) -> np.ndarray:
+    """Flat coefficient locations as ``nbytes`` little-endian bytes each (3 for a 10 x 10 x 151 x
+    151 point).
+
+    >>> pack_locations(np.array([1, 256]), 3)
+    array([1, 0, 0, 0, 1, 0], dtype=uint8)
+    """
     loc = np.asarray(loc, dtype="<u4")
     return loc.view(np.uint8).reshape(-1, 4)[:, :nbytes].reshape(-1).copy()
 
 
 def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
+    """The inverse of :func:`pack_locations`.
+
+    >>> unpack_locations(pack_locations(np.array([7, 2280099]), 3), 3)
+    array([      7, 2280099])
+    """
     b = np.zeros((raw.size // nbytes, 4), np.uint8)
     b[:, :nbytes] = np.asarray(raw).reshape(-1, nbytes)
     return b.view("<u4").reshape(-1).astype(np.int64)
@@ -93,7 +119,12 @@ def write_archive(
     channels: dict[str, ChannelData],
     normalisation: np.ndarray | None = None,
 ) -> Path:
-    """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added."""
+    """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added.
+
+    >>> arc = Archive(tiny_archive())   # written by compress() through write_archive
+    >>> sorted(arc.header["sections"])[:3]
+    ['U.U1', 'U.U2', 'U.U3']
+    """
     path = Path(path)
     data_elems = int(np.prod(header["data_point"]))
     loc_bytes = 3 if data_elems <= 2**24 else 4
@@ -119,7 +150,12 @@ def write_archive(
 
 
 def write_sections(path: str | Path, header: dict, blobs: list[tuple[str, np.ndarray]]) -> Path:
-    """Lay out named arrays after the JSON header, 64-byte aligned; atomic (temp file + rename)."""
+    """Lay out named arrays after the JSON header, 64-byte aligned; atomic (temp file + rename).
+
+    >>> out = write_sections(tmp / "s.sbtf", {"note": "raw sections"}, [("a", np.arange(3, dtype=np.uint8))])
+    >>> out.read_bytes()[:4]
+    b'SBTF'
+    """
     path = Path(path)
     header = dict(header, format="sparsebtf-archive", version=VERSION, channels=list(CHANNELS))
     # Offsets depend on the header length, which depends on the offsets: iterate to a fixed point.
@@ -153,7 +189,12 @@ def _align(n: int) -> int:
 
 
 class Archive:
-    """Read side: header parsed, sections memory-mapped, nothing decoded until asked."""
+    """Read side: header parsed, sections memory-mapped, nothing decoded until asked.
+
+    >>> arc = Archive(tiny_archive())
+    >>> arc.patch, arc.n_patches, arc.storage()["total_bytes"] == arc.path.stat().st_size
+    (3, 4, True)
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)

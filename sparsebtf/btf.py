@@ -39,6 +39,12 @@ class BTFMeta:
         return self.height * self.width * self.n_light * self.n_view * 3
 
     def to_dict(self) -> dict:
+        """The metadata as JSON (what archives and stores keep).
+
+        >>> from sparsebtf.directions import builtin
+        >>> BTFMeta.from_dict(BTFMeta(4, 5, builtin("ubo2003"), builtin("ubo2003")).to_dict()).n_samples
+        393660
+        """
         return {
             "height": self.height,
             "width": self.width,
@@ -89,6 +95,13 @@ def check_samples(
 
     ``arr`` is either a texel block (h, w, L, V, 3) at texel offset (y0, x0), or, with ``light``
     and ``view`` given, one angular image (H, W, 3).
+
+    >>> block = np.ones((1, 2, 1, 1, 3), np.float32)
+    >>> block[0, 1, 0, 0, 2] = np.nan
+    >>> check_samples(block, "m.npy", y0=4, x0=8)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.InvalidDataError: m.npy: non-finite sample nan at angular image (light 0, view 0), texel (y 4, x 9), channel B
     """
     bad = ~np.isfinite(arr)
     what = "non-finite"
@@ -107,6 +120,6 @@ def check_samples(
     else:
         y, x, l, v, c = first
     raise InvalidDataError(
-        f"{source}: {what} sample {value!r} at angular image (light {l}, view {v}), "
+        f"{source}: {what} sample {float(value)!r} at angular image (light {l}, view {v}), "
         f"texel (y {y0 + y}, x {x0 + x}), channel {'RGB'[c]}"
     )

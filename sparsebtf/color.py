@@ -20,12 +20,20 @@ CHANNELS = ("Y", "U", "V")
 
 
 def rgb_to_yuv(rgb: np.ndarray, axis: int = -1) -> np.ndarray:
-    """Transform colour along ``axis`` (length 3) from RGB to YUV, in float64 unless float32 given."""
+    """Transform colour along ``axis`` (length 3) from RGB to YUV, in float64 unless float32 given.
+
+    >>> rgb_to_yuv(np.array([1.0, 1.0, 1.0])).round(4)
+    array([1., 0., 0.])
+    """
     return _apply(RGB_TO_YUV, rgb, axis)
 
 
 def yuv_to_rgb(yuv: np.ndarray, axis: int = -1) -> np.ndarray:
-    """Inverse of :func:`rgb_to_yuv`."""
+    """Inverse of :func:`rgb_to_yuv`.
+
+    >>> yuv_to_rgb(rgb_to_yuv(np.array([0.2, 0.5, 0.9]))).round(6)
+    array([0.2, 0.5, 0.9])
+    """
     return _apply(YUV_TO_RGB, yuv, axis)
 
 

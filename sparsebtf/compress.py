@@ -66,7 +66,11 @@ class Params:
 
 
 def to_yuv(block: np.ndarray) -> np.ndarray:
-    """(n, 3, ...) RGB patches -> (3, n, ...) YUV float32."""
+    """(n, 3, ...) RGB patches -> (3, n, ...) YUV float32.
+
+    >>> to_yuv(np.ones((2, 3, 4), np.float32)).shape
+    (3, 2, 4)
+    """
     return np.tensordot(RGB_TO_YUV.astype(np.float32), block, axes=([1], [1]))
 
 
@@ -75,6 +79,10 @@ def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
 
     Two float64 passes (mean, then squared deviations) so the variance does not cancel.
     Padded texels are excluded. A zero std is stored as 1 (that image is constant).
+
+    >>> with tiny_store() as st:
+    ...     normalisation_stats(st).shape
+    (2, 3, 4, 4)
     """
     meta = store.meta
     valid = _valid_mask(store)
@@ -130,6 +138,13 @@ def encode_store(
 
     Each finished batch is written to ``checkpoint`` atomically (temp file + rename), so a run
     killed at any point resumes from the batches done and gives byte-identical results.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> with tiny_store() as st:
+    ...     res = encode_store(st, ens, Params.make(tau=(10, 2, 2)), None)
+    >>> res.channels["Y"].counts.tolist()
+    [10, 10, 10, 10]
     """
     params.check(store.patch_values)
     backend = dispatch(backend)
@@ -205,7 +220,15 @@ def encode_store(
 
 def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, points: int = 48) -> dict:
     """What every tau would have given (MSE per element, each channel) and cost (payload bytes),
-    on log-spaced counts up to the chosen tau, from the sorted coefficients of this run."""
+    on log-spaced counts up to the chosen tau, from the sorted coefficients of this run.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> with tiny_store() as st:
+    ...     rep = sparsity_report(encode_store(st, ens, Params.make(tau=(10, 2, 2)), None), st, Params.make(tau=(10, 2, 2)))
+    >>> rep["Y"]["tau"][:3], rep["Y"]["chosen_tau"]
+    ([0, 1, 2], 10)
+    """
     n = store.patch_values * store.n_patches
     out = {}
     for ci, c in enumerate(CHANNELS):
@@ -223,7 +246,13 @@ def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, point
 
 def archive_header(meta: BTFMeta, patch: int, params: Params, ensembles: dict[str, Ensemble], encode: dict) -> dict:
     """The archive's header: everything needed to decode, and nothing run-dependent (no timings),
-    so the same input and parameters always give byte-identical archives."""
+    so the same input and parameters always give byte-identical archives.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> archive_header(tiny.meta, 3, Params.make(tau=(10, 2, 2)), ens, {})["data_point"]
+    [3, 3, 4, 4]
+    """
     rows, cols = -(-meta.height // patch), -(-meta.width // patch)
     return {
         "meta": meta.to_dict(),
@@ -241,6 +270,16 @@ def archive_header(meta: BTFMeta, patch: int, params: Params, ensembles: dict[st
 
 
 def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
+    """The encode figures an archive's header keeps: backend, fallback batches and the per-element
+    coefficient MSE of each channel.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> with tiny_store() as st:
+    ...     summary = encode_summary(st, encode_store(st, ens, Params.make(tau=(10, 2, 2)), None))
+    >>> summary["backend"], sorted(summary["coefficient_mse"])
+    ('numpy', ['U', 'V', 'Y'])
+    """
     n = store.patch_values * store.n_patches
     return {
         "backend": result.backend,
@@ -250,7 +289,15 @@ def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
 
 
 def check_ensembles(ensembles: dict[str, Ensemble], dims: tuple[int, int, int, int]) -> None:
-    """Dictionaries for every channel, of the data point's shape, at most 256 per channel."""
+    """Dictionaries for every channel, of the data point's shape, at most 256 per channel.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> check_ensembles(ens, (3, 3, 5, 5))
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: ensemble: channel Y dictionaries are (3, 3, 4, 4) but the data points are (3, 3, 5, 5)
+    """
     for c in CHANNELS:
         if c not in ensembles:
             raise ParameterError(f"the ensemble has no dictionaries for channel {c}")
@@ -276,7 +323,12 @@ def compress(
     norm: np.ndarray | None = None,
 ) -> tuple[Path, EncodeResult]:
     """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
-    (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes."""
+    (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
+
+    >>> from sparsebtf.archive import Archive
+    >>> Archive(tiny_archive(tau=(20, 4, 4))).counts["Y"].tolist()
+    [20, 20, 20, 20]
+    """
     check_ensembles(ensembles, (store.patch, store.patch, store.meta.n_light, store.meta.n_view))
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
     if params.normalise and norm is None:

@@ -43,7 +43,12 @@ def parse_crop(value: str | list | tuple | None) -> tuple[int, int, int, int] | 
 
 
 class Decoder:
-    """Random-access decoding of one archive; also a :class:`~sparsebtf.btf.Source`."""
+    """Random-access decoding of one archive; also a :class:`~sparsebtf.btf.Source`.
+
+    >>> dec = Decoder(tiny_archive())
+    >>> dec.angular_image(1, 2).shape, dec.interpolated_image(30, 10, 0, 0, "bilinear").shape, dec.texel(2, 3).shape
+    ((6, 6, 3), (6, 6, 3), (4, 4, 3))
+    """
 
     def __init__(self, archive: Archive | str, backend: Backend | None = None):
         self.archive = archive if isinstance(archive, Archive) else Archive(archive)

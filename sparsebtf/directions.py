@@ -23,21 +23,35 @@ SNAP_RAD = 1e-6
 
 
 def unit_vectors(theta_deg: np.ndarray, phi_deg: np.ndarray) -> np.ndarray:
-    """(..., 3) unit vectors for polar angle theta and azimuth phi in degrees (z = normal)."""
+    """(..., 3) unit vectors for polar angle theta and azimuth phi in degrees (z = normal).
+
+    >>> unit_vectors(np.array([0.0, 90.0]), np.array([0.0, 90.0])).round(6)
+    array([[0., 0., 1.],
+           [0., 1., 0.]])
+    """
     t = np.radians(np.asarray(theta_deg, dtype=np.float64))
     p = np.radians(np.asarray(phi_deg, dtype=np.float64))
     return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=-1)
 
 
 def angular_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Great-circle distance in radians between unit vectors; chord-based, exact near zero."""
+    """Great-circle distance in radians between unit vectors; chord-based, exact near zero.
+
+    >>> float(angular_distance(unit_vectors(0.0, 0.0), unit_vectors(90.0, 0.0))) == np.pi / 2
+    True
+    """
     chord = np.linalg.norm(np.asarray(a) - np.asarray(b), axis=-1)
     return 2.0 * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
 
 
 @dataclass(frozen=True, eq=False)
 class DirectionSet:
-    """An ordered list of sampled directions; the index of a direction is its position here."""
+    """An ordered list of sampled directions; the index of a direction is its position here.
+
+    >>> ds = DirectionSet("two", np.array([0.0, 45.0]), np.array([0.0, 90.0]))
+    >>> len(ds), ds.index_of(45.0, 90.0), ds.weights(np.array([40.0]), np.array([90.0]), "nearest")[0].tolist()
+    (2, 1, [[1]])
+    """
 
     name: str
     theta_deg: np.ndarray
@@ -188,7 +202,11 @@ UBO2003_RINGS = ([0, 15, 30, 45, 60, 75], [1, 6, 12, 18, 20, 24])
 
 
 def builtin(name: str) -> DirectionSet:
-    """A named direction set: ``ubo2014`` (151) or ``ubo2003`` (81)."""
+    """A named direction set: ``ubo2014`` (151) or ``ubo2003`` (81).
+
+    >>> len(builtin("ubo2014")), len(builtin("ubo2003"))
+    (151, 81)
+    """
     if name == "ubo2014":
         return _ubo2014()
     if name == "ubo2003":
@@ -197,12 +215,21 @@ def builtin(name: str) -> DirectionSet:
 
 
 def ring_set(name: str, thetas: list[float], counts: list[int]) -> DirectionSet:
-    """A set of rings of evenly spaced azimuths (for small test samplings and user layouts)."""
+    """A set of rings of evenly spaced azimuths (for small test samplings and user layouts).
+
+    >>> ring_set("test", [0, 40], [1, 3]).phi_deg.tolist()
+    [0.0, 0.0, 120.0, 240.0]
+    """
     return _rings(name, thetas, counts)
 
 
 def match_builtin(ds: DirectionSet) -> DirectionSet:
-    """Return the built-in set equal to ``ds`` (same directions, same order), else ``ds`` itself."""
+    """Return the built-in set equal to ``ds`` (same directions, same order), else ``ds`` itself.
+
+    >>> ds = builtin("ubo2003")
+    >>> match_builtin(DirectionSet("copy", ds.theta_deg, ds.phi_deg)).name
+    'ubo2003'
+    """
     for name in ("ubo2014", "ubo2003"):
         b = builtin(name)
         if b == ds:

@@ -22,7 +22,12 @@ VERSION = 1
 
 @dataclass
 class Ensemble:
-    """One channel's K dictionaries: ``factors[j][k]`` is mode j+1's matrix of dictionary k."""
+    """One channel's K dictionaries: ``factors[j][k]`` is mode j+1's matrix of dictionary k.
+
+    >>> e = random_orthonormal(np.random.default_rng(0), 3, (3, 3, 4, 4))
+    >>> e.k, e.dims, e.select([0, 2]).k, e.rounded_float16().orthonormality_error() < 1e-2
+    (3, (3, 3, 4, 4), 2, True)
+    """
 
     factors: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -68,7 +73,12 @@ class Ensemble:
 
 
 def random_orthonormal(rng: np.random.Generator, k: int, dims: tuple[int, ...]) -> Ensemble:
-    """K dictionaries of Haar-random orthonormal matrices (QR of Gaussians, sign-fixed)."""
+    """K dictionaries of Haar-random orthonormal matrices (QR of Gaussians, sign-fixed).
+
+    >>> e = random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4))
+    >>> e.k, e.dims, e.orthonormality_error() < 1e-6
+    (2, (3, 3, 4, 4), True)
+    """
     mats = []
     for n in dims:
         g = rng.standard_normal((k, n, n))
@@ -80,7 +90,13 @@ def random_orthonormal(rng: np.random.Generator, k: int, dims: tuple[int, ...]) 
 
 def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32"):
     """Write ``ensembles`` to a path or a binary file object; ``dtype="float16"`` exports them at
-    half size (what an archive stores; loading gives them back as float32)."""
+    half size (what an archive stores; loading gives them back as float32).
+
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> _ = save_ensembles(tmp / "e.sbens", ens)
+    >>> load_ensembles(tmp / "e.sbens")["U"].dims
+    (3, 3, 4, 4)
+    """
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT),
         "version": np.array(VERSION),
@@ -98,7 +114,20 @@ def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32")
 
 
 def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
+    """The ensembles of an ``.sbens`` file, per channel, as float32; a file that is not one is a
+    clear error.
+
+    >>> (tmp / "bad.sbens").write_bytes(b"not an ensemble")
+    15
+    >>> load_ensembles(tmp / "bad.sbens")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.FormatError: ...bad.sbens: not a sparsebtf ensemble file (an .sbens is a .npz archive)
+    """
     path = Path(path)
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":
+            raise FormatError(f"{path}: not a sparsebtf ensemble file (an .sbens is a .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["format"]) != FORMAT:
@@ -114,7 +143,15 @@ def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
 
 # -- the original implementation's released ensembles ---------------------------------------------
 def import_reference_mat(path: str | Path) -> Ensemble:
-    """``DictEnsOrth4D?.mat`` (MATLAB v7.3 / HDF5): ``DictDim{j}`` (K, n, n); U(:,:,k) = dataset[k].T."""
+    """``DictEnsOrth4D?.mat`` (MATLAB v7.3 / HDF5): ``DictDim{j}`` (K, n, n); U(:,:,k) = dataset[k].T.
+
+    >>> (tmp / "x.mat").write_bytes(b"MATLAB 5.0")
+    10
+    >>> import_reference_mat(tmp / "x.mat")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.FormatError: ...x.mat: not a SparseBTF dictionary .mat file (...)
+    """
     import h5py
 
     try:
@@ -127,7 +164,14 @@ def import_reference_mat(path: str | Path) -> Ensemble:
 
 
 def import_reference_bin(path: str | Path, k: int = 8, dims: tuple[int, ...] = (10, 10, 151, 151)) -> Ensemble:
-    """``DictEnsOrth4D?.bin``: float16, mode-major (all K U1, then U2, U3, U4), each column-major."""
+    """``DictEnsOrth4D?.bin``: float16, mode-major (all K U1, then U2, U3, U4), each column-major.
+
+    >>> e = random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4))
+    >>> raw = b"".join(f.astype("<f2").transpose(0, 2, 1).tobytes() for f in e.factors)
+    >>> _ = (tmp / "d.bin").write_bytes(raw)
+    >>> float(np.abs(import_reference_bin(tmp / "d.bin", 2, (3, 3, 4, 4)).factors[0] - e.factors[0]).max()) < 1e-3
+    True
+    """
     raw = np.fromfile(path, dtype="<f2")
     need = k * sum(n * n for n in dims)
     if raw.size != need:

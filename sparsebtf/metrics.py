@@ -38,12 +38,21 @@ PU_PEAK = 255.0
 
 
 def pu2_encode(lum_cdm2: np.ndarray) -> np.ndarray:
-    """Absolute luminance (cd/m^2) -> PU2 code values (0.8 -> 0, 80 -> 255, monotone)."""
+    """Absolute luminance (cd/m^2) -> PU2 code values (0.8 -> 0, 80 -> 255, monotone).
+
+    >>> pu2_encode(np.array([0.8, 80.0])).round(1)
+    array([  0., 255.])
+    """
     logl = np.log10(np.clip(np.asarray(lum_cdm2, dtype=np.float64), 1e-5, 1e10))
     return 255.0 * (np.interp(logl, _PU2_LOG_L, _PU2_JND) - _PU2_LO) / (_PU2_HI - _PU2_LO)
 
 
 def psnr(mse: np.ndarray | float, peak: np.ndarray | float) -> np.ndarray:
+    """PSNR in dB of a mean squared error against ``peak``; an exact match is infinite.
+
+    >>> float(psnr(0.01, 1.0)), float(psnr(0.0, 1.0))
+    (20.0, inf)
+    """
     mse = np.asarray(mse, dtype=np.float64)
     with np.errstate(divide="ignore"):
         return np.where(
@@ -58,7 +67,15 @@ def _quartiles(v: np.ndarray) -> dict:
 
 
 def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = True) -> dict:
-    """All error figures of ``decoder`` against the reference store, streamed patch batch by batch."""
+    """All error figures of ``decoder`` against the reference store, streamed patch batch by batch.
+
+    >>> from sparsebtf.decode import Decoder
+    >>> arc = tiny_archive()
+    >>> with tiny_store() as st:
+    ...     r = evaluate(Decoder(arc), st, pca=False)
+    >>> r["mse"] > 0 and r["psnr"] > 0
+    True
+    """
     a = decoder.archive
     if reference.shape != (a.rows, a.cols, 3, a.patch, a.patch, a.dims[2], a.dims[3]):
         raise ParameterError(f"reference {reference.path} has shape {reference.shape}, unlike the archive")
@@ -148,6 +165,11 @@ def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_itera
     step (Halko, Martinsson and Tropp 2011), streamed over patch batches, so memory is bounded by
     the batch and by A x (n + oversampling), never by the BTF; the subspace is exact whenever it
     is at least as wide as the matrix's rank. It reads the store ``power_iterations + 2`` times.
+
+    >>> with tiny_store() as st:
+    ...     base = pca_baseline(st, budget_bytes=2000)
+    >>> base["mse"] > 0 and base["components"] >= 1
+    True
     """
     m = store.meta
     valid = _valid_mask(store)

@@ -111,7 +111,11 @@ def _workspace(checkpoint: str | Path | None, workdir: str | None) -> Iterator[P
 
 
 def data_point(path: str | Path, patch: int) -> tuple[int, int, int, int]:
-    """(P, P, L, V): a data point of a BTF file or working store, from its header alone."""
+    """(P, P, L, V): a data point of a BTF file or working store, from its header alone.
+
+    >>> data_point(write(tiny, tmp / "m.npy"), 3)
+    (3, 3, 4, 4)
+    """
     from .formats import open_source
 
     src = open_source(path)
@@ -167,7 +171,15 @@ def train_ensembles(
     norms: list[np.ndarray] | None = None,
 ) -> tuple[dict[str, Ensemble], dict]:
     """Algorithm 1 per channel on a seeded sample of the stores' patches, normalised as they
-    will be encoded when the job normalises; returns the ensembles and a summary per channel."""
+    will be encoded when the job normalises; returns the ensembles and a summary per channel.
+
+    >>> job = Job.from_json({"kind": "train", "inputs": ["-"], "dictionaries": 2, "samples": 2, "max_outer": 1,
+    ...                      "train_sparsity": [8]})
+    >>> with tiny_store() as st:
+    ...     ens, info = train_ensembles(job, [st], get_backend("numpy"))
+    >>> ens["Y"].k, info["Y"]["iterations"]
+    (2, 2)
+    """
     from .train import sample_points, train
 
     if job.normalise and norms is None:

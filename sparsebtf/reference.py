@@ -48,6 +48,13 @@ def read_coeffs(
     ``grid_order`` defaults to the release's column-major grid (module docstring); ``"row"``
     exists so a test can show that the alternative decodes to incoherent images. The texture size
     is not in the file (the release's renderer assumes 400 x 400).
+
+    >>> (tmp / "c.bin").write_bytes(b"abc")
+    3
+    >>> read_coeffs(tmp / "c.bin")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.CorruptFileError: ...c.bin: 3 bytes, too short for the 8-byte dims header
     """
     path = Path(path)
     raw = path.read_bytes()
@@ -94,7 +101,12 @@ def read_coeffs(
 
 def read_mean_std(path: str | Path, n_light: int = 151, n_view: int = 151) -> np.ndarray:
     """(2, L, V) mean and std per angular image (one pair for all three channels), from the
-    file's view-major order (index v * L + l) to (light, view)."""
+    file's view-major order (index v * L + l) to (light, view).
+
+    >>> _ = (tmp / "ms.bin").write_bytes(np.ones(2 * 3 * 2, "<f8").tobytes())
+    >>> read_mean_std(tmp / "ms.bin", n_light=3, n_view=2).shape
+    (2, 3, 2)
+    """
     v = np.fromfile(path, "<f8")
     if v.size != 2 * n_light * n_view:
         raise CorruptFileError(f"{path}: {v.size} values, expected {2 * n_light * n_view}")
@@ -112,7 +124,15 @@ def import_encoded(
     """Released ``Coeffs_*`` channels (+ the material's mean/std) -> a decodable ``.sbtf``.
 
     Channels not given (the release has no Y) get zero coefficients, so they decode to the
-    per-image mean; the header lists them under ``meta.extra.absent_channels``."""
+    per-image mean; the header lists them under ``meta.extra.absent_channels``.
+
+    >>> (tmp / "c.bin").write_bytes(b"abc")
+    3
+    >>> import_encoded({"U": tmp / "c.bin"}, tmp / "ms.bin", {}, tmp / "x.sbtf")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.CorruptFileError: ...c.bin: 3 bytes, too short for the 8-byte dims header
+    """
     from .compress import Params, archive_header
     from .directions import builtin
 

@@ -29,7 +29,15 @@ def build_report(
     backend: Dispatch,
 ) -> dict:
     """The report of one compress job (see the module docstring); sigma against PCA when the
-    BTF is small enough for the baseline (:data:`PCA_LIMIT_BYTES`)."""
+    BTF is small enough for the baseline (:data:`PCA_LIMIT_BYTES`).
+
+    >>> from sparsebtf.pipeline import run
+    >>> res = run(Job.from_json({"inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "m.sbtf"),
+    ...     "report": str(tmp / "r.json"), "tau": [20, 4, 4], "patch": 3, "dictionaries": 2, "samples": 2,
+    ...     "max_outer": 1, "max_inner": 1, "backend": "numpy"}))   # run() builds the report
+    >>> sorted(k for k in res.report if k in ("mse", "pu2_psnr", "sigma_pca", "storage"))
+    ['mse', 'pu2_psnr', 'sigma_pca', 'storage']
+    """
     dec = Decoder(archive, backend)
     t = time.perf_counter()
     dec.angular_image(0, 0)
@@ -56,7 +64,15 @@ def write_report(
     timings: dict[str, float],
     backend: Dispatch,
 ) -> dict:
-    """:func:`build_report` written to ``job.report`` (JSON) and its ``.png`` beside it."""
+    """:func:`build_report` written to ``job.report`` (JSON) and its ``.png`` beside it.
+
+    >>> from sparsebtf.pipeline import run
+    >>> res = run(Job.from_json({"inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "m.sbtf"),
+    ...     "report": str(tmp / "r.json"), "tau": [20, 4, 4], "patch": 3, "dictionaries": 2, "samples": 2,
+    ...     "max_outer": 1, "max_inner": 1, "backend": "numpy"}))
+    >>> (tmp / "r.json").exists(), (tmp / "r.png").read_bytes()[:4]
+    (True, b'\\x89PNG')
+    """
     report = build_report(job, archive, store, result, training, timings, backend)
     path = Path(job.report)  # type: ignore[arg-type]
     path.write_text(json.dumps(report, indent=1, default=float))
@@ -65,7 +81,14 @@ def write_report(
 
 
 def report_png(report: dict, path: Path) -> None:
-    """Three panels: PSNR per angular image, training objective against time, error against tau."""
+    """Three panels: PSNR per angular image, training objective against time, error against tau.
+
+    >>> rep = {"per_image": {"psnr": dict(min=20, p25=25, median=30, p75=35, max=40)}, "timings": {}, "mse": 0.1,
+    ...        "sparsity": {"Y": {"tau": [0, 1, 2], "mse": [1.0, 0.5, 0.2], "chosen_tau": 2}}}
+    >>> report_png(rep, tmp / "p.png")
+    >>> (tmp / "p.png").read_bytes()[:4]
+    b'\\x89PNG'
+    """
     import matplotlib
 
     matplotlib.use("Agg")

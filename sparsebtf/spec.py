@@ -162,8 +162,17 @@ class Job:
         return job
 
     def to_json(self) -> dict:
-        """The job as JSON (what :meth:`from_json` reads back)."""
-        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        """The job as JSON (what :meth:`from_json` reads back).
+
+        >>> job = Job.from_json({"inputs": ["m.btf"], "output": "m.sbtf", "tau": 100})
+        >>> Job.from_json(job.to_json()) == job, job.to_json()["tau"]
+        (True, [100, 100, 100])
+        """
+        out = {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name not in OPTIONS or self.kind in OPTIONS[f.name].kinds
+        }
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
     def options_json(self, http: bool = True) -> dict:
@@ -337,7 +346,14 @@ def _bounds(name: str, o: Option, v: float, shown: Any) -> None:
 # -- the doors --------------------------------------------------------------------------------
 def add_arguments(parser: Any, kind: str) -> None:
     """Add the CLI flags of a ``kind`` job's options to an argparse parser. Values stay text (or
-    True for switches) so that :meth:`Job.from_json` parses and refuses them as it does JSON."""
+    True for switches) so that :meth:`Job.from_json` parses and refuses them as it does JSON.
+
+    >>> import argparse
+    >>> p = argparse.ArgumentParser()
+    >>> add_arguments(p, "compress")
+    >>> p.parse_args(["--tau", "100,10,10", "-K", "4"]).tau
+    '100,10,10'
+    """
     for name, o in OPTIONS.items():
         if kind not in o.kinds:
             continue
@@ -355,14 +371,26 @@ def add_arguments(parser: Any, kind: str) -> None:
 
 
 def from_arguments(ns: Any, kind: str, **paths: Any) -> Job:
-    """The job of parsed CLI arguments (only the flags given, so defaults stay the spec's)."""
+    """The job of parsed CLI arguments (only the flags given, so defaults stay the spec's).
+
+    >>> import argparse
+    >>> p = argparse.ArgumentParser()
+    >>> add_arguments(p, "train")
+    >>> from_arguments(p.parse_args(["-K", "4"]), "train", inputs=["m.btf"], output="e.sbens").dictionaries
+    4
+    """
     given = {n: getattr(ns, n) for n, o in OPTIONS.items() if kind in o.kinds and getattr(ns, n, None) is not None}
     return Job.from_json({"kind": kind, **given, **paths})
 
 
 def json_schema(kind: str, extra: dict | None = None) -> dict:
     """The JSON schema of a ``kind`` job's HTTP body (for the OpenAPI document); ``extra``
-    properties the service adds (upload ids, names) are required."""
+    properties the service adds (upload ids, names) are required.
+
+    >>> s = json_schema("compress", {"upload_id": {"type": "string"}})
+    >>> s["required"], s["properties"]["dictionaries"]["maximum"]
+    (['upload_id'], 256)
+    """
     props: dict[str, dict] = {}
     for name, o in OPTIONS.items():
         if kind not in o.kinds or not o.http:

@@ -26,7 +26,12 @@ CHUNK_BYTES = 192 * 2**20
 
 
 class BTFStore:
-    """Patch-major float32 copy of a BTF; see the module docstring for the layout."""
+    """Patch-major float32 copy of a BTF; see the module docstring for the layout.
+
+    >>> st = BTFStore(ingest(tiny, tmp / "st", 3).path)
+    >>> st.complete, st.shape, st.angular_image(0, 1).shape
+    (True, (2, 2, 3, 3, 3, 4, 4), (6, 6, 3))
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -150,6 +155,10 @@ def ingest(
 
     Memory is bounded by :data:`CHUNK_BYTES` (a group of patches of one patch row), whatever the
     size of the BTF.
+
+    >>> st = ingest(tiny, tmp / "st", patch=3)
+    >>> st.n_patches, st.read_patches(0, 1).shape
+    (4, (1, 3, 3, 3, 4, 4))
     """
     meta = source.meta
     store = BTFStore.create(path, meta, patch)

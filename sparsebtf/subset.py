@@ -94,7 +94,13 @@ def _rows(ds, pairs, indices, interp: str) -> set[int]:
 
 
 def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
-    """Write the part of ``archive`` that ``scene`` needs to ``out`` (see the module docstring)."""
+    """Write the part of ``archive`` that ``scene`` needs to ``out`` (see the module docstring).
+
+    >>> from sparsebtf.archive import Archive
+    >>> out = subset(tiny_archive(), {"rect": [0, 0, 3, 3], "light_indices": [1], "view_indices": [2]}, tmp / "s.sbtf")
+    >>> Archive(out).subset["light_rows"], Archive(out).subset["patch_grid"]
+    ([1], [1, 1])
+    """
     scene = check_scene(scene)
     arc = Archive(archive)
     if arc.subset:
@@ -142,7 +148,12 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
 
 
 def load_scene(path: str | Path) -> dict:
-    """A scene JSON file, checked by :func:`check_scene`."""
+    """A scene JSON file, checked by :func:`check_scene`.
+
+    >>> _ = (tmp / "scene.json").write_text('{"rect": [0, 0, 3, 3], "lights": [[40, 0]]}')
+    >>> load_scene(tmp / "scene.json")["interp"]
+    'gaussian'
+    """
     try:
         return check_scene(json.loads(Path(path).read_text()))
     except (OSError, ValueError, RecursionError) as err:

@@ -69,7 +69,13 @@ def sweep(
     ingest, one training job per length (train_s is what that training took), then one compress
     job per backend and preset with its report, plus decoding one image and the whole BTF. Every
     argument is checked before any work starts; the working store is removed at the end unless
-    ``keep_store``."""
+    ``keep_store``.
+
+    >>> res = sweep(write(tiny, tmp / "m.npy"), tmp / "sw", "16", "bad-backend")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: backend = 'bad-backend': must be one of numpy, opencl, auto
+    """
     presets = _listed("preset", presets)
     backends = _listed("backend", backends)
     iters = sorted(
@@ -197,7 +203,11 @@ def _encode_rows(
 
 
 def pareto(points: list[tuple[float, float]]) -> list[int]:
-    """Indices of the points not dominated in (time, error), both to be minimised."""
+    """Indices of the points not dominated in (time, error), both to be minimised.
+
+    >>> pareto([(1.0, 5.0), (2.0, 3.0), (3.0, 4.0)])
+    [0, 1]
+    """
     keep = []
     for i, (t, e) in enumerate(points):
         if not any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for t2, e2 in points):
@@ -206,6 +216,14 @@ def pareto(points: list[tuple[float, float]]) -> list[int]:
 
 
 def plot(result: dict, path: Path) -> None:
+    """The sweep's picture: error against run time (with the Pareto front), error against storage,
+    and the training trace.
+
+    >>> rows = [dict(backend="numpy", preset=16, train_iterations=1, total_s=1.0, mse=0.1, storage_bytes=1e5)]
+    >>> plot({"rows": rows, "training_trace": {"Y": [{"elapsed": 0.1, "objective": 0.2}]}}, tmp / "sweep.png")
+    >>> (tmp / "sweep.png").read_bytes()[:4]
+    b'\\x89PNG'
+    """
     import matplotlib
 
     matplotlib.use("Agg")

@@ -90,7 +90,13 @@ def _occlusion(height: np.ndarray, ds: DirectionSet, steps: int = 10) -> np.ndar
 
 
 class SynthSource:
-    """A :class:`~sparsebtf.btf.Source` computing a synthetic material on demand."""
+    """A :class:`~sparsebtf.btf.Source` computing a synthetic material on demand.
+
+    >>> from sparsebtf.directions import ring_set
+    >>> src = SynthSource("leather", (5, 7), ring_set("l", [0, 40], [1, 3]), seed=2)
+    >>> src.read_texels(0, 2, 0, 3).shape, bool((src.angular_image(0, 0) >= 0).all())
+    ((2, 3, 4, 4, 3), True)
+    """
 
     def __init__(
         self,

@@ -63,13 +63,23 @@ class TrainResult:
 
 
 def polar(z: np.ndarray) -> np.ndarray:
-    """Nearest orthonormal matrix to z (the polar factor), by SVD."""
+    """Nearest orthonormal matrix to z (the polar factor), by SVD.
+
+    >>> q = polar(np.array([[2.0, 0.0], [0.0, 0.5]]))
+    >>> q.round(6)
+    array([[1., 0.],
+           [0., 1.]])
+    """
     w, _, vt = np.linalg.svd(z)
     return w @ vt
 
 
 def memberships(err: np.ndarray, beta: float) -> np.ndarray:
-    """Soft memberships (N, K) from per-element errors by a log-sum-exp softmax of -beta e."""
+    """Soft memberships (N, K) from per-element errors by a log-sum-exp softmax of -beta e.
+
+    >>> memberships(np.array([[1.0, 2.0]]), beta=1e6).round(6)   # no overflow at large beta
+    array([[1., 0.]])
+    """
     a = -beta * np.asarray(err, dtype=np.float64)
     a -= a.max(axis=1, keepdims=True)
     e = np.exp(a)
@@ -82,6 +92,10 @@ def hosvd_start(points: np.ndarray, k: int, rng: np.random.Generator) -> Ensembl
     Columns are in decreasing order of the energy they capture, signs fixed so each column's
     largest-magnitude entry is positive (deterministic across LAPACK builds). A dictionary left
     without points (fewer points than K) starts random orthonormal.
+
+    >>> pts = np.random.default_rng(0).standard_normal((4, 3, 3, 4, 4)).astype(np.float32)
+    >>> hosvd_start(pts, 2, np.random.default_rng(0)).orthonormality_error() < 1e-6
+    True
     """
     dims = points.shape[1:]
     parts = np.array_split(rng.permutation(len(points)), k)
@@ -116,7 +130,13 @@ def train(
     backend: Backend | None = None,
     progress: Callable[[dict], None] | None = None,
 ) -> TrainResult:
-    """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4), one colour channel."""
+    """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4), one colour channel.
+
+    >>> pts = np.random.default_rng(0).standard_normal((6, 3, 3, 4, 4)).astype(np.float32)
+    >>> res = train(pts, TrainConfig(k=2, sparsity=20, max_outer=2, max_inner=1))
+    >>> res.ensemble.k, len(res.trace), res.trace[-1]["objective"] < res.trace[0]["objective"] * 1.5
+    (2, 2, True)
+    """
     backend = dispatch(backend)
     x = np.ascontiguousarray(points, dtype=np.float32)
     n_points, dims = x.shape[0], x.shape[1:]
@@ -195,6 +215,11 @@ def sample_points(
     ``normalisations`` (one :func:`~sparsebtf.compress.normalisation_stats` array per store)
     normalises each store's patches by its own angular images' mean and std, as they will be
     encoded: dictionaries trained on raw patches fit normalised ones badly.
+
+    >>> with tiny_store() as st:
+    ...     pts = sample_points([st], 3, seed=0)
+    >>> sorted(pts), pts["Y"].shape
+    (['U', 'V', 'Y'], (3, 3, 3, 4, 4))
     """
     from .compress import to_yuv
 

@@ -41,7 +41,12 @@ class Encoded:
 
     @classmethod
     def concat(cls, parts: list[Encoded]) -> Encoded:
-        """The result of consecutive sub-batches as one batch."""
+        """The result of consecutive sub-batches as one batch.
+
+        >>> sel = Selection.empty(2, 1, 1)
+        >>> Encoded.concat([sel.encoded(), sel.encoded()]).counts.tolist()
+        [0, 0, 0, 0]
+        """
         return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
 
 
@@ -55,6 +60,11 @@ class Selection:
 
     Algorithm 1 reads the kept coefficients of every dictionary; Algorithm 2 keeps one per point
     (:meth:`encoded`).
+
+    >>> sel = Selection.empty(1, 2, 3)
+    >>> sel.counts[:] = [[2, 1]]
+    >>> sel.encoded().dictionary.tolist()   # fewest coefficients wins
+    [1]
     """
 
     counts: np.ndarray
@@ -154,6 +164,9 @@ def choose_dictionary(counts: np.ndarray, tails: np.ndarray, tau: int, rtol: flo
     Fewest coefficients wins; among equal counts (and when every dictionary hits tau) the lowest
     discarded energy wins, energies within ``rtol`` of each other counting as equal so that
     float32 summation order cannot flip a choice; remaining ties go to the lowest index.
+
+    >>> choose_dictionary(np.array([[5, 3, 3]]), np.array([[0.1, 0.2, 0.1]]), tau=10)
+    array([2])
     """
     counts = np.asarray(counts)
     tails = np.asarray(tails, dtype=np.float64)

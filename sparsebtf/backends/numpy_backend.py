@@ -24,6 +24,11 @@ def mode_products(
     place): four such rotations, modes 4, 3, 2, 1, bring the layout back to (n1, n2, n3, n4).
     The obvious alternative, mode 3 as a batched product of 100 small 151 x 151 GEMMs, ran at
     half its speed in some processes on the development machine; these four calls did not.
+
+    >>> eye = tuple(np.eye(n, dtype=np.float32) for n in (2, 2, 3, 3))
+    >>> x = np.arange(36, dtype=np.float32).reshape(1, 2, 2, 3, 3)
+    >>> bool(np.array_equal(mode_products(x, eye, transpose=True), x))
+    True
     """
     b, n, dtype = x.shape[0], x[0].size, np.result_type(x, *mats)
     w1, w2 = (np.empty(n, dtype), np.empty(n, dtype)) if work is None else (w[:n] for w in work)
@@ -52,6 +57,10 @@ def threshold(
     energy for every count 0..tau - the error-vs-sparsity curve, free once the candidates are sorted). The discarded energy is always a direct
     float64 sum of the discarded squares, never total minus kept. A fast backend passes only the
     candidates it kept, with ``rest`` the energy of those it left out and ``index`` their locations.
+
+    >>> count, tail, loc, val, curve = threshold(np.array([3.0, -4.0, 0.5, 0.0], np.float32), tau=3, eps_sum=0.3)
+    >>> count, tail, loc.tolist(), val.tolist(), curve.tolist()
+    (2, 0.25, [1, 0, 2], [-4.0, 3.0, 0.5], [25.25, 9.25, 0.25, 0.0])
     """
     flat = s.reshape(-1)
     mag = np.abs(flat)  # exact in float32: ordering and ties use it, sums use float64 squares
@@ -85,7 +94,12 @@ def threshold(
 
 def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
     """(B, tau + 1) discarded energy for every count; a curve that stopped early (its whole
-    energy under eps, or fewer candidates) stays flat at its last value."""
+    energy under eps, or fewer candidates) stays flat at its last value.
+
+    >>> sparsity_curves([np.array([5.0, 1.0]), np.array([2.0, 1.0, 0.0])], tau=2)
+    array([[5., 1., 1.],
+           [2., 1., 0.]])
+    """
     out = np.empty((len(curves), tau + 1))
     for i, c in enumerate(curves):
         out[i, : c.size] = c
@@ -94,6 +108,16 @@ def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
 
 
 class NumpyBackend:
+    """The reference backend: every operation of the contract (:class:`.base.Backend`), exactly.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> be, ens = NumpyBackend(), random_orthonormal(np.random.default_rng(0), 2, (2, 2, 3, 3))
+    >>> x = np.random.default_rng(1).standard_normal((4, 2, 2, 3, 3)).astype(np.float32)
+    >>> enc = be.encode(x, ens, tau=36, eps=0.0)   # every coefficient kept: the orthonormal basis is exact
+    >>> float(np.abs(be.reconstruct(enc.dictionary, enc.counts, enc.locations, enc.values, ens) - x).max()) < 1e-5
+    True
+    """
+
     name = "numpy"
 
     def __init__(self) -> None:

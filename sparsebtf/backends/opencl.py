@@ -65,7 +65,11 @@ MEMORY_CODES = (
 
 
 def pick_device(spec: str = "") -> cl.Device:
-    """The device named by ``spec`` (``platform:device`` or a name substring), else a GPU, else the first."""
+    """The device named by ``spec`` (``platform:device`` or a name substring), else a GPU, else the first.
+
+    >>> pick_device().name != ""
+    True
+    """
     try:
         platforms = cl.get_platforms()
     except cl.Error as err:
@@ -135,7 +139,16 @@ class OpenCLConfig:
 
 
 def device_errors(fn: Callable) -> Callable:
-    """pyopencl's out-of-memory errors as :class:`DeviceMemoryError` (the dispatcher then runs numpy)."""
+    """pyopencl's out-of-memory errors as :class:`DeviceMemoryError` (the dispatcher then runs numpy).
+
+    >>> @device_errors
+    ... def allocate():
+    ...     raise cl.MemoryError(cl._cl._ErrorRecord(msg="", code=-4, routine="clCreateBuffer"))
+    >>> allocate()
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.DeviceMemoryError: OpenCL device out of memory in clCreateBuffer (clCreateBuffer failed: MEM_OBJECT_ALLOCATION_FAILURE)
+    """
 
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
@@ -152,6 +165,17 @@ def device_errors(fn: Callable) -> Callable:
 
 
 class OpenCLBackend:
+    """The fast path (see the module docstring): the contract's operations on an OpenCL device.
+
+    >>> from sparsebtf.backends import NumpyBackend
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> be, ens = OpenCLBackend(), random_orthonormal(np.random.default_rng(0), 2, (2, 2, 3, 3))
+    >>> x = np.random.default_rng(1).standard_normal((4, 2, 2, 3, 3)).astype(np.float32)
+    >>> bool(np.allclose(be.project(x, ens), NumpyBackend().project(x, ens), atol=1e-5))
+    True
+    >>> be.close()
+    """
+
     name = "opencl"
 
     def __init__(self, device: cl.Device | None = None, config: OpenCLConfig | None = None):

@@ -28,7 +28,11 @@ FORMATS: tuple[Format, ...] = (
 
 
 def detect(path: str | Path) -> Format:
-    """The format of an existing file or directory: by signature bytes, else by name."""
+    """The format of an existing file or directory: by signature bytes, else by name.
+
+    >>> detect(write(tiny, tmp / "m.btf")).name, detect(write(tiny, tmp / "m.npy")).name
+    ('btf', 'npy')
+    """
     path = Path(path)
     if not path.exists():
         raise FormatError(f"{path}: no such file or directory")
@@ -60,11 +64,21 @@ def _no_writer(*_: object, **__: object) -> Path:
 
 
 def open_source(path: str | Path, **kwargs: object) -> Source:
-    """Open any readable BTF lazily; ``kwargs`` go to the format's reader."""
+    """Open any readable BTF lazily; ``kwargs`` go to the format's reader.
+
+    >>> src = open_source(write(tiny, tmp / "m.npy"))
+    >>> src.meta.height, src.meta.n_light, src.angular_image(0, 0).shape
+    (6, 4, (6, 6, 3))
+    """
     return detect(path).reader(path, **kwargs)
 
 
 def format_for_output(path: str | Path) -> Format:
+    """The format an output path names by its extension (no extension: a directory of images).
+
+    >>> format_for_output("out.btf").name, format_for_output("images.zip").name
+    ('btf', 'images')
+    """
     p = Path(path)
     suffix = p.suffix.lower()
     for fmt in FORMATS:
@@ -76,5 +90,9 @@ def format_for_output(path: str | Path) -> Format:
 
 
 def write(source: Source, out: str | Path, **kwargs: object) -> Path:
-    """Write ``source`` in the format named by ``out``'s extension (a directory = image set)."""
+    """Write ``source`` in the format named by ``out``'s extension (a directory = image set).
+
+    >>> write(tiny, tmp / "m.btf").name
+    'm.btf'
+    """
     return format_for_output(out).writer(source, out, **kwargs)

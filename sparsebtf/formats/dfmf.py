@@ -77,7 +77,12 @@ def _angles(theta_phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class DFMFSource:
-    """Lazy reader: U of each channel in memory, SxV rows read per texel rectangle."""
+    """Lazy reader: U of each channel in memory, SxV rows read per texel rectangle.
+
+    >>> src = DFMFSource(write_dfmf(tiny, tmp / "m.btf"))
+    >>> src.meta.width, src.read_texels(1, 2, 0, 6).shape
+    (6, (1, 6, 4, 4, 3))
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -247,6 +252,10 @@ def write_dfmf(source: Source, path: str | Path, scalar: int = 4, progress=None)
     The factorisation is the trivial exact one - U = identity and SxV = the samples when
     views x lights <= texels, else U = the samples and SxV = identity - so the file round-trips
     losslessly at the chosen scalar size (4 = float32 by default; 2 = half as in UBO2014).
+
+    >>> src = DFMFSource(write_dfmf(tiny, tmp / "m.btf"))
+    >>> bool(np.array_equal(src.angular_image(2, 1), tiny.angular_image(2, 1)))
+    True
     """
     path = Path(path)
     m = source.meta

@@ -46,7 +46,11 @@ ZIP_SIGNATURES = (b"PK\x03\x04", b"PK\x05\x06")
 def is_archive(head: bytes) -> bool:
     """Zip or (uncompressed, POSIX/GNU) tar by signature: the local-file or end-of-directory
     record of a zip at byte 0, or ``ustar`` at byte 257 of a tar. Never probes decompressors,
-    which on a large file of the wrong kind can take minutes."""
+    which on a large file of the wrong kind can take minutes.
+
+    >>> is_archive(b"PK\\x03\\x04" + bytes(300)), is_archive(bytes(300))
+    (True, False)
+    """
     return head[:4] in ZIP_SIGNATURES or head[257:262] == b"ustar"
 
 
@@ -56,11 +60,21 @@ def _head(path: Path) -> bytes:
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function undone (8-bit images are sRGB; samples are linear).
+
+    >>> srgb_to_linear(np.array([0.0, 1.0], np.float32))
+    array([0., 1.], dtype=float32)
+    """
     v = np.asarray(v, dtype=np.float32)
     return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
 def linear_to_srgb(v: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (for previews).
+
+    >>> float(linear_to_srgb(srgb_to_linear(np.array([0.5])))[0]).__round__(6)
+    0.5
+    """
     v = np.clip(np.asarray(v, dtype=np.float32), 0, 1)
     return np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055).astype(np.float32)
 
@@ -136,6 +150,13 @@ class _Container:
 
 
 def read_exr(path: str, where: str, limits: Limits) -> np.ndarray:
+    """One EXR image through the OpenEXR library as (H, W, 3) float32 linear RGB, its size checked
+    against ``limits``; ``where`` names it in errors.
+
+    >>> write_exr(tmp / "a.exr", np.full((2, 3, 3), 0.5, np.float32))
+    >>> read_exr(str(tmp / "a.exr"), "a.exr", Limits()).shape
+    (2, 3, 3)
+    """
     import OpenEXR
 
     try:
@@ -158,6 +179,13 @@ def read_exr(path: str, where: str, limits: Limits) -> np.ndarray:
 
 
 def read_8bit(data: bytes, where: str, limits: Limits) -> np.ndarray:
+    """One 8-bit image (PNG, JPEG) from its bytes as (H, W, 3) float32 linear RGB, its size checked
+    against ``limits``.
+
+    >>> write_png(tmp / "a.png", np.full((2, 3, 3), 0.5, np.float32), exposure=1.0)
+    >>> read_8bit((tmp / "a.png").read_bytes(), "a.png", Limits()).shape
+    (2, 3, 3)
+    """
     from PIL import Image
 
     try:
@@ -175,7 +203,12 @@ def read_8bit(data: bytes, where: str, limits: Limits) -> np.ndarray:
 
 
 class ImageSetSource:
-    """Reader over an image set; ``read_texels`` uses an angular-major scratch copy built once."""
+    """Reader over an image set; ``read_texels`` uses an angular-major scratch copy built once.
+
+    >>> src = ImageSetSource(write_image_set(tiny, tmp / "imgs"))
+    >>> src.meta.n_light, src.angular_image(3, 0).shape
+    (4, (6, 6, 3))
+    """
 
     def __init__(self, path: str | Path, limits: Limits = Limits()):
         self.path = Path(path)
@@ -270,6 +303,12 @@ class ImageSetSource:
 
 
 def image_name(meta: BTFMeta, light: int, view: int, ext: str) -> str:
+    """The member name of one angular image in an image set: its directions in degrees.
+
+    >>> image_name(tiny.meta, 1, 0, "exr")
+    'tl40_pl0_tv0_pv0.exr'
+    """
+
     def f(x: float) -> str:
         return f"{x:g}"
 
@@ -280,7 +319,12 @@ def image_name(meta: BTFMeta, light: int, view: int, ext: str) -> str:
 
 
 def write_exr(path: str | Path, rgb: np.ndarray, half: bool = False) -> None:
-    """An RGB EXR (ZIP-compressed scanlines) through the OpenEXR library."""
+    """An RGB EXR (ZIP-compressed scanlines) through the OpenEXR library.
+
+    >>> write_exr(tmp / "img.exr", np.zeros((4, 5, 3), np.float32), half=True)
+    >>> (tmp / "img.exr").read_bytes()[:4]
+    b'v/1\\x01'
+    """
     import OpenEXR
 
     dt = np.float16 if half else np.float32
@@ -291,7 +335,11 @@ def write_exr(path: str | Path, rgb: np.ndarray, half: bool = False) -> None:
 
 
 def tonemap_png(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
-    """8-bit sRGB preview: exposure puts the 99th percentile at 1 unless given."""
+    """8-bit sRGB preview: exposure puts the 99th percentile at 1 unless given.
+
+    >>> tonemap_png(np.full((1, 2, 3), 0.5, np.float32), exposure=1.0)[0, 0].tolist()
+    [188, 188, 188]
+    """
     rgb = np.asarray(rgb, dtype=np.float32)
     if exposure is None:
         p = float(np.percentile(rgb, 99)) if rgb.size else 1.0
@@ -300,13 +348,24 @@ def tonemap_png(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
 
 
 def write_png(path: str | Path, rgb: np.ndarray, exposure: float | None = None) -> None:
+    """An 8-bit sRGB preview PNG of linear RGB (:func:`tonemap_png`).
+
+    >>> write_png(tmp / "p.png", np.ones((2, 2, 3), np.float32))
+    >>> (tmp / "p.png").read_bytes()[:4]
+    b'\\x89PNG'
+    """
     from PIL import Image
 
     Image.fromarray(tonemap_png(rgb, exposure)).save(str(path))
 
 
 def write_gray_png(path: str | Path, img: np.ndarray) -> None:
-    """8-bit preview of one signed channel: the 1st..99th percentiles stretched to 0..255."""
+    """8-bit preview of one signed channel: the 1st..99th percentiles stretched to 0..255.
+
+    >>> write_gray_png(tmp / "g.png", np.array([[-1.0, 1.0]]))
+    >>> (tmp / "g.png").read_bytes()[:4]
+    b'\\x89PNG'
+    """
     from PIL import Image
 
     lo, hi = np.percentile(img, [1, 99]) if img.size else (0.0, 1.0)
@@ -315,7 +374,12 @@ def write_gray_png(path: str | Path, img: np.ndarray) -> None:
 
 
 def write_image_set(source: Source, out: str | Path, ext: str = "exr", half: bool = False, progress=None) -> Path:
-    """Write every angular image of ``source`` into a directory, ``.zip`` or ``.tar``."""
+    """Write every angular image of ``source`` into a directory, ``.zip`` or ``.tar``.
+
+    >>> out = write_image_set(tiny, tmp / "set.zip")
+    >>> ImageSetSource(out).meta.n_light
+    4
+    """
     out = Path(out)
     m = source.meta
     total = m.n_light * m.n_view

@@ -28,7 +28,12 @@ def _direction_set(spec: object, what: str, path: Path) -> DirectionSet:
 
 
 def npy_header(path: str | Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
-    """(shape, fortran_order, dtype, data offset) of a .npy file, reading only its header."""
+    """(shape, fortran_order, dtype, data offset) of a .npy file, reading only its header.
+
+    >>> np.save(tmp / "a.npy", np.zeros((2, 3), np.float32))
+    >>> npy_header(tmp / "a.npy")
+    ((2, 3), False, dtype('float32'), 128)
+    """
     with open(path, "rb") as f:
         version = np.lib.format.read_magic(f)
         read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
@@ -37,10 +42,21 @@ def npy_header(path: str | Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
 
 
 def sidecar_path(path: Path) -> Path:
+    """Where the direction sets of ``NAME.npy`` live: ``NAME.json`` beside it.
+
+    >>> sidecar_path(Path("dir/m.npy")).as_posix()
+    'dir/m.json'
+    """
     return path.with_suffix(".json")
 
 
 def sampling_for(n: int, path: Path, what: str) -> DirectionSet:
+    """The ``what`` (light or view) direction set of a .npy with ``n`` directions: from its sidecar,
+    else the built-in set with that count, else an error naming the file.
+
+    >>> sampling_for(151, tmp / "none.npy", "light").name
+    'ubo2014'
+    """
     for name in ("ubo2014", "ubo2003"):
         if len(builtin(name)) == n:
             return builtin(name)
@@ -51,7 +67,12 @@ def sampling_for(n: int, path: Path, what: str) -> DirectionSet:
 
 
 class NpySource:
-    """Lazy reader: each texel row segment is one ``pread``; no memory map is held."""
+    """Lazy reader: each texel row segment is one ``pread``; no memory map is held.
+
+    >>> src = NpySource(write_npy(tiny, tmp / "m.npy"))
+    >>> src.meta.light.name, bool(np.array_equal(src.angular_image(1, 1), tiny.angular_image(1, 1)))
+    ('tiny', True)
+    """
 
     def __init__(self, path: str | Path, light: DirectionSet | None = None, view: DirectionSet | None = None):
         self.path = Path(path)
@@ -122,7 +143,11 @@ class NpySource:
 
 
 def write_npy(source: Source, path: str | Path, dtype: str = "float32", progress=None) -> Path:
-    """Stream ``source`` into ``path`` (.npy) and its direction sidecar, one texel row at a time."""
+    """Stream ``source`` into ``path`` (.npy) and its direction sidecar, one texel row at a time.
+
+    >>> NpySource(write_npy(tiny, tmp / "m.npy")).meta.n_view
+    4
+    """
     path = Path(path)
     m = source.meta
     shape = (m.height, m.width, m.n_light, m.n_view, 3)
