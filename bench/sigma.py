@@ -21,30 +21,40 @@ import tempfile
 import time
 from pathlib import Path
 
-from sparsebtf.backends import get_backend
-from sparsebtf.compress import Params, compress, normalisation_stats
-from sparsebtf.decode import Decoder
+from sparsebtf.defaults import PRESETS
 from sparsebtf.directions import builtin
-from sparsebtf.ensemble import import_reference_bin
-from sparsebtf.metrics import evaluate
+from sparsebtf.ensemble import import_reference_bin, save_ensembles
+from sparsebtf.pipeline import run
+from sparsebtf.spec import Job
 from sparsebtf.store import ingest
 from sparsebtf.synth import SynthSource
-from sparsebtf.train import TrainConfig, sample_points, train
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
-def ensembles(other, n: int, init: str, normalise: bool, backend) -> dict:
-    """The released ensemble (``other`` is None) or one trained on ``other`` at SparseBTF(n)'s tau,
-    on patches normalised as the encoded material will be."""
+def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: bool) -> Path:
+    """The released ensemble as a file (``other`` is None), or one trained by the pipeline on the
+    store ``other`` at SparseBTF(n)'s tau, on patches normalised as the encoded material will be."""
     if other is None:
-        return {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
-    pts = sample_points([other], 16, 0, [normalisation_stats(other)] if normalise else None)
-    tau = dict(zip("YUV", Params.make(preset=n).tau))
-    return {
-        c: train(pts[c], TrainConfig(k=8, sparsity=tau[c], max_outer=4, max_inner=2, init=init), backend).ensemble
-        for c in "YUV"
-    }
+        out = tmp / "released.sbens"
+        if not out.exists():
+            save_ensembles(out, {c: import_reference_bin(REFERENCE / f"DictEnsOrth4D{c}.bin") for c in "YUV"})
+        return out
+    job = Job.from_json(
+        {
+            "kind": "train",
+            "inputs": [str(other)],
+            "output": str(tmp / f"{other.name}-{n}.sbens"),
+            "dictionaries": 8,
+            "samples": 16,
+            "max_outer": 4,
+            "max_inner": 2,
+            "init": init,
+            "normalise": normalise,
+            "train_sparsity": list(PRESETS[n]),
+        }
+    )
+    return run(job).output
 
 
 def main() -> None:
@@ -59,13 +69,12 @@ def main() -> None:
     a = ap.parse_args()
     normalise = a.normalise == "on"
     ds = builtin("ubo2014")
-    backend = get_backend()
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
     print(
-        f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, backend {backend.name}, "
+        f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, "
         f"ensemble: {'released (18 real materials)' if released else f'trained on another texture of each material, {a.init} start'}"
     )
     print(
@@ -73,21 +82,30 @@ def main() -> None:
         f"{'sigma*':>9}{'s':>7}"
     )
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
         for m in a.materials.split(","):
-            other = None if released else ingest(SynthSource(m, 40, ds, ds, seed=101), Path(tmp) / f"{m}-train", 10)
+            other = None
+            if not released:
+                other = tmp / f"{m}-train"
+                ingest(SynthSource(m, 40, ds, ds, seed=101), other, 10).close()
             for seed in (int(s) for s in a.seeds.split(",")):
-                st = ingest(SynthSource(m, a.size, ds, ds, seed=seed), Path(tmp) / f"{m}{seed}", 10)
+                store = tmp / f"{m}{seed}"
+                ingest(SynthSource(m, a.size, ds, ds, seed=seed), store, 10).close()
                 for n in presets:
                     t0 = time.perf_counter()
-                    arc, _ = compress(
-                        st,
-                        Path(tmp) / f"{m}{seed}-{n}.sbtf",
-                        ensembles(other, n, a.init, normalise, backend),
-                        Params.make(preset=n, normalise=normalise),
-                        backend,
+                    job = Job.from_json(
+                        {
+                            "inputs": [str(store)],
+                            "output": str(tmp / f"{m}{seed}-{n}.sbtf"),
+                            "report": str(tmp / f"{m}{seed}-{n}.json"),
+                            "preset": n,
+                            "normalise": normalise,
+                            "ensemble": str(ensemble_file(tmp, other, n, a.init, normalise)),
+                            "pca": "on",
+                        }
                     )
-                    r = evaluate(Decoder(arc), st)
+                    r = run(job).report
                     rows.append((m, n, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
                     print(
                         f"{m:<10}{seed:>5}{n:>7}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
@@ -95,9 +113,6 @@ def main() -> None:
                         f"{time.perf_counter() - t0:>7.0f}",
                         flush=True,
                     )
-                st.close()
-            if other is not None:
-                other.close()
     print("* without the ensemble's bytes (shared by many materials)")
     for m, n in dict.fromkeys(r[:2] for r in rows):
         s = [r for r in rows if r[:2] == (m, n)]

@@ -6,12 +6,7 @@ import numpy as np
 
 #: Rows give Y, U, V from (R, G, B); the coefficients of the original implementation.
 RGB_TO_YUV = np.array(
-    [
-        [0.299, 0.587, 0.114],
-        [-0.14713, -0.28886, 0.436],
-        [0.615, -0.51499, -0.10001],
-    ],
-    dtype=np.float64,
+    [[0.299, 0.587, 0.114], [-0.14713, -0.28886, 0.436], [0.615, -0.51499, -0.10001]], dtype=np.float64
 )
 #: The exact matrix inverse (not the rounded textbook one), so RGB -> YUV -> RGB is the identity.
 YUV_TO_RGB = np.linalg.inv(RGB_TO_YUV)

@@ -288,10 +288,11 @@ def run(
         tracker.end()
         report = None
         if job.report is not None:
-            from .report import write_report
+            from .report import build_report, write_report
 
             tracker.begin("report")
-            report = write_report(job, out, stores[0], result, training, tracker.timings, backend)
+            report = build_report(job, out, stores[0], result, training, tracker.timings, backend)
+            write_report(report, job.report)
             tracker.end()
         shutil.rmtree(ws / "batches", ignore_errors=True)
         return RunResult(Path(out), tracker.timings, training, result, report, _delta(backend, before))

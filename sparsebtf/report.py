@@ -15,7 +15,7 @@ from .metrics import evaluate
 from .spec import Job
 from .store import BTFStore
 
-#: The PCA baseline keeps the texel x angle matrix's factors in memory: skipped above this many bytes.
+#: The PCA baseline rereads the BTF five times: ``pca="auto"`` skips it above this many bytes of float32 YUV.
 PCA_LIMIT_BYTES = 2**30
 
 
@@ -43,7 +43,8 @@ def build_report(
     dec.angular_image(0, 0)
     one_image = time.perf_counter() - t
     m = store.meta
-    report = evaluate(dec, store, pca=m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES)
+    small = m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES
+    report = evaluate(dec, store, pca=job.pca == "on" or (job.pca == "auto" and small))
     report["storage"] = dec.archive.storage()
     report["sparsity"] = sparsity_report(result, store, job.params())
     report["timings"] = {**timings, "decode_one_image": one_image, "write_archive": result.write_seconds}
@@ -55,29 +56,17 @@ def build_report(
     return report
 
 
-def write_report(
-    job: Job,
-    archive: Path,
-    store: BTFStore,
-    result: EncodeResult,
-    training: dict | None,
-    timings: dict[str, float],
-    backend: Dispatch,
-) -> dict:
-    """:func:`build_report` written to ``job.report`` (JSON) and its ``.png`` beside it.
+def write_report(report: dict, path: str | Path) -> None:
+    """A report as JSON at ``path`` with its picture (:func:`report_png`) beside it, as ``.png``.
 
-    >>> from sparsebtf.pipeline import run
-    >>> res = run(Job.from_json({"inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "m.sbtf"),
-    ...     "report": str(tmp / "r.json"), "tau": [20, 4, 4], "patch": 3, "dictionaries": 2, "samples": 2,
-    ...     "max_outer": 1, "max_inner": 1, "backend": "numpy"}))
+    >>> rep = {"per_image": {"psnr": dict(min=20, p25=25, median=30, p75=35, max=40)}, "timings": {}, "mse": 0.1}
+    >>> write_report(rep, tmp / "r.json")
     >>> (tmp / "r.json").exists(), (tmp / "r.png").read_bytes()[:4]
     (True, b'\\x89PNG')
     """
-    report = build_report(job, archive, store, result, training, timings, backend)
-    path = Path(job.report)  # type: ignore[arg-type]
+    path = Path(path)
     path.write_text(json.dumps(report, indent=1, default=float))
     report_png(report, path.with_suffix(".png"))
-    return report
 
 
 def report_png(report: dict, path: Path) -> None:
@@ -116,7 +105,8 @@ def report_png(report: dict, path: Path) -> None:
         yscale="log",
         title="error vs sparsity (this job's coefficients)",
     )
-    ax[2].legend(fontsize=8)
+    if report.get("sparsity"):
+        ax[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)

@@ -130,6 +130,15 @@ class Job:
         "training start: random orthonormal (the paper) or the HOSVD of a random part of the training patches",
         choices=defaults.STARTS,
     )
+    pca: str = _opt(
+        "auto",
+        "choice",
+        "compare the report with the PCA baseline at equal storage: on, off, or auto (when the BTF "
+        "has at most 2**30 / 12 samples: it reads the input five more times)",
+        choices=("auto", "on", "off"),
+        kinds=COMPRESS,
+        http=False,
+    )
     float16: bool = _opt(False, "bool", "store the dictionaries as float16", kinds=TRAIN, http=False)
 
     # -- parsing ----------------------------------------------------------------------------

@@ -146,10 +146,7 @@ class BTFStore:
 
 
 def ingest(
-    source: Source,
-    path: str | Path,
-    patch: int = 10,
-    progress: Callable[[int, int], None] | None = None,
+    source: Source, path: str | Path, patch: int = 10, progress: Callable[[int, int], None] | None = None
 ) -> BTFStore:
     """Convert ``source`` into a store at ``path``, chunk by chunk, validating every sample.
 

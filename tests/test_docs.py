@@ -38,3 +38,27 @@ def test_public_api_has_examples():
                 if methods and not (_has_example(node) or any(_has_example(m) for m in methods)):
                     missing.append(f"{path.relative_to(LIBRARY)}:{node.name}")
     assert not missing, "public API without an example: " + ", ".join(missing)
+
+
+def test_service_functions_are_short():
+    """Routes stay a few lines that call the library: no function of service/ is over 60 lines."""
+    service = LIBRARY.parent / "service"
+    long = []
+    for path in sorted(service.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno + 1 > 60:
+                long.append(f"{path.relative_to(service)}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    assert not long, long
+
+
+def test_library_never_imports_the_service():
+    for path in sorted(LIBRARY.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
+            assert not any(n == "service" or n.startswith("service.") for n in names), path
