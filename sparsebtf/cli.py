@@ -192,7 +192,7 @@ def cmd_decompress(a: argparse.Namespace) -> None:
     from .formats import write
     from .formats.images import write_exr, write_gray_png, write_png
 
-    dec = Decoder(a.archive, get_backend(a.backend))
+    dec = Decoder(a.archive, get_backend(a.backend), clamp=not a.channel)  # a YUV channel is signed
     crop = parse_crop(a.crop)
     single = a.light is not None or a.theta_l is not None
     if single:

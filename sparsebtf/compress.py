@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
+from .allocation import Allocation, allocate, candidate_cap, channel_weights, discarded_energy, truncate
 from .archive import CHANNELS, ChannelData, write_archive
-from .backends import Backend, dispatch
+from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
 from .color import RGB_TO_YUV
 from .ensemble import Ensemble
@@ -21,6 +22,8 @@ from .errors import ParameterError
 from .store import BTFStore
 
 PRESETS = defaults.PRESETS
+CALIBRATION_STEPS = 3  # target-MSE mode: measure the archive and re-allocate at most this often
+CALIBRATION_TOLERANCE = 0.01  # ... until the measured MSE is within 1 % of the target
 
 
 @dataclass(frozen=True)
@@ -31,6 +34,10 @@ class Params:
     eps: tuple[float, float, float] = (defaults.EPS,) * 3
     normalise: bool = False
     batch: int = defaults.BATCH
+    allocate: str = "patch"  # "patch": Algorithm 2 per patch; "global": see sparsebtf.allocation
+    budget_bytes: int | None = None  # global: bytes of coefficients (locations and values)
+    bits_per_texel: float | None = None  # global: the same budget per texel, in bits
+    target_mse: float | None = None  # global: the smallest archive whose predicted linear-RGB MSE meets it
 
     @classmethod
     def make(
@@ -122,6 +129,8 @@ class EncodeResult:
     backend: str
     fallbacks: int
     write_seconds: float = 0.0  # writing the archive (set by :func:`compress`)
+    allocation: Allocation | None = None  # global allocation: what it chose
+    candidates: tuple | None = None  # global allocation: every candidate (channels, rests) it chose from
 
 
 def encode_store(
@@ -148,7 +157,7 @@ def encode_store(
     """
     params.check(store.patch_values)
     backend = dispatch(backend)
-    fallbacks_before = backend.fallbacks["encode"]
+    fallbacks_before = sum(backend.fallbacks.values())
     parts: dict[str, list] = {c: [] for c in CHANNELS}
     t0 = time.perf_counter()
     if checkpoint is not None:
@@ -186,16 +195,7 @@ def encode_store(
                     ahead[pending[nxt]] = pool.submit(load, pending[nxt])
                 saved = {}
                 for ci, c in enumerate(CHANNELS):
-                    x = np.ascontiguousarray(yuv[ci])
-                    enc = backend.encode(x, ensembles[c], params.tau[ci], params.eps[ci])
-                    part = (
-                        enc.dictionary.astype(np.int64),
-                        enc.counts.astype(np.int64),
-                        enc.locations.astype(np.int64),
-                        enc.values.astype(np.float32),
-                        enc.tail.astype(np.float64),
-                        enc.curve.sum(axis=0),
-                    )
+                    part = _encode_batch(np.ascontiguousarray(yuv[ci]), ensembles[c], params, ci, backend)
                     parts[c].append(part)
                     for f, a in zip(FIELDS, part):
                         saved[f"{c}.{f}"] = a
@@ -214,8 +214,78 @@ def encode_store(
         channels[c] = ChannelData(*(np.concatenate(col) for col in cols[:4]))
         tails[c] = np.concatenate(cols[4])
         curves[c] = np.sum(cols[5], axis=0)
-    fallbacks = backend.fallbacks["encode"] - fallbacks_before
-    return EncodeResult(channels, tails, curves, time.perf_counter() - t0, backend.name, fallbacks)
+    fallbacks = sum(backend.fallbacks.values()) - fallbacks_before
+    result = EncodeResult(channels, tails, curves, time.perf_counter() - t0, backend.name, fallbacks)
+    if params.allocate == "global":
+        result.candidates = (channels, tails)
+        reallocate(result, store, params, norm, params.target_mse)
+    return result
+
+
+def _encode_batch(x: np.ndarray, ens: Ensemble, params: Params, ci: int, backend) -> tuple:
+    """One channel of one batch: (dictionary, counts, locations, values, tails, summed curve).
+    Global allocation keeps every candidate of the chosen dictionary (up to its cap) and, as the
+    tail, the energy beyond them; the counts are then chosen over the whole BTF."""
+    if params.allocate != "global":
+        enc = backend.encode(x, ens, params.tau[ci], params.eps[ci])
+        curve = enc.curve
+    else:
+        n = int(np.prod(x.shape[1:]))
+        cap = candidate_cap(params.tau[ci], n)
+        sel = backend.select(backend.project(x, ens), cap, 0.0)
+        choice = sel.choice_at(params.tau[ci], params.eps[ci] * n)
+        rows = np.arange(len(x))
+        curve = sel.curves[rows, choice]
+        enc = Encoded(
+            choice,
+            np.full(len(x), cap),
+            curve[:, cap],
+            sel.locations[rows, choice].reshape(-1),
+            sel.values[rows, choice].reshape(-1),
+            sel.counts,
+            sel.tails,
+            curve,
+        )
+    return (
+        enc.dictionary.astype(np.int64),
+        enc.counts.astype(np.int64),
+        enc.locations.astype(np.int64),
+        enc.values.astype(np.float32),
+        enc.tail.astype(np.float64),
+        curve.sum(axis=0),
+    )
+
+
+def reallocate(
+    result: EncodeResult, store: BTFStore, params: Params, norm: np.ndarray | None, target_mse: float | None
+) -> None:
+    """Choose the stored coefficients of a global-allocation result from its candidates, for the
+    params' budget or for ``target_mse`` (which :func:`compress` may have recalibrated).
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> p = Params((10, 2, 2), allocate="global", budget_bytes=5 * 30)
+    >>> with tiny_store() as st:
+    ...     res = encode_store(st, ens, p, None)
+    ...     reallocate(res, st, p, None, target_mse=None)
+    >>> res.allocation.coefficients, sum(int(res.channels[c].counts.sum()) for c in "YUV")
+    (30, 30)
+    """
+    elements = store.patch_values
+    per_coeff = (3 if elements <= 2**24 else 4) + 2  # the archive's location and value bytes
+    budget = None
+    if target_mse is None:
+        if params.budget_bytes is not None:
+            budget = params.budget_bytes // per_coeff
+        elif params.bits_per_texel is not None:
+            budget = int(params.bits_per_texel * store.meta.height * store.meta.width / 8) // per_coeff
+        else:  # the preset's storage: every patch at its tau
+            budget = store.n_patches * sum(params.tau)
+    full, rests = result.candidates
+    alloc = allocate(full, rests, channel_weights(norm), store.n_patches * elements * 3, budget, target_mse)
+    result.allocation = alloc
+    result.channels = {c: truncate(full[c], alloc.counts[c]) for c in CHANNELS}
+    result.tails = {c: discarded_energy(full[c], rests[c], alloc.counts[c]) for c in CHANNELS}
 
 
 def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, points: int = 48) -> dict:
@@ -281,11 +351,19 @@ def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
     ('numpy', ['U', 'V', 'Y'])
     """
     n = store.patch_values * store.n_patches
-    return {
+    out = {
         "backend": result.backend,
         "fallback_batches": result.fallbacks,
         "coefficient_mse": {c: float(result.tails[c].sum() / n) for c in CHANNELS},
     }
+    if result.allocation is not None:
+        a = result.allocation
+        out["allocation"] = {
+            "coefficients": a.coefficients,
+            "predicted_mse": a.predicted_mse,
+            "target_met": a.target_met,
+        }
+    return out
 
 
 def check_ensembles(ensembles: dict[str, Ensemble], dims: tuple[int, int, int, int]) -> None:
@@ -337,7 +415,25 @@ def compress(
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
     t0 = time.perf_counter()
-    header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result))
-    path = write_archive(out, header, ens16, result.channels, norm)
+
+    def write() -> Path:
+        header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result))
+        return write_archive(out, header, ens16, result.channels, norm)
+
+    path = write()
+    target = params.target_mse
+    for _ in range(CALIBRATION_STEPS if target is not None and result.allocation.target_met else 0):
+        # The prediction leaves out the cross terms between channels, float16 rounding, padding
+        # and clamping: measure, and rescale the target by what the measurement says.
+        from .decode import Decoder
+        from .metrics import linear_mse
+
+        actual = linear_mse(Decoder(path, backend), store, params.batch)
+        result.allocation.measured_mse = actual
+        if abs(actual / params.target_mse - 1) <= CALIBRATION_TOLERANCE or actual <= 0:
+            break
+        target *= params.target_mse / actual
+        reallocate(result, store, params, norm, target)
+        path = write()
     result.write_seconds = time.perf_counter() - t0
     return path, result

@@ -45,13 +45,17 @@ def parse_crop(value: str | list | tuple | None) -> tuple[int, int, int, int] | 
 class Decoder:
     """Random-access decoding of one archive; also a :class:`~sparsebtf.btf.Source`.
 
+    Radiance is non-negative: decoded RGB is clamped at zero (``clamp=False`` gives the raw sum,
+    e.g. to look at one signed YUV channel).
+
     >>> dec = Decoder(tiny_archive())
     >>> dec.angular_image(1, 2).shape, dec.interpolated_image(30, 10, 0, 0, "bilinear").shape, dec.texel(2, 3).shape
     ((6, 6, 3), (6, 6, 3), (4, 4, 3))
     """
 
-    def __init__(self, archive: Archive | str, backend: Backend | None = None):
+    def __init__(self, archive: Archive | str, backend: Backend | None = None, clamp: bool = True):
         self.archive = archive if isinstance(archive, Archive) else Archive(archive)
+        self.clamp = clamp
         self.backend = dispatch(backend)
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)
@@ -75,7 +79,7 @@ class Decoder:
         n = len(patch_ids)
         rgb = np.empty((n, 3) + a.dims, np.float32)
         np.matmul(YUV_TO_RGB.astype(np.float32), yuv.reshape(3, n, -1).transpose(1, 0, 2), out=rgb.reshape(n, 3, -1))
-        return rgb
+        return self._clamped(rgb)
 
     def _patch_ids(self, y0: int, y1: int, x0: int, x1: int) -> tuple[np.ndarray, int, int, int, int]:
         P, cols = self.archive.patch, self.archive.cols
@@ -108,7 +112,15 @@ class Decoder:
         t = np.stack(yuv)
         if self._norm is not None:
             t = t * self._norm[1] + self._norm[0]
-        return np.ascontiguousarray(np.tensordot(t, YUV_TO_RGB.astype(np.float32).T, axes=([0], [0])), dtype=np.float32)
+        return self._clamped(
+            np.ascontiguousarray(np.tensordot(t, YUV_TO_RGB.astype(np.float32).T, axes=([0], [0])), dtype=np.float32)
+        )
+
+    def _clamped(self, rgb: np.ndarray) -> np.ndarray:
+        """In place: negative radiance (ringing of a truncated sum) to zero, unless ``clamp`` is off."""
+        if self.clamp:
+            np.maximum(rgb, 0.0, out=rgb)
+        return rgb
 
     # -- angular images -------------------------------------------------------------------------
     def angular_image(self, light: int, view: int, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
@@ -178,7 +190,7 @@ class Decoder:
         rgb = np.tensordot(YUV_TO_RGB.astype(np.float32), yuv, axes=([1], [0]))  # (3, D, n, P, P)
         img = rgb.reshape(3, n_mix, py1 - py0, px1 - px0, P, P).transpose(1, 2, 4, 3, 5, 0)
         img = img.reshape(n_mix, (py1 - py0) * P, (px1 - px0) * P, 3)
-        return np.ascontiguousarray(img[:, y - py0 * P : y - py0 * P + h, x - px0 * P : x - px0 * P + w])
+        return self._clamped(np.ascontiguousarray(img[:, y - py0 * P : y - py0 * P + h, x - px0 * P : x - px0 * P + w]))
 
     def _coefficient_space(self, ids: np.ndarray, mixes: Mixes) -> np.ndarray:
         """(3, D, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""

@@ -137,6 +137,23 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
     return out
 
 
+def linear_mse(decoder: Decoder, reference: BTFStore, batch: int = 4) -> float:
+    """Linear-RGB MSE of the decoded BTF (clamped, as decoded) over the real texels: one pass.
+
+    >>> from sparsebtf.decode import Decoder
+    >>> with tiny_store() as st:
+    ...     a, b = linear_mse(Decoder(tiny_archive()), st), evaluate(Decoder(tiny_archive()), st, pca=False)["mse"]
+    >>> bool(abs(a - b) <= 1e-9 * b)
+    True
+    """
+    valid = _valid_mask(reference)
+    total = 0.0
+    for first, ref in reference.iter_batches(batch):
+        d = decoder.patches(np.arange(first, first + len(ref))).astype(np.float64) - ref
+        total += float(np.einsum("ncijlv,nij->", d * d, valid[first : first + len(ref)]))
+    return total / (float(valid.sum()) * 3 * reference.meta.n_light * reference.meta.n_view)
+
+
 def _white_luminance(store: BTFStore) -> float:
     """99th percentile of reference luminance over a seeded sample of samples."""
     rng = np.random.default_rng(0)

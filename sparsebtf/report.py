@@ -50,6 +50,16 @@ def build_report(
     report["timings"] = {**timings, "decode_one_image": one_image, "write_archive": result.write_seconds}
     report["job"] = {k: v for k, v in job.to_json().items() if k not in ("inputs", "output", "report", "workdir")}
     report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}
+    if result.allocation is not None:
+        a = result.allocation
+        report["allocation"] = {
+            "mode": "global",
+            "coefficients": a.coefficients,
+            "predicted_mse": a.predicted_mse,
+            "target_mse": job.target_mse,
+            "target_met": a.target_met,
+            "achieved_mse": report["mse"],
+        }
     if training is not None:
         report["training_trace"] = {c: v["trace"] for c, v in training.items()}
     dec.close()

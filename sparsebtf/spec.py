@@ -85,6 +85,34 @@ class Job:
         kinds=COMPRESS,
     )
     eps: float = _opt(defaults.EPS, "float", "per-element MSE target", lo=0.0, kinds=COMPRESS)
+    allocate: str | None = _opt(
+        None,
+        "choice",
+        "patch: each patch keeps coefficients until eps or tau (the paper); global: every coefficient "
+        "chosen over the whole BTF by error reduction per byte, within a budget (default the preset's "
+        "storage) or a target MSE; default patch, or global when a budget or target is given",
+        choices=("patch", "global"),
+        kinds=COMPRESS,
+    )
+    budget_bytes: int | None = _opt(
+        None,
+        "int",
+        "global allocation: bytes of coefficients (5 each: location and value)",
+        lo=1,
+        hi=2**62,
+        kinds=COMPRESS,
+    )
+    bits_per_texel: float | None = _opt(
+        None, "float", "global allocation: coefficient bits per texel", lo=1e-6, hi=1e9, kinds=COMPRESS
+    )
+    target_mse: float | None = _opt(
+        None,
+        "float",
+        "global allocation: the smallest archive whose predicted linear-RGB MSE meets this",
+        lo=1e-30,
+        hi=1e30,
+        kinds=COMPRESS,
+    )
     normalise: bool = _opt(
         False,
         "bool",
@@ -164,6 +192,11 @@ class Job:
         for name in sorted(allowed & set(obj) - {"kind"}):
             values[name] = parse(name, obj[name]) if name in OPTIONS else _path_field(name, obj[name])
         job = cls(**values)
+        given = [n for n in ("budget_bytes", "bits_per_texel", "target_mse") if getattr(job, n) is not None]
+        if len(given) > 1:
+            raise ParameterError(f"{given[0]} and {given[1]}: give at most one budget or target")
+        if given and job.allocate == "patch":
+            raise ParameterError(f"{given[0]} = {getattr(job, given[0])}: needs allocate = global")
         if job.preset is not None and job.tau is not None:
             raise ParameterError(f"preset = {job.preset} and tau = {list(job.tau)}: give one of them, not both")
         if not http and (not job.inputs or (kind == "compress" and len(job.inputs) != 1)):
@@ -217,7 +250,9 @@ class Job:
 
     def params(self) -> Params:
         """Algorithm 2's parameters of a compress job."""
-        return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch)
+        targets = (self.budget_bytes, self.bits_per_texel, self.target_mse)
+        allocate = self.allocate or ("global" if any(t is not None for t in targets) else "patch")
+        return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets)
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:
         """Algorithm 1's configuration for one channel's training points of ``elements`` values."""

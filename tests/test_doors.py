@@ -37,6 +37,17 @@ COMPRESS_CASES = [
     (["--time-budget", "0"], {"time_budget": 0}, "time_budget = 0.0: must be at least 0.001"),
     (["--train-sparsity", "5000"], {"train_sparsity": [5000]}, "train_sparsity = [5000, 5000, 5000]: 5000 is larger"),
     (["--seed", "1" * 40], {"seed": int("1" * 40)}, "expected an integer"),
+    (
+        ["--budget-bytes", "5000", "--allocate", "patch"],
+        {"budget_bytes": 5000, "allocate": "patch"},
+        "needs allocate = global",
+    ),
+    (
+        ["--target-mse", "1e-4", "--bits-per-texel", "2"],
+        {"target_mse": 1e-4, "bits_per_texel": 2},
+        "at most one budget",
+    ),
+    (["--allocate", "everywhere"], {"allocate": "everywhere"}, "allocate = 'everywhere': must be one of patch, global"),
 ]
 TRAIN_CASES = [
     (["--init", "pca"], {"init": "pca"}, "init = 'pca'"),

@@ -81,7 +81,7 @@ def test_error_is_what_decodes(tmp_path, tiny_source, ens):
     # the coefficient MSE of the chosen dictionaries equals the decoded YUV error within float16 effects
     from sparsebtf.compress import to_yuv
 
-    dec = Decoder(arc)
+    dec = Decoder(arc, clamp=False)  # the coefficients' error, before clamping
     err_y = (
         (to_yuv(dec.patches(np.arange(st.n_patches)))[0] - to_yuv(st.read_patches(0, st.n_patches))[0]) ** 2
     ).mean()
@@ -92,7 +92,7 @@ def test_error_is_what_decodes(tmp_path, tiny_source, ens):
 def test_interpolation_exact_at_samples_and_convex(tmp_path, tiny_source, ens, interp):
     st = ingest(tiny_source, tmp_path / "st", 4)
     compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(80, 20, 20), eps=0.0), NumpyBackend())
-    dec = Decoder(tmp_path / "a.sbtf")
+    dec = Decoder(tmp_path / "a.sbtf", clamp=False)  # the linear map: clamping comes after the mix
     L, V = dec.meta.light, dec.meta.view
     for li, vi in [(0, 0), (7, 4)]:
         img = dec.interpolated_image(L.theta_deg[li], L.phi_deg[li], V.theta_deg[vi], V.phi_deg[vi], interp)

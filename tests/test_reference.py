@@ -107,7 +107,9 @@ def test_released_materials_decode_coherently(reference_dir, mat, tmp_path):
     ens = {c: import_reference_bin(reference_dir / f"DictEnsOrth4D{c}.bin") for c in "YUV"}
     coeffs = {c: reference_dir / f"Coeffs_BTF_{mat}_1e-05_{c}.bin" for c in "UV"}
     ms = read_mean_std(reference_dir / f"{mat}_mean_std.bin")
-    arc = Decoder(import_encoded(coeffs, reference_dir / f"{mat}_mean_std.bin", ens, tmp_path / "m.sbtf"))
+    arc = Decoder(
+        import_encoded(coeffs, reference_dir / f"{mat}_mean_std.bin", ens, tmp_path / "m.sbtf"), clamp=False
+    )  # Y absent: signed RGB
     assert arc.archive.meta.extra["absent_channels"] == ["Y"]
     for ci, c in ((1, "U"), (2, "V")):
         settled = read_coeffs(coeffs[c])

@@ -15,7 +15,11 @@ def test_sweep_writes_tables_and_picture(tmp_path):
     assert [(r["train_iterations"], r["backend"], r["preset"]) for r in rows] == [
         (i, b, p) for i in (1, 2) for b in ("numpy", "opencl") for p in (16, 32)
     ]
-    assert all(r2["train_s"] > r1["train_s"] for r1, r2 in zip(rows[:4], rows[4:]))
+    assert all(r["train_s"] > 0 for r in rows)  # each training length is its own timed training job
+    from sparsebtf.ensemble import load_ensembles
+
+    e1, e2 = (load_ensembles(tmp_path / "out" / f"ensemble-it{i}.sbens")["Y"] for i in (1, 2))
+    assert max(abs(a - b).max() for a, b in zip(e1.factors, e2.factors)) > 1e-3  # the second step moved them
     rows = [r for r in rows if r["train_iterations"] == 1]
     for b in ("numpy", "opencl"):
         r16, r32 = (r for r in rows if r["backend"] == b)

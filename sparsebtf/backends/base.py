@@ -83,6 +83,21 @@ class Selection:
             np.zeros((b, k, tau), np.float32),
         )
 
+    def choice_at(self, tau: int, eps_sum: float) -> np.ndarray:
+        """Algorithm 2's dictionary per point as if thresholded at ``tau`` and ``eps_sum`` (the
+        curves hold every count up to this selection's own tau, which may be larger).
+
+        >>> sel = Selection.empty(1, 2, 4)
+        >>> sel.curves[:] = [[[9.0, 5.0, 2.0, 1.0, 0.0], [9.0, 4.0, 3.0, 0.5, 0.0]]]
+        >>> sel.choice_at(2, 2.5).tolist(), sel.choice_at(3, 0.7).tolist()
+        ([0], [1])
+        """
+        c = self.curves[:, :, : tau + 1]
+        ok = c <= eps_sum
+        counts = np.where(ok.any(axis=2), ok.argmax(axis=2), tau)
+        tails = np.take_along_axis(c, counts[:, :, None], axis=2)[:, :, 0]
+        return choose_dictionary(counts, tails, tau)
+
     def encoded(self) -> Encoded:
         """The membership rule applied: per point the chosen dictionary's coefficients, compacted."""
         b, _, tau = self.locations.shape

@@ -19,7 +19,8 @@ def decoder(tmp_path_factory):
     st = ingest(SynthSource("leather", 4, ds, seed=0), d / "st", 4)
     ens = {c: random_orthonormal(np.random.default_rng(1), 1, (4, 4, 81, 81)) for c in "YUV"}
     compress(st, d / "a.sbtf", ens, Params.make(tau=(400, 60, 60), eps=0.0), NumpyBackend())
-    return Decoder(d / "a.sbtf")
+    # unclamped: interpolation in coefficient space is then exactly the mix of decoded samples
+    return Decoder(d / "a.sbtf", clamp=False)
 
 
 def _mix64(dec, tl, pl, tv, pv, interp):
@@ -41,6 +42,13 @@ def test_extreme_directions(decoder, interp, light):
     assert np.all(np.isfinite(img))
     ref = _mix64(decoder, *light, 45.0, -180.0, interp)
     assert np.abs(img - ref).max() <= 1e-5 * max(1e-6, np.abs(ref).max())
+
+
+def test_clamped_interpolation_is_the_clamped_mix(decoder):
+    clamped = Decoder(decoder.archive).interpolated_image(30.0, 179.99, 45.0, -180.0, "gaussian")
+    np.testing.assert_array_equal(
+        clamped, np.maximum(decoder.interpolated_image(30.0, 179.99, 45.0, -180.0, "gaussian"), 0)
+    )
 
 
 def test_pole_and_seam_are_single_directions(decoder):

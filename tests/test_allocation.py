@@ -1,0 +1,138 @@
+"""Global rate-distortion allocation, the target-MSE mode and non-negative decoding."""
+
+import json
+
+import numpy as np
+import pytest
+
+from sparsebtf.allocation import channel_weights
+from sparsebtf.archive import Archive
+from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.compress import Params, compress
+from sparsebtf.decode import Decoder
+from sparsebtf.directions import ring_set
+from sparsebtf.errors import ParameterError
+from sparsebtf.metrics import linear_mse
+from sparsebtf.pipeline import run
+from sparsebtf.spec import Job
+from sparsebtf.store import ingest
+from sparsebtf.synth import SynthSource
+from sparsebtf.train import TrainConfig, sample_points, train
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """A 12 x 12 leather (patches of 4: 9 patches, 11 x 6 directions) and an ensemble trained on
+    another texture of it."""
+    d = tmp_path_factory.mktemp("alloc")
+    light, view = ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5])
+    other = ingest(SynthSource("leather", 12, light, view, seed=7), d / "other", 4)
+    pts = sample_points([other], 6, 0)
+    ens = {c: train(pts[c], TrainConfig(k=3, sparsity=40, max_outer=2, init="hosvd")).ensemble for c in "YUV"}
+    st = ingest(SynthSource("leather", 12, light, view, seed=1), d / "st", 4)
+    yield d, st, ens
+    st.close()
+    other.close()
+
+
+def test_global_allocation_lowers_error_at_equal_storage(case):
+    """Every patch at tau (eps 0) against the same number of coefficients shared out over the
+    whole BTF: the same payload, a lower linear-RGB error (here by more than 10 %)."""
+    d, st, ens = case
+    tau = (40, 8, 8)
+    a, ra = compress(st, d / "patch.sbtf", ens, Params.make(tau=tau, eps=0.0), NumpyBackend())
+    b, rb = compress(st, d / "global.sbtf", ens, Params(tau, (0.0,) * 3, allocate="global"), NumpyBackend())
+    count = {name: sum(int(Archive(p).counts[c].sum()) for c in "YUV") for name, p in (("patch", a), ("global", b))}
+    assert count["patch"] == count["global"] == st.n_patches * sum(tau)
+    assert Archive(a).storage()["payload_bytes"] == Archive(b).storage()["payload_bytes"]
+    assert not np.array_equal(Archive(b).counts["Y"], Archive(a).counts["Y"])  # complex patches got more
+    e_patch, e_global = linear_mse(Decoder(a), st), linear_mse(Decoder(b), st)
+    assert e_global < 0.9 * e_patch, (e_global, e_patch)
+    assert rb.allocation.coefficients == count["global"]
+    # the same dictionaries, and the channel-weighted discarded energy no larger than the per-patch rule's
+    assert all(
+        np.array_equal(Archive(a).section(f"{c}.dictionary"), Archive(b).section(f"{c}.dictionary")) for c in "YUV"
+    )
+    w = channel_weights(None)
+    patch_energy = sum(w[i] * ra.tails[c].sum() for i, c in enumerate("YUV")) / (st.n_patches * st.patch_values * 3)
+    assert rb.allocation.predicted_mse < patch_energy
+
+
+def test_budget_bytes_bound_the_payload(case):
+    d, st, ens = case
+    p = Params((40, 8, 8), (0.0,) * 3, allocate="global", budget_bytes=5 * 200)
+    out, res = compress(st, d / "b.sbtf", ens, p, NumpyBackend())
+    assert sum(int(Archive(out).counts[c].sum()) for c in "YUV") == res.allocation.coefficients == 200
+
+
+@pytest.mark.parametrize("target", [3e-4, 1e-4])
+def test_target_mse_is_met(case, target):
+    """The error-bounded mode: the smallest allocation whose measured MSE is within 2 % of the
+    target (calibrated by measuring the archive), and the report says both."""
+    d, st, ens = case
+    out, res = compress(
+        st, d / "t.sbtf", ens, Params((40, 8, 8), (0.0,) * 3, allocate="global", target_mse=target), NumpyBackend()
+    )
+    got = linear_mse(Decoder(out), st)
+    assert res.allocation.target_met and abs(got / target - 1) <= 0.02, (got, target)
+    assert res.allocation.measured_mse == pytest.approx(got, rel=1e-9)
+
+
+def test_target_beyond_the_candidates_is_reported(case):
+    d, st, ens = case
+    _, res = compress(
+        st, d / "t0.sbtf", ens, Params((4, 2, 2), (0.0,) * 3, allocate="global", target_mse=1e-12), NumpyBackend()
+    )
+    assert res.allocation.target_met is False and res.allocation.predicted_mse > 1e-12
+
+
+def test_global_allocation_alike_on_opencl(case):
+    d, st, ens = case
+    p = Params((40, 8, 8), (1e-5,) * 3, allocate="global")
+    a, ra = compress(st, d / "n.sbtf", ens, p, NumpyBackend())
+    b, rb = compress(st, d / "o.sbtf", ens, p, get_backend("opencl"))
+    assert rb.fallbacks == 0
+    for c in "YUV":
+        assert np.array_equal(Archive(a).counts[c], Archive(b).counts[c])
+        assert np.array_equal(Archive(a).section(f"{c}.locations"), Archive(b).section(f"{c}.locations"))
+
+
+def test_decoding_is_clamped_at_zero(case):
+    """Radiance is non-negative: a truncated sum rings below zero, the decoder clamps it, and the
+    error of the clamped output (what the report measures) is never larger."""
+    d, st, ens = case
+    out, _ = compress(st, d / "c.sbtf", ens, Params.make(tau=(6, 2, 2), eps=0.0), NumpyBackend())
+    raw, clamped = Decoder(out, clamp=False), Decoder(out)
+    ids = np.arange(st.n_patches)
+    assert (raw.patches(ids) < 0).any() and (clamped.patches(ids) >= 0).all()
+    assert (clamped.angular_image(3, 2) >= 0).all() and (clamped.texel(5, 5) >= 0).all()
+    assert linear_mse(clamped, st) <= linear_mse(raw, st)
+
+
+def test_job_options_and_report(case, tmp_path):
+    d, st, ens = case
+    from sparsebtf.ensemble import save_ensembles
+
+    save_ensembles(tmp_path / "e.sbens", ens)
+    job = Job.from_json(
+        {
+            "inputs": [str(st.path)],
+            "output": str(tmp_path / "a.sbtf"),
+            "report": str(tmp_path / "r.json"),
+            "tau": [40, 8, 8],
+            "patch": 4,
+            "ensemble": str(tmp_path / "e.sbens"),
+            "target_mse": 2e-4,
+        }
+    )
+    assert job.params().allocate == "global"
+    rep = run(job).report
+    assert rep["allocation"]["target_mse"] == 2e-4 and abs(rep["allocation"]["achieved_mse"] / 2e-4 - 1) <= 0.02
+    assert json.loads((tmp_path / "r.json").read_text())["allocation"]["mode"] == "global"
+    for body, words in [
+        ({"budget_bytes": 10, "allocate": "patch"}, "budget_bytes = 10: needs allocate = global"),
+        ({"budget_bytes": 10, "target_mse": 1e-3}, "give at most one budget or target"),
+        ({"bits_per_texel": 0}, "bits_per_texel = 0.0: must be at least 1e-06"),
+    ]:
+        with pytest.raises(ParameterError, match=words):
+            Job.from_json({"inputs": ["m.btf"], **body})
