@@ -10,7 +10,7 @@ at the preset's tau, so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
                           [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
-                          [--normalise on|off]
+                          [--normalise on|off] [--allocate patch,global]
 """
 
 from __future__ import annotations
@@ -66,20 +66,24 @@ def main() -> None:
     ap.add_argument("--ensemble", choices=("released", "trained"), default="released")
     ap.add_argument("--init", choices=("random", "hosvd"), default="random", help="training start (--ensemble trained)")
     ap.add_argument("--normalise", choices=("on", "off"), default="on", help="per-angular-image mean/std normalisation")
+    ap.add_argument("--allocate", default="patch", help="allocations side by side: patch, global, or patch,global")
     a = ap.parse_args()
     normalise = a.normalise == "on"
     ds = builtin("ubo2014")
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
+    allocations = a.allocate.split(",")
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
-    print(
-        f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, "
-        f"ensemble: {'released (18 real materials)' if released else f'trained on another texture of each material, {a.init} start'}"
+    where = (
+        "released (18 real materials)" if released else f"trained on another texture of each material, {a.init} start"
     )
     print(
-        f"{'material':<10}{'seed':>5}{'preset':>7}{'mse':>12}{'pca mse':>12}{'sigma':>9}{'pca mse*':>12}"
-        f"{'sigma*':>9}{'s':>7}"
+        f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, ensemble: {where}"
+    )
+    print(
+        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>7}{'mse':>12}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
+        f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'s':>7}"
     )
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -93,32 +97,36 @@ def main() -> None:
                 store = tmp / f"{m}{seed}"
                 ingest(SynthSource(m, a.size, ds, ds, seed=seed), store, 10).close()
                 for n in presets:
-                    t0 = time.perf_counter()
-                    job = Job.from_json(
-                        {
-                            "inputs": [str(store)],
-                            "output": str(tmp / f"{m}{seed}-{n}.sbtf"),
-                            "report": str(tmp / f"{m}{seed}-{n}.json"),
-                            "preset": n,
-                            "normalise": normalise,
-                            "ensemble": str(ensemble_file(tmp, other, n, a.init, normalise)),
-                            "pca": "on",
-                        }
-                    )
-                    r = run(job).report
-                    rows.append((m, n, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
-                    print(
-                        f"{m:<10}{seed:>5}{n:>7}{r['mse']:>12.3e}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}"
-                        f"{r['pca_shared_dictionaries']['mse']:>12.3e}{r['sigma_pca_shared_dictionaries']:>9.2f}"
-                        f"{time.perf_counter() - t0:>7.0f}",
-                        flush=True,
-                    )
+                    ens = str(ensemble_file(tmp, other, n, a.init, normalise))
+                    for alloc in allocations:
+                        t0 = time.perf_counter()
+                        job = Job.from_json(
+                            {
+                                "inputs": [str(store)],
+                                "output": str(tmp / f"{m}{seed}-{n}.sbtf"),
+                                "report": str(tmp / f"{m}{seed}-{n}.json"),
+                                "preset": n,
+                                "normalise": normalise,
+                                "ensemble": ens,
+                                "pca": "on",
+                                "allocate": alloc,
+                            }
+                        )
+                        r = run(job).report
+                        rows.append((m, n, alloc, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
+                        print(
+                            f"{m:<10}{seed:>5}{n:>7}{alloc:>7}{r['mse']:>12.3e}{r['pu2_psnr']:>9.2f}"
+                            f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
+                            f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
+                            f"{time.perf_counter() - t0:>7.0f}",
+                            flush=True,
+                        )
     print("* without the ensemble's bytes (shared by many materials)")
-    for m, n in dict.fromkeys(r[:2] for r in rows):
-        s = [r for r in rows if r[:2] == (m, n)]
+    for m, n, alloc in dict.fromkeys(r[:3] for r in rows):
+        s = [r for r in rows if r[:3] == (m, n, alloc)]
         print(
-            f"median {m:<10} SparseBTF({n:<3}) sigma {statistics.median(r[2] for r in s):.2f}, "
-            f"without dictionaries {statistics.median(r[3] for r in s):.2f}"
+            f"median {m:<10} SparseBTF({n:<3}) {alloc:<6} sigma {statistics.median(r[3] for r in s):.2f}, "
+            f"without dictionaries {statistics.median(r[4] for r in s):.2f}"
         )
 
 

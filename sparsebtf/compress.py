@@ -6,7 +6,7 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +37,8 @@ class Params:
     allocate: str = "patch"  # "patch": Algorithm 2 per patch; "global": see sparsebtf.allocation
     budget_bytes: int | None = None  # global: bytes of coefficients (locations and values)
     bits_per_texel: float | None = None  # global: the same budget per texel, in bits
-    target_mse: float | None = None  # global: the smallest archive whose predicted linear-RGB MSE meets it
+    target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
+    target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
 
     @classmethod
     def make(
@@ -413,6 +414,9 @@ def compress(
         norm = normalisation_stats(store, params.batch)
     norm = norm if params.normalise else None
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
+    if params.target_psnr is not None:  # PSNR = 10 log10(peak^2 / MSE), the report's definition
+        peak = max(float(blk.max()) for _, blk in store.iter_batches(params.batch))
+        params = replace(params, target_mse=peak**2 / 10 ** (params.target_psnr / 10), target_psnr=None)
     result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
     t0 = time.perf_counter()
 

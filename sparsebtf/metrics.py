@@ -154,6 +154,48 @@ def linear_mse(decoder: Decoder, reference: BTFStore, batch: int = 4) -> float:
     return total / (float(valid.sum()) * 3 * reference.meta.n_light * reference.meta.n_view)
 
 
+def seam_visibility(img: np.ndarray, patch: int) -> float:
+    """Block artefacts of one (H, W, 3) image: the mean absolute step between neighbouring texels
+    across patch borders over the same inside patches (1 for an image without blocks).
+
+    >>> img = np.zeros((4, 4, 3)); img[:, 2:] = 1.0
+    >>> seam_visibility(img, 2) > 1, seam_visibility(np.ones((4, 4, 3)), 2)
+    (True, 1.0)
+    """
+    steps = []
+    for axis in (0, 1):
+        d = np.abs(np.diff(img.astype(np.float64), axis=axis)).mean(axis=2)
+        border = (np.arange(d.shape[axis]) % patch) == patch - 1
+        steps.append((np.compress(border, d, axis=axis), np.compress(~border, d, axis=axis)))
+    across = np.concatenate([s[0].reshape(-1) for s in steps])
+    inside = np.concatenate([s[1].reshape(-1) for s in steps])
+    if across.size == 0 or inside.size == 0 or inside.mean() == 0:
+        return 1.0 if across.size == 0 or across.mean() == 0 else float("inf")
+    return float(across.mean() / inside.mean())
+
+
+def seams(decoder: Decoder, reference: BTFStore) -> dict:
+    """:func:`seam_visibility` of the decoded and the original image at a frontal and a grazing
+    (light, view) pair: a decoded ratio well above the original's is visible blocking.
+
+    >>> from sparsebtf.decode import Decoder
+    >>> with tiny_store() as st:
+    ...     sorted(seams(Decoder(tiny_archive()), st)["frontal"])
+    ['decoded', 'light', 'original', 'view']
+    """
+    m, P = reference.meta, reference.patch
+    out = {}
+    for name, pick in (("frontal", np.argmin), ("grazing", np.argmax)):
+        li, vi = int(pick(m.light.theta_deg)), int(pick(m.view.theta_deg))
+        out[name] = {
+            "light": li,
+            "view": vi,
+            "decoded": seam_visibility(decoder.angular_image(li, vi), P),
+            "original": seam_visibility(reference.angular_image(li, vi), P),
+        }
+    return out
+
+
 def _white_luminance(store: BTFStore) -> float:
     """99th percentile of reference luminance over a seeded sample of samples."""
     rng = np.random.default_rng(0)

@@ -11,7 +11,7 @@ from pathlib import Path
 from .backends import Dispatch
 from .compress import EncodeResult, sparsity_report
 from .decode import Decoder
-from .metrics import evaluate
+from .metrics import evaluate, seams
 from .spec import Job
 from .store import BTFStore
 
@@ -46,6 +46,7 @@ def build_report(
     small = m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES
     report = evaluate(dec, store, pca=job.pca == "on" or (job.pca == "auto" and small))
     report["storage"] = dec.archive.storage()
+    report["seams"] = seams(dec, store)
     report["sparsity"] = sparsity_report(result, store, job.params())
     report["timings"] = {**timings, "decode_one_image": one_image, "write_archive": result.write_seconds}
     report["job"] = {k: v for k, v in job.to_json().items() if k not in ("inputs", "output", "report", "workdir")}
@@ -59,6 +60,8 @@ def build_report(
             "target_mse": job.target_mse,
             "target_met": a.target_met,
             "achieved_mse": report["mse"],
+            "target_psnr": job.target_psnr,
+            "achieved_psnr": report["psnr"],
         }
     if training is not None:
         report["training_trace"] = {c: v["trace"] for c, v in training.items()}

@@ -108,9 +108,17 @@ class Job:
     target_mse: float | None = _opt(
         None,
         "float",
-        "global allocation: the smallest archive whose predicted linear-RGB MSE meets this",
+        "global allocation: the smallest archive whose linear-RGB MSE meets this (measured and calibrated)",
         lo=1e-30,
         hi=1e30,
+        kinds=COMPRESS,
+    )
+    target_psnr: float | None = _opt(
+        None,
+        "float",
+        "global allocation: the smallest archive whose PSNR (dB, peak: the input's largest sample) meets this",
+        lo=1.0,
+        hi=300.0,
         kinds=COMPRESS,
     )
     normalise: bool = _opt(
@@ -192,7 +200,9 @@ class Job:
         for name in sorted(allowed & set(obj) - {"kind"}):
             values[name] = parse(name, obj[name]) if name in OPTIONS else _path_field(name, obj[name])
         job = cls(**values)
-        given = [n for n in ("budget_bytes", "bits_per_texel", "target_mse") if getattr(job, n) is not None]
+        given = [
+            n for n in ("budget_bytes", "bits_per_texel", "target_mse", "target_psnr") if getattr(job, n) is not None
+        ]
         if len(given) > 1:
             raise ParameterError(f"{given[0]} and {given[1]}: give at most one budget or target")
         if given and job.allocate == "patch":
@@ -250,7 +260,7 @@ class Job:
 
     def params(self) -> Params:
         """Algorithm 2's parameters of a compress job."""
-        targets = (self.budget_bytes, self.bits_per_texel, self.target_mse)
+        targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr)
         allocate = self.allocate or ("global" if any(t is not None for t in targets) else "patch")
         return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets)
 

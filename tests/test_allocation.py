@@ -78,6 +78,27 @@ def test_target_mse_is_met(case, target):
     assert res.allocation.measured_mse == pytest.approx(got, rel=1e-9)
 
 
+def test_target_psnr_is_met(case, tmp_path):
+    """--target-psnr D: the report's PSNR (peak: the input's largest sample) within 0.1 dB of D."""
+    d, st, ens = case
+    from sparsebtf.ensemble import save_ensembles
+
+    save_ensembles(tmp_path / "e.sbens", ens)
+    job = Job.from_json(
+        {
+            "inputs": [str(st.path)],
+            "output": str(tmp_path / "p.sbtf"),
+            "report": str(tmp_path / "p.json"),
+            "tau": [40, 8, 8],
+            "patch": 4,
+            "ensemble": str(tmp_path / "e.sbens"),
+            "target_psnr": 30,
+        }
+    )
+    rep = run(job).report
+    assert abs(rep["psnr"] - 30) <= 0.1 and rep["allocation"]["target_psnr"] == 30.0, rep["psnr"]
+
+
 def test_target_beyond_the_candidates_is_reported(case):
     d, st, ens = case
     _, res = compress(
