@@ -34,7 +34,7 @@ class Params:
     eps: tuple[float, float, float] = (defaults.EPS,) * 3
     normalise: bool = False
     batch: int = defaults.BATCH
-    allocate: str = "patch"  # "patch": Algorithm 2 per patch; "global": see sparsebtf.allocation
+    allocate: str = defaults.ALLOCATE  # "patch": Algorithm 2 per patch; "global": see sparsebtf.allocation
     budget_bytes: int | None = None  # global: bytes of coefficients (locations and values)
     bits_per_texel: float | None = None  # global: the same budget per texel, in bits
     target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
@@ -48,11 +48,13 @@ class Params:
         eps: float = defaults.EPS,
         normalise: bool = False,
         batch: int = defaults.BATCH,
+        allocate: str | None = None,
     ) -> Params:
-        """Parameters validated by the job specification's rules (:mod:`sparsebtf.spec`).
+        """Parameters validated by the job specification's rules (:mod:`sparsebtf.spec`);
+        ``allocate`` defaults to the job default (:data:`sparsebtf.defaults.ALLOCATE`).
 
-        >>> Params.make(preset=16).tau, Params.make(tau=(100,)).tau
-        ((308, 32, 32), (100, 100, 100))
+        >>> Params.make(preset=16).tau, Params.make(tau=(100,), allocate="patch").allocate
+        ((308, 32, 32), 'patch')
         """
         from .spec import Job
 
@@ -62,6 +64,7 @@ class Params:
             "eps": eps,
             "normalise": normalise,
             "batch": batch,
+            "allocate": allocate,
         }
         return Job.from_json({"kind": "compress", "inputs": ["-"], **given}).params()
 
@@ -152,7 +155,7 @@ def encode_store(
     >>> from sparsebtf.ensemble import random_orthonormal
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
     >>> with tiny_store() as st:
-    ...     res = encode_store(st, ens, Params.make(tau=(10, 2, 2)), None)
+    ...     res = encode_store(st, ens, Params.make(tau=(10, 2, 2), allocate="patch"), None)
     >>> res.channels["Y"].counts.tolist()
     [10, 10, 10, 10]
     """
@@ -405,8 +408,9 @@ def compress(
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
 
     >>> from sparsebtf.archive import Archive
-    >>> Archive(tiny_archive(tau=(20, 4, 4))).counts["Y"].tolist()
-    [20, 20, 20, 20]
+    >>> arc = Archive(tiny_archive(tau=(20, 4, 4)))   # global allocation: 4 x (20 + 4 + 4) coefficients in all
+    >>> sum(int(arc.counts[c].sum()) for c in "YUV")
+    112
     """
     check_ensembles(ensembles, (store.patch, store.patch, store.meta.n_light, store.meta.n_view))
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}

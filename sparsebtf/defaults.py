@@ -13,6 +13,9 @@ PRESETS: dict[int, tuple[int, int, int]] = {
 }
 PRESET = 32  # SparseBTF(32) when neither a preset nor tau is given
 EPS = 1e-5  # per-element MSE target of Algorithm 2 (the original's)
+ALLOCATE = (
+    "global"  # coefficients shared out over the whole BTF: 5x lower MSE on fabric at the same storage (BENCHMARKS.md)
+)
 PATCH = 10  # texels per patch side
 BATCH = 4  # patches per encode batch (and checkpoint)
 DICTIONARIES = 8  # K
@@ -21,4 +24,4 @@ MAX_OUTER = 6  # annealing steps (beta doublings)
 MAX_INNER = 2  # dictionary updates per annealing step
 SEED = 0
 STARTS = ("random", "hosvd")  # training starts: the seed's random orthonormal, or HOSVD of the data
-START = "random"
+START = "hosvd"  # measured: 31-70 % lower error than the random start for the same budget (BENCHMARKS.md)

@@ -88,9 +88,9 @@ class Job:
     allocate: str | None = _opt(
         None,
         "choice",
-        "patch: each patch keeps coefficients until eps or tau (the paper); global: every coefficient "
-        "chosen over the whole BTF by error reduction per byte, within a budget (default the preset's "
-        "storage) or a target MSE; default patch, or global when a budget or target is given",
+        "global (default): each patch's dictionary chosen by Algorithm 2, every coefficient chosen over "
+        "the whole BTF by error reduction per byte, within a budget (default the preset's storage) or "
+        "a target; patch: each patch keeps coefficients until eps or tau (the paper)",
         choices=("patch", "global"),
         kinds=COMPRESS,
     )
@@ -261,7 +261,7 @@ class Job:
     def params(self) -> Params:
         """Algorithm 2's parameters of a compress job."""
         targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr)
-        allocate = self.allocate or ("global" if any(t is not None for t in targets) else "patch")
+        allocate = self.allocate or defaults.ALLOCATE
         return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets)
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:

@@ -40,7 +40,7 @@ def test_global_allocation_lowers_error_at_equal_storage(case):
     whole BTF: the same payload, a lower linear-RGB error (here by more than 10 %)."""
     d, st, ens = case
     tau = (40, 8, 8)
-    a, ra = compress(st, d / "patch.sbtf", ens, Params.make(tau=tau, eps=0.0), NumpyBackend())
+    a, ra = compress(st, d / "patch.sbtf", ens, Params.make(tau=tau, eps=0.0, allocate="patch"), NumpyBackend())
     b, rb = compress(st, d / "global.sbtf", ens, Params(tau, (0.0,) * 3, allocate="global"), NumpyBackend())
     count = {name: sum(int(Archive(p).counts[c].sum()) for c in "YUV") for name, p in (("patch", a), ("global", b))}
     assert count["patch"] == count["global"] == st.n_patches * sum(tau)

@@ -75,7 +75,7 @@ def test_lossless_round_trip_to_float16(tmp_path, tiny_source, ens):
 
 def test_error_is_what_decodes(tmp_path, tiny_source, ens):
     st = ingest(tiny_source, tmp_path / "st", 4)
-    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(60, 10, 10), eps=0.0), NumpyBackend())
+    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(60, 10, 10), eps=0.0, allocate="patch"), NumpyBackend())
     arc = Archive(tmp_path / "a.sbtf")
     assert all(int(arc.counts[c].max()) == t for c, t in zip("YUV", (60, 10, 10)))
     # the coefficient MSE of the chosen dictionaries equals the decoded YUV error within float16 effects

@@ -131,7 +131,8 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     ):
         assert key in rep
     sp = rep["sparsity"]["Y"]
-    assert sp["tau"][-1] == 60 and np.all(np.diff(sp["mse"]) <= 0)
+    # global allocation (the default): the curve runs to the 4 tau candidates each patch kept
+    assert sp["chosen_tau"] == 60 and sp["tau"][-1] == 240 and np.all(np.diff(sp["mse"]) <= 0)
     assert rep["mse"] > 0 and rep["storage"]["total_bytes"] == len(arc.content)
     assert client.get(f"/v1/jobs/{jid}/report.png").content[:4] == b"\x89PNG"
     events = client.get(f"/v1/jobs/{jid}/events").text
@@ -329,10 +330,11 @@ def test_backend_fallbacks_reach_metrics(tmp_path, material):
                 for ln in text.splitlines()
                 if ln.startswith("sparsebtf_backend_fallbacks_total{")
             }
-            assert counts["encode"] == 3 * 4 and counts["project"] == 0  # 3 channels x 4 batches of one patch
+            # global allocation projects and selects apart: 3 channels x 4 batches of one patch each
+            assert counts["project"] == counts["select"] == 3 * 4 and counts["encode"] == 0
             assert c.get(f"/v1/jobs/{j.json()['id']}/report").json()["backend"] == {
                 "name": "opencl",
-                "fallback_batches": 12,
+                "fallback_batches": 24,
             }
     finally:
         s.stop()

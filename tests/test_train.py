@@ -65,7 +65,7 @@ def test_hosvd_start_finds_the_datas_axes():
     pts = mode_products(cores, basis, transpose=False)
     energy = float(np.mean(pts.astype(np.float64) ** 2))
     cfg = dict(k=2, sparsity=16, max_outer=1, max_inner=1, seed=0)
-    hos, rnd = train(pts, TrainConfig(init="hosvd", **cfg)), train(pts, TrainConfig(**cfg))
+    hos, rnd = train(pts, TrainConfig(init="hosvd", **cfg)), train(pts, TrainConfig(init="random", **cfg))
     assert hos.trace[0]["objective"] < 1e-9 * energy
     assert rnd.trace[0]["objective"] > 0.1 * energy
     start = hosvd_start(pts, 2, np.random.default_rng(0))
