@@ -1,4 +1,5 @@
-"""Encode benchmark: numpy's float32 GEMM rate beside the numpy backend's projection and encode.
+"""Encode benchmark: numpy's float32 GEMM rate beside the backends' projection and encode, and
+the projection plus 4 tau selection that the global allocation runs per batch.
 
 Run side by side in one process; medians of repeated runs; ratios reported. Full-size data points
 (10 x 10 x 151 x 151) with the original implementation's K = 8 Y dictionaries when
@@ -48,6 +49,8 @@ def main() -> None:
     for be in backends:
         stages[f"{be.name} projection"] = lambda be=be: be.project(x, ens)
         stages[f"{be.name} encode tau=885"] = lambda be=be: be.encode(x, ens, 885, 1e-5)
+        # what the global allocation runs instead: projection, then selection of 4 tau candidates
+        stages[f"{be.name} global: select 4x885"] = lambda be=be: be.select(be.project(x, ens), 4 * 885, 0.0)
     if len(backends) > 1:
         ocl = backends[1]
 

@@ -20,7 +20,11 @@ from .errors import ParameterError, SparseBTFError
 
 # -- helpers --------------------------------------------------------------------------------------
 class Bar:
-    """A tqdm progress bar on stderr, silent with --json or when stderr is not a terminal in CI."""
+    """A tqdm progress bar on stderr, silent with --json or when stderr is not a terminal in CI.
+
+    >>> bar = Bar("encode patches", enabled=False)
+    >>> bar(3, 10); bar.close()
+    """
 
     def __init__(self, desc: str, enabled: bool):
         self.desc, self.enabled, self._bar = desc, enabled and sys.stderr.isatty(), None
@@ -47,7 +51,11 @@ class Bar:
 
 
 def parse_sampling(spec: str) -> directions.DirectionSet:
-    """``ubo2014``, ``ubo2003``, ``rings:T1/T2/..:N1/N2/..`` or a JSON file with theta_deg/phi_deg."""
+    """``ubo2014``, ``ubo2003``, ``rings:T1/T2/..:N1/N2/..`` or a JSON file with theta_deg/phi_deg.
+
+    >>> len(parse_sampling("ubo2003")), len(parse_sampling("rings:0/40:1/5"))
+    (81, 6)
+    """
     if spec.startswith("rings:"):
         try:
             _, th, ns = spec.split(":")
@@ -59,20 +67,15 @@ def parse_sampling(spec: str) -> directions.DirectionSet:
     return directions.builtin(spec)
 
 
-def parse_ints(text: str, n: int | None = None, what: str = "value") -> tuple[int, ...]:
-    try:
-        vals = tuple(int(v) for v in text.split(","))
-    except ValueError as err:
-        raise ParameterError(f"bad {what} {text!r}: expected comma-separated integers") from err
-    if n is not None and len(vals) != n:
-        raise ParameterError(f"bad {what} {text!r}: expected {n} comma-separated integers")
-    return vals
-
-
 @contextlib.contextmanager
 def opened_store(path: str, patch: int, show: bool) -> Iterator:
     """A working store of ``path`` for commands that read a BTF whole (``report``): the store
-    itself, or a temporary ingest removed afterwards."""
+    itself, or a temporary ingest removed afterwards.
+
+    >>> with opened_store(str(write(tiny, tmp / "m.npy")), 3, show=False) as st:
+    ...     st.n_patches
+    4
+    """
     from .pipeline import working_store
 
     with tempfile.TemporaryDirectory(prefix="sbtf-store-") as tmp:
@@ -86,7 +89,14 @@ def opened_store(path: str, patch: int, show: bool) -> Iterator:
 
 
 class StageBars:
-    """A pipeline ``progress`` callback: one bar per stage (see :class:`Bar`)."""
+    """A pipeline ``progress`` callback: one bar per stage (see :class:`Bar`; silent off a terminal).
+
+    >>> from sparsebtf.pipeline import Step
+    >>> bars = StageBars(enabled=False)
+    >>> bars(Step("encode", 2, 4, 0.5, None, {}))
+    >>> bars.stage
+    'encode'
+    """
 
     def __init__(self, enabled: bool):
         self.enabled, self.bar, self.stage = enabled, None, ""
@@ -106,7 +116,14 @@ class StageBars:
 
 
 def run_job(job, show: bool):
-    """Run a pipeline job with progress bars on a terminal."""
+    """Run a pipeline job with progress bars on a terminal.
+
+    >>> from sparsebtf.spec import Job
+    >>> job = Job.from_json({"kind": "train", "inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "e.sbens"),
+    ...                      "patch": 3, "dictionaries": 2, "samples": 2, "max_outer": 1, "train_sparsity": [8]})
+    >>> run_job(job, show=False).output.name
+    'e.sbens'
+    """
     from .pipeline import run
 
     bars = StageBars(show)
@@ -117,6 +134,11 @@ def run_job(job, show: bool):
 
 
 def emit(obj: dict, as_json: bool, text: str | None = None) -> None:
+    """Print a command's result: JSON with ``--json`` (or when there is no text), else the text.
+
+    >>> emit({"out": "m.sbtf"}, as_json=False, text="wrote m.sbtf")
+    wrote m.sbtf
+    """
     print(json.dumps(obj, indent=2) if as_json or text is None else text)
 
 
@@ -231,7 +253,11 @@ def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
     """Rainer et al. (2020) store n latents per texel plus 38,269 network weights, 16 bits each:
     n * H * W * 2 + 76,538 (the seed's 320000 n + 76538 at 400 x 400). Gives the n with this
     archive's payload (0 when the payload does not even hold the network, as a small subset's may),
-    and the seed's preset table for 400 x 400."""
+    and the seed's preset table for 400 x 400.
+
+    >>> rainer_equal_storage(320000 * 9 + 76538, 400, 400)["latents_at_this_payload"]
+    9.0
+    """
     from .defaults import PRESETS
 
     return {
@@ -371,6 +397,12 @@ def cmd_import_reference(a: argparse.Namespace) -> None:
 
 # -- parser ---------------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
+    """The ``sparsebtf`` parser: the library's commands, then those other packages register
+    (``sparsebtf.commands`` entry points, e.g. the service's ``serve``).
+
+    >>> build_parser().parse_args(["info", "m.sbtf"]).archive
+    'm.sbtf'
+    """
     p = argparse.ArgumentParser(
         prog="sparsebtf", description="SparseBTF compression of bidirectional texture functions"
     )
@@ -470,6 +502,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; exit status 0, or 2 for bad input (one line on stderr), 1 for other I/O
+    errors, 3 for a bug (``--debug`` shows the traceback).
+
+    >>> main(["info", str(tmp / "missing.sbtf")])
+    2
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 LIBRARY = Path(__file__).resolve().parents[1] / "sparsebtf"
-COMMAND_LINE = {"cli.py"}  # argparse handlers: their examples are the README's commands
+HANDLER = "cmd_"  # the CLI's argparse handlers: their examples are the README's commands
 
 
 def _has_example(node: ast.AST) -> bool:
@@ -25,10 +25,12 @@ def _public_methods(cls: ast.ClassDef) -> list[ast.FunctionDef]:
 def test_public_api_has_examples():
     missing = []
     for path in sorted(LIBRARY.rglob("*.py")):
-        if path.name in COMMAND_LINE:
-            continue
         for node in ast.parse(path.read_text()).body:
-            if node.__class__ is ast.FunctionDef and not node.name.startswith("_") and not _has_example(node):
+            if (
+                node.__class__ is ast.FunctionDef
+                and not node.name.startswith(("_", HANDLER))
+                and not _has_example(node)
+            ):
                 missing.append(f"{path.relative_to(LIBRARY)}:{node.name}")
             if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
                 bases = {getattr(b, "id", getattr(b, "attr", "")) for b in node.bases}
