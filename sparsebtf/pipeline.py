@@ -131,13 +131,7 @@ def working_store(
     """The working store of ``path``: the store itself when ``path`` is one, else the complete
     store already at ``where``, else a fresh ingest to ``where``.
 
-    >>> import tempfile, pathlib
-    >>> from sparsebtf.synth import SynthSource
-    >>> from sparsebtf.directions import ring_set
-    >>> from sparsebtf.formats import write
-    >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> src = SynthSource("fabric", 6, ring_set("l", [0, 40], [1, 3]), seed=1)
-    >>> st = working_store(write(src, d / "m.npy"), 3, d / "store")
+    >>> st = working_store(write(tiny, tmp / "m.npy"), 3, tmp / "store")   # tiny: 6 x 6 texels
     >>> st.n_patches, st.patch
     (4, 3)
     """
@@ -229,13 +223,8 @@ def run(
     directory) makes the run resumable; ``cancelled`` is polled between stages and batches, and a
     True ends the run with :class:`InterruptedError`. ``backend`` overrides ``job.backend``.
 
-    >>> import tempfile, pathlib
-    >>> from sparsebtf.synth import SynthSource
-    >>> from sparsebtf.directions import ring_set
-    >>> from sparsebtf.formats import write
-    >>> d = pathlib.Path(tempfile.mkdtemp())
-    >>> path = write(SynthSource("fabric", 6, ring_set("l", [0, 40], [1, 3]), seed=1), d / "m.npy")
-    >>> job = Job.from_json({"inputs": [str(path)], "output": str(d / "m.sbtf"), "tau": [20, 4, 4], "patch": 3,
+    >>> path = write(tiny, tmp / "m.npy")   # tiny: a 6 x 6 synthetic fabric
+    >>> job = Job.from_json({"inputs": [str(path)], "output": str(tmp / "m.sbtf"), "tau": [20, 4, 4], "patch": 3,
     ...                      "dictionaries": 2, "samples": 2, "max_outer": 1, "max_inner": 1, "backend": "numpy"})
     >>> res = run(job)
     >>> res.output.name, sorted(res.timings)

@@ -35,6 +35,16 @@ def case(tmp_path_factory):
     other.close()
 
 
+def _job(case, tmp_path, **options) -> Job:
+    """A pipeline job over the case's store and ensemble, reporting to tmp_path/r.json."""
+    from sparsebtf.ensemble import save_ensembles
+
+    _, st, ens = case
+    save_ensembles(tmp_path / "e.sbens", ens)
+    paths = {"inputs": [str(st.path)], "output": str(tmp_path / "a.sbtf"), "report": str(tmp_path / "r.json")}
+    return Job.from_json({**paths, "tau": [40, 8, 8], "patch": 4, "ensemble": str(tmp_path / "e.sbens"), **options})
+
+
 def test_global_allocation_lowers_error_at_equal_storage(case):
     """Every patch at tau (eps 0) against the same number of coefficients shared out over the
     whole BTF: the same payload, a lower linear-RGB error (here by more than 10 %)."""
@@ -80,22 +90,7 @@ def test_target_mse_is_met(case, target):
 
 def test_target_psnr_is_met(case, tmp_path):
     """--target-psnr D: the report's PSNR (peak: the input's largest sample) within 0.1 dB of D."""
-    d, st, ens = case
-    from sparsebtf.ensemble import save_ensembles
-
-    save_ensembles(tmp_path / "e.sbens", ens)
-    job = Job.from_json(
-        {
-            "inputs": [str(st.path)],
-            "output": str(tmp_path / "p.sbtf"),
-            "report": str(tmp_path / "p.json"),
-            "tau": [40, 8, 8],
-            "patch": 4,
-            "ensemble": str(tmp_path / "e.sbens"),
-            "target_psnr": 30,
-        }
-    )
-    rep = run(job).report
+    rep = run(_job(case, tmp_path, target_psnr=30)).report
     assert abs(rep["psnr"] - 30) <= 0.1 and rep["allocation"]["target_psnr"] == 30.0, rep["psnr"]
 
 
@@ -131,21 +126,7 @@ def test_decoding_is_clamped_at_zero(case):
 
 
 def test_job_options_and_report(case, tmp_path):
-    d, st, ens = case
-    from sparsebtf.ensemble import save_ensembles
-
-    save_ensembles(tmp_path / "e.sbens", ens)
-    job = Job.from_json(
-        {
-            "inputs": [str(st.path)],
-            "output": str(tmp_path / "a.sbtf"),
-            "report": str(tmp_path / "r.json"),
-            "tau": [40, 8, 8],
-            "patch": 4,
-            "ensemble": str(tmp_path / "e.sbens"),
-            "target_mse": 2e-4,
-        }
-    )
+    job = _job(case, tmp_path, target_mse=2e-4)
     assert job.params().allocate == "global"
     rep = run(job).report
     assert rep["allocation"]["target_mse"] == 2e-4 and abs(rep["allocation"]["achieved_mse"] / 2e-4 - 1) <= 0.02

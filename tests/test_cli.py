@@ -19,28 +19,15 @@ def run(*args, cwd, ok=True):
     return p
 
 
+TRAIN = ("train", "m.btf", "--patch", "4", "-K", "2", "--samples", "6", "--train-sparsity", "40")  # a tiny training
+
+
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
     run("synth", "m.npy", "--material", "leather", "--size", "9", "--sampling", "rings:0/40:1/5", "--seed", "1", cwd=d)
     run("convert", "m.npy", "m.btf", cwd=d)
-    run(
-        "train",
-        "m.btf",
-        "-o",
-        "e.sbens",
-        "--patch",
-        "4",
-        "-K",
-        "2",
-        "--samples",
-        "6",
-        "--train-sparsity",
-        "40",
-        "--max-outer",
-        "3",
-        cwd=d,
-    )
+    run(*TRAIN, "-o", "e.sbens", "--max-outer", "3", cwd=d)
     run(
         "compress",
         "m.btf",
@@ -78,21 +65,7 @@ def test_info_and_report_json(workdir):
 def test_train_start_options(workdir):
     """--init hosvd starts from the data's principal axes: after the same 2 annealing steps its
     representation error is below the seed's random start's."""
-    args = (
-        "train",
-        "m.btf",
-        "--patch",
-        "4",
-        "-K",
-        "2",
-        "--samples",
-        "6",
-        "--train-sparsity",
-        "40",
-        "--max-outer",
-        "2",
-        "--json",
-    )
+    args = (*TRAIN, "--max-outer", "2", "--json")
     obj = {
         init: json.loads(run(*args, "-o", f"{init}.sbens", "--init", init, cwd=workdir).stdout)["channels"]
         for init in ("random", "hosvd")
