@@ -230,11 +230,7 @@ class Job:
     def options_json(self, http: bool = True) -> dict:
         """The job's options (no paths), only those an HTTP body may set when ``http``: what the
         service stores and its workers read back with ``from_json(..., http_kind=kind)``."""
-        return {
-            k: v
-            for k, v in self.to_json().items()
-            if k in OPTIONS and self.kind in OPTIONS[k].kinds and (OPTIONS[k].http or not http)
-        }
+        return {k: v for k, v in self.to_json().items() if k in OPTIONS and (OPTIONS[k].http or not http)}
 
     def with_paths(self, **paths: Any) -> Job:
         """This job with door-supplied paths (inputs, output, report, workdir, ensemble) set."""
