@@ -62,6 +62,7 @@ class Allocation:
     predicted_mse: float
     target_met: bool | None = None
     measured_mse: float | None = None  # target mode: the archive's linear-RGB MSE, measured
+    measured_pu2_psnr: float | None = None  # PU2 target mode: the archive's PU2-PSNR, measured
 
 
 def allocate(

@@ -24,6 +24,7 @@ from .store import BTFStore
 PRESETS = defaults.PRESETS
 CALIBRATION_STEPS = 3  # target-MSE mode: measure the archive and re-allocate at most this often
 CALIBRATION_TOLERANCE = 0.01  # ... until the measured MSE is within 1 % of the target
+PU2_STEPS = 8  # target-PU2-PSNR mode: bisections of the MSE target, each measured
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,7 @@ class Params:
     bits_per_texel: float | None = None  # global: the same budget per texel, in bits
     target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
     target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
+    target_pu2_psnr: float | None = None  # global: the smallest archive whose measured PU2-PSNR meets it
 
     @classmethod
     def make(
@@ -443,5 +445,43 @@ def compress(
         target *= params.target_mse / actual
         reallocate(result, store, params, norm, target)
         path = write()
+    if params.target_pu2_psnr is not None:
+        path = _search_pu2(params.target_pu2_psnr, result, store, params, norm, write, backend)
     result.write_seconds = time.perf_counter() - t0
     return path, result
+
+
+def _search_pu2(goal: float, result: EncodeResult, store: BTFStore, params: Params, norm, write, backend) -> Path:
+    """PU2-PSNR is not additive over coefficients: bisect the allocation's MSE target (in log scale)
+    on the measured PU2-PSNR of the written archive, keeping the largest target that meets
+    ``goal`` (the smallest such archive); :data:`PU2_STEPS` bisections, each a full decode."""
+    from .decode import Decoder
+    from .metrics import evaluate
+
+    full, rests = result.candidates
+    weights, samples = channel_weights(norm), store.n_patches * store.patch_values * 3
+    empty = allocate(full, rests, weights, samples, budget=0).predicted_mse
+
+    def measure(target: float | None) -> tuple[Path, float]:
+        reallocate(result, store, params, norm, target)
+        if target is None:  # every candidate
+            result.channels, result.tails = full, rests
+        path = write()
+        return path, evaluate(Decoder(path, backend), store, params.batch, pca=False)["pu2_psnr"]
+
+    path, pu2 = measure(None)
+    result.allocation = allocate(full, rests, weights, samples, budget=sum(int(full[c].counts.sum()) for c in CHANNELS))
+    if pu2 < goal or empty <= 0:
+        result.allocation.target_met, result.allocation.measured_pu2_psnr = pu2 >= goal, pu2
+        return path
+    lo, hi = np.log(max(result.allocation.predicted_mse, empty * 1e-15)), np.log(empty)
+    best = lo
+    for _ in range(PU2_STEPS):
+        mid = (lo + hi) / 2
+        if measure(float(np.exp(mid)))[1] >= goal:
+            lo = best = mid
+        else:
+            hi = mid
+    path, pu2 = measure(float(np.exp(best)))
+    result.allocation.target_met, result.allocation.measured_pu2_psnr = pu2 >= goal, pu2
+    return path

@@ -62,6 +62,8 @@ def build_report(
             "achieved_mse": report["mse"],
             "target_psnr": job.target_psnr,
             "achieved_psnr": report["psnr"],
+            "target_pu2_psnr": job.target_pu2_psnr,
+            "achieved_pu2_psnr": report["pu2_psnr"],
         }
     if training is not None:
         report["training_trace"] = {c: v["trace"] for c, v in training.items()}

@@ -121,6 +121,15 @@ class Job:
         hi=300.0,
         kinds=COMPRESS,
     )
+    target_pu2_psnr: float | None = _opt(
+        None,
+        "float",
+        "global allocation: the smallest archive whose PU2-PSNR (dB) meets this, found by a measured "
+        "bisection (about 10 decodes of the whole BTF)",
+        lo=1.0,
+        hi=300.0,
+        kinds=COMPRESS,
+    )
     normalise: bool = _opt(
         False,
         "bool",
@@ -201,7 +210,9 @@ class Job:
             values[name] = parse(name, obj[name]) if name in OPTIONS else _path_field(name, obj[name])
         job = cls(**values)
         given = [
-            n for n in ("budget_bytes", "bits_per_texel", "target_mse", "target_psnr") if getattr(job, n) is not None
+            n
+            for n in ("budget_bytes", "bits_per_texel", "target_mse", "target_psnr", "target_pu2_psnr")
+            if getattr(job, n) is not None
         ]
         if len(given) > 1:
             raise ParameterError(f"{given[0]} and {given[1]}: give at most one budget or target")
@@ -256,7 +267,7 @@ class Job:
 
     def params(self) -> Params:
         """Algorithm 2's parameters of a compress job."""
-        targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr)
+        targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr, self.target_pu2_psnr)
         allocate = self.allocate or defaults.ALLOCATE
         return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets)
 

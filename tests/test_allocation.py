@@ -94,6 +94,14 @@ def test_target_psnr_is_met(case, tmp_path):
     assert abs(rep["psnr"] - 30) <= 0.1 and rep["allocation"]["target_psnr"] == 30.0, rep["psnr"]
 
 
+def test_target_pu2_psnr_is_met(case, tmp_path):
+    """--target-pu2-psnr D: a measured bisection; the archive meets D and one step less would not
+    (within the bisection's resolution: 1 dB here)."""
+    rep = run(_job(case, tmp_path, target_pu2_psnr=24)).report
+    assert 24 <= rep["pu2_psnr"] <= 25 and rep["allocation"]["target_met"], rep["pu2_psnr"]
+    assert rep["allocation"]["coefficients"] < 9 * (40 + 8 + 8) * 4  # fewer than every candidate
+
+
 def test_target_beyond_the_candidates_is_reported(case):
     d, st, ens = case
     _, res = compress(
