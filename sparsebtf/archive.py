@@ -112,6 +112,20 @@ def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
     return b.view("<u4").reshape(-1).astype(np.int64)
 
 
+def payload_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tuple[int, ...], k: int) -> int:
+    """Bytes an archive spends on its payload and scales when every patch keeps ``tau`` (Y, U,
+    V) coefficients with ``k`` dictionaries per channel: what a preset costs before encoding.
+
+    >>> payload_bytes(1600, (10, 10, 151, 151), (885, 64, 64), 8)   # SparseBTF(32) at 400 x 400
+    10321696
+    """
+    elements = int(np.prod(dims))
+    per_coeff = (3 if elements <= 2**24 else 4) + 2  # location and float16 value
+    per_patch = 1 + (2 if max(tau) <= 0xFFFF else 4) + 1  # dictionary index, count, scale
+    dictionaries = k * (dims[0] ** 2 + dims[1] ** 2 + dims[2] ** 2 + dims[3] ** 2) * 2
+    return int(sum(n_patches * (per_patch + t * per_coeff) + dictionaries for t in tau))
+
+
 def write_archive(
     path: str | Path,
     header: dict,

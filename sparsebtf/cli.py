@@ -186,20 +186,28 @@ def cmd_train(a: argparse.Namespace) -> None:
 
 
 def cmd_compress(a: argparse.Namespace) -> None:
-    from .archive import Archive
+    from .decode import open_decoder
     from .spec import from_arguments
 
     job = from_arguments(a, "compress", inputs=[a.input], output=a.output, report=a.report, workdir=a.workdir)
     res = run_job(job, not a.json)
-    s = Archive(res.output).storage()
+    s = open_decoder(res.output).storage()
+    backend = res.encode.backend if res.encode is not None else "numpy"
+    codec = "pca" if res.pca is not None else "sparsebtf"
     obj = {
         "out": str(res.output),
+        "codec": codec,
         "storage": s,
         "timings": res.timings,
-        "backend": res.encode.backend,
+        "backend": backend,
         "fallbacks": res.fallbacks,
     }
-    text = f"wrote {res.output}: {s['total_bytes']} bytes ({res.encode.backend} backend)"
+    text = f"wrote {res.output}: {s['total_bytes']} bytes ({codec} codec, {backend} backend)"
+    if res.codecs is not None:
+        obj["codecs"] = res.codecs
+        text += "; " + ", ".join(
+            f"{c} MSE {res.codecs[c]['mse']:.4g}" for c in ("sparsebtf", "pca") if "mse" in res.codecs[c]
+        )
     if res.report is not None:
         obj["report"] = {k: res.report[k] for k in ("mse", "psnr", "pu2_psnr") if k in res.report}
         text += f"; MSE {res.report['mse']:.4g}, PU2-PSNR {res.report['pu2_psnr']:.2f} dB (report {a.report})"
@@ -210,11 +218,11 @@ def cmd_decompress(a: argparse.Namespace) -> None:
     from .archive import CHANNELS
     from .backends import get_backend
     from .color import RGB_TO_YUV
-    from .decode import Decoder, parse_crop
+    from .decode import open_decoder, parse_crop
     from .formats import write
     from .formats.images import write_exr, write_gray_png, write_png
 
-    dec = Decoder(a.archive, get_backend(a.backend), clamp=not a.channel)  # a YUV channel is signed
+    dec = open_decoder(a.archive, get_backend(a.backend), clamp=not a.channel)  # a YUV channel is signed
     crop = parse_crop(a.crop)
     single = a.light is not None or a.theta_l is not None
     if single:
@@ -269,9 +277,12 @@ def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
 
 
 def cmd_info(a: argparse.Namespace) -> None:
-    from .archive import Archive
+    from .decode import FactorDecoder, open_decoder
 
-    arc = Archive(a.archive)
+    dec = open_decoder(a.archive)
+    if isinstance(dec, FactorDecoder):
+        return _info_factors(a, dec)
+    arc = dec.archive
     h = arc.header
     m = arc.meta
     s = arc.storage()
@@ -299,15 +310,38 @@ def cmd_info(a: argparse.Namespace) -> None:
     emit(info, a.json, text)
 
 
+def _info_factors(a: argparse.Namespace, dec) -> None:
+    """``info`` of a DFMF .btf: the PCA codec's output or a UBO2014 file."""
+    m, s = dec.meta, dec.storage()
+    chans = [{"components": ch.k, "scalar_bytes": ch.dtype.itemsize} for ch in dec.source._channels]
+    info = {
+        "codec": "pca (DFMF .btf)",
+        "storage": s,
+        "shape": {"height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view},
+        "channels": dict(zip("RGB", chans)),
+        "colour_model": dec.source.color_model,
+        "compression_ratio": m.n_samples * 2 / s["total_bytes"],
+        "bits_per_sample": 8 * s["total_bytes"] / m.n_samples,
+    }
+    text = (
+        f"{a.archive}: DFMF .btf, {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions; components "
+        + ", ".join(f"{c} {ch['components']} ({8 * ch['scalar_bytes']}-bit)" for c, ch in zip("RGB", chans))
+        + f"\n  total {s['total_bytes']} bytes (factors {s['payload_bytes']}, header {s['header_and_padding_bytes']}); "
+        f"ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample"
+    )
+    emit(info, a.json, text)
+
+
 def cmd_report(a: argparse.Namespace) -> None:
-    from .archive import Archive
-    from .decode import Decoder
+    from . import defaults
+    from .decode import Decoder, open_decoder
     from .metrics import evaluate
 
-    arc = Archive(a.archive)
-    with opened_store(a.reference, arc.patch, not a.json) as st:
-        res = evaluate(Decoder(arc), st, pca=not a.no_pca)
-    res["storage"] = arc.storage()
+    dec = open_decoder(a.archive)
+    patch = dec.archive.patch if isinstance(dec, Decoder) else defaults.PATCH
+    with opened_store(a.reference, patch, not a.json) as st:
+        res = evaluate(dec, st, pca=not a.no_pca)
+    res["storage"] = dec.storage()
     text = f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  PU2-PSNR {res['pu2_psnr']:.2f} dB" + (
         f"  sigma vs PCA {res['sigma_pca']:.3f}" if "sigma_pca" in res else ""
     )

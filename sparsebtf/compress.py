@@ -395,6 +395,21 @@ def check_ensembles(ensembles: dict[str, Ensemble], dims: tuple[int, int, int, i
             )
 
 
+def target_mse_of(params: Params, store: BTFStore) -> float | None:
+    """The linear-RGB MSE a target asks for: ``target_mse``, or ``target_psnr`` as an MSE
+    (PSNR = 10 log10(peak^2 / MSE), peak the input's largest sample: the report's definition).
+
+    >>> with tiny_store() as st:
+    ...     peak = max(float(b.max()) for _, b in st.iter_batches(4))
+    ...     bool(np.isclose(target_mse_of(Params((5, 5, 5), target_psnr=20.0), st), peak**2 / 100))
+    True
+    """
+    if params.target_psnr is None:
+        return params.target_mse
+    peak = max(float(blk.max()) for _, blk in store.iter_batches(params.batch))
+    return peak**2 / 10 ** (params.target_psnr / 10)
+
+
 def compress(
     store: BTFStore,
     out: str | Path,
@@ -420,9 +435,8 @@ def compress(
         norm = normalisation_stats(store, params.batch)
     norm = norm if params.normalise else None
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
-    if params.target_psnr is not None:  # PSNR = 10 log10(peak^2 / MSE), the report's definition
-        peak = max(float(blk.max()) for _, blk in store.iter_batches(params.batch))
-        params = replace(params, target_mse=peak**2 / 10 ** (params.target_psnr / 10), target_psnr=None)
+    if params.target_psnr is not None:
+        params = replace(params, target_mse=target_mse_of(params, store), target_psnr=None)
     result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
     t0 = time.perf_counter()
 

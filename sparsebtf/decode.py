@@ -9,6 +9,7 @@ with per-image normalisation the mix runs over decoded sample pairs instead, whi
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import numpy as np
 
@@ -42,7 +43,73 @@ def parse_crop(value: str | list | tuple | None) -> tuple[int, int, int, int] | 
     return vals  # type: ignore[return-value]
 
 
-class Decoder:
+class _Images:
+    """What every decoder offers on top of its :meth:`mixed_images`: sampled and interpolated
+    angular images, with the same checks and messages whatever the codec."""
+
+    meta: BTFMeta
+    clamp: bool
+
+    def mixed_images(self, mixes: Mixes, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        raise NotImplementedError
+
+    def _clamped(self, rgb: np.ndarray) -> np.ndarray:
+        """In place: negative radiance (ringing of a truncated sum) to zero, unless ``clamp`` is off."""
+        if self.clamp:
+            np.maximum(rgb, 0.0, out=rgb)
+        return rgb
+
+    def angular_image(self, light: int, view: int, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """The sampled angular image (light index, view index), optionally a crop (x, y, w, h)."""
+        m = self.meta
+        if not (0 <= light < m.n_light and 0 <= view < m.n_view):
+            raise ParameterError(
+                f"angular image (light {light}, view {view}) outside 0..{m.n_light - 1} x 0..{m.n_view - 1}"
+            )
+        one = np.ones(1)
+        return self.mixed_image(np.array([light]), one, np.array([view]), one, crop)
+
+    def interpolated_image(
+        self,
+        theta_l: float,
+        phi_l: float,
+        theta_v: float,
+        phi_v: float,
+        interp: str = "gaussian",
+        crop: tuple[int, int, int, int] | None = None,
+    ) -> np.ndarray:
+        """The angular image at arbitrary directions (degrees), interpolated in coefficient space."""
+        return self.interpolated_images(np.array([[theta_l, phi_l, theta_v, phi_v]]), interp, crop)[0]
+
+    def interpolated_images(
+        self, directions: np.ndarray, interp: str = "gaussian", crop: tuple[int, int, int, int] | None = None
+    ) -> np.ndarray:
+        """(D, h, w, 3) images for a batch of (theta_l, phi_l, theta_v, phi_v) rows in degrees."""
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 4)
+        li, lw = self.meta.light.weights(d[:, 0], d[:, 1], interp)
+        vi, vw = self.meta.view.weights(d[:, 2], d[:, 3], interp)
+        return self.mixed_images(Mixes(li, lw, vi, vw), crop)
+
+    def mixed_image(
+        self,
+        lidx: np.ndarray,
+        lw: np.ndarray,
+        vidx: np.ndarray,
+        vw: np.ndarray,
+        crop: tuple[int, int, int, int] | None = None,
+    ) -> np.ndarray:
+        """sum_ij lw_i vw_j * image(lidx_i, vidx_j), for all texels or a crop (x, y, w, h)."""
+        return self.mixed_images(Mixes(*(np.asarray(v)[None] for v in (lidx, lw, vidx, vw))), crop)[0]
+
+    def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
+        m = self.meta
+        if not (0 <= y0 < y1 <= m.height and 0 <= x0 < x1 <= m.width):
+            raise ParameterError(
+                f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {m.width} x {m.height} texture"
+            )
+
+
+class Decoder(_Images):
     """Random-access decoding of one archive; also a :class:`~sparsebtf.btf.Source`.
 
     Radiance is non-negative: decoded RGB is clamped at zero (``clamp=False`` gives the raw sum,
@@ -116,55 +183,7 @@ class Decoder:
             np.ascontiguousarray(np.tensordot(t, YUV_TO_RGB.astype(np.float32).T, axes=([0], [0])), dtype=np.float32)
         )
 
-    def _clamped(self, rgb: np.ndarray) -> np.ndarray:
-        """In place: negative radiance (ringing of a truncated sum) to zero, unless ``clamp`` is off."""
-        if self.clamp:
-            np.maximum(rgb, 0.0, out=rgb)
-        return rgb
-
     # -- angular images -------------------------------------------------------------------------
-    def angular_image(self, light: int, view: int, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
-        """The sampled angular image (light index, view index), optionally a crop (x, y, w, h)."""
-        m = self.meta
-        if not (0 <= light < m.n_light and 0 <= view < m.n_view):
-            raise ParameterError(
-                f"angular image (light {light}, view {view}) outside 0..{m.n_light - 1} x 0..{m.n_view - 1}"
-            )
-        one = np.ones(1)
-        return self.mixed_image(np.array([light]), one, np.array([view]), one, crop)
-
-    def interpolated_image(
-        self,
-        theta_l: float,
-        phi_l: float,
-        theta_v: float,
-        phi_v: float,
-        interp: str = "gaussian",
-        crop: tuple[int, int, int, int] | None = None,
-    ) -> np.ndarray:
-        """The angular image at arbitrary directions (degrees), interpolated in coefficient space."""
-        return self.interpolated_images(np.array([[theta_l, phi_l, theta_v, phi_v]]), interp, crop)[0]
-
-    def interpolated_images(
-        self, directions: np.ndarray, interp: str = "gaussian", crop: tuple[int, int, int, int] | None = None
-    ) -> np.ndarray:
-        """(D, h, w, 3) images for a batch of (theta_l, phi_l, theta_v, phi_v) rows in degrees."""
-        d = np.asarray(directions, dtype=np.float64).reshape(-1, 4)
-        li, lw = self.meta.light.weights(d[:, 0], d[:, 1], interp)
-        vi, vw = self.meta.view.weights(d[:, 2], d[:, 3], interp)
-        return self.mixed_images(Mixes(li, lw, vi, vw), crop)
-
-    def mixed_image(
-        self,
-        lidx: np.ndarray,
-        lw: np.ndarray,
-        vidx: np.ndarray,
-        vw: np.ndarray,
-        crop: tuple[int, int, int, int] | None = None,
-    ) -> np.ndarray:
-        """sum_ij lw_i vw_j * image(lidx_i, vidx_j), for all texels or a crop (x, y, w, h)."""
-        return self.mixed_images(Mixes(*(np.asarray(v)[None] for v in (lidx, lw, vidx, vw))), crop)[0]
-
     def mixed_images(self, mixes: Mixes, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """(D, h, w, 3): image d = sum_ij light_w[d, i] view_w[d, j] * image(light[d, i], view[d, j])."""
         x, y, w, h = crop if crop is not None else self._default_rect()
@@ -225,12 +244,122 @@ class Decoder:
                 self._prepared[key] = hit
         return hit
 
-    def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
-        m = self.meta
-        if not (0 <= y0 < y1 <= m.height and 0 <= x0 < x1 <= m.width):
-            raise ParameterError(
-                f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {m.width} x {m.height} texture"
-            )
+    def storage(self) -> dict:
+        """The archive's bytes by section group (:meth:`Archive.storage`)."""
+        return self.archive.storage()
 
     def close(self) -> None:
         self.archive.close()
+
+
+class FactorDecoder(_Images):
+    """Random-access decoding of a DFMF ``.btf`` (the PCA codec's output, or a UBO2014 file):
+    per channel an angular image is SxV times the U rows of its light/view pairs, so it touches
+    every texel's factors once and no other direction; mixes are of decoded samples, which is
+    exact for the log-YUV colour model too.
+
+    >>> from sparsebtf.pca import compress_pca
+    >>> with tiny_store() as st:
+    ...     _ = compress_pca(st, tmp / "p.btf", budget_bytes=6 * 2 * 53)
+    >>> dec = FactorDecoder(tmp / "p.btf")
+    >>> dec.angular_image(1, 2).shape, dec.interpolated_image(30, 10, 0, 0, "bilinear").shape, dec.texel(2, 3).shape
+    ((6, 6, 3), (6, 6, 3), (4, 4, 3))
+    """
+
+    def __init__(self, path: str | Path, clamp: bool = True):
+        from .formats.dfmf import DFMFSource
+
+        self.source = DFMFSource(path)
+        self.clamp = clamp
+        self.meta: BTFMeta = self.source.meta
+        self.name = str(path)
+
+    def mixed_images(self, mixes: Mixes, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """(D, h, w, 3): image d = sum_ij light_w[d, i] view_w[d, j] * image(light[d, i], view[d, j])."""
+        m = self.meta
+        x, y, w, h = crop if crop is not None else (0, 0, m.width, m.height)
+        self._check_rect(y, y + h, x, x + w)
+        li, vi = np.asarray(mixes.light, np.int64), np.asarray(mixes.view, np.int64)
+        if li.size and (li.min() < 0 or li.max() >= m.n_light or vi.min() < 0 or vi.max() >= m.n_view):
+            raise ParameterError(f"direction indices outside 0..{m.n_light - 1} x 0..{m.n_view - 1}")
+        rows = vi[:, None, :] * m.n_light + li[:, :, None]  # (D, ml, mv): DFMF rows are view-major
+        wts = np.asarray(mixes.light_w, np.float64)[:, :, None] * np.asarray(mixes.view_w, np.float64)[:, None, :]
+        pairs, where = np.unique(rows.reshape(-1), return_inverse=True)
+        ch = np.stack(
+            [self.source._sxv(c, y, y + h, x, x + w) @ self.source._channels[c].u[pairs].T for c in range(3)], -1
+        )  # (h * w, pairs, 3)
+        rgb = self.source._to_rgb(ch, self.clamp).astype(np.float64)
+        mix = np.zeros((len(rows), len(pairs)))
+        np.add.at(mix, (np.repeat(np.arange(len(rows)), rows[0].size), where), wts.reshape(-1))
+        out = np.einsum("dp,tpc->dtc", mix, rgb).astype(np.float32)
+        return out.reshape(len(rows), h, w, 3)
+
+    def read_texels(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        self._check_rect(y0, y1, x0, x1)
+        return self.source.read_texels(y0, y1, x0, x1)
+
+    def texel(self, y: int, x: int) -> np.ndarray:
+        """One texel's light x view table (L, V, 3)."""
+        return self.read_texels(y, y + 1, x, x + 1)[0, 0]
+
+    def storage(self) -> dict:
+        """Bytes of the file: the factors (U, SxV and scale values: the payload) and the rest."""
+        size = Path(self.name).stat().st_size
+        m = self.meta
+        cols, rows = m.width * m.height, m.n_light * m.n_view
+        payload = sum(ch.k * (rows + cols + 1) * ch.dtype.itemsize for ch in self.source._channels)
+        return {
+            "total_bytes": size,
+            "payload_bytes": payload,
+            "sections": {"factors": payload, "dictionaries": 0},
+            "scales_bytes": 0,
+            "normalisation_bytes": 0,
+            "header_and_padding_bytes": size - payload,
+        }
+
+    def close(self) -> None:
+        self.source.close()
+
+
+def output_suffix(path: str | Path) -> str:
+    """The file name suffix of a codec's output, by its signature: ``.btf`` for a DFMF file
+    (the PCA codec), else ``.sbtf``.
+
+    >>> output_suffix(tiny_archive())
+    '.sbtf'
+    """
+    from .formats.dfmf import SIGNATURES
+
+    with open(path, "rb") as f:
+        return ".btf" if f.read(10).startswith(SIGNATURES[1]) else ".sbtf"
+
+
+def open_decoder(path: str | Path, backend: Backend | None = None, clamp: bool = True) -> Decoder | FactorDecoder:
+    """The decoder of a codec's output, by its signature: ``.sbtf`` archive or DFMF ``.btf``.
+
+    >>> type(open_decoder(tiny_archive())).__name__
+    'Decoder'
+    """
+    return FactorDecoder(path, clamp) if output_suffix(path) == ".btf" else Decoder(path, backend, clamp)
+
+
+def decoded_patches(decoder: Decoder | FactorDecoder, patch: int, cols: int, first: int, count: int) -> np.ndarray:
+    """Patches ``first .. first + count - 1`` of a ``patch``-texel grid with ``cols`` columns,
+    as (n, 3, P, P, L, V) RGB like a working store's (edge texels replicated into the padding),
+    from any decoder: what error measurement compares against the store.
+
+    >>> with tiny_store() as st:
+    ...     a, b = decoded_patches(Decoder(tiny_archive()), 3, 2, 1, 2), Decoder(tiny_archive()).patches([1, 2])
+    >>> bool(np.array_equal(a, b))
+    True
+    """
+    if isinstance(decoder, Decoder) and decoder.archive.patch == patch and decoder.archive.cols == cols:
+        return decoder.patches(np.arange(first, first + count))
+    m, P = decoder.meta, patch
+    out = []
+    for pid in range(first, first + count):
+        y0, x0 = (pid // cols) * P, (pid % cols) * P
+        t = decoder.read_texels(y0, min(m.height, y0 + P), x0, min(m.width, x0 + P))  # (h, w, L, V, 3)
+        t = np.pad(t, ((0, P - t.shape[0]), (0, P - t.shape[1]), (0, 0), (0, 0), (0, 0)), mode="edge")
+        out.append(np.moveaxis(t, -1, 0))
+    return np.stack(out)

@@ -16,6 +16,8 @@ EPS = 1e-5  # per-element MSE target of Algorithm 2 (the original's)
 ALLOCATE = (
     "global"  # coefficients shared out over the whole BTF: 5x lower MSE on fabric at the same storage (BENCHMARKS.md)
 )
+CODECS = ("sparsebtf", "pca", "auto")  # the ensemble codec, the per-channel truncated SVD, or the better of both
+CODEC = "sparsebtf"
 PATCH = 10  # texels per patch side
 BATCH = 4  # patches per encode batch (and checkpoint)
 DICTIONARIES = 8  # K

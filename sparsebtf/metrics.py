@@ -22,8 +22,9 @@ import numpy as np
 from .archive import CHANNELS
 from .color import RGB_TO_YUV, YUV_TO_RGB
 from .compress import _valid_mask, to_yuv
-from .decode import Decoder
+from .decode import Decoder, FactorDecoder, decoded_patches
 from .errors import ParameterError
+from .pca import subspace, texel_rows
 from .store import BTFStore
 
 # PU2 (Aydin et al. 2008 with HDR-VDP-2's CSF): S(La) = p0 ((p1 / La)^p2 + 1)^-p3 is the
@@ -66,7 +67,7 @@ def _quartiles(v: np.ndarray) -> dict:
     return dict(zip(("min", "p25", "median", "p75", "max"), map(float, q)))
 
 
-def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = True) -> dict:
+def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int = 4, pca: bool = True) -> dict:
     """All error figures of ``decoder`` against the reference store, streamed patch batch by batch.
 
     >>> from sparsebtf.decode import Decoder
@@ -76,11 +77,9 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
     >>> r["mse"] > 0 and r["psnr"] > 0
     True
     """
-    a = decoder.archive
-    if reference.shape != (a.rows, a.cols, 3, a.patch, a.patch, a.dims[2], a.dims[3]):
-        raise ParameterError(f"reference {reference.path} has shape {reference.shape}, unlike the archive")
+    _check_like(decoder, reference)
     valid = _valid_mask(reference)
-    L, V = a.dims[2], a.dims[3]
+    L, V = reference.meta.n_light, reference.meta.n_view
     n_tex = float(valid.sum())
     white = _white_luminance(reference)
     sq_rgb = np.zeros((L, V))
@@ -89,8 +88,7 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
     peak_img = np.zeros((L, V))
     sq_log = 0.0
     for first, ref in reference.iter_batches(batch):
-        ids = np.arange(first, first + len(ref))
-        dec = decoder.patches(ids)
+        dec = decoded_patches(decoder, reference.patch, reference.cols, first, len(ref))
         w = valid[first : first + len(ref)][:, None, :, :, None, None]
         d = (dec.astype(np.float64) - ref) * w
         sq_rgb += (d * d).sum(axis=(0, 1, 2, 3))
@@ -122,7 +120,7 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
         "white_luminance": white,
     }
     if pca:
-        storage = a.storage()
+        storage = decoder.storage()
         # Equal storage: everything the archive stores but its header (payload, scales, normalisation).
         spent = storage["payload_bytes"] + storage["scales_bytes"] + storage["normalisation_bytes"]
         base = pca_baseline(reference, spent, batch)
@@ -137,7 +135,16 @@ def evaluate(decoder: Decoder, reference: BTFStore, batch: int = 4, pca: bool = 
     return out
 
 
-def linear_mse(decoder: Decoder, reference: BTFStore, batch: int = 4) -> float:
+def _check_like(decoder: Decoder | FactorDecoder, reference: BTFStore) -> None:
+    a, b = decoder.meta, reference.meta
+    if (a.height, a.width, a.n_light, a.n_view) != (b.height, b.width, b.n_light, b.n_view):
+        raise ParameterError(
+            f"reference {reference.path} is {b.width} x {b.height} texels x {b.n_light} x {b.n_view} directions, "
+            f"the decoded BTF {a.width} x {a.height} x {a.n_light} x {a.n_view}"
+        )
+
+
+def linear_mse(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int = 4) -> float:
     """Linear-RGB MSE of the decoded BTF (clamped, as decoded) over the real texels: one pass.
 
     >>> from sparsebtf.decode import Decoder
@@ -146,10 +153,11 @@ def linear_mse(decoder: Decoder, reference: BTFStore, batch: int = 4) -> float:
     >>> bool(abs(a - b) <= 1e-9 * b)
     True
     """
+    _check_like(decoder, reference)
     valid = _valid_mask(reference)
     total = 0.0
     for first, ref in reference.iter_batches(batch):
-        d = decoder.patches(np.arange(first, first + len(ref))).astype(np.float64) - ref
+        d = decoded_patches(decoder, reference.patch, reference.cols, first, len(ref)).astype(np.float64) - ref
         total += float(np.einsum("ncijlv,nij->", d * d, valid[first : first + len(ref)]))
     return total / (float(valid.sum()) * 3 * reference.meta.n_light * reference.meta.n_view)
 
@@ -207,15 +215,6 @@ def _white_luminance(store: BTFStore) -> float:
     return w if w > 0 else 1.0
 
 
-def _texel_rows(store: BTFStore, valid: np.ndarray, batch: int):
-    """Stream the texel x angle matrix: (t, A, 3) float64 RGB rows of the real texels, batch by batch."""
-    A = store.meta.n_light * store.meta.n_view
-    for first, ref in store.iter_batches(batch):
-        keep = valid[first : first + len(ref)].astype(bool)  # (n, P, P)
-        rows = np.moveaxis(ref, 1, -1)[keep]  # (t, L, V, 3)
-        yield rows.reshape(len(rows), A, 3).astype(np.float64)
-
-
 def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_iterations: int = 3, seed: int = 0) -> dict:
     """MSE of a truncated SVD per YUV channel with float16 factors using ``budget_bytes`` in all.
 
@@ -234,26 +233,10 @@ def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_itera
     valid = _valid_mask(store)
     T, A = int(valid.sum()), m.n_light * m.n_view
     n = min(max(1, int(budget_bytes // (3 * 2 * (T + A)))), T, A)
-    r = min(A, T, n + max(10, n // 2))
-    rng = np.random.default_rng(seed)
-    q = [np.linalg.qr(rng.standard_normal((A, r)))[0] for _ in range(3)]
-    for it in range(power_iterations + 1):
-        z = [np.zeros((A, r)) for _ in range(3)]
-        gram = [np.zeros((r, r)) for _ in range(3)]
-        for rows in _texel_rows(store, valid, batch):
-            yuv = rows @ RGB_TO_YUV.T
-            for c in range(3):
-                y = yuv[:, :, c] @ q[c]
-                z[c] += yuv[:, :, c].T @ y
-                gram[c] += y.T @ y
-        if it < power_iterations:
-            q = [np.linalg.qr(zc)[0] for zc in z]
-    basis = []
-    for c in range(3):
-        w, vec = np.linalg.eigh(gram[c])  # Rayleigh-Ritz: X^T X restricted to span(q)
-        basis.append((q[c] @ vec[:, ::-1][:, :n]).astype(np.float16).astype(np.float64))
+    sub = subspace(store, n, batch, power_iterations, seed, transform=RGB_TO_YUV)
+    basis = [b[:, :n].astype(np.float16).astype(np.float64) for b in sub.basis]
     sq = 0.0
-    for rows in _texel_rows(store, valid, batch):
+    for _, rows in texel_rows(store, valid, batch):
         yuv = rows @ RGB_TO_YUV.T
         rec = np.empty_like(yuv)
         for c in range(3):

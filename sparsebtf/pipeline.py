@@ -26,6 +26,7 @@ from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
 from .ensemble import Ensemble, load_ensembles, save_ensembles
 from .errors import ParameterError
+from .pca import PCAResult, compress_pca
 from .spec import Job
 from .store import BTFStore
 
@@ -61,6 +62,8 @@ class RunResult:
     encode: EncodeResult | None = None
     report: dict | None = None
     fallbacks: dict[str, int] = field(default_factory=dict)
+    pca: PCAResult | None = None  # the PCA codec's result, when the output is its .btf
+    codecs: dict | None = None  # codec auto: both codecs' measured figures and the choice
 
 
 class _Tracker:
@@ -254,6 +257,14 @@ def run(
             stack.callback(st.close)
             stores.append(st)
         tracker.end()
+        if job.kind == "compress" and job.codec == "pca":
+            tracker.begin("train")  # nothing to train: the factors are the data's own
+            tracker.end()
+            tracker.begin("encode")
+            budget, target = pca_budget(job, stores[0])
+            pca = compress_pca(stores[0], job.output, budget, target, job.batch, job.seed, tracker)
+            tracker.end()
+            return _finish(job, stores[0], RunResult(Path(job.output), tracker.timings, pca=pca), tracker, backend)
         tracker.begin("train")
         norms = [normalisation_stats(st, job.batch) for st in stores] if job.normalise else None
         ens, training = (given, None) if given is not None else _ensembles(job, stores, backend, ws, tracker, norms)
@@ -263,28 +274,99 @@ def run(
             _save_atomic(out, ens, "float16" if job.float16 else "float32")
             return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before))
         tracker.begin("encode")
+        auto = job.codec == "auto"
         out, result = compress(
             stores[0],
-            job.output,
+            Path(job.output).with_name(Path(job.output).name + ".sbtf-trial") if auto else job.output,
             ens,
             job.params(),
             backend,
-            tracker,
+            (lambda a, b: tracker(0.8 * a / b, 1)) if auto else tracker,
             ws / "batches",
             cancelled,
             norm=norms[0] if norms else None,
         )
+        res = RunResult(Path(out), tracker.timings, training, result, fallbacks=_delta(backend, before))
+        if auto:
+            _choose_codec(job, stores[0], res, backend, lambda a, b: tracker(0.8 + 0.2 * a / b, 1))
         tracker.end()
-        report = None
-        if job.report is not None:
-            from .report import build_report, write_report
-
-            tracker.begin("report")
-            report = build_report(job, out, stores[0], result, training, tracker.timings, backend)
-            write_report(report, job.report)
-            tracker.end()
+        res = _finish(job, stores[0], res, tracker, backend)
         shutil.rmtree(ws / "batches", ignore_errors=True)
-        return RunResult(Path(out), tracker.timings, training, result, report, _delta(backend, before))
+        return res
+
+
+def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:
+    """The PCA codec's (factor bytes, target MSE): the job's budget or target, else what the
+    preset's SparseBTF archive would spend (coefficients, per-patch index, dictionaries).
+
+    >>> with tiny_store() as st:
+    ...     pca_budget(Job.from_json({"inputs": ["-"], "codec": "pca", "bits_per_texel": 8}), st)
+    (36, None)
+    """
+    from .archive import payload_bytes
+    from .compress import target_mse_of
+
+    target = target_mse_of(job.params(), store)
+    if target is not None:
+        return None, target
+    m = store.meta
+    if job.budget_bytes is not None:
+        return job.budget_bytes, None
+    if job.bits_per_texel is not None:
+        return int(job.bits_per_texel * m.height * m.width / 8), None
+    dims = (store.patch, store.patch, m.n_light, m.n_view)
+    return payload_bytes(store.n_patches, dims, job.tau_resolved, job.dictionaries), None
+
+
+def _choose_codec(job: Job, store: BTFStore, res: RunResult, backend: Dispatch, progress) -> None:
+    """Codec auto: the PCA codec at the SparseBTF archive's storage (or at the job's target);
+    the lower measured MSE wins (with a target: the smaller file that meets it). The winner is
+    moved to the job's output, the other removed; ``res`` describes the winner."""
+    from .compress import target_mse_of
+    from .decode import Decoder, FactorDecoder
+    from .metrics import linear_mse
+
+    trial, out = res.output, Path(job.output)
+    dec = Decoder(trial, backend)
+    storage = dec.storage()
+    sparse = {"mse": linear_mse(dec, store, job.batch), "total_bytes": storage["total_bytes"]}
+    dec.close()
+    spent = storage["payload_bytes"] + storage["scales_bytes"] + storage["normalisation_bytes"]
+    target = target_mse_of(job.params(), store)
+    pca_out = out.with_name(out.name + ".btf-trial")
+    pca, figures = None, {"sparsebtf": sparse}
+    try:
+        pca = compress_pca(store, pca_out, None if target else spent, target, job.batch, job.seed, progress)
+        figures["pca"] = {"mse": pca.measured_mse, "total_bytes": FactorDecoder(pca_out).storage()["total_bytes"]}
+    except ParameterError as err:  # too small a budget for one component per channel
+        figures["pca"] = {"error": str(err)}
+    if target is None:
+        rule = f"lower measured MSE at {spent} bytes of payload"
+        wins = pca is not None and pca.measured_mse < sparse["mse"]
+    else:
+        rule = f"smaller file meeting MSE {target:.4g} (else lower MSE)"
+        met = {k: v["mse"] <= target for k, v in figures.items() if "mse" in v}
+        if pca is not None and met["pca"] and met["sparsebtf"]:
+            wins = figures["pca"]["total_bytes"] < sparse["total_bytes"]
+        else:
+            wins = pca is not None and (met["pca"] or (not met["sparsebtf"] and pca.measured_mse < sparse["mse"]))
+    os.replace(pca_out if wins else trial, out)
+    (trial if wins else pca_out).unlink(missing_ok=True)
+    res.output, res.codecs = out, {"chosen": "pca" if wins else "sparsebtf", "rule": rule, **figures}
+    if wins:
+        res.pca, res.encode = pca, None
+
+
+def _finish(job: Job, store: BTFStore, res: RunResult, tracker: _Tracker, backend: Dispatch) -> RunResult:
+    """The report, when the job asks for one."""
+    if job.report is not None:
+        from .report import build_report, write_report
+
+        tracker.begin("report")
+        res.report = build_report(job, res, store, tracker.timings, backend)
+        write_report(res.report, job.report)
+        tracker.end()
+    return res
 
 
 def _delta(backend: Dispatch, before: dict[str, int]) -> dict[str, int]:

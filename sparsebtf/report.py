@@ -7,29 +7,26 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .backends import Dispatch
-from .compress import EncodeResult, sparsity_report
-from .decode import Decoder
+from .compress import sparsity_report
+from .decode import open_decoder
 from .metrics import evaluate, seams
 from .spec import Job
 from .store import BTFStore
+
+if TYPE_CHECKING:
+    from .pipeline import RunResult
 
 #: The PCA baseline rereads the BTF five times: ``pca="auto"`` skips it above this many bytes of float32 YUV.
 PCA_LIMIT_BYTES = 2**30
 
 
-def build_report(
-    job: Job,
-    archive: Path,
-    store: BTFStore,
-    result: EncodeResult,
-    training: dict | None,
-    timings: dict[str, float],
-    backend: Dispatch,
-) -> dict:
-    """The report of one compress job (see the module docstring); sigma against PCA when the
-    BTF is small enough for the baseline (:data:`PCA_LIMIT_BYTES`).
+def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, float], backend: Dispatch) -> dict:
+    """The report of one compress job's output (see the module docstring), whichever codec
+    wrote it; sigma against PCA when the BTF is small enough for the baseline
+    (:data:`PCA_LIMIT_BYTES`); with codec auto, both codecs' measured figures.
 
     >>> from sparsebtf.pipeline import run
     >>> res = run(Job.from_json({"inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "m.sbtf"),
@@ -38,37 +35,52 @@ def build_report(
     >>> sorted(k for k in res.report if k in ("mse", "pu2_psnr", "sigma_pca", "storage"))
     ['mse', 'pu2_psnr', 'sigma_pca', 'storage']
     """
-    dec = Decoder(archive, backend)
+    dec = open_decoder(res.output, backend)
     t = time.perf_counter()
     dec.angular_image(0, 0)
     one_image = time.perf_counter() - t
     m = store.meta
     small = m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES
     report = evaluate(dec, store, pca=job.pca == "on" or (job.pca == "auto" and small))
-    report["storage"] = dec.archive.storage()
+    report["storage"] = dec.storage()
     report["seams"] = seams(dec, store)
-    report["sparsity"] = sparsity_report(result, store, job.params())
-    report["timings"] = {**timings, "decode_one_image": one_image, "write_archive": result.write_seconds}
+    report["timings"] = {**timings, "decode_one_image": one_image}
     report["job"] = {k: v for k, v in job.to_json().items() if k not in ("inputs", "output", "report", "workdir")}
+    if res.codecs is not None:
+        report["codecs"] = res.codecs
+    if res.pca is not None:
+        report["codec"] = res.pca.summary()
+        report["backend"] = {"name": "numpy", "fallback_batches": 0}
+        _targets(report, job, res.pca.predicted_mse, res.pca.target_met)
+        dec.close()
+        return report
+    result = res.encode
+    report["codec"] = {"codec": "sparsebtf"}
+    report["sparsity"] = sparsity_report(result, store, job.params())
+    report["timings"]["write_archive"] = result.write_seconds
     report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}
     if result.allocation is not None:
         a = result.allocation
-        report["allocation"] = {
-            "mode": "global",
-            "coefficients": a.coefficients,
-            "predicted_mse": a.predicted_mse,
-            "target_mse": job.target_mse,
-            "target_met": a.target_met,
-            "achieved_mse": report["mse"],
-            "target_psnr": job.target_psnr,
-            "achieved_psnr": report["psnr"],
-            "target_pu2_psnr": job.target_pu2_psnr,
-            "achieved_pu2_psnr": report["pu2_psnr"],
-        }
-    if training is not None:
-        report["training_trace"] = {c: v["trace"] for c, v in training.items()}
+        report["allocation"] = {"mode": "global", "coefficients": a.coefficients}
+        _targets(report, job, a.predicted_mse, a.target_met)
+    if res.training is not None:
+        report["training_trace"] = {c: v["trace"] for c, v in res.training.items()}
     dec.close()
     return report
+
+
+def _targets(report: dict, job: Job, predicted: float, met: bool | None) -> None:
+    """Each target the job set beside the value achieved (measured on the decoded output)."""
+    report.setdefault("allocation", {}).update(
+        predicted_mse=predicted,
+        target_met=met,
+        target_mse=job.target_mse,
+        achieved_mse=report["mse"],
+        target_psnr=job.target_psnr,
+        achieved_psnr=report["psnr"],
+        target_pu2_psnr=job.target_pu2_psnr,
+        achieved_pu2_psnr=report["pu2_psnr"],
+    )
 
 
 def write_report(report: dict, path: str | Path) -> None:

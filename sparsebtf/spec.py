@@ -69,6 +69,16 @@ class Job:
     output: str = ""
     report: str | None = None  # compress: write the error report (JSON and PNG) here
     workdir: str | None = None  # where a temporary working store goes
+    codec: str = _opt(
+        defaults.CODEC,
+        "choice",
+        "sparsebtf: the ensemble codec (.sbtf, random access per patch); pca: per RGB channel a truncated SVD "
+        "of the (view, light) x texel matrix, written as a UBO2014 DFMF .btf (btflib, btf-extractor); "
+        "auto: both at the same storage (or target), the one with the lower measured error (or the smaller "
+        "file) kept, both errors in the report",
+        choices=defaults.CODECS,
+        kinds=COMPRESS,
+    )
     preset: int | None = _opt(
         None,
         "int",
@@ -218,6 +228,8 @@ class Job:
             raise ParameterError(f"{given[0]} and {given[1]}: give at most one budget or target")
         if given and job.allocate == "patch":
             raise ParameterError(f"{given[0]} = {getattr(job, given[0])}: needs allocate = global")
+        if job.codec != "sparsebtf":
+            _check_codec(job)
         if job.preset is not None and job.tau is not None:
             raise ParameterError(f"preset = {job.preset} and tau = {list(job.tau)}: give one of them, not both")
         if not http and (not job.inputs or (kind == "compress" and len(job.inputs) != 1)):
@@ -293,6 +305,21 @@ class Job:
                 f"train_sparsity = {list(self.train_sparsity)}: {max(self.train_sparsity)} is larger "
                 f"than the data point ({patch_values} coefficients)"
             )
+
+
+def _check_codec(job: Job) -> None:
+    """What the PCA codec cannot honour is refused, not ignored."""
+    if job.target_pu2_psnr is not None:
+        raise ParameterError(
+            f"target_pu2_psnr = {job.target_pu2_psnr}: not available with codec {job.codec} "
+            "(PU2-PSNR is not additive over PCA components); give target_mse or target_psnr"
+        )
+    if job.codec == "pca":
+        for name in ("ensemble", "allocate"):
+            if getattr(job, name) is not None:
+                raise ParameterError(f"{name} = {getattr(job, name)}: applies to codec sparsebtf or auto, not pca")
+        if job.normalise:
+            raise ParameterError("normalise = true: applies to codec sparsebtf or auto, not pca")
 
 
 OPTIONS: dict[str, Option] = {f.name: f.metadata["option"] for f in fields(Job) if "option" in f.metadata}

@@ -101,7 +101,13 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
     >>> Archive(out).subset["light_rows"], Archive(out).subset["patch_grid"]
     ([1], [1, 1])
     """
+    from .decode import output_suffix
+
     scene = check_scene(scene)
+    if output_suffix(archive) == ".btf":
+        raise ParameterError(
+            f"{Path(archive).name} is a DFMF .btf (the PCA codec's output); subset prunes .sbtf archives"
+        )
     arc = Archive(archive)
     if arc.subset:
         raise ParameterError(f"{Path(archive).name} is already a subset; subset the full archive")

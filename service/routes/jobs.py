@@ -125,9 +125,12 @@ def result(db: JobStore, layout: Layout, jid: str, name: str) -> Path:
     "/{jid}/archive", responses={206: {"description": "the requested byte range"}, 304: {"description": "not modified"}}
 )
 def archive(jid: str, request: Request, db: DB, layout: Paths) -> Response:
-    """The .sbtf: Range requests (206), ETag and If-None-Match (304)."""
+    """The .sbtf (or, from the PCA codec, the DFMF .btf): Range requests (206), ETag and If-None-Match (304)."""
+    from sparsebtf.decode import output_suffix
+
     path = result(db, layout, jid, "archive.sbtf")
-    resp = FileResponse(path, media_type="application/octet-stream", filename=f"{jid}.sbtf", stat_result=path.stat())
+    name = f"{jid}{output_suffix(path)}"
+    resp = FileResponse(path, media_type="application/octet-stream", filename=name, stat_result=path.stat())
     tags = [t.strip() for t in request.headers.get("if-none-match", "").split(",")]
     if resp.headers.get("etag") in tags or "*" in tags:
         return Response(status_code=304, headers={"ETag": resp.headers["etag"]})
@@ -194,9 +197,9 @@ async def images(
 def _decoder(path: str, mtime_ns: int):
     """Decoders of recently viewed archives: each keeps per-coefficient offsets prepared on its
     first image, so further images of the same job decode about 4x faster."""
-    from sparsebtf.decode import Decoder
+    from sparsebtf.decode import open_decoder
 
-    return Decoder(path)
+    return open_decoder(path)
 
 
 def _render(path: Path, args: tuple, interp: str, crop, fmt: str) -> bytes:

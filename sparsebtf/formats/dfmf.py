@@ -214,14 +214,15 @@ class DFMFSource:
             raise CorruptFileError(f"{self.path}: channel {c} SxV holds non-finite values in texel rows {y0}..{y1 - 1}")
         return sxv
 
-    def _to_rgb(self, ch: np.ndarray) -> np.ndarray:
-        """(..., 3) decoded channels -> linear RGB, per the file's colour model."""
+    def _to_rgb(self, ch: np.ndarray, clamp: bool = True) -> np.ndarray:
+        """(..., 3) decoded channels -> linear RGB, per the file's colour model; negative
+        samples clamped to zero (and counted) unless ``clamp`` is off."""
         if self.color_model == 11:
             y = np.exp(ch[..., 0]) - DRR_EPS
             yuv = np.stack([y, ch[..., 1] * y + DRR_EPS, ch[..., 2] * y + DRR_EPS], axis=-1)
             ch = yuv @ _YUV11_TO_RGB.T.astype(np.float32)
         neg = ch < 0
-        if neg.any():
+        if clamp and neg.any():
             self.meta.extra["clamped_negative"] += int(neg.sum())
             ch = np.maximum(ch, 0)
         return ch.astype(np.float32, copy=False)
@@ -246,6 +247,62 @@ class DFMFSource:
         self._file.close()
 
 
+def _write_head(f, m: BTFMeta, k_max: int) -> None:
+    """Signature, meta block, directions, size and colour model 0 (RGB): all before channel 0."""
+    L, V = m.n_light, m.n_view
+    f.write(SIGNATURES[0])
+    meta_block = struct.pack("<I", 2)
+    for key in ("measurement_setup", "image_sensor", "light_source"):
+        meta_block += str(m.extra.get(key, "sparsebtf"))[:79].encode("latin-1").ljust(80, b"\0")
+    meta_block += struct.pack("<f", float(m.extra.get("ppmm", 0.0)))
+    meta_block += struct.pack("<3f", *m.extra.get("rgb_scale", [1.0, 1.0, 1.0]))
+    meta_block += struct.pack("<I", 0)
+    f.write(struct.pack("<I", 4 + len(meta_block)) + meta_block)
+    lights = np.radians(np.stack([m.light.theta_deg, m.light.phi_deg], 1)).astype("<f4")
+    f.write(struct.pack("<I", V))
+    for v in range(V):
+        f.write(np.radians([m.view.theta_deg[v], m.view.phi_deg[v]]).astype("<f4").tobytes())
+        f.write(struct.pack("<I", L) + lights.tobytes())
+    f.write(struct.pack("<II", m.width, m.height))
+    f.write(struct.pack("<I", 0))  # no rotations
+    f.write(struct.pack("<Ii", k_max, 0) + struct.pack("<3f", 0, 0, 0) + np.eye(3, dtype="<f4").tobytes())
+
+
+def _write_channel_head(f, scalar: int, u: np.ndarray, cols: int, scales: np.ndarray | None = None) -> None:
+    """A channel's scalar size, shape, scale values (informative: btflib folds them into SxV)
+    and U (rows x K, row v * L + l); SxV (cols x K) follows."""
+    dt = SCALAR[scalar]
+    rows, k = u.shape
+    f.write(struct.pack("<BIII", scalar, k, rows, cols))
+    f.write((np.ones(k) if scales is None else np.asarray(scales)).astype(dt).tobytes())
+    f.write(np.ascontiguousarray(u, dtype=dt).tobytes())
+
+
+def write_factors(path: str | Path, meta: BTFMeta, factors: list[tuple[np.ndarray, np.ndarray, int]]) -> Path:
+    """Write a per-RGB-channel factorisation as a DFMF .btf (colour model 0), atomically.
+
+    ``factors``: for R, G, B each (U, SxV, scalar bytes): U is (V * L, K) with row v * L + l,
+    SxV is (height * width, K) with row y * width + x; channels may differ in K and scalar size.
+
+    >>> m = tiny.meta
+    >>> u, s = np.ones((m.n_view * m.n_light, 1)), np.full((m.height * m.width, 1), 0.5)
+    >>> src = DFMFSource(write_factors(tmp / "f.btf", m, [(u, s, 2)] * 3))
+    >>> float(src.angular_image(1, 2)[0, 0, 0])
+    0.5
+    """
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        _write_head(f, meta, max(u.shape[1] for u, _, _ in factors))
+        for u, sxv, scalar in factors:
+            _write_channel_head(f, scalar, u, len(sxv), np.sqrt((np.asarray(sxv, np.float64) ** 2).sum(0)))
+            f.write(np.ascontiguousarray(sxv, dtype=SCALAR[scalar]).tobytes())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
 def write_dfmf(source: Source, path: str | Path, scalar: int = 4, progress=None) -> Path:
     """Write ``source`` as a DFMF .btf (colour model 0) holding it exactly.
 
@@ -265,33 +322,18 @@ def write_dfmf(source: Source, path: str | Path, scalar: int = 4, progress=None)
     by_texel = rows <= cols
     k = rows if by_texel else cols
     with open(path, "wb") as f:
-        f.write(SIGNATURES[0])
-        meta_block = struct.pack("<I", 2)
-        for key in ("measurement_setup", "image_sensor", "light_source"):
-            meta_block += str(m.extra.get(key, "sparsebtf"))[:79].encode("latin-1").ljust(80, b"\0")
-        meta_block += struct.pack("<f", float(m.extra.get("ppmm", 0.0)))
-        meta_block += struct.pack("<3f", *m.extra.get("rgb_scale", [1.0, 1.0, 1.0]))
-        meta_block += struct.pack("<I", 0)
-        f.write(struct.pack("<I", 4 + len(meta_block)) + meta_block)
-        lights = np.radians(np.stack([m.light.theta_deg, m.light.phi_deg], 1)).astype("<f4")
-        f.write(struct.pack("<I", V))
-        for v in range(V):
-            f.write(np.radians([m.view.theta_deg[v], m.view.phi_deg[v]]).astype("<f4").tobytes())
-            f.write(struct.pack("<I", L) + lights.tobytes())
-        f.write(struct.pack("<II", W, H))
-        f.write(struct.pack("<I", 0))  # no rotations
-        f.write(struct.pack("<Ii", k, 0) + struct.pack("<3f", 0, 0, 0) + np.eye(3, dtype="<f4").tobytes())
+        _write_head(f, m, k)
         for c in range(3):
-            f.write(struct.pack("<BIII", scalar, k, rows, cols))
-            f.write(np.ones(k, dt).tobytes())
             if by_texel:
-                f.write(np.eye(rows, dtype=dt).tobytes())
+                _write_channel_head(f, scalar, np.eye(rows), cols)
                 for y in range(H):
                     t = source.read_texels(y, y + 1, 0, W)[0, :, :, :, c]  # (W, L, V)
                     f.write(np.ascontiguousarray(t.transpose(0, 2, 1), dtype=dt).tobytes())
                     if progress:
                         progress(c * H + y + 1, 3 * H)
             else:
+                f.write(struct.pack("<BIII", scalar, k, rows, cols))
+                f.write(np.ones(k, dt).tobytes())
                 for v in range(V):
                     for l in range(L):
                         f.write(source.angular_image(l, v)[..., c].astype(dt).tobytes())
