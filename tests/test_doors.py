@@ -7,6 +7,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
+import numpy as np
 import pytest
 
 from sparsebtf.directions import ring_set
@@ -48,6 +49,13 @@ COMPRESS_CASES = [
         "at most one budget",
     ),
     (["--allocate", "everywhere"], {"allocate": "everywhere"}, "allocate = 'everywhere': must be one of patch, global"),
+    (["--codec", "zip"], {"codec": "zip"}, "codec = 'zip': must be one of sparsebtf, pca, auto"),
+    (["--codec", "pca", "--normalise"], {"codec": "pca", "normalise": True}, "normalise = true: applies to codec"),
+    (
+        ["--codec", "auto", "--target-pu2-psnr", "30"],
+        {"codec": "auto", "target_pu2_psnr": 30},
+        "target_pu2_psnr = 30.0: not available with codec auto",
+    ),
 ]
 TRAIN_CASES = [
     (["--init", "pca"], {"init": "pca"}, "init = 'pca'"),
@@ -172,3 +180,27 @@ def test_subset_info_and_missing_files(doors):
     ):
         code, message = cli(d, *args)
         assert code == 2 and "gone." in message and "no such file" in message, (args, message)
+
+
+def test_pca_codec_alike(doors):
+    """The same PCA job through both doors writes the same DFMF bytes; the service names the
+    download .btf and decodes its images as the CLI does."""
+    from sparsebtf.decode import FactorDecoder
+    from sparsebtf.formats.images import Limits, read_exr
+
+    c, d = doors["client"], doors["dir"]
+    flags = ["--codec", "pca", "--tau", "50,8,8", "-K", "2"]
+    p = subprocess.run([sys.executable, "-m", "sparsebtf.cli", "compress", "m.btf", "-o", "p.btf", *flags],
+                       cwd=d, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    body = {"upload_id": doors["upload"], "codec": "pca", "tau": [50, 8, 8], "dictionaries": 2}
+    jid = c.post("/v1/jobs", json=body).json()["id"]
+    assert wait_job(c, jid)["state"] == "succeeded"
+    r = c.get(f"/v1/jobs/{jid}/archive")
+    assert r.content == (d / "p.btf").read_bytes() and f'filename="{jid}.btf"' in r.headers["content-disposition"]
+    (d / "img.exr").write_bytes(c.get(f"/v1/jobs/{jid}/images", params={"light": 3, "view": 1}).content)
+    img = read_exr(str(d / "img.exr"), "img.exr", Limits())
+    np.testing.assert_allclose(img, FactorDecoder(d / "p.btf").angular_image(3, 1), rtol=1e-6)
+    assert c.get(f"/v1/jobs/{jid}/report").json()["codec"]["codec"] == "pca"
+    status, detail = http_problem(c.post(f"/v1/jobs/{jid}/subset", json={"light_indices": [0], "view_indices": [0]}))
+    assert status == 422 and "subset prunes .sbtf archives" in detail
