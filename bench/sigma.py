@@ -10,7 +10,11 @@ at the preset's tau, so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
                           [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
-                          [--normalise on|off] [--allocate patch,global]
+                          [--normalise on|off] [--allocate patch,global] [--codec sparsebtf,pca,auto]
+
+``--codec`` runs the codecs side by side: ``pca`` (the per-RGB-channel truncated SVD written as
+DFMF .btf, at the preset's storage; no ensemble, no normalisation) and ``auto`` (both, the lower
+measured error kept) beside ``sparsebtf``; the alloc column then names the codec for those rows.
 """
 
 from __future__ import annotations
@@ -67,12 +71,15 @@ def main() -> None:
     ap.add_argument("--init", choices=("random", "hosvd"), default="random", help="training start (--ensemble trained)")
     ap.add_argument("--normalise", choices=("on", "off"), default="on", help="per-angular-image mean/std normalisation")
     ap.add_argument("--allocate", default="patch", help="allocations side by side: patch, global, or patch,global")
+    ap.add_argument("--codec", default="sparsebtf", help="codecs side by side: sparsebtf, pca, auto")
     a = ap.parse_args()
     normalise = a.normalise == "on"
     ds = builtin("ubo2014")
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
-    allocations = a.allocate.split(",")
+    runs = [
+        (codec, alloc) for codec in a.codec.split(",") for alloc in (a.allocate.split(",") if codec != "pca" else ["-"])
+    ]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
     where = (
@@ -82,7 +89,7 @@ def main() -> None:
         f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, ensemble: {where}"
     )
     print(
-        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>7}{'mse':>12}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
+        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>14}{'mse':>12}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
         f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'s':>7}"
     )
     rows = []
@@ -98,24 +105,25 @@ def main() -> None:
                 ingest(SynthSource(m, a.size, ds, ds, seed=seed), store, 10).close()
                 for n in presets:
                     ens = str(ensemble_file(tmp, other, n, a.init, normalise))
-                    for alloc in allocations:
+                    for codec, alloc in runs:
                         t0 = time.perf_counter()
+                        method = {"normalise": normalise, "ensemble": ens, "allocate": alloc} if alloc != "-" else {}
                         job = Job.from_json(
                             {
                                 "inputs": [str(store)],
-                                "output": str(tmp / f"{m}{seed}-{n}.sbtf"),
+                                "output": str(tmp / f"{m}{seed}-{n}.out"),
                                 "report": str(tmp / f"{m}{seed}-{n}.json"),
                                 "preset": n,
-                                "normalise": normalise,
-                                "ensemble": ens,
                                 "pca": "on",
-                                "allocate": alloc,
+                                "codec": codec,
+                                **method,
                             }
                         )
                         r = run(job).report
+                        alloc = alloc if codec == "sparsebtf" else f"{codec}:{r['codec']['codec']}"
                         rows.append((m, n, alloc, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
                         print(
-                            f"{m:<10}{seed:>5}{n:>7}{alloc:>7}{r['mse']:>12.3e}{r['pu2_psnr']:>9.2f}"
+                            f"{m:<10}{seed:>5}{n:>7}{alloc:>14}{r['mse']:>12.3e}{r['pu2_psnr']:>9.2f}"
                             f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
                             f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
                             f"{time.perf_counter() - t0:>7.0f}",
@@ -125,7 +133,7 @@ def main() -> None:
     for m, n, alloc in dict.fromkeys(r[:3] for r in rows):
         s = [r for r in rows if r[:3] == (m, n, alloc)]
         print(
-            f"median {m:<10} SparseBTF({n:<3}) {alloc:<6} sigma {statistics.median(r[3] for r in s):.2f}, "
+            f"median {m:<10} SparseBTF({n:<3}) {alloc:<13} sigma {statistics.median(r[3] for r in s):.2f}, "
             f"without dictionaries {statistics.median(r[4] for r in s):.2f}"
         )
 

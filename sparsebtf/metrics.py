@@ -237,10 +237,10 @@ def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_itera
     basis = [b[:, :n].astype(np.float16).astype(np.float64) for b in sub.basis]
     sq = 0.0
     for _, rows in texel_rows(store, valid, batch):
-        yuv = rows @ RGB_TO_YUV.T
+        yuv = np.tensordot(RGB_TO_YUV, rows, axes=([1], [0]))
         rec = np.empty_like(yuv)
         for c in range(3):
-            coef = (yuv[:, :, c] @ basis[c]).astype(np.float16).astype(np.float64)
-            rec[:, :, c] = coef @ basis[c].T
-        sq += float(((rec @ YUV_TO_RGB.T - rows) ** 2).sum())
+            coef = (yuv[c] @ basis[c]).astype(np.float16).astype(np.float64)
+            rec[c] = coef @ basis[c].T
+        sq += float(((np.tensordot(YUV_TO_RGB, rec, axes=([1], [0])) - rows) ** 2).sum())
     return {"components": n, "bytes": int(3 * 2 * n * (T + A)), "mse": sq / (T * A * 3)}

@@ -35,24 +35,30 @@ CALIBRATION_STEPS = 3
 
 
 def texel_rows(store: BTFStore, valid: np.ndarray, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Stream the texel x angle matrix: (texel index y * W + x, (t, A, 3) float64 RGB rows) of
-    the real texels, batch by batch; A runs over (light, view), light-major.
+    """Stream the texel x angle matrix: (texel index y * W + x, (3, t, A) float64 RGB rows) of
+    the real texels, batch by batch; A runs over (light, view), light-major. Channel-first, so
+    every product below reads contiguous rows; one buffer serves every batch (fresh pages cost
+    more than the products on a busy machine), so a yielded array is valid until the next.
 
     >>> with tiny_store() as st:
     ...     idx, rows = next(texel_rows(st, _valid_mask(st), 4))
     >>> idx.shape, rows.shape
-    ((36,), (36, 16, 3))
+    ((36,), (3, 36, 16))
     """
     m, P = store.meta, store.patch
     A = m.n_light * m.n_view
     iy, ix = np.meshgrid(np.arange(P), np.arange(P), indexing="ij")
+    buf = np.empty((3, min(batch, store.n_patches) * P * P, A))
     for first, ref in store.iter_batches(batch):
         ids = np.arange(first, first + len(ref))
         keep = valid[first : first + len(ref)].astype(bool)  # (n, P, P)
         y = (ids // store.cols)[:, None, None] * P + iy
         x = (ids % store.cols)[:, None, None] * P + ix
-        rows = np.moveaxis(ref, 1, -1)[keep]  # (t, L, V, 3)
-        yield (y * m.width + x)[keep], rows.reshape(len(rows), A, 3).astype(np.float64)
+        t = int(keep.sum())
+        rows = buf[:, :t]
+        for c in range(3):
+            rows[c] = ref[:, c][keep].reshape(t, A)
+        yield (y * m.width + x)[keep], rows
 
 
 @dataclass
@@ -107,9 +113,9 @@ def subspace(
         z = [np.zeros((A, r)) for _ in range(3)]
         gram = [np.zeros((r, r)) for _ in range(3)]
         for _, rows in texel_rows(store, valid, batch):
-            x = rows if transform is None else rows @ transform.T
+            x = rows if transform is None else np.tensordot(transform, rows, axes=([1], [0]))
             for c in range(3):
-                xc = x[:, :, c]
+                xc = x[c]
                 y = xc @ q[c]
                 gram[c] += y.T @ y
                 if last:  # the residual outside span(q), summed directly: the exact tail beyond r
@@ -278,7 +284,7 @@ def _write(
     sxv = [np.zeros((m.height * m.width, counts[c]), np.float32) for c in range(3)]
     for idx, rows in texel_rows(store, _valid_mask(store), batch):
         for c in range(3):
-            sxv[c][idx] = rows[:, :, c] @ kept[c]
+            sxv[c][idx] = rows[c] @ kept[c]
     # Store order runs over (light, view); DFMF rows are view-major (v * L + l).
     factors = [(kept[c].reshape(L, V, -1).transpose(1, 0, 2).reshape(V * L, -1), sxv[c], scalar[c]) for c in range(3)]
     write_factors(out, m, factors)

@@ -39,7 +39,7 @@ def _matrix(st: BTFStore, scale: float = 1.0) -> np.ndarray:
     m = st.meta
     out = np.zeros((3, m.height * m.width, m.n_light * m.n_view))
     for idx, rows in texel_rows(st, _valid_mask(st), 4):
-        out[:, idx] = np.moveaxis(rows, -1, 0) * scale
+        out[:, idx] = rows * scale
     return out
 
 
