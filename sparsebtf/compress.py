@@ -17,6 +17,7 @@ from .archive import CHANNELS, ChannelData, write_archive
 from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
 from .color import RGB_TO_YUV
+from .domain import Domain, domain_for
 from .ensemble import Ensemble
 from .errors import ParameterError
 from .store import BTFStore
@@ -41,6 +42,7 @@ class Params:
     target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
     target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
     target_pu2_psnr: float | None = None  # global: the smallest archive whose measured PU2-PSNR meets it
+    domain: str = defaults.DOMAIN  # what the dictionaries see: linear YUV or log (see sparsebtf.domain)
 
     @classmethod
     def make(
@@ -87,8 +89,25 @@ def to_yuv(block: np.ndarray) -> np.ndarray:
     return np.tensordot(RGB_TO_YUV.astype(np.float32), block, axes=([1], [1]))
 
 
-def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
-    """(2, 3, L, V): per-channel, per-angular-image mean and std of YUV over all texels.
+def channels_of(block: np.ndarray, norm: np.ndarray | None = None, domain: Domain | None = None) -> np.ndarray:
+    """(n, 3, ...) RGB patches -> (3, n, ...) float32 channels as encoded: YUV, in ``domain``,
+    then normalised per angular image by ``norm`` (mean, std).
+
+    >>> x = np.ones((2, 3, 4), np.float32)
+    >>> channels_of(x).shape, float(channels_of(x, domain=Domain("log", 0.0))[0, 0, 0])
+    ((3, 2, 4), 0.0)
+    """
+    ch = to_yuv(block)
+    if domain is not None and not domain.linear:
+        ch = domain.forward(ch)
+    if norm is not None:
+        ch = (ch - norm[0][:, None, None, None]) / norm[1][:, None, None, None]
+    return ch
+
+
+def normalisation_stats(store: BTFStore, batch: int = 4, domain: Domain | None = None) -> np.ndarray:
+    """(2, 3, L, V): per-channel, per-angular-image mean and std of the channels (YUV, in
+    ``domain``) over all texels.
 
     Two float64 passes (mean, then squared deviations) so the variance does not cancel.
     Padded texels are excluded. A zero std is stored as 1 (that image is constant).
@@ -103,12 +122,12 @@ def normalisation_stats(store: BTFStore, batch: int = 4) -> np.ndarray:
     mean = np.zeros((3, meta.n_light, meta.n_view))
     for first, blk in store.iter_batches(batch):
         w = valid[first : first + len(blk)]
-        mean += np.einsum("cnijlv,nij->clv", to_yuv(blk).astype(np.float64), w)
+        mean += np.einsum("cnijlv,nij->clv", channels_of(blk, None, domain).astype(np.float64), w)
     mean /= total
     var = np.zeros_like(mean)
     for first, blk in store.iter_batches(batch):
         w = valid[first : first + len(blk)]
-        d = to_yuv(blk).astype(np.float64) - mean[:, None, None, None]
+        d = channels_of(blk, None, domain).astype(np.float64) - mean[:, None, None, None]
         var += np.einsum("cnijlv,nij->clv", d * d, w)
     std = np.sqrt(var / total)
     std[std == 0] = 1.0
@@ -148,8 +167,10 @@ def encode_store(
     progress: Callable[[int, int], None] | None = None,
     checkpoint: Path | None = None,
     cancelled: Callable[[], bool] | None = None,
+    domain: Domain | None = None,
 ) -> EncodeResult:
-    """Encode every patch of every channel; batches already in ``checkpoint`` are reused.
+    """Encode every patch of every channel (in ``domain``, normalised by ``norm``); batches
+    already in ``checkpoint`` are reused.
 
     Each finished batch is written to ``checkpoint`` atomically (temp file + rename), so a run
     killed at any point resumes from the batches done and gives byte-identical results.
@@ -172,10 +193,7 @@ def encode_store(
     def load(first: int) -> np.ndarray:
         """Read and convert one batch: runs in a helper thread while the previous batch encodes
         (pread and numpy release the GIL), so disk, host and device work overlap."""
-        yuv = to_yuv(store.read_patches(first, min(params.batch, store.n_patches - first)))
-        if norm is not None:
-            yuv = (yuv - norm[0][:, None, None, None]) / norm[1][:, None, None, None]
-        return yuv
+        return channels_of(store.read_patches(first, min(params.batch, store.n_patches - first)), norm, domain)
 
     def ckpt(first: int) -> Path | None:
         return checkpoint / f"batch-{first:08d}.npz" if checkpoint is not None else None
@@ -320,7 +338,14 @@ def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, point
     return out
 
 
-def archive_header(meta: BTFMeta, patch: int, params: Params, ensembles: dict[str, Ensemble], encode: dict) -> dict:
+def archive_header(
+    meta: BTFMeta,
+    patch: int,
+    params: Params,
+    ensembles: dict[str, Ensemble],
+    encode: dict,
+    domain: Domain | None = None,
+) -> dict:
     """The archive's header: everything needed to decode, and nothing run-dependent (no timings),
     so the same input and parameters always give byte-identical archives.
 
@@ -339,6 +364,7 @@ def archive_header(meta: BTFMeta, patch: int, params: Params, ensembles: dict[st
         "data_point": [patch, patch, meta.n_light, meta.n_view],
         "color": {"space": "YUV (BT.601 analog)", "rgb_to_yuv": RGB_TO_YUV.tolist()},
         "normalised": params.normalise,
+        "domain": (domain or Domain()).to_json(),
         "params": asdict(params),
         "dictionaries": {c: ensembles[c].k for c in CHANNELS},
         "encode": encode,
@@ -420,6 +446,7 @@ def compress(
     checkpoint: Path | None = None,
     cancelled: Callable[[], bool] | None = None,
     norm: np.ndarray | None = None,
+    domain: Domain | None = None,
 ) -> tuple[Path, EncodeResult]:
     """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
@@ -431,17 +458,19 @@ def compress(
     """
     check_ensembles(ensembles, (store.patch, store.patch, store.meta.n_light, store.meta.n_view))
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
+    if domain is None or domain.name != params.domain:
+        domain = domain_for(params.domain, store)
     if params.normalise and norm is None:
-        norm = normalisation_stats(store, params.batch)
+        norm = normalisation_stats(store, params.batch, domain)
     norm = norm if params.normalise else None
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     if params.target_psnr is not None:
         params = replace(params, target_mse=target_mse_of(params, store), target_psnr=None)
-    result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled)
+    result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled, domain)
     t0 = time.perf_counter()
 
     def write() -> Path:
-        header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result))
+        header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result), domain)
         return write_archive(out, header, ens16, result.channels, norm)
 
     path = write()

@@ -17,6 +17,7 @@ from .archive import CHANNELS, Archive
 from .backends import Backend, Mixes, PatchCoefficients, dispatch
 from .btf import BTFMeta
 from .color import YUV_TO_RGB
+from .domain import Domain
 from .errors import ParameterError
 
 
@@ -127,6 +128,7 @@ class Decoder(_Images):
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)
         self._norm = self.archive.normalisation()
+        self._domain = Domain.from_json(self.archive.header.get("domain"))
         self._prepared: dict[tuple[str, bytes], PatchCoefficients] = {}
         self._lock = threading.Lock()
 
@@ -142,6 +144,7 @@ class Decoder(_Images):
         if self._norm is not None:  # in place: the batch's arrays are large
             yuv *= self._norm[1][:, None, None, None]
             yuv += self._norm[0][:, None, None, None]
+        yuv = self._domain.inverse(yuv)
         # One (3 x 3)(3 x m) product per patch straight into (n, 3, ...): no transposed copy.
         n = len(patch_ids)
         rgb = np.empty((n, 3) + a.dims, np.float32)
@@ -179,6 +182,7 @@ class Decoder(_Images):
         t = np.stack(yuv)
         if self._norm is not None:
             t = t * self._norm[1] + self._norm[0]
+        t = self._domain.inverse(t)
         return self._clamped(
             np.ascontiguousarray(np.tensordot(t, YUV_TO_RGB.astype(np.float32).T, axes=([0], [0])), dtype=np.float32)
         )
@@ -191,18 +195,21 @@ class Decoder(_Images):
         self.archive.check_directions(np.asarray(mixes.light).reshape(-1), np.asarray(mixes.view).reshape(-1))
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
         P, n_mix = self.archive.patch, len(mixes.light)
-        if self._norm is None:
+        if self._norm is None and self._domain.linear:
             yuv = self._coefficient_space(ids, mixes)
         else:
-            # Normalised per angular image: mix denormalised samples, all pairs decoded in one batch.
+            # Normalised per angular image, or a non-linear domain: mix decoded samples, all pairs
+            # decoded in one batch.
             lidx, vidx = np.asarray(mixes.light), np.asarray(mixes.view)
             ml, mv = lidx.shape[1], vidx.shape[1]
             li = np.repeat(lidx, mv, axis=1).reshape(-1, 1)
             vi = np.tile(vidx, (1, ml)).reshape(-1, 1)
             one = np.ones_like(li, dtype=np.float64)
             samples = self._coefficient_space(ids, Mixes(li, one, vi, one))  # (3, D * ml * mv, n, P, P)
-            std, mean = self._norm[1][:, li[:, 0], vi[:, 0]], self._norm[0][:, li[:, 0], vi[:, 0]]  # (3, D * ml * mv)
-            samples = samples * std[:, :, None, None, None] + mean[:, :, None, None, None]
+            if self._norm is not None:
+                std, mean = self._norm[1][:, li[:, 0], vi[:, 0]], self._norm[0][:, li[:, 0], vi[:, 0]]
+                samples = samples * std[:, :, None, None, None] + mean[:, :, None, None, None]
+            samples = self._domain.inverse(samples)
             wts = (np.asarray(mixes.light_w)[:, :, None] * np.asarray(mixes.view_w)[:, None, :]).reshape(n_mix, ml * mv)
             samples = samples.reshape(3, n_mix, ml * mv, len(ids), P, P)
             yuv = np.einsum("cdsnij,ds->cdnij", samples, wts.astype(np.float32))

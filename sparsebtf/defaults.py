@@ -18,6 +18,7 @@ ALLOCATE = (
 )
 CODECS = ("sparsebtf", "pca", "auto")  # the ensemble codec, the per-channel truncated SVD, or the better of both
 CODEC = "sparsebtf"
+DOMAIN = "linear"  # encoding domain: linear YUV (the paper), or log (sparsebtf.domain)
 PATCH = 10  # texels per patch side
 BATCH = 4  # patches per encode batch (and checkpoint)
 DICTIONARIES = 8  # K

@@ -23,29 +23,11 @@ from .archive import CHANNELS
 from .color import RGB_TO_YUV, YUV_TO_RGB
 from .compress import _valid_mask, to_yuv
 from .decode import Decoder, FactorDecoder, decoded_patches
+from .domain import white_luminance
 from .errors import ParameterError
 from .pca import subspace, texel_rows
+from .pu2 import PU2_WHITE, PU_PEAK, pu2_encode
 from .store import BTFStore
-
-# PU2 (Aydin et al. 2008 with HDR-VDP-2's CSF): S(La) = p0 ((p1 / La)^p2 + 1)^-p3 is the
-# sensitivity at adapting luminance La; one JND at L is L / S, so P(log10 L) = integral of
-# S ln(10) d(log10 L), tabulated on 4096 points of log10 L in [-5, 10] (trapezoids).
-_PU2_CSF = (30.162, 4.0627, 1.6596, 0.2712)
-_PU2_LOG_L = np.linspace(-5.0, 10.0, 4096)
-_PU2_DJND = _PU2_CSF[0] * ((_PU2_CSF[1] / 10.0**_PU2_LOG_L) ** _PU2_CSF[2] + 1.0) ** -_PU2_CSF[3] * np.log(10.0)
-_PU2_JND = np.concatenate([[0.0], np.cumsum(0.5 * (_PU2_DJND[1:] + _PU2_DJND[:-1]) * np.diff(_PU2_LOG_L))])
-_PU2_LO, _PU2_HI = (float(np.interp(np.log10(v), _PU2_LOG_L, _PU2_JND)) for v in (0.8, 80.0))
-PU_PEAK = 255.0
-
-
-def pu2_encode(lum_cdm2: np.ndarray) -> np.ndarray:
-    """Absolute luminance (cd/m^2) -> PU2 code values (0.8 -> 0, 80 -> 255, monotone).
-
-    >>> pu2_encode(np.array([0.8, 80.0])).round(1)
-    array([  0., 255.])
-    """
-    logl = np.log10(np.clip(np.asarray(lum_cdm2, dtype=np.float64), 1e-5, 1e10))
-    return 255.0 * (np.interp(logl, _PU2_LOG_L, _PU2_JND) - _PU2_LO) / (_PU2_HI - _PU2_LO)
 
 
 def psnr(mse: np.ndarray | float, peak: np.ndarray | float) -> np.ndarray:
@@ -81,7 +63,7 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int =
     valid = _valid_mask(reference)
     L, V = reference.meta.n_light, reference.meta.n_view
     n_tex = float(valid.sum())
-    white = _white_luminance(reference)
+    white = white_luminance(reference)
     sq_rgb = np.zeros((L, V))
     sq_yuv = np.zeros(3)
     sq_pu = np.zeros((L, V))
@@ -95,8 +77,8 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int =
         dy = to_yuv(dec) - to_yuv(ref)
         sq_yuv += np.einsum("cnijlv,nij->c", dy.astype(np.float64) ** 2, valid[first : first + len(ref)])
         peak_img = np.maximum(peak_img, (ref * w).max(axis=(0, 1, 2, 3)))
-        lum_r = np.tensordot(RGB_TO_YUV[0], ref, axes=([0], [1])) * (100.0 / white)
-        lum_d = np.tensordot(RGB_TO_YUV[0], dec, axes=([0], [1])) * (100.0 / white)
+        lum_r = np.tensordot(RGB_TO_YUV[0], ref, axes=([0], [1])) * (PU2_WHITE / white)
+        lum_d = np.tensordot(RGB_TO_YUV[0], dec, axes=([0], [1])) * (PU2_WHITE / white)
         dp = (pu2_encode(lum_d) - pu2_encode(lum_r)) * valid[first : first + len(ref)][:, :, :, None, None]
         sq_pu += (dp * dp).sum(axis=(0, 1, 2))
         lg = (np.log(np.maximum(dec, 0) + 1e-5) - np.log(ref + 1e-5)) * w
@@ -202,17 +184,6 @@ def seams(decoder: Decoder, reference: BTFStore) -> dict:
             "original": seam_visibility(reference.angular_image(li, vi), P),
         }
     return out
-
-
-def _white_luminance(store: BTFStore) -> float:
-    """99th percentile of reference luminance over a seeded sample of samples."""
-    rng = np.random.default_rng(0)
-    picks = rng.choice(store.n_patches, size=min(store.n_patches, 32), replace=False)
-    lum = [
-        np.tensordot(RGB_TO_YUV[0], store.read_patches(int(p), 1)[0], axes=([0], [0])).reshape(-1)[::7] for p in picks
-    ]
-    w = float(np.percentile(np.concatenate(lum), 99))
-    return w if w > 0 else 1.0
 
 
 def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_iterations: int = 3, seed: int = 0) -> dict:

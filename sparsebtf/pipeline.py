@@ -24,6 +24,7 @@ import numpy as np
 
 from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
+from .domain import Domain, domain_for
 from .ensemble import Ensemble, load_ensembles, save_ensembles
 from .errors import ParameterError
 from .pca import PCAResult, compress_pca
@@ -166,9 +167,10 @@ def train_ensembles(
     backend: Dispatch,
     progress: Callable[[int, int], None] | None = None,
     norms: list[np.ndarray] | None = None,
+    domains: list[Domain] | None = None,
 ) -> tuple[dict[str, Ensemble], dict]:
-    """Algorithm 1 per channel on a seeded sample of the stores' patches, normalised as they
-    will be encoded when the job normalises; returns the ensembles and a summary per channel.
+    """Algorithm 1 per channel on a seeded sample of the stores' patches, in the job's domain and
+    normalised as they will be encoded; returns the ensembles and a summary per channel.
 
     >>> job = Job.from_json({"kind": "train", "inputs": ["-"], "dictionaries": 2, "samples": 2, "max_outer": 1,
     ...                      "train_sparsity": [8]})
@@ -179,9 +181,10 @@ def train_ensembles(
     """
     from .train import sample_points, train
 
+    domains = domains or [domain_for(job.domain, st) for st in stores]
     if job.normalise and norms is None:
-        norms = [normalisation_stats(st, job.batch) for st in stores]
-    pts = sample_points(stores, job.samples, job.seed, norms if job.normalise else None)
+        norms = [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)]
+    pts = sample_points(stores, job.samples, job.seed, norms if job.normalise else None, domains)
     ens, info = {}, {}
     for ci, (c, x) in enumerate(pts.items()):
         cfg = job.train_config(c, int(np.prod(x.shape[1:])))
@@ -266,8 +269,11 @@ def run(
             tracker.end()
             return _finish(job, stores[0], RunResult(Path(job.output), tracker.timings, pca=pca), tracker, backend)
         tracker.begin("train")
-        norms = [normalisation_stats(st, job.batch) for st in stores] if job.normalise else None
-        ens, training = (given, None) if given is not None else _ensembles(job, stores, backend, ws, tracker, norms)
+        domains = [domain_for(job.domain, st) for st in stores]
+        norms = [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise else None
+        ens, training = (
+            (given, None) if given is not None else _ensembles(job, stores, backend, ws, tracker, norms, domains)
+        )
         tracker.end()
         if job.kind == "train":
             out = Path(job.output)
@@ -285,6 +291,7 @@ def run(
             ws / "batches",
             cancelled,
             norm=norms[0] if norms else None,
+            domain=domains[0],
         )
         res = RunResult(Path(out), tracker.timings, training, result, fallbacks=_delta(backend, before))
         if auto:
@@ -374,7 +381,13 @@ def _delta(backend: Dispatch, before: dict[str, int]) -> dict[str, int]:
 
 
 def _ensembles(
-    job: Job, stores: list[BTFStore], backend: Dispatch, ws: Path, tracker: _Tracker, norms: list[np.ndarray] | None
+    job: Job,
+    stores: list[BTFStore],
+    backend: Dispatch,
+    ws: Path,
+    tracker: _Tracker,
+    norms: list[np.ndarray] | None,
+    domains: list[Domain],
 ) -> tuple[dict[str, Ensemble], dict | None]:
     """The ensemble a killed run already trained, or a new one."""
     saved, summary = ws / "ensemble.sbens", ws / "training.json"
@@ -385,7 +398,7 @@ def _ensembles(
         tracker.check()
         tracker(a, b)
 
-    ens, info = train_ensembles(job, stores, backend, step, norms)
+    ens, info = train_ensembles(job, stores, backend, step, norms, domains)
     summary.write_text(json.dumps(info, default=float))
     _save_atomic(saved, ens)
     return ens, info

@@ -23,6 +23,7 @@ from typing import Any
 
 from . import defaults
 from .compress import Params
+from .domain import DOMAINS
 from .errors import ParameterError
 from .train import TrainConfig
 
@@ -146,6 +147,13 @@ class Job:
         "per-angular-image mean/std normalisation (training on normalised "
         "patches too); helps diffuse and nearly uniform materials, costs shiny HDR ones accuracy",
     )
+    domain: str = _opt(
+        defaults.DOMAIN,
+        "choice",
+        "what the dictionaries encode: linear YUV (the paper; minimises absolute error), or log: "
+        "log-luminance with luminance-relative chroma (relative error, shadows as highlights; PU2-PSNR)",
+        choices=DOMAINS,
+    )
     ensemble: str | None = _opt(
         None,
         "str",
@@ -230,6 +238,12 @@ class Job:
             raise ParameterError(f"{given[0]} = {getattr(job, given[0])}: needs allocate = global")
         if job.codec != "sparsebtf":
             _check_codec(job)
+        if job.domain != "linear" and (job.target_mse is not None or job.target_psnr is not None):
+            name = "target_mse" if job.target_mse is not None else "target_psnr"
+            raise ParameterError(
+                f"{name} = {getattr(job, name)}: with domain {job.domain} the allocation weighs relative error; "
+                "give a budget or target_pu2_psnr"
+            )
         if job.preset is not None and job.tau is not None:
             raise ParameterError(f"preset = {job.preset} and tau = {list(job.tau)}: give one of them, not both")
         if not http and (not job.inputs or (kind == "compress" and len(job.inputs) != 1)):
@@ -281,7 +295,9 @@ class Job:
         """Algorithm 2's parameters of a compress job."""
         targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr, self.target_pu2_psnr)
         allocate = self.allocate or defaults.ALLOCATE
-        return Params(self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets)
+        return Params(
+            self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets, domain=self.domain
+        )
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:
         """Algorithm 1's configuration for one channel's training points of ``elements`` values."""
@@ -320,6 +336,8 @@ def _check_codec(job: Job) -> None:
                 raise ParameterError(f"{name} = {getattr(job, name)}: applies to codec sparsebtf or auto, not pca")
         if job.normalise:
             raise ParameterError("normalise = true: applies to codec sparsebtf or auto, not pca")
+        if job.domain != "linear":
+            raise ParameterError(f"domain = {job.domain}: applies to codec sparsebtf or auto, not pca")
 
 
 OPTIONS: dict[str, Option] = {f.name: f.metadata["option"] for f in fields(Job) if "option" in f.metadata}

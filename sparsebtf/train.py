@@ -208,9 +208,10 @@ def train(
 
 
 def sample_points(
-    stores: list, n: int, seed: int = 0, normalisations: list[np.ndarray] | None = None
+    stores: list, n: int, seed: int = 0, normalisations: list[np.ndarray] | None = None, domains: list | None = None
 ) -> dict[str, np.ndarray]:
-    """A seeded random subsample of patches from one or many stores, as YUV data points per channel.
+    """A seeded random subsample of patches from one or many stores, as data points per channel
+    (YUV, in each store's ``domains`` entry when given).
 
     ``normalisations`` (one :func:`~sparsebtf.compress.normalisation_stats` array per store)
     normalises each store's patches by its own angular images' mean and std, as they will be
@@ -221,7 +222,7 @@ def sample_points(
     >>> sorted(pts), pts["Y"].shape
     (['U', 'V', 'Y'], (3, 3, 3, 4, 4))
     """
-    from .compress import to_yuv
+    from .compress import channels_of
 
     if normalisations is not None and len(normalisations) != len(stores):
         raise ParameterError(f"{len(normalisations)} normalisations for {len(stores)} stores")
@@ -231,10 +232,8 @@ def sample_points(
     out: dict[str, list] = {c: [] for c in "YUV"}
     for idx in pick:
         si, p = pool[idx]
-        yuv = to_yuv(stores[si].read_patches(p, 1))
-        if normalisations is not None:
-            mean, std = normalisations[si]
-            yuv = (yuv - mean[:, None, None, None]) / std[:, None, None, None]
+        norm = normalisations[si] if normalisations is not None else None
+        yuv = channels_of(stores[si].read_patches(p, 1), norm, domains[si] if domains is not None else None)
         for ci, c in enumerate("YUV"):
             out[c].append(yuv[ci, 0])
     return {c: np.stack(v) for c, v in out.items()}

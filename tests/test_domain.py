@@ -1,0 +1,135 @@
+"""The log encoding domain: exact transforms, consistent decoding on both backends, relative
+accuracy in shadows far below the highlights, and the options it refuses."""
+
+import numpy as np
+import pytest
+
+from sparsebtf.backends import get_backend
+from sparsebtf.compress import channels_of
+from sparsebtf.decode import Decoder
+from sparsebtf.directions import ring_set
+from sparsebtf.domain import Domain, domain_for
+from sparsebtf.errors import ParameterError
+from sparsebtf.formats import write
+from sparsebtf.pipeline import run
+from sparsebtf.spec import Job
+from sparsebtf.store import BTFStore
+from sparsebtf.synth import SynthSource
+from sparsebtf.train import sample_points
+
+LIGHT, VIEW = ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5])
+
+
+class Shadow:
+    """A 16 x 16 leather whose left half is 1e-6 as bright: a shadow six decades down."""
+
+    def __init__(self):
+        self.src = SynthSource("leather", 16, LIGHT, VIEW, seed=2)
+        self.meta, self.name = self.src.meta, "shadow"
+
+    def read_texels(self, y0, y1, x0, x1):
+        t = self.src.read_texels(y0, y1, x0, x1).astype(np.float64)
+        t[:, np.arange(x0, x1) < 8] *= 1e-6
+        return t.astype(np.float32)
+
+    def angular_image(self, light, view):
+        return self.read_texels(0, 16, 0, 16)[:, :, light, view]
+
+    def close(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory):
+    """The shadowed leather encoded in both domains at the same storage (tau and allocation)."""
+    d = tmp_path_factory.mktemp("domain")
+    path = write(Shadow(), d / "m.npy")
+    out = {}
+    for dom in ("linear", "log"):
+        job = Job.from_json(
+            {
+                "inputs": [str(path)],
+                "output": str(d / f"{dom}.sbtf"),
+                "tau": [60, 10, 10],
+                "patch": 4,
+                "dictionaries": 4,
+                "samples": 8,
+                "max_outer": 3,
+                "domain": dom,
+                "backend": "numpy",
+            }
+        )
+        run(job, checkpoint=d / f"ck-{dom}")
+        out[dom] = d / f"{dom}.sbtf"
+    st = BTFStore(d / "ck-linear" / "store")
+    yield out, st
+    st.close()
+
+
+def test_transform_is_exact_over_many_decades():
+    rng = np.random.default_rng(0)
+    rgb = 10.0 ** rng.uniform(-12, 6, (3, 1000))
+    yuv = np.stack([rgb[0] * 0.299 + rgb[1] * 0.587 + rgb[2] * 0.114, rgb[1] - rgb[0], rgb[2] - rgb[1]])
+    dom = Domain("log", 1e-13, 1.0)
+    back = dom.inverse(dom.forward(yuv))
+    np.testing.assert_allclose(back[0], yuv[0], rtol=1e-12)
+    np.testing.assert_allclose(back[1:], yuv[1:], rtol=1e-12, atol=1e-25)
+    assert Domain().forward(yuv) is yuv and Domain().inverse(yuv) is yuv
+
+
+def test_log_keeps_shadows_relative_at_equal_storage(encoded):
+    out, st = encoded
+    ref = st.read_texels(0, 16, 0, 16).astype(np.float64)
+
+    def rel(dom, cols):
+        d = Decoder(out[dom]).read_texels(0, 16, 0, 16).astype(np.float64)
+        return float(np.sqrt(((d[:, cols] - ref[:, cols]) ** 2).mean() / (ref[:, cols] ** 2).mean()))
+
+    counts = {dom: sum(int(Decoder(p).archive.counts[c].sum()) for c in "YUV") for dom, p in out.items()}
+    assert counts["linear"] == counts["log"]
+    dark, bright = slice(0, 8), slice(8, 16)
+    assert rel("linear", dark) > 0.9  # the shadow is lost under the highlights' error
+    assert rel("log", dark) < 0.2
+    assert rel("log", bright) < 0.15 and rel("linear", bright) < 0.05  # the price, in the highlights
+
+
+def test_log_archive_decodes_alike_everywhere(encoded):
+    out, _ = encoded
+    dec, ocl = Decoder(out["log"]), Decoder(out["log"], get_backend("opencl"))
+    assert dec.archive.header["domain"]["name"] == "log" and dec.archive.header["domain"]["offset"] > 0
+    full = dec.read_texels(0, 16, 0, 16)
+    np.testing.assert_allclose(dec.angular_image(4, 3), full[:, :, 4, 3], rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(dec.texel(5, 9), full[5, 9], rtol=1e-5, atol=1e-12)
+    th, ph = LIGHT.theta_deg[4], LIGHT.phi_deg[4]
+    tv, pv = VIEW.theta_deg[3], VIEW.phi_deg[3]
+    for interp in ("nearest", "bilinear"):
+        np.testing.assert_allclose(
+            dec.interpolated_image(th, ph, tv, pv, interp), dec.angular_image(4, 3), rtol=1e-5, atol=1e-12
+        )
+    np.testing.assert_allclose(ocl.angular_image(4, 3), dec.angular_image(4, 3), rtol=1e-4, atol=1e-10)
+    mid = dec.interpolated_image(45, 10, 20, 30, "bilinear")
+    assert np.all(np.isfinite(mid)) and np.all(mid >= 0)
+
+
+def test_training_sees_the_domain(encoded):
+    _, st = encoded
+    dom = domain_for("log", st)
+    pts = sample_points([st], 3, seed=0, domains=[dom])
+    raw = sample_points([st], 3, seed=0)
+    first = int(np.random.default_rng(0).choice(st.n_patches, size=3, replace=False).min())
+    np.testing.assert_allclose(pts["Y"][0], channels_of(st.read_patches(first, 1), None, dom)[0, 0], rtol=1e-6)
+    assert not np.allclose(pts["Y"], raw["Y"])
+
+
+@pytest.mark.parametrize(
+    "options, words",
+    [
+        ({"domain": "log", "target_mse": 1e-4}, "target_mse = 0.0001: with domain log"),
+        ({"domain": "log", "target_psnr": 40}, "target_psnr = 40.0: with domain log"),
+        ({"domain": "log", "codec": "pca"}, "domain = log: applies to codec sparsebtf or auto"),
+        ({"domain": "pu21"}, "domain = 'pu21': must be one of linear, log"),
+    ],
+)
+def test_domain_options_refused(options, words):
+    with pytest.raises(ParameterError, match=words):
+        Job.from_json({"inputs": ["m.btf"], "output": "m.sbtf", **options})
