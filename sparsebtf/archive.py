@@ -5,7 +5,8 @@ Layout::
     b"SBTF" | u16 version | u16 0 | u64 header length | header (UTF-8 JSON) | sections ...
 
 The JSON header holds shapes, sampling directions, patch size and padding, the colour transform,
-any normalisation, per-channel tau/eps, and ``sections``: name -> [offset, nbytes, dtype, shape],
+the encoding domain (``domain``: name, offset, white; see :mod:`sparsebtf.domain`), any
+normalisation, per-channel tau/eps, the trial that chose auto settings (``settings``), and ``sections``: name -> [offset, nbytes, dtype, shape],
 offsets from the file start, each 64-byte aligned. Per channel C the sections are
 
 * ``C.U1`` .. ``C.U4``: the K dictionaries as float16 (K, n, n) - what decoding uses;

@@ -186,11 +186,14 @@ def cmd_train(a: argparse.Namespace) -> None:
 
 
 def cmd_compress(a: argparse.Namespace) -> None:
-    from .decode import open_decoder
+    from .decode import open_decoder, output_suffix
     from .spec import from_arguments
 
     job = from_arguments(a, "compress", inputs=[a.input], output=a.output, report=a.report, workdir=a.workdir)
     res = run_job(job, not a.json)
+    suffix = output_suffix(res.output)
+    if res.output.suffix in (".sbtf", ".btf") and res.output.suffix != suffix:  # codec auto picked the other
+        res.output = res.output.rename(res.output.with_suffix(suffix))
     s = open_decoder(res.output).storage()
     backend = res.encode.backend if res.encode is not None else "numpy"
     codec = "pca" if res.pca is not None else "sparsebtf"
@@ -298,6 +301,9 @@ def cmd_info(a: argparse.Namespace) -> None:
         "bits_per_sample": 8 * s["total_bytes"] / m.n_samples,
         "encode": h.get("encode", {}),
         "subset": h.get("subset"),
+        "domain": h.get("domain", {"name": "linear"}),
+        "normalised": bool(h.get("normalised")),
+        "settings": h.get("settings"),
         "rainer_equal_storage": rainer_equal_storage(s["payload_bytes"], m.height, m.width),
     }
     text = (
@@ -305,9 +311,18 @@ def cmd_info(a: argparse.Namespace) -> None:
         f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
         f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
         f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
-        f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents"
+        f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents\n"
+        f"  domain {info['domain']['name']}, {'normalised' if info['normalised'] else 'not normalised'}"
+        + (_why(h["settings"]) if h.get("settings") else "")
     )
     emit(info, a.json, text)
+
+
+def _why(settings: dict) -> str:
+    """The trial behind auto settings, as one line of ``info``."""
+    key = settings["objective"]
+    rows = ", ".join(f"{r['domain']}/{r['normalise']} {r[key]:.4g}" for r in settings["trial"])
+    return f" (auto: best {key} on {settings['patches']} sampled patches: {rows})"
 
 
 def _info_factors(a: argparse.Namespace, dec) -> None:

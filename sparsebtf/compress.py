@@ -42,7 +42,7 @@ class Params:
     target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
     target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
     target_pu2_psnr: float | None = None  # global: the smallest archive whose measured PU2-PSNR meets it
-    domain: str = defaults.DOMAIN  # what the dictionaries see: linear YUV or log (see sparsebtf.domain)
+    domain: str = "linear"  # what the dictionaries see: linear YUV or log (see sparsebtf.domain)
 
     @classmethod
     def make(
@@ -447,6 +447,7 @@ def compress(
     cancelled: Callable[[], bool] | None = None,
     norm: np.ndarray | None = None,
     domain: Domain | None = None,
+    settings: dict | None = None,
 ) -> tuple[Path, EncodeResult]:
     """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
@@ -471,6 +472,8 @@ def compress(
 
     def write() -> Path:
         header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result), domain)
+        if settings is not None:  # what a trial of auto settings measured (sparsebtf.pipeline.choose_settings)
+            header["settings"] = settings
         return write_archive(out, header, ens16, result.channels, norm)
 
     path = write()

@@ -18,7 +18,9 @@ ALLOCATE = (
 )
 CODECS = ("sparsebtf", "pca", "auto")  # the ensemble codec, the per-channel truncated SVD, or the better of both
 CODEC = "sparsebtf"
-DOMAIN = "linear"  # encoding domain: linear YUV (the paper), or log (sparsebtf.domain)
+DOMAIN = "auto"  # encoding domain (sparsebtf.domain): chosen by a trial (sparsebtf.pipeline.choose_settings)
+NORMALISE = "auto"  # per-angular-image normalisation: chosen by a trial (sparsebtf.pipeline.choose_settings)
+TRIAL_PATCHES = 8  # patches the trial of auto settings encodes, per candidate
 PATCH = 10  # texels per patch side
 BATCH = 4  # patches per encode batch (and checkpoint)
 DICTIONARIES = 8  # K

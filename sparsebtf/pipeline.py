@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import defaults
 from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
 from .domain import Domain, domain_for
@@ -64,6 +65,7 @@ class RunResult:
     report: dict | None = None
     fallbacks: dict[str, int] = field(default_factory=dict)
     pca: PCAResult | None = None  # the PCA codec's result, when the output is its .btf
+    settings: dict | None = None  # auto normalise / domain: what the trial measured and chose
     codecs: dict | None = None  # codec auto: both codecs' measured figures and the choice
 
 
@@ -182,9 +184,10 @@ def train_ensembles(
     from .train import sample_points, train
 
     domains = domains or [domain_for(job.domain, st) for st in stores]
-    if job.normalise and norms is None:
+    normalise = job.normalise == "on"
+    if normalise and norms is None:
         norms = [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)]
-    pts = sample_points(stores, job.samples, job.seed, norms if job.normalise else None, domains)
+    pts = sample_points(stores, job.samples, job.seed, norms if normalise else None, domains)
     ens, info = {}, {}
     for ci, (c, x) in enumerate(pts.items()):
         cfg = job.train_config(c, int(np.prod(x.shape[1:])))
@@ -269,8 +272,11 @@ def run(
             tracker.end()
             return _finish(job, stores[0], RunResult(Path(job.output), tracker.timings, pca=pca), tracker, backend)
         tracker.begin("train")
+        job, settings = choose_settings(job, stores, backend, ws, cancelled)
         domains = [domain_for(job.domain, st) for st in stores]
-        norms = [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise else None
+        norms = (
+            [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise == "on" else None
+        )
         ens, training = (
             (given, None) if given is not None else _ensembles(job, stores, backend, ws, tracker, norms, domains)
         )
@@ -278,7 +284,7 @@ def run(
         if job.kind == "train":
             out = Path(job.output)
             _save_atomic(out, ens, "float16" if job.float16 else "float32")
-            return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before))
+            return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before), settings=settings)
         tracker.begin("encode")
         auto = job.codec == "auto"
         out, result = compress(
@@ -292,14 +298,107 @@ def run(
             cancelled,
             norm=norms[0] if norms else None,
             domain=domains[0],
+            settings=settings,
         )
         res = RunResult(Path(out), tracker.timings, training, result, fallbacks=_delta(backend, before))
+        res.settings = settings
         if auto:
             _choose_codec(job, stores[0], res, backend, lambda a, b: tracker(0.8 + 0.2 * a / b, 1))
         tracker.end()
         res = _finish(job, stores[0], res, tracker, backend)
         shutil.rmtree(ws / "batches", ignore_errors=True)
         return res
+
+
+def choose_settings(
+    job: Job, stores: list[BTFStore], backend: Dispatch, ws: Path, cancelled: Callable[[], bool] | None = None
+) -> tuple[Job, dict | None]:
+    """The job with ``normalise`` and ``domain`` resolved: an ``auto`` one is chosen by a trial -
+    :data:`~sparsebtf.defaults.TRIAL_PATCHES` seeded patches encoded (after one training step
+    on them, or with the job's ensemble) in every candidate setting at the job's storage rate,
+    the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it). The
+    measurements are returned (and kept in ``ws``, so a resumed run chooses the same).
+
+    >>> job = Job.from_json({"inputs": ["-"], "tau": [20, 4, 4], "patch": 3, "dictionaries": 2, "backend": "numpy"})
+    >>> with tiny_store() as st:
+    ...     job2, info = choose_settings(job, [st], get_backend("numpy"), tmp)
+    >>> (job2.normalise, job2.domain) == (info["chosen"]["normalise"], info["chosen"]["domain"]), len(info["trial"])
+    (True, 4)
+    """
+    from dataclasses import replace
+
+    from .decode import Decoder
+    from .metrics import evaluate
+
+    if job.codec == "pca":  # the PCA codec has no dictionaries to normalise for
+        return replace(job, normalise="off", domain="linear"), None
+    norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
+    linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
+    doms = (("linear",) if linear_only else ("linear", "log")) if job.domain == "auto" else (job.domain,)
+    if len(norms) * len(doms) == 1:
+        return replace(job, normalise=norms[0], domain=doms[0]), None
+    saved = ws / "settings.json"
+    if saved.exists():
+        info = json.loads(saved.read_text())
+        return replace(job, **info["chosen"]), info
+    trial = _trial_store(stores, ws / "trial", job.patch, job.seed)
+    share = trial.n_patches / sum(st.n_patches for st in stores)
+    objective = "pu2_psnr" if job.target_pu2_psnr is not None else "mse"
+    rows = []
+    for n in norms:
+        for d in doms:
+            trial_job = replace(
+                job,
+                kind="compress",
+                preset=None,
+                tau=tuple(job.training_tau(c, trial.patch_values) for c in "YUV"),
+                inputs=(str(trial.path),),
+                output=str(ws / "trial" / f"{n}-{d}.sbtf"),
+                report=None,
+                normalise=n,
+                domain=d,
+                codec="sparsebtf",
+                samples=min(job.samples, trial.n_patches),
+                max_outer=1,
+                max_inner=1,
+                time_budget=None,
+                target_mse=None,
+                target_psnr=None,
+                target_pu2_psnr=None,
+                budget_bytes=None if job.budget_bytes is None else max(1, int(job.budget_bytes * share)),
+            )
+            out = run(trial_job, cancelled=cancelled, backend=backend).output
+            ev = evaluate(Decoder(out, backend), trial, job.batch, pca=False)
+            rows.append({"normalise": n, "domain": d, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"]})
+    best = min(rows, key=lambda r: r["mse"]) if objective == "mse" else max(rows, key=lambda r: r["pu2_psnr"])
+    info = {
+        "chosen": {"normalise": best["normalise"], "domain": best["domain"]},
+        "objective": objective,
+        "patches": trial.n_patches,
+        "trial": rows,
+    }
+    trial.close()
+    shutil.rmtree(ws / "trial", ignore_errors=True)
+    saved.write_text(json.dumps(info))
+    return replace(job, **info["chosen"]), info
+
+
+def _trial_store(stores: list[BTFStore], where: Path, patch: int, seed: int) -> BTFStore:
+    """A store of seeded sampled patches of ``stores``, side by side in one patch row."""
+    from .btf import BTFMeta
+
+    rng = np.random.default_rng(seed)
+    pool = [(si, p) for si, st in enumerate(stores) for p in range(st.n_patches)]
+    n = min(defaults.TRIAL_PATCHES, len(pool))
+    picks = sorted(rng.choice(len(pool), size=n, replace=False).tolist())
+    m = stores[0].meta
+    shutil.rmtree(where, ignore_errors=True)
+    trial = BTFStore.create(where, BTFMeta(patch, n * patch, m.light, m.view), patch)
+    for i, k in enumerate(picks):
+        si, p = pool[k]
+        trial.write_patches(i, stores[si].read_patches(p, 1))
+    trial._mark_complete()
+    return trial
 
 
 def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:

@@ -48,6 +48,8 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     report["job"] = {k: v for k, v in job.to_json().items() if k not in ("inputs", "output", "report", "workdir")}
     if res.codecs is not None:
         report["codecs"] = res.codecs
+    if res.settings is not None:
+        report["settings"] = res.settings
     if res.pca is not None:
         report["codec"] = res.pca.summary()
         report["backend"] = {"name": "numpy", "fallback_batches": 0}

@@ -46,6 +46,7 @@ class Option:
     kinds: tuple[str, ...] = KINDS
     http: bool = True
     flags: tuple[str, ...] = ()  # extra CLI spellings
+    bools: tuple[str, ...] = ()  # choice: the values false and true stand for (and a bare CLI flag means true)
 
 
 def _opt(default: Any, type: str, help: str, **kw: Any) -> Any:
@@ -141,18 +142,21 @@ class Job:
         hi=300.0,
         kinds=COMPRESS,
     )
-    normalise: bool = _opt(
-        False,
-        "bool",
-        "per-angular-image mean/std normalisation (training on normalised "
-        "patches too); helps diffuse and nearly uniform materials, costs shiny HDR ones accuracy",
+    normalise: str = _opt(
+        defaults.NORMALISE,
+        "choice",
+        "per-angular-image mean/std normalisation (training on normalised patches too): on, off, or auto "
+        "(chosen by a trial on a few sampled patches; true/false and a bare --normalise mean on/off)",
+        choices=("auto", "on", "off"),
+        bools=("off", "on"),
     )
     domain: str = _opt(
         defaults.DOMAIN,
         "choice",
-        "what the dictionaries encode: linear YUV (the paper; minimises absolute error), or log: "
-        "log-luminance with luminance-relative chroma (relative error, shadows as highlights; PU2-PSNR)",
-        choices=DOMAINS,
+        "what the dictionaries encode: linear YUV (the paper; minimises absolute error), log: "
+        "log-luminance with luminance-relative chroma (relative error, shadows as highlights; PU2-PSNR), "
+        "or auto (chosen by a trial on a few sampled patches)",
+        choices=(*DOMAINS, "auto"),
     )
     ensemble: str | None = _opt(
         None,
@@ -238,7 +242,7 @@ class Job:
             raise ParameterError(f"{given[0]} = {getattr(job, given[0])}: needs allocate = global")
         if job.codec != "sparsebtf":
             _check_codec(job)
-        if job.domain != "linear" and (job.target_mse is not None or job.target_psnr is not None):
+        if job.domain == "log" and (job.target_mse is not None or job.target_psnr is not None):
             name = "target_mse" if job.target_mse is not None else "target_psnr"
             raise ParameterError(
                 f"{name} = {getattr(job, name)}: with domain {job.domain} the allocation weighs relative error; "
@@ -292,12 +296,12 @@ class Job:
         return min(taus["YUV".index(channel)], elements)
 
     def params(self) -> Params:
-        """Algorithm 2's parameters of a compress job."""
+        """Algorithm 2's parameters of a compress job (``auto`` settings not yet resolved by
+        :func:`sparsebtf.pipeline.choose_settings` read as the paper's: no normalisation, linear)."""
         targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr, self.target_pu2_psnr)
         allocate = self.allocate or defaults.ALLOCATE
-        return Params(
-            self.tau_resolved, (self.eps,) * 3, self.normalise, self.batch, allocate, *targets, domain=self.domain
-        )
+        normalise, domain = self.normalise == "on", self.domain if self.domain != "auto" else "linear"
+        return Params(self.tau_resolved, (self.eps,) * 3, normalise, self.batch, allocate, *targets, domain=domain)
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:
         """Algorithm 1's configuration for one channel's training points of ``elements`` values."""
@@ -334,9 +338,9 @@ def _check_codec(job: Job) -> None:
         for name in ("ensemble", "allocate"):
             if getattr(job, name) is not None:
                 raise ParameterError(f"{name} = {getattr(job, name)}: applies to codec sparsebtf or auto, not pca")
-        if job.normalise:
-            raise ParameterError("normalise = true: applies to codec sparsebtf or auto, not pca")
-        if job.domain != "linear":
+        if job.normalise == "on":
+            raise ParameterError("normalise = on: applies to codec sparsebtf or auto, not pca")
+        if job.domain == "log":
             raise ParameterError(f"domain = {job.domain}: applies to codec sparsebtf or auto, not pca")
 
 
@@ -373,6 +377,8 @@ def parse(name: str, raw: Any) -> Any:
         if not isinstance(raw, bool):
             raise ParameterError(f"{name} = {raw!r}: expected true or false")
         return raw
+    if o.bools and isinstance(raw, bool):
+        return o.bools[raw]
     if o.type in ("str", "choice"):
         if not isinstance(raw, str) or not raw or len(raw) > 4096:
             raise ParameterError(f"{name} = {raw!r}: expected {_expected(o)}")
@@ -472,6 +478,10 @@ def add_arguments(parser: Any, kind: str) -> None:
         )
         if o.type == "bool":
             parser.add_argument(*o.flags, flag, dest=name, action="store_true", default=None, help=o.help)
+        elif o.bools:
+            parser.add_argument(
+                *o.flags, flag, dest=name, nargs="?", const=o.bools[1], metavar="WHEN", help=o.help + shown
+            )
         else:
             parser.add_argument(*o.flags, flag, dest=name, default=None, metavar=name.upper(), help=o.help + shown)
 

@@ -133,3 +133,43 @@ def test_training_sees_the_domain(encoded):
 def test_domain_options_refused(options, words):
     with pytest.raises(ParameterError, match=words):
         Job.from_json({"inputs": ["m.btf"], "output": "m.sbtf", **options})
+
+
+def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
+    """Default normalise and domain are auto: four candidates are measured on sampled patches,
+    the best by the job's objective is kept, recorded in the archive and the report, and a
+    resumed run reads the choice back instead of measuring again."""
+    from sparsebtf.backends import get_backend
+    from sparsebtf.pipeline import choose_settings
+
+    _, st = encoded
+    base = {"inputs": [str(st.path)], "tau": [40, 8, 8], "patch": 4, "dictionaries": 2, "backend": "numpy"}
+    job = Job.from_json({**base, "output": str(tmp_path / "a.sbtf"), "report": str(tmp_path / "r.json")})
+    assert (job.normalise, job.domain) == ("auto", "auto")
+    res = run(job, checkpoint=tmp_path / "ck")
+    rows = res.settings["trial"]
+    assert {(r["normalise"], r["domain"]) for r in rows} == {
+        ("off", "linear"),
+        ("on", "linear"),
+        ("off", "log"),
+        ("on", "log"),
+    }
+    best = min(rows, key=lambda r: r["mse"])
+    assert res.settings["objective"] == "mse" and res.settings["chosen"] == {
+        k: best[k] for k in ("normalise", "domain")
+    }
+    header = Decoder(res.output).archive.header
+    assert header["settings"] == res.settings and header["domain"]["name"] == best["domain"]
+    assert header["normalised"] == (best["normalise"] == "on")
+    again, info = choose_settings(job, [st], get_backend("numpy"), tmp_path / "ck")
+    assert info == res.settings and not (tmp_path / "ck" / "trial").exists()
+    pu2 = Job.from_json({**base, "output": "-", "target_pu2_psnr": 30})
+    _, info = choose_settings(pu2, [st], get_backend("numpy"), tmp_path / "ck2")
+    best = max(info["trial"], key=lambda r: r["pu2_psnr"])
+    assert info["objective"] == "pu2_psnr" and info["chosen"] == {k: best[k] for k in ("normalise", "domain")}
+    _, info = choose_settings(
+        Job.from_json({**base, "output": "-", "target_mse": 1e-3}), [st], get_backend("numpy"), tmp_path / "ck3"
+    )
+    assert {r["domain"] for r in info["trial"]} == {"linear"}  # an absolute target keeps the linear domain
+    fixed = Job.from_json({**base, "output": "-", "normalise": "on", "domain": "log"})
+    assert choose_settings(fixed, [st], get_backend("numpy"), tmp_path / "ck4") == (fixed, None)

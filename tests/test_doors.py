@@ -50,7 +50,7 @@ COMPRESS_CASES = [
     ),
     (["--allocate", "everywhere"], {"allocate": "everywhere"}, "allocate = 'everywhere': must be one of patch, global"),
     (["--codec", "zip"], {"codec": "zip"}, "codec = 'zip': must be one of sparsebtf, pca, auto"),
-    (["--codec", "pca", "--normalise"], {"codec": "pca", "normalise": True}, "normalise = true: applies to codec"),
+    (["--codec", "pca", "--normalise"], {"codec": "pca", "normalise": True}, "normalise = on: applies to codec"),
     (
         ["--codec", "auto", "--target-pu2-psnr", "30"],
         {"codec": "auto", "target_pu2_psnr": 30},

@@ -180,7 +180,7 @@ def test_codec_pca_through_the_cli(tmp_path):
 @pytest.mark.parametrize(
     "options, words",
     [
-        ({"codec": "pca", "normalise": True}, "normalise = true: applies to codec sparsebtf or auto"),
+        ({"codec": "pca", "normalise": True}, "normalise = on: applies to codec sparsebtf or auto"),
         ({"codec": "pca", "allocate": "patch"}, "allocate = patch: applies to codec sparsebtf or auto"),
         ({"codec": "auto", "target_pu2_psnr": 30}, "not available with codec auto"),
         ({"codec": "zip"}, "codec = 'zip': must be one of sparsebtf, pca, auto"),

@@ -90,7 +90,9 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     etag = arc.headers["etag"]
     assert client.get(f"/v1/jobs/{jid}/archive", headers={"If-None-Match": etag}).status_code == 304
     (tmp_path / "a.sbtf").write_bytes(arc.content)
-    assert Archive(tmp_path / "a.sbtf").normalisation() is None and job["params"]["normalise"] is False
+    chosen = client.get(f"/v1/jobs/{jid}/report").json()["settings"]["chosen"]  # normalise and domain: auto
+    assert job["params"]["normalise"] == "auto" and chosen == Archive(tmp_path / "a.sbtf").header["settings"]["chosen"]
+    assert (Archive(tmp_path / "a.sbtf").normalisation() is None) == (chosen["normalise"] == "off")
     local = Decoder(tmp_path / "a.sbtf").angular_image(3, 7)
     img = client.get(f"/v1/jobs/{jid}/images", params={"light": 3, "view": 7, "format": "exr"})
     assert img.status_code == 200
@@ -232,7 +234,7 @@ def test_train_ensemble_as_a_job_then_use_it(client, material, tmp_path):
     j = client.post(
         "/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned", "normalise": True}
     ).json()
-    assert wait_job(client, j["id"])["state"] == "succeeded" and j["params"]["normalise"] is True
+    assert wait_job(client, j["id"])["state"] == "succeeded" and j["params"]["normalise"] == "on"
     (tmp_path / "n.sbtf").write_bytes(client.get(f"/v1/jobs/{j['id']}/archive").content)
     norm = Archive(tmp_path / "n.sbtf").normalisation()
     assert norm is not None and norm.shape[:2] == (2, 3)
@@ -285,7 +287,8 @@ def test_polls_answered_while_encoding(client, tmp_path):
 def test_sigkill_and_restart_resumes_byte_identical(tmp_path):
     data = write(SynthSource("fabric", 50, builtin("ubo2003"), seed=4), tmp_path / "f.btf").read_bytes()
     s = Service(tmp_path / "svc").start()
-    params = {"tau": [300, 30, 30], "eps": 1e-6, "backend": "numpy", "ensemble": "kill"}
+    params = {"tau": [300, 30, 30], "eps": 1e-6, "backend": "numpy", "ensemble": "kill", "normalise": "off"}
+    params["domain"] = "linear"  # no trial of auto settings: the kill must land in the encoding
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
             register_ensemble(c, "kill", (10, 10, 81, 81))
@@ -321,7 +324,9 @@ def test_backend_fallbacks_reach_metrics(tmp_path, material):
             u = upload(c, material)
             register_ensemble(c, "fb", (10, 10, 11, 11), k=2)
             j = c.post(
-                "/v1/jobs", json={"upload_id": u["id"], "tau": [40, 8, 8], "ensemble": "fb", "backend": "opencl"}
+                "/v1/jobs",
+                json={"upload_id": u["id"], "tau": [40, 8, 8], "ensemble": "fb", "backend": "opencl"}
+                | {"normalise": "off", "domain": "linear"},  # no trial of auto settings: its encodes count too
             )
             assert wait_job(c, j.json()["id"])["state"] == "succeeded"
             text = c.get("/metrics").text
