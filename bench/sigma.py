@@ -11,7 +11,9 @@ at the preset's tau, so the material encoded was never seen in training.
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
                           [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
                           [--normalise on|off] [--allocate patch,global] [--codec sparsebtf,pca,auto]
+                          [--domain linear,log]
 
+``--domain linear,log`` adds log-domain rows (ensembles trained in the same domain).
 ``--codec`` runs the codecs side by side: ``pca`` (the per-RGB-channel truncated SVD written as
 DFMF .btf, at the preset's storage; no ensemble, no normalisation) and ``auto`` (both, the lower
 measured error kept) beside ``sparsebtf``; the alloc column then names the codec for those rows.
@@ -36,9 +38,10 @@ from sparsebtf.synth import SynthSource
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
-def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: bool) -> Path:
+def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: bool, domain: str) -> Path:
     """The released ensemble as a file (``other`` is None), or one trained by the pipeline on the
-    store ``other`` at SparseBTF(n)'s tau, on patches normalised as the encoded material will be."""
+    store ``other`` at SparseBTF(n)'s tau, on patches in the domain and normalised as the encoded
+    material will be."""
     if other is None:
         out = tmp / "released.sbens"
         if not out.exists():
@@ -48,13 +51,14 @@ def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: b
         {
             "kind": "train",
             "inputs": [str(other)],
-            "output": str(tmp / f"{other.name}-{n}.sbens"),
+            "output": str(tmp / f"{other.name}-{n}-{domain}.sbens"),
             "dictionaries": 8,
             "samples": 16,
             "max_outer": 4,
             "max_inner": 2,
             "init": init,
             "normalise": normalise,
+            "domain": domain,
             "train_sparsity": list(PRESETS[n]),
         }
     )
@@ -72,6 +76,7 @@ def main() -> None:
     ap.add_argument("--normalise", choices=("on", "off"), default="on", help="per-angular-image mean/std normalisation")
     ap.add_argument("--allocate", default="patch", help="allocations side by side: patch, global, or patch,global")
     ap.add_argument("--codec", default="sparsebtf", help="codecs side by side: sparsebtf, pca, auto")
+    ap.add_argument("--domain", default="linear", help="encoding domains side by side: linear, log")
     a = ap.parse_args()
     normalise = a.normalise == "on"
     ds = builtin("ubo2014")
@@ -104,10 +109,12 @@ def main() -> None:
                 store = tmp / f"{m}{seed}"
                 ingest(SynthSource(m, a.size, ds, ds, seed=seed), store, 10).close()
                 for n in presets:
-                    ens = str(ensemble_file(tmp, other, n, a.init, normalise))
-                    for codec, alloc in runs:
+                    for codec, alloc, dom in runs:
+                        method = {}
+                        if codec != "pca":
+                            ens = str(ensemble_file(tmp, other, n, a.init, normalise, dom))
+                            method = {"normalise": normalise, "ensemble": ens, "allocate": alloc, "domain": dom}
                         t0 = time.perf_counter()
-                        method = {"normalise": normalise, "ensemble": ens, "allocate": alloc} if alloc != "-" else {}
                         job = Job.from_json(
                             {
                                 "inputs": [str(store)],
@@ -121,6 +128,7 @@ def main() -> None:
                         )
                         r = run(job).report
                         alloc = alloc if codec == "sparsebtf" else f"{codec}:{r['codec']['codec']}"
+                        alloc += "/log" if dom == "log" else ""
                         rows.append((m, n, alloc, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
                         print(
                             f"{m:<10}{seed:>5}{n:>7}{alloc:>14}{r['mse']:>12.3e}{r['pu2_psnr']:>9.2f}"

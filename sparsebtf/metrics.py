@@ -105,13 +105,13 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int =
         storage = decoder.storage()
         # Equal storage: everything the archive stores but its header (payload, scales, normalisation).
         spent = storage["payload_bytes"] + storage["scales_bytes"] + storage["normalisation_bytes"]
-        base = pca_baseline(reference, spent, batch)
+        base = pca_baseline(reference, spent)
         out["pca"] = base
         out["sigma_pca"] = mse / base["mse"] if base["mse"] > 0 else float("inf")
         # With an ensemble shared by many materials (as the released one, trained on 18), its bytes
         # are not this material's cost: the same comparison without them.
         coded = spent - storage["sections"]["dictionaries"]
-        shared = pca_baseline(reference, coded, batch)
+        shared = base if coded == spent else pca_baseline(reference, coded)
         out["pca_shared_dictionaries"] = shared
         out["sigma_pca_shared_dictionaries"] = mse / shared["mse"] if shared["mse"] > 0 else float("inf")
     return out
@@ -186,13 +186,13 @@ def seams(decoder: Decoder, reference: BTFStore) -> dict:
     return out
 
 
-def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_iterations: int = 3, seed: int = 0) -> dict:
+def pca_baseline(store: BTFStore, budget_bytes: int, power_iterations: int = 3, seed: int = 0) -> dict:
     """MSE of a truncated SVD per YUV channel with float16 factors using ``budget_bytes`` in all.
 
     Components are shared out equally between channels: n = budget / (3 * 2 * (T + A)). The top-n
     right singular vectors come from seeded randomized subspace iteration with a Rayleigh-Ritz
-    step (Halko, Martinsson and Tropp 2011), streamed over patch batches, so memory is bounded by
-    the batch and by A x (n + oversampling), never by the BTF; the subspace is exact whenever it
+    step (Halko, Martinsson and Tropp 2011), streamed patch by patch, so memory is bounded by
+    a patch and by A x (n + oversampling), never by the BTF; the subspace is exact whenever it
     is at least as wide as the matrix's rank. It reads the store ``power_iterations + 2`` times.
 
     >>> with tiny_store() as st:
@@ -204,10 +204,10 @@ def pca_baseline(store: BTFStore, budget_bytes: int, batch: int = 4, power_itera
     valid = _valid_mask(store)
     T, A = int(valid.sum()), m.n_light * m.n_view
     n = min(max(1, int(budget_bytes // (3 * 2 * (T + A)))), T, A)
-    sub = subspace(store, n, batch, power_iterations, seed, transform=RGB_TO_YUV)
+    sub = subspace(store, n, power_iterations, seed, transform=RGB_TO_YUV)
     basis = [b[:, :n].astype(np.float16).astype(np.float64) for b in sub.basis]
     sq = 0.0
-    for _, rows in texel_rows(store, valid, batch):
+    for _, rows in texel_rows(store, valid):
         yuv = np.tensordot(RGB_TO_YUV, rows, axes=([1], [0]))
         rec = np.empty_like(yuv)
         for c in range(3):

@@ -8,8 +8,8 @@ coefficients, it is the better codec per byte. ``--codec pca`` ships it; ``--cod
 whichever of the two measures the lower error (:mod:`sparsebtf.pipeline`).
 
 The right singular vectors come from seeded randomized subspace iteration with a Rayleigh-Ritz
-step (Halko, Martinsson and Tropp 2011), streamed over patch batches: memory is bounded by the
-batch and by A x rank, never by the BTF. Components are shared out between channels by energy per
+step (Halko, Martinsson and Tropp 2011), streamed patch by patch: memory is bounded by a patch
+and by A x rank, never by the BTF. Components are shared out between channels by energy per
 stored byte (all components of a channel cost the same, so this is the optimal split), and the
 predicted error is the sum of the discarded tail - the energy outside the subspace, measured
 directly, plus the discarded components' energies - never total minus kept.
@@ -34,11 +34,12 @@ FLOAT16_RANGE = (2.0**-6, 6.0e4)
 CALIBRATION_STEPS = 3
 
 
-def texel_rows(store: BTFStore, valid: np.ndarray, batch: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+def texel_rows(store: BTFStore, valid: np.ndarray, batch: int = 1) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Stream the texel x angle matrix: (texel index y * W + x, (3, t, A) float64 RGB rows) of
-    the real texels, batch by batch; A runs over (light, view), light-major. Channel-first, so
-    every product below reads contiguous rows; one buffer serves every batch (fresh pages cost
-    more than the products on a busy machine), so a yielded array is valid until the next.
+    the real texels, ``batch`` patches at a time; A runs over (light, view), light-major.
+    Channel-first, so every product reads contiguous rows; one buffer serves every batch, so a
+    yielded array is valid until the next. One patch (the default) keeps every temporary of the
+    products below the allocator's mapping threshold: fresh pages cost more than the products.
 
     >>> with tiny_store() as st:
     ...     idx, rows = next(texel_rows(st, _valid_mask(st), 4))
@@ -86,7 +87,6 @@ class Subspace:
 def subspace(
     store: BTFStore,
     rank: int,
-    batch: int = 4,
     power_iterations: int = 3,
     seed: int = 0,
     transform: np.ndarray | None = None,
@@ -112,7 +112,7 @@ def subspace(
         last = it == power_iterations
         z = [np.zeros((A, r)) for _ in range(3)]
         gram = [np.zeros((r, r)) for _ in range(3)]
-        for _, rows in texel_rows(store, valid, batch):
+        for _, rows in texel_rows(store, valid):
             x = rows if transform is None else np.tensordot(transform, rows, axes=([1], [0]))
             for c in range(3):
                 xc = x[c]
@@ -241,11 +241,11 @@ def compress_pca(
                 f"budget = {budget_bytes} bytes: the PCA codec needs one component per RGB channel, "
                 f"{2 * (T + A + 1)} bytes each for this BTF"
             )
-        sub = subspace(store, rank, batch, seed=seed, progress=step)
+        sub = subspace(store, rank, seed=seed, progress=step)
     else:
         rank = min(full, 8)
         while True:  # widen until the whole subspace meets the target (or spans the matrix)
-            sub = subspace(store, rank, batch, seed=seed, progress=step)
+            sub = subspace(store, rank, seed=seed, progress=step)
             if sub.tail((sub.basis[0].shape[1],) * 3) <= target_mse * samples or sub.basis[0].shape[1] >= full:
                 break
             rank = min(full, 4 * rank)
@@ -254,7 +254,7 @@ def compress_pca(
     target = None if target_mse is None else target_mse * samples
     for attempt in range(CALIBRATION_STEPS + 1):
         counts = choose_counts(sub, cost, budget_bytes, target)  # type: ignore[arg-type]
-        _write(store, out, sub, counts, scalar, batch)
+        _write(store, out, sub, counts, scalar)
         measured = linear_mse(FactorDecoder(out), store, batch)
         if target_mse is None or measured <= target_mse or attempt == CALIBRATION_STEPS:
             break
@@ -272,9 +272,7 @@ def compress_pca(
     )
 
 
-def _write(
-    store: BTFStore, out: str | Path, sub: Subspace, counts: tuple[int, ...], scalar: tuple[int, ...], batch: int
-) -> None:
+def _write(store: BTFStore, out: str | Path, sub: Subspace, counts: tuple[int, ...], scalar: tuple[int, ...]) -> None:
     """Project every texel on the kept (stored-precision) components and write the DFMF file."""
     from .formats.dfmf import SCALAR, write_factors
 
@@ -282,7 +280,7 @@ def _write(
     L, V = m.n_light, m.n_view
     kept = [sub.basis[c][:, : counts[c]].astype(SCALAR[scalar[c]]).astype(np.float64) for c in range(3)]
     sxv = [np.zeros((m.height * m.width, counts[c]), np.float32) for c in range(3)]
-    for idx, rows in texel_rows(store, _valid_mask(store), batch):
+    for idx, rows in texel_rows(store, _valid_mask(store)):
         for c in range(3):
             sxv[c][idx] = rows[c] @ kept[c]
     # Store order runs over (light, view); DFMF rows are view-major (v * L + l).

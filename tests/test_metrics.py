@@ -30,7 +30,7 @@ def test_pca_baseline_matches_dense_svd(tmp_path, tiny_source, n):
     m = st.meta
     T, A = m.height * m.width, m.n_light * m.n_view
     full = st.read_texels(0, m.height, 0, m.width).reshape(T, A, 3).astype(np.float64)
-    got = pca_baseline(st, 3 * 2 * n * (T + A), batch=2)
+    got = pca_baseline(st, 3 * 2 * n * (T + A))
     assert got["components"] == n and got["bytes"] == 3 * 2 * n * (T + A)
     want = dense_pca_mse(full, n)
     assert got["mse"] == pytest.approx(want, rel=1e-6)
