@@ -83,7 +83,10 @@ def main() -> None:
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
     runs = [
-        (codec, alloc) for codec in a.codec.split(",") for alloc in (a.allocate.split(",") if codec != "pca" else ["-"])
+        (codec, alloc, dom)
+        for codec in a.codec.split(",")
+        for alloc in (a.allocate.split(",") if codec != "pca" else ["-"])
+        for dom in (a.domain.split(",") if codec != "pca" else ["linear"])
     ]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")

@@ -9,7 +9,12 @@ the encoding domain (``domain``: name, offset, white; see :mod:`sparsebtf.domain
 normalisation, per-channel tau/eps, the trial that chose auto settings (``settings``), and ``sections``: name -> [offset, nbytes, dtype, shape],
 offsets from the file start, each 64-byte aligned. Per channel C the sections are
 
-* ``C.U1`` .. ``C.U4``: the K dictionaries as float16 (K, n, n) - what decoding uses;
+* ``C.U1`` .. ``C.U4``: the dictionaries' columns that some stored coefficient uses, as float16
+  rows (used columns, n), and ``C.Uj.used``: which columns those are, one bit per column of each
+  of the K dictionaries (bit-packed, (K, n) C order). A column no coefficient touches is not
+  shipped: at 30 x 30 texels the coefficients of SparseBTF(32) use 2 of 8 dictionaries per channel
+  and 8 to 46 of their 151 light and view columns, so this cuts the archive about 15-fold there.
+  On reading, the unused columns are zero (version 1 archives stored all of them, (K, n, n));
 * ``C.dictionary``: u8 per patch; ``C.count``: u16 per patch (u32 when tau > 65535);
 * ``C.locations``: 3 bytes per coefficient, the little-endian flat C-order index into the
   (P, P, L, V) data point (4 bytes when the data point has more than 2^24 elements);
@@ -38,7 +43,7 @@ from .ensemble import Ensemble
 from .errors import CorruptFileError, FormatError
 
 MAGIC = b"SBTF"
-VERSION = 1
+VERSION = 2  # 2: dictionaries pruned to their used columns (version 1, all columns, still reads)
 ALIGN = 64
 CHANNELS = ("Y", "U", "V")
 
@@ -113,18 +118,35 @@ def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
     return b.view("<u4").reshape(-1).astype(np.int64)
 
 
-def payload_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tuple[int, ...], k: int) -> int:
-    """Bytes an archive spends on its payload and scales when every patch keeps ``tau`` (Y, U,
-    V) coefficients with ``k`` dictionaries per channel: what a preset costs before encoding.
+def coefficient_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tuple[int, ...]) -> int:
+    """Bytes an archive spends on coefficients, per-patch index and scales when every patch keeps
+    ``tau`` (Y, U, V) coefficients: what a preset costs before its dictionaries' used columns,
+    which only the encoding can tell.
 
-    >>> payload_bytes(1600, (10, 10, 151, 151), (885, 64, 64), 8)   # SparseBTF(32) at 400 x 400
-    10321696
+    >>> coefficient_bytes(1600, (10, 10, 151, 151), (885, 64, 64))   # SparseBTF(32) at 400 x 400
+    8123200
     """
     elements = int(np.prod(dims))
     per_coeff = (3 if elements <= 2**24 else 4) + 2  # location and float16 value
     per_patch = 1 + (2 if max(tau) <= 0xFFFF else 4) + 1  # dictionary index, count, scale
-    dictionaries = k * (dims[0] ** 2 + dims[1] ** 2 + dims[2] ** 2 + dims[3] ** 2) * 2
-    return int(sum(n_patches * (per_patch + t * per_coeff) + dictionaries for t in tau))
+    return int(sum(n_patches * (per_patch + t * per_coeff) for t in tau))
+
+
+def used_columns(ch: ChannelData, dims: tuple[int, ...], k: int) -> list[np.ndarray]:
+    """Per mode, a (K, n) mask of the dictionary columns some coefficient of ``ch`` uses.
+
+    >>> ch = ChannelData(np.array([1]), np.array([2]), np.array([0, 5]), np.ones(2, np.float32))
+    >>> [m.nonzero()[1].tolist() for m in used_columns(ch, (2, 2, 2, 2), 2)]   # locations 0 and 5
+    [[0], [0, 1], [0], [0, 1]]
+    """
+    owner = np.repeat(np.asarray(ch.dictionary, np.int64), np.asarray(ch.counts, np.int64))
+    modes = np.unravel_index(np.asarray(ch.locations, np.int64), dims)
+    masks = []
+    for j, n in enumerate(dims):
+        m = np.zeros((k, n), bool)
+        m[owner, modes[j]] = True
+        masks.append(m)
+    return masks
 
 
 def write_archive(
@@ -138,7 +160,7 @@ def write_archive(
 
     >>> arc = Archive(tiny_archive())   # written by compress() through write_archive
     >>> sorted(arc.header["sections"])[:3]
-    ['U.U1', 'U.U2', 'U.U3']
+    ['U.U1', 'U.U1.used', 'U.U2']
     """
     path = Path(path)
     data_elems = int(np.prod(header["data_point"]))
@@ -148,8 +170,9 @@ def write_archive(
     blobs: list[tuple[str, np.ndarray]] = []
     for c in CHANNELS:
         ens, ch = ensembles[c], channels[c]
-        for j, f in enumerate(ens.factors):
-            blobs.append((f"{c}.U{j + 1}", f.astype("<f2")))
+        for j, (f, used) in enumerate(zip(ens.factors, used_columns(ch, ens.dims, ens.k))):
+            blobs.append((f"{c}.U{j + 1}", np.ascontiguousarray(f.transpose(0, 2, 1)[used]).astype("<f2")))
+            blobs.append((f"{c}.U{j + 1}.used", np.packbits(used.reshape(-1))))
         exps = scale_exponents(ch.values, ch.counts)
         blobs += [
             (f"{c}.dictionary", ch.dictionary.astype(np.uint8)),
@@ -257,8 +280,9 @@ class Archive:
                 )
 
     def _ensemble(self, c: str) -> Ensemble:
-        """The channel's dictionaries; in a subset archive the missing U3/U4 rows are zero."""
-        mats = [self.section(f"{c}.U{j}").astype(np.float32) for j in range(1, 5)]
+        """The channel's dictionaries; the columns no coefficient uses, and in a subset archive
+        the missing U3/U4 rows, are zero."""
+        mats = [self._factor(c, j) for j in range(1, 5)]
         if self.subset:
             for j, key in ((2, "light_rows"), (3, "view_rows")):
                 rows = np.asarray(self.subset[key], dtype=np.int64)
@@ -266,6 +290,21 @@ class Archive:
                 full[:, rows] = mats[j]
                 mats[j] = full
         return Ensemble(tuple(mats))  # type: ignore[arg-type]
+
+    def _factor(self, c: str, j: int) -> np.ndarray:
+        """(K, rows, n) float32 mode-j matrices, rebuilt from the used columns (version 2)."""
+        data = self.section(f"{c}.U{j}").astype(np.float32)
+        if f"{c}.U{j}.used" not in self.header["sections"]:
+            return data
+        k, n = int(self.header["dictionaries"][c]), self.dims[j - 1]
+        used = np.unpackbits(self.section(f"{c}.U{j}.used"))[: k * n].reshape(k, n).astype(bool)
+        if int(used.sum()) != len(data):
+            raise CorruptFileError(
+                f"{self.path}: channel {c} U{j} marks {int(used.sum())} used columns but stores {len(data)}"
+            )
+        cols = np.zeros((k, n, data.shape[1]), np.float32)
+        cols[used] = data
+        return np.ascontiguousarray(cols.transpose(0, 2, 1))
 
     def stored_patches(self, patches: np.ndarray) -> np.ndarray:
         """Map patch indices of the full grid to the stored ones (identity unless a subset)."""

@@ -403,13 +403,14 @@ def _trial_store(stores: list[BTFStore], where: Path, patch: int, seed: int) -> 
 
 def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:
     """The PCA codec's (factor bytes, target MSE): the job's budget or target, else what the
-    preset's SparseBTF archive would spend (coefficients, per-patch index, dictionaries).
+    preset's SparseBTF archive spends on coefficients (its dictionaries' used columns come on top,
+    known only after encoding; ``codec auto`` compares at the archive's measured size).
 
     >>> with tiny_store() as st:
     ...     pca_budget(Job.from_json({"inputs": ["-"], "codec": "pca", "bits_per_texel": 8}), st)
     (36, None)
     """
-    from .archive import payload_bytes
+    from .archive import coefficient_bytes
     from .compress import target_mse_of
 
     target = target_mse_of(job.params(), store)
@@ -421,7 +422,7 @@ def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:
     if job.bits_per_texel is not None:
         return int(job.bits_per_texel * m.height * m.width / 8), None
     dims = (store.patch, store.patch, m.n_light, m.n_view)
-    return payload_bytes(store.n_patches, dims, job.tau_resolved, job.dictionaries), None
+    return coefficient_bytes(store.n_patches, dims, job.tau_resolved), None
 
 
 def _choose_codec(job: Job, store: BTFStore, res: RunResult, backend: Dispatch, progress) -> None:

@@ -128,8 +128,13 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
         blobs += [
             (f"{c}.U1", arc.raw(f"{c}.U1")),
             (f"{c}.U2", arc.raw(f"{c}.U2")),
-            (f"{c}.U3", arc.raw(f"{c}.U3")[:, lights]),
+            (f"{c}.U3", arc.raw(f"{c}.U3")[:, lights]),  # rows are directions in either layout
             (f"{c}.U4", arc.raw(f"{c}.U4")[:, views]),
+        ]
+        blobs += [
+            (f"{c}.U{j}.used", arc.raw(f"{c}.U{j}.used"))
+            for j in range(1, 5)
+            if f"{c}.U{j}.used" in arc.header["sections"]
         ]
         st, cnt = arc.starts[c], arc.counts[c]
         take = np.concatenate([np.arange(st[p], st[p] + cnt[p]) for p in ids]).astype(np.int64)

@@ -189,11 +189,11 @@ def test_pca_codec_alike(doors):
     from sparsebtf.formats.images import Limits, read_exr
 
     c, d = doors["client"], doors["dir"]
-    flags = ["--codec", "pca", "--tau", "50,8,8", "-K", "2"]
+    flags = ["--codec", "pca", "--bits-per-texel", "100"]
     p = subprocess.run([sys.executable, "-m", "sparsebtf.cli", "compress", "m.btf", "-o", "p.btf", *flags],
                        cwd=d, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 0, p.stderr
-    body = {"upload_id": doors["upload"], "codec": "pca", "tau": [50, 8, 8], "dictionaries": 2}
+    body = {"upload_id": doors["upload"], "codec": "pca", "bits_per_texel": 100}
     jid = c.post("/v1/jobs", json=body).json()["id"]
     assert wait_job(c, jid)["state"] == "succeeded"
     r = c.get(f"/v1/jobs/{jid}/archive")

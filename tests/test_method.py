@@ -159,7 +159,9 @@ def test_paper_storage_formula_to_the_byte(tmp_path):
         raw = (tmp_path / "p.sbtf").read_bytes()
         s.header = json.loads(raw[16 : 16 + struct.unpack("<Q", raw[8:16])[0]])
         st = Archive.storage(s)
-        assert st["payload_bytes"] == 8000 * sum(tau) + 2212896
+        # random locations use every dictionary column, so all are shipped, plus one bit per column
+        # saying so: 3 channels x (8 x 10 + 8 x 10 + 8 x 151 + 8 x 151) / 8 bytes
+        assert st["payload_bytes"] == 8000 * sum(tau) + 2212896 + 3 * (10 + 10 + 151 + 151)
         assert st["scales_bytes"] == 3 * 1600
 
 

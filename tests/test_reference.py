@@ -151,8 +151,12 @@ def test_import_reference_cli_writes_decodable_archive(reference_dir, tmp_path):
             check=True,
         ).stdout
     )
-    # the seed's payload formula at tau = (0, 64, 64): every patch of U and V holds 64 coefficients
-    assert info["storage"]["payload_bytes"] == 8000 * 128 + 2212896
+    # the seed's payload formula at tau = (0, 64, 64): every patch of U and V holds 64 coefficients,
+    # 3 bytes per patch and channel index them; of the 2198496 bytes of dictionaries only the columns
+    # some coefficient uses are shipped (none of Y's)
+    s = info["storage"]
+    assert s["payload_bytes"] == 8000 * 128 + 3 * 3 * 1600 + s["sections"]["dictionaries"]
+    assert s["sections"]["dictionaries"] < 2198496 * 2 / 3
     png = tmp_path / "v.png"
     subprocess.run(
         [

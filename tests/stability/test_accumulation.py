@@ -52,7 +52,11 @@ def test_reported_error_is_that_of_the_stored_float16_dictionaries(tmp_path):
     ens = {c: random_orthonormal(rng, 2, (4, 4, 11, 6)) for c in "YUV"}
     compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(50, 10, 10), eps=0.0), NumpyBackend())
     arc = Archive(tmp_path / "a.sbtf")
-    assert 1e-5 < arc.ensembles["Y"].orthonormality_error() < 2e-3
+    stored, rounded = arc.ensembles["Y"], ens["Y"].rounded_float16()
+    assert 1e-5 < rounded.orthonormality_error() < 2e-3
+    for f, g in zip(stored.factors, rounded.factors):  # the used columns as float16, the others not shipped
+        used = np.abs(f).sum(axis=1) > 0
+        assert used.any() and np.array_equal(f.transpose(0, 2, 1)[used], g.transpose(0, 2, 1)[used])
     rep = evaluate(Decoder(arc), st, pca=False)
     dec = Decoder(arc).read_texels(0, 8, 0, 8)
     ref = src.read_texels(0, 8, 0, 8)
