@@ -110,6 +110,15 @@ class JobStore:
             c.execute("COMMIT")
         return self.job(row["id"])
 
+    def running_on(self, worker: int) -> str | None:
+        """The id of the job ``worker`` is running, if any."""
+        row = self._one("SELECT id FROM jobs WHERE state='running' AND worker=?", (worker,))
+        return row["id"] if row else None
+
+    def requeue(self, jid: str) -> int:
+        """A running job back to the queue (its checkpoint stays, so it resumes)."""
+        return self._exec("UPDATE jobs SET state='queued', worker=NULL WHERE id=? AND state='running'", (jid,))
+
     def requeue_running(self) -> int:
         """At start-up no worker is alive: jobs left running by a killed service go back to the queue."""
         return self._exec("UPDATE jobs SET state='queued', worker=NULL WHERE state='running'")

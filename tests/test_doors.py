@@ -204,3 +204,19 @@ def test_pca_codec_alike(doors):
     assert c.get(f"/v1/jobs/{jid}/report").json()["codec"]["codec"] == "pca"
     status, detail = http_problem(c.post(f"/v1/jobs/{jid}/subset", json={"light_indices": [0], "view_indices": [0]}))
     assert status == 422 and "subset prunes .sbtf archives" in detail
+
+
+def test_archive_range_errors_are_problems(doors):
+    """Bad Range headers on the archive get RFC 9457 problems (Starlette's own answer is plain text)."""
+    c, jid = doors["client"], doors["job"]
+    size = len(c.get(f"/v1/jobs/{jid}/archive").content)
+    assert c.get(f"/v1/jobs/{jid}/archive", headers={"Range": "bytes=0-3"}).status_code == 206
+    for rng, status in (
+        (f"bytes={size + 10}-", 416),
+        ("bytes=abc", 400),
+        ("bytes=5-2", 400),
+        ("bytes=" + "9" * 5000 + "-", 400),
+    ):
+        r = c.get(f"/v1/jobs/{jid}/archive", headers={"Range": rng})
+        assert r.status_code == status and r.headers["content-type"] == "application/problem+json", (rng, r.text)
+        assert r.json()["status"] == status and "Range" in r.json()["detail"]

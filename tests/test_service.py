@@ -2,7 +2,10 @@
 
 import hashlib
 import json
+import os
+import signal
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -341,5 +344,44 @@ def test_backend_fallbacks_reach_metrics(tmp_path, material):
                 "name": "opencl",
                 "fallback_batches": 24,
             }
+    finally:
+        s.stop()
+
+
+def _worker_pids(service_pid: int) -> list[int]:
+    """The service's worker processes (multiprocessing spawn children, not its resource tracker)."""
+    out = []
+    for child in Path(f"/proc/{service_pid}/task/{service_pid}/children").read_text().split():
+        cmd = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+        if b"multiprocessing" in cmd and b"resource_tracker" not in cmd:
+            out.append(int(child))
+    return out
+
+
+def test_dead_worker_is_replaced_and_its_job_resumes(tmp_path):
+    """SIGKILL the only worker mid-encode: the supervisor starts another, the job resumes from its
+    checkpoint and succeeds, /healthz reports the restart, and a later job runs too."""
+    data = write(SynthSource("fabric", 30, builtin("ubo2003"), seed=4), tmp_path / "f.btf").read_bytes()
+    s = Service(tmp_path / "svc").start()
+    params = {"tau": [100, 10, 10], "backend": "numpy", "ensemble": "w", "normalise": "off", "domain": "linear"}
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            register_ensemble(c, "w", (10, 10, 81, 81))
+            uid = upload(c, data, chunk=1 << 20)["id"]
+            jid = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
+            ck = tmp_path / "svc" / "jobs" / jid / "work" / "batches"
+            deadline = time.time() + 120
+            while time.time() < deadline and len(list(ck.glob("batch-*.npz"))) < 2:
+                time.sleep(0.02)
+            (pid,) = _worker_pids(s.proc.pid)
+            os.kill(pid, signal.SIGKILL)
+            job = wait_job(c, jid)
+            assert job["state"] == "succeeded", job
+            health = c.get("/healthz")
+            assert health.status_code == 200 and health.json()["worker_restarts"] == 1
+            assert _worker_pids(s.proc.pid) != [pid]
+            jid2 = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
+            assert wait_job(c, jid2)["state"] == "succeeded"
+            assert c.get(f"/v1/jobs/{jid}/archive").content == c.get(f"/v1/jobs/{jid2}/archive").content
     finally:
         s.stop()

@@ -130,11 +130,31 @@ def archive(jid: str, request: Request, db: DB, layout: Paths) -> Response:
 
     path = result(db, layout, jid, "archive.sbtf")
     name = f"{jid}{output_suffix(path)}"
+    _check_range(request.headers.get("range"), path.stat().st_size)
     resp = FileResponse(path, media_type="application/octet-stream", filename=name, stat_result=path.stat())
     tags = [t.strip() for t in request.headers.get("if-none-match", "").split(",")]
     if resp.headers.get("etag") in tags or "*" in tags:
         return Response(status_code=304, headers={"ETag": resp.headers["etag"]})
     return resp
+
+
+def _check_range(header: str | None, size: int) -> None:
+    """A bad Range header as a problem (Starlette's own answer to it is plain text), parsed by
+    the same parser FileResponse then uses."""
+    from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
+
+    if header is None or len(header) > 1024:
+        if header is not None:
+            raise Problem(400, "Bad request", f"Range header of {len(header)} characters (at most 1024)")
+        return
+    try:
+        FileResponse._parse_range_header(header, size)
+    except MalformedRangeHeader as err:
+        raise Problem(400, "Bad request", f"Range header {header[:64]!r}: {err.content}") from None
+    except RangeNotSatisfiable:
+        raise Problem(
+            416, "Range not satisfiable", f"Range {header[:64]!r} is outside the {size} bytes of the archive"
+        ) from None
 
 
 @router.get("/{jid}/report")

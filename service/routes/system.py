@@ -8,15 +8,22 @@ from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
 from ..deps import DB, Paths
+from ..problems import Problem
 from ..schemas import PROBLEMS
 
 public = APIRouter(tags=["system"])  # no token: load balancers probe it
 router = APIRouter(tags=["system"])
 
 
-@public.get("/healthz")
+@public.get("/healthz", responses={503: {"description": "fewer workers alive than configured"}})
 def healthz(request: Request) -> dict:
-    return {"status": "ok", "workers_alive": sum(p.is_alive() for p in request.app.state.workers)}
+    """ok while every configured worker is alive; 503 with the reason while the supervisor
+    replaces a dead one (within a second)."""
+    state = request.app.state
+    alive, wanted = sum(p.is_alive() for p in state.workers), state.settings.workers
+    if alive < wanted:
+        raise Problem(503, "Workers down", f"{alive} of {wanted} workers alive; a dead worker is being replaced")
+    return {"status": "ok", "workers_alive": alive, "worker_restarts": state.restarts}
 
 
 @router.get("/metrics", response_class=PlainTextResponse, responses={401: PROBLEMS[401]})
