@@ -385,3 +385,49 @@ def test_dead_worker_is_replaced_and_its_job_resumes(tmp_path):
             assert c.get(f"/v1/jobs/{jid}/archive").content == c.get(f"/v1/jobs/{jid2}/archive").content
     finally:
         s.stop()
+
+
+def test_one_writer_per_upload_and_ready_is_read_only(client, material):
+    """While a PATCH streams, a second PATCH, a PUT and a DELETE of the same upload get 409 (they
+    would write from a stale offset or remove the file under it); once verified, no write lands."""
+    import threading
+
+    size, half = len(material), len(material) // 2
+    sha = hashlib.sha256(material).hexdigest()
+    uid = client.post("/v1/uploads", json={"size": size, "sha256": sha}).json()["id"]
+    gate, out = threading.Event(), {}
+
+    def slow_body():
+        yield material[:1000]
+        gate.wait(30)
+        yield material[1000:half]
+
+    def slow_patch():
+        with httpx.Client(base_url=client.base_url, timeout=60) as c2:
+            out["r"] = c2.patch(
+                f"/v1/uploads/{uid}", content=slow_body(), headers={"Content-Range": f"bytes 0-{half - 1}/{size}"}
+            )
+
+    writer = threading.Thread(target=slow_patch)
+    writer.start()
+    time.sleep(1.0)  # the slow PATCH has claimed the upload and is waiting inside its body
+    rng = {"Content-Range": f"bytes 0-{half - 1}/{size}"}
+    for r in (
+        client.patch(f"/v1/uploads/{uid}", content=material[:half], headers=rng),
+        client.put(f"/v1/uploads/{uid}", content=b"substitute" * 10),
+        client.delete(f"/v1/uploads/{uid}"),
+    ):
+        assert r.status_code == 409 and r.json()["title"] == "Upload busy", r.text
+    gate.set()
+    writer.join(30)
+    assert out["r"].status_code == 200 and out["r"].json()["offset"] == half
+    r = client.patch(
+        f"/v1/uploads/{uid}", content=material[half:], headers={"Content-Range": f"bytes {half}-{size - 1}/{size}"}
+    )
+    assert r.status_code == 200 and r.json()["state"] == "ready"
+    for r in (
+        client.patch(f"/v1/uploads/{uid}", content=b"x" * 10, headers={"Content-Range": f"bytes 0-9/{size}"}),
+        client.put(f"/v1/uploads/{uid}", content=material),
+    ):
+        assert r.status_code == 409 and r.json()["title"] == "Upload complete"
+    assert client.delete(f"/v1/uploads/{uid}").status_code == 204

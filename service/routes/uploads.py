@@ -1,10 +1,16 @@
 """Uploads: create, then PUT the whole body or PATCH chunks (Content-Range, resumable from HEAD's
-offset); once complete the upload is checked (:mod:`..validation`) and becomes ready or invalid."""
+offset); once complete the upload is checked (:mod:`..validation`) and becomes ready or invalid.
+
+One request at a time writes an upload (:func:`_writer`): a second PUT, PATCH or DELETE while one
+streams gets 409, and the state and offset are checked after the claim, so no write can start
+from a stale offset or land after the checksum was verified - a ready upload is read-only."""
 
 from __future__ import annotations
 
 import re
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -70,6 +76,23 @@ async def receive(
     return got
 
 
+#: Uploads a request is writing now. The service is one process and the check-and-add below has no
+#: await in it, so the event loop makes it atomic.
+WRITING: set[str] = set()
+
+
+@contextmanager
+def _writer(uid: str) -> Iterator[None]:
+    """Claim the right to write upload ``uid`` for one request."""
+    if uid in WRITING:
+        raise Problem(409, "Upload busy", f"upload {uid} is being written by another request; HEAD gives the offset")
+    WRITING.add(uid)
+    try:
+        yield
+    finally:
+        WRITING.discard(uid)
+
+
 def _receiving(db: JobStore, uid: str) -> dict:
     u = row(db.upload, "upload", uid)
     if u["state"] != "receiving":
@@ -79,9 +102,10 @@ def _receiving(db: JobStore, uid: str) -> dict:
 
 @router.put("/{uid}", response_model=UploadOut)
 async def put(uid: str, request: Request, settings: SettingsDep, db: DB, layout: Paths) -> UploadOut:
-    u = _receiving(db, uid)
-    await receive(request, settings, layout, db, u, 0, None)
-    return await run_in_threadpool(finalize, settings, layout, db, db.upload(uid))
+    with _writer(uid):
+        u = _receiving(db, uid)
+        await receive(request, settings, layout, db, u, 0, None)
+        return await run_in_threadpool(finalize, settings, layout, db, db.upload(uid))
 
 
 def _parse_range(header: str, u: dict, settings: Settings) -> tuple[int, int, int | None]:
@@ -108,17 +132,20 @@ def _parse_range(header: str, u: dict, settings: Settings) -> tuple[int, int, in
 
 @router.patch("/{uid}", response_model=UploadOut)
 async def patch(uid: str, request: Request, settings: SettingsDep, db: DB, layout: Paths) -> UploadOut:
-    u = _receiving(db, uid)
-    start, end, total = _parse_range(request.headers.get("content-range", ""), u, settings)
-    if total is not None and u["size"] is None:
-        db.update_upload(uid, size=total)
-    got = await receive(request, settings, layout, db, u, start, end + 1)
-    u = db.upload(uid)
-    if got != end + 1:
-        raise Problem(400, "Incomplete chunk", f"chunk {start}-{end} arrived with {got - start} bytes; resume at {got}")
-    if u["size"] is not None and got == u["size"]:
-        return await run_in_threadpool(finalize, settings, layout, db, u)
-    return upload_out(u)
+    with _writer(uid):
+        u = _receiving(db, uid)
+        start, end, total = _parse_range(request.headers.get("content-range", ""), u, settings)
+        if total is not None and u["size"] is None:
+            db.update_upload(uid, size=total)
+        got = await receive(request, settings, layout, db, u, start, end + 1)
+        u = db.upload(uid)
+        if got != end + 1:
+            raise Problem(
+                400, "Incomplete chunk", f"chunk {start}-{end} arrived with {got - start} bytes; resume at {got}"
+            )
+        if u["size"] is not None and got == u["size"]:
+            return await run_in_threadpool(finalize, settings, layout, db, u)
+        return upload_out(u)
 
 
 @router.head("/{uid}")
@@ -136,10 +163,12 @@ def get(uid: str, db: DB) -> UploadOut:
 
 
 @router.delete("/{uid}", status_code=204)
-def delete(uid: str, db: DB, layout: Paths) -> Response:
-    row(db.upload, "upload", uid)
-    if any(j["upload_id"] == uid and j["state"] not in TERMINAL for j in db.jobs()):
-        raise Problem(409, "Upload in use", f"upload {uid} has an active job; cancel it first")
-    shutil.rmtree(layout.upload_dir(uid), ignore_errors=True)
-    db.delete_upload(uid)
-    return Response(status_code=204)
+async def delete(uid: str, db: DB, layout: Paths) -> Response:
+    """Delete an upload no request is writing and no job uses (it holds the write claim meanwhile)."""
+    with _writer(uid):
+        row(db.upload, "upload", uid)
+        if any(j["upload_id"] == uid and j["state"] not in TERMINAL for j in db.jobs()):
+            raise Problem(409, "Upload in use", f"upload {uid} has an active job; cancel it first")
+        await run_in_threadpool(shutil.rmtree, layout.upload_dir(uid), True)
+        db.delete_upload(uid)
+        return Response(status_code=204)
