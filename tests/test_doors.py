@@ -220,3 +220,17 @@ def test_archive_range_errors_are_problems(doors):
         r = c.get(f"/v1/jobs/{jid}/archive", headers={"Range": rng})
         assert r.status_code == status and r.headers["content-type"] == "application/problem+json", (rng, r.text)
         assert r.json()["status"] == status and "Range" in r.json()["detail"]
+
+
+def test_mismatched_ensemble_refused_alike(doors):
+    """An ensemble of another data point is refused at submission (422), as the CLI refuses it."""
+    from sparsebtf.ensemble import random_orthonormal, save_ensembles
+
+    c, d = doors["client"], doors["dir"]
+    register_ensemble(c, "wrong", (10, 10, 5, 5), k=2)
+    rng = np.random.default_rng(7)
+    save_ensembles(d / "wrong.sbens", {ch: random_orthonormal(rng, 2, (10, 10, 5, 5)) for ch in "YUV"})
+    code, message = cli(d, "compress", "m.btf", "-o", "x.sbtf", "--ensemble", "wrong.sbens")
+    status, detail = http_problem(c.post("/v1/jobs", json={"upload_id": doors["upload"], "ensemble": "wrong"}))
+    assert (code, status) == (2, 422) and message == detail
+    assert detail == "ensemble: channel Y dictionaries are (10, 10, 5, 5) but the data points are (10, 10, 6, 6)"

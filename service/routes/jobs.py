@@ -55,9 +55,16 @@ def create(data: JSONBody, response: Response, db: DB) -> JobOut:
     rest = {k: v for k, v in data.items() if k != "upload_id"}
     job = Job.from_json(rest, http_kind="compress")
     u = ready_btf(db, data.get("upload_id"))
-    if job.ensemble is not None and db.ensemble(job.ensemble) is None:
-        raise Problem(404, "Unknown ensemble", f"no ensemble named {job.ensemble!r}")
     job.check_data(data_point_values(u, job.patch))
+    if job.ensemble is not None:
+        from sparsebtf.compress import check_ensembles
+        from sparsebtf.ensemble import load_ensembles
+
+        ens = db.ensemble(job.ensemble)
+        if ens is None:
+            raise Problem(404, "Unknown ensemble", f"no ensemble named {job.ensemble!r}")
+        meta = json.loads(u["meta"])  # the pipeline's own check, now rather than a minute into the job
+        check_ensembles(load_ensembles(ens["path"]), (job.patch, job.patch, meta["lights"], meta["views"]))
     params = {**job.options_json(), "kind": "compress", "upload_id": u["id"], "tau_resolved": list(job.tau_resolved)}
     j = db.new_job(u["id"], params)
     response.headers["Location"] = f"/v1/jobs/{j['id']}"
