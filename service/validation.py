@@ -24,6 +24,7 @@ def validate_btf(settings: Settings, path: Path) -> tuple[str, dict]:
         src = images.ImageSetSource(
             path, images.Limits(settings.max_members, settings.max_unpacked_bytes, settings.max_image_pixels)
         )
+        src.verify()
     else:
         src = fmt.reader(path)
     m = src.meta

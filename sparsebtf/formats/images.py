@@ -10,10 +10,13 @@ capped before anything is decoded.
 from __future__ import annotations
 
 import io
+import lzma
 import re
+import shutil
 import tarfile
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
@@ -38,6 +41,23 @@ class Limits:
     max_members: int = 200_000
     max_total_bytes: int = 64 * 2**30
     max_image_pixels: int = 8192 * 8192
+
+    @property
+    def max_member_bytes(self) -> int:
+        """The largest image file worth reading: four float32 channels of the largest image, plus
+        1 MiB of header; a bigger member is refused before a byte of it is inflated."""
+        return self.max_image_pixels * 16 + 2**20
+
+
+#: Zip compression methods Python can inflate: stored, deflate, bzip2, lzma.
+ZIP_METHODS = {
+    zipfile.ZIP_STORED: "stored",
+    zipfile.ZIP_DEFLATED: "deflate",
+    zipfile.ZIP_BZIP2: "bzip2",
+    zipfile.ZIP_LZMA: "lzma",
+}
+#: What inflating a damaged member can raise (each becomes a CorruptFileError naming the member).
+MEMBER_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, tarfile.TarError, lzma.LZMAError, ValueError)
 
 
 ZIP_SIGNATURES = (b"PK\x03\x04", b"PK\x05\x06")
@@ -90,6 +110,13 @@ class _Container:
     def __init__(self, path: Path, limits: Limits):
         self.path, self.limits = path, limits
         self._zip = self._tar = None
+        try:
+            self._open_and_check(path, limits)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open_and_check(self, path: Path, limits: Limits) -> None:
         if path.is_dir():
             names = sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file())
             sizes = {n: (path / n).stat().st_size for n in names}
@@ -100,19 +127,46 @@ class _Container:
                 self._zip = zipfile.ZipFile(path)
             except zipfile.BadZipFile as err:
                 raise CorruptFileError(f"{path}: broken zip archive ({err})") from err
-            infos = self._zip.infolist()
-            names = [i.filename for i in infos if not i.is_dir()]
+            infos = [i for i in self._zip.infolist() if not i.is_dir()]
+            for i in infos:
+                if i.compress_type not in ZIP_METHODS:
+                    raise FormatError(
+                        f"{path}: member {i.filename!r} uses compression method {i.compress_type} "
+                        f"(readable: {', '.join(ZIP_METHODS.values())})"
+                    )
+                if i.flag_bits & 0x1:
+                    raise FormatError(f"{path}: member {i.filename!r} is encrypted")
+            names = [i.filename for i in infos]
             sizes = {i.filename: i.file_size for i in infos}
         else:
             try:
                 self._tar = tarfile.open(path, "r:")
+                members = [m for m in self._tar.getmembers() if not m.isdir()]
             except tarfile.TarError as err:
                 raise CorruptFileError(f"{path}: broken tar archive ({err})") from err
-            members = [m for m in self._tar.getmembers() if m.isfile()]
+            end = path.stat().st_size
+            for m in members:
+                if not m.isfile():
+                    kind = "a symbolic link" if m.issym() else "a hard link" if m.islnk() else "not a regular file"
+                    raise FormatError(f"{path}: member {m.name!r} is {kind}; only regular files are read")
+                if m.offset_data + m.size > end:
+                    raise CorruptFileError(
+                        f"{path}: member {m.name!r} is truncated: its {m.size} bytes from byte offset "
+                        f"{m.offset_data} run past the end of the file ({end} bytes)"
+                    )
             names = [m.name for m in members]
             sizes = {m.name: m.size for m in members}
         if len(names) > limits.max_members:
             raise FormatError(f"{path}: {len(names)} members exceed the limit of {limits.max_members}")
+        if len(set(names)) != len(names):
+            dup = next(n for i, n in enumerate(names) if n in names[:i])
+            raise FormatError(f"{path}: member {dup!r} appears twice (a later copy would shadow the first)")
+        big = [n for n in names if sizes[n] > limits.max_member_bytes]
+        if big:
+            raise FormatError(
+                f"{path}: member {big[0]!r} inflates to {sizes[big[0]]} bytes, over the "
+                f"{limits.max_member_bytes} an image of at most {limits.max_image_pixels} pixels needs"
+            )
         for n in names:
             pp = PurePosixPath(n.replace("\\", "/"))
             if pp.is_absolute() or ".." in pp.parts:
@@ -125,13 +179,33 @@ class _Container:
         self.names = names
 
     def read(self, name: str) -> bytes:
-        if self._zip is not None:
-            return self._zip.read(name)
-        if self._tar is not None:
-            f = self._tar.extractfile(name)
-            assert f is not None
-            return f.read()
-        return (self.path / name).read_bytes()
+        """A member's bytes (at most :attr:`Limits.max_member_bytes`, checked when opened); a
+        damaged member (bad CRC, corrupt deflate stream, truncated) is a CorruptFileError."""
+        try:
+            if self._zip is not None:
+                return self._zip.read(name)
+            if self._tar is not None:
+                f = self._tar.extractfile(name)
+                assert f is not None
+                return f.read()
+            return (self.path / name).read_bytes()
+        except MEMBER_ERRORS as err:
+            raise CorruptFileError(f"{self.path}: member {name!r} is damaged ({type(err).__name__}: {err})") from err
+
+    def verify(self) -> None:
+        """Read every member through once, in bounded chunks: CRC and stream errors now, not in
+        the middle of a job."""
+        if self._zip is None and self._tar is None:
+            return
+        for name in self.names:
+            try:
+                with self._open(name) as f:
+                    while f.read(1 << 20):
+                        pass
+            except MEMBER_ERRORS as err:
+                raise CorruptFileError(
+                    f"{self.path}: member {name!r} is damaged ({type(err).__name__}: {err})"
+                ) from err
 
     def local_file(self, name: str) -> tuple[str, tempfile.TemporaryDirectory | None]:
         """A path the OpenEXR library can open (it reads files only): the file, or a temp copy."""
@@ -139,8 +213,21 @@ class _Container:
             return str(self.path / name), None
         tmp = tempfile.TemporaryDirectory(prefix="sbtf-exr-")
         p = Path(tmp.name) / "member.exr"
-        p.write_bytes(self.read(name))
+        try:  # streamed in chunks: a large member never sits in memory whole
+            with self._open(name) as src, open(p, "wb") as dst:
+                shutil.copyfileobj(src, dst, 1 << 20)
+        except MEMBER_ERRORS as err:
+            tmp.cleanup()
+            raise CorruptFileError(f"{self.path}: member {name!r} is damaged ({type(err).__name__}: {err})") from err
         return str(p), tmp
+
+    def _open(self, name: str):
+        """A binary file object over an archive member."""
+        if self._zip is not None:
+            return self._zip.open(name)
+        f = self._tar.extractfile(name)
+        assert f is not None
+        return f
 
     def close(self) -> None:
         if self._zip is not None:
@@ -169,7 +256,8 @@ def read_exr(path: str, where: str, limits: Limits) -> np.ndarray:
     except FormatError:
         raise
     except Exception as err:  # the binding raises plain RuntimeError/OSError on bad files
-        raise CorruptFileError(f"{where}: unreadable EXR ({err})") from err
+        # the binding's message names the file it opened: maybe a temporary copy, never shown
+        raise CorruptFileError(f"{where}: unreadable EXR ({str(err).replace(path, 'the image')})") from err
     if not all(c in channels for c in "RGB"):
         if "Y" in channels:
             y = channels["Y"].pixels
@@ -215,6 +303,14 @@ class ImageSetSource:
         self.name = str(self.path)
         self.limits = limits
         self._c = _Container(self.path, limits)
+        try:
+            self._index()
+        except BaseException:
+            self._c.close()
+            raise
+
+    def _index(self) -> None:
+        """Directions from the member names, the (light, view) grid of files, the first image."""
         entries: dict[tuple, str] = {}
         for n in self._c.names:
             m = NAME_RE.search(PurePosixPath(n).name)
@@ -230,18 +326,19 @@ class ImageSetSource:
             )
         light = self._directions({(k[0], k[1]) for k in entries}, "light")
         view = self._directions({(k[2], k[3]) for k in entries}, "view")
-        self._files = np.empty((len(light), len(view)), dtype=object)
-        for (tl, pl, tv, pv), n in entries.items():
-            li, vi = light.index_of(tl, pl), view.index_of(tv, pv)
-            self._files[li, vi] = n
-        missing = [(l, v) for l in range(len(light)) for v in range(len(view)) if self._files[l, v] is None]
-        if missing:
-            l, v = missing[0]
+        cells = {(light.index_of(tl, pl), view.index_of(tv, pv)): n for (tl, pl, tv, pv), n in entries.items()}
+        L, V = len(light), len(view)
+        if L * V != len(cells):  # checked before any L x V structure exists: names cannot size one
+            # the first hole, in at most len(cells) + 1 probes (each probe before it hits a cell)
+            l, v = next((l, v) for l in range(L) for v in range(V) if (l, v) not in cells)
             raise FormatError(
-                f"{self.path}: {len(missing)} angular images missing, first: light {l} "
+                f"{self.path}: {L * V - len(cells)} angular images missing, first: light {l} "
                 f"(theta {light.theta_deg[l]}, phi {light.phi_deg[l]}), view {v} "
                 f"(theta {view.theta_deg[v]}, phi {view.phi_deg[v]})"
             )
+        self._files = np.empty((L, V), dtype=object)
+        for (li, vi), n in cells.items():
+            self._files[li, vi] = n
         first = self._load(0, 0)
         self.meta = BTFMeta(first.shape[0], first.shape[1], light, view, {"format": "images"})
         self._scratch: tempfile.TemporaryDirectory | None = None
@@ -251,6 +348,10 @@ class ImageSetSource:
         ordered = sorted(pairs, key=lambda tp: (tp[0], tp[1] % 360.0))
         ds = DirectionSet(f"images-{what}", np.array([p[0] for p in ordered]), np.array([p[1] for p in ordered]))
         return match_builtin(ds)
+
+    def verify(self) -> None:
+        """Read every member once (CRC, stream and truncation errors now, not during a job)."""
+        self._c.verify()
 
     def _load(self, light: int, view: int) -> np.ndarray:
         name = self._files[light, view]

@@ -7,7 +7,9 @@ a built-in name (``"ubo2014"``) or ``{"theta_deg": [...], "phi_deg": [...]}``.
 from __future__ import annotations
 
 import json
+import math
 import os
+import tokenize
 from pathlib import Path
 
 import numpy as np
@@ -79,8 +81,15 @@ class NpySource:
         self.name = str(self.path)
         try:
             shape, fortran, dtype, self._offset = npy_header(self.path)
-        except (ValueError, OSError) as err:
-            raise FormatError(f"{self.path}: not a readable .npy file ({err})") from err
+        except (ValueError, OSError, SyntaxError, TypeError, MemoryError, RecursionError, tokenize.TokenError) as err:
+            # numpy parses the header with the tokenizer: a malformed one raises any of these
+            raise FormatError(
+                f"{self.path}: not a readable .npy file (malformed header: {type(err).__name__})"
+            ) from err
+        if any(not isinstance(n, int) or n < 0 for n in shape):
+            raise FormatError(f"{self.path}: the header's shape {shape} has a negative dimension")
+        if any(n == 0 for n in shape) or math.prod(shape) * dtype.itemsize > 2**62:
+            raise FormatError(f"{self.path}: the header's shape {shape} is empty or too large to be a BTF")
         self._file = open(self.path, "rb")
         if fortran or len(shape) != 5 or shape[4] != 3:
             raise FormatError(
