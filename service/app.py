@@ -7,9 +7,6 @@ the job's directory (:mod:`.paths`). Every error is an RFC 9457 problem (:mod:`.
 from __future__ import annotations
 
 import asyncio
-import logging
-import multiprocessing
-import time
 from contextlib import asynccontextmanager
 
 from fastapi import Depends, FastAPI
@@ -20,13 +17,7 @@ from .deps import auth
 from .paths import Layout
 from .routes import ensembles, jobs, system, uploads
 from .store import JobStore
-from .worker import worker_main
-
-log = logging.getLogger("sparsebtf.service")
-#: How often the supervisor looks for dead workers.
-SUPERVISE_SECONDS = 0.5
-#: A job whose worker dies this many times fails instead of being requeued again.
-MAX_DEATHS = 3
+from .supervisor import Workers
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -36,49 +27,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     layout = Layout(settings.data_dir)
     layout.create()
     db = JobStore(layout.db)
-    workers: list[multiprocessing.Process] = []
-
-    ctx = multiprocessing.get_context("spawn")
-
-    def spawn(i: int) -> multiprocessing.Process:
-        pr = ctx.Process(target=worker_main, args=(settings, i), daemon=True)
-        pr.start()
-        return pr
-
-    deaths: dict[str, int] = {}
-
-    async def supervise() -> None:
-        """Replace a worker that died (a crash, the OOM killer, a SIGKILL): its running job goes
-        back to the queue and resumes from its checkpoint in the new worker, unless it has now
-        killed :data:`MAX_DEATHS` workers (then it fails, so it cannot take the service down)."""
-        while True:
-            await asyncio.sleep(SUPERVISE_SECONDS)
-            for i, pr in enumerate(workers):
-                if pr.is_alive():
-                    continue
-                log.error("worker %d (pid %s) died with exit code %s; restarting it", i, pr.pid, pr.exitcode)
-                jid = db.running_on(i)
-                if jid is not None:
-                    deaths[jid] = deaths.get(jid, 0) + 1
-                    if deaths[jid] >= MAX_DEATHS:
-                        why = f"the worker running this job died {deaths[jid]} times (killed or crashed)"
-                        db.update_job(jid, state="failed", error=why, finished=time.time())
-                    else:
-                        db.requeue(jid)
-                workers[i] = spawn(i)
-                app.state.restarts += 1
+    workers = Workers(settings, db)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        db.requeue_running()
-        workers.extend(spawn(i) for i in range(settings.workers))
-        watcher = asyncio.create_task(supervise())
+        workers.start()
+        watcher = asyncio.create_task(workers.supervise())
         yield
         watcher.cancel()
-        for pr in workers:
-            pr.terminate()
-        for pr in workers:
-            pr.join(5)
+        workers.stop()
 
     app = FastAPI(
         title="sparsebtf",
@@ -87,7 +44,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="SparseBTF compression of BTFs: uploads, jobs, archives, error reports, angular images.",
     )
     app.state.settings, app.state.db, app.state.layout, app.state.workers = settings, db, layout, workers
-    app.state.restarts = 0
     problems.install(app)
     guarded = [Depends(auth)]
     for r in (uploads.router, jobs.router, ensembles.router, system.router):

@@ -19,11 +19,11 @@ router = APIRouter(tags=["system"])
 def healthz(request: Request) -> dict:
     """ok while every configured worker is alive; 503 with the reason while the supervisor
     replaces a dead one (within a second)."""
-    state = request.app.state
-    alive, wanted = sum(p.is_alive() for p in state.workers), state.settings.workers
+    workers = request.app.state.workers
+    alive, wanted = workers.alive, workers.settings.workers
     if alive < wanted:
         raise Problem(503, "Workers down", f"{alive} of {wanted} workers alive; a dead worker is being replaced")
-    return {"status": "ok", "workers_alive": alive, "worker_restarts": state.restarts}
+    return {"status": "ok", "workers_alive": alive, "worker_restarts": workers.restarts}
 
 
 @router.get("/metrics", response_class=PlainTextResponse, responses={401: PROBLEMS[401]})
