@@ -29,6 +29,12 @@ class Settings(BaseSettings):
     max_members: int = Field(100_000, ge=1, description="members of a zip/tar image set")
     max_unpacked_bytes: int = Field(64 * 2**30, ge=1, description="decompressed bytes of an image set")
     max_image_pixels: int = Field(8192 * 8192, ge=1, description="pixels of one angular image")
+    body_timeout: float = Field(
+        60.0, gt=0, le=86400, description="seconds a request body may stall between chunks before a 408 (bytes kept)"
+    )
+    job_seconds: float = Field(
+        24 * 3600.0, gt=0, description="wall-clock limit of one job; past it the job fails at its next batch"
+    )
     batch: int = Field(defaults.BATCH, ge=1, le=4096, description="patches per encode batch (and checkpoint)")
     backend: str | None = Field(None, description="jobs' backend when the job names none (numpy, opencl, auto)")
 

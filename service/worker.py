@@ -28,6 +28,10 @@ from .store import JobStore
 log = logging.getLogger("sparsebtf.worker")
 
 
+class TimeLimitError(Exception):
+    """A job ran past ``Settings.job_seconds``: raised at its next cancellation check."""
+
+
 def _die_with_parent() -> None:
     """Linux: deliver SIGKILL to this worker when the service process dies (even by SIGKILL)."""
     try:
@@ -70,7 +74,11 @@ def run_job(settings: Settings, layout: Layout, db: JobStore, job: dict) -> None
             timings["encode_eta"] = step.eta
         db.update_job(jid, stage=step.stage, progress=step.fraction, heartbeat=time.time(), timings=json.dumps(timings))
 
+    deadline = time.monotonic() + settings.job_seconds
+
     def cancelled() -> bool:
+        if time.monotonic() > deadline:
+            raise TimeLimitError(f"the job's time limit of {settings.job_seconds:g} s was reached")
         j = db.job(jid)
         return j is None or j["state"] == "cancelled"
 
@@ -129,6 +137,8 @@ def worker_main(settings: Settings, index: int) -> None:
             run_job(settings, layout, db, job)
         except InterruptedError:
             _finish(layout, db, job["id"], "cancelled")
+        except TimeLimitError as err:
+            _finish(layout, db, job["id"], "failed", str(err))
         except SparseBTFError as err:
             msg = str(err).replace(str(settings.data_dir), "<data>")
             _finish(layout, db, job["id"], "failed", msg)

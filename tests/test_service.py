@@ -431,3 +431,33 @@ def test_one_writer_per_upload_and_ready_is_read_only(client, material):
     ):
         assert r.status_code == 409 and r.json()["title"] == "Upload complete"
     assert client.delete(f"/v1/uploads/{uid}").status_code == 204
+
+
+def test_stalled_bodies_and_long_jobs_are_cut_off(tmp_path, material):
+    """A request body that stops arriving gets a 408 problem within the body timeout, keeping the
+    bytes that came (HEAD gives the offset); a job past its wall-clock limit fails and says why."""
+    import socket
+
+    s = Service(tmp_path / "svc", SPARSEBTF_BODY_TIMEOUT="1", SPARSEBTF_JOB_SECONDS="2").start()
+    try:
+        with httpx.Client(base_url=s.url, timeout=60) as c:
+            uid = c.post("/v1/uploads", json={"size": len(material)}).json()["id"]
+            with socket.create_connection(("127.0.0.1", s.port), timeout=20) as sock:
+                head = (
+                    f"PATCH /v1/uploads/{uid} HTTP/1.1\r\nHost: x\r\nContent-Length: {len(material)}\r\n"
+                    f"Content-Range: bytes 0-{len(material) - 1}/{len(material)}\r\n\r\n"
+                )
+                sock.sendall(head.encode() + material[:1000])
+                t0 = time.monotonic()
+                answer = sock.recv(65536).decode("latin-1")
+                waited = time.monotonic() - t0
+            assert answer.startswith("HTTP/1.1 408") and "application/problem+json" in answer, answer
+            assert "Request body stalled" in answer and 0.5 < waited < 10
+            assert c.head(f"/v1/uploads/{uid}").headers["upload-offset"] == "1000"
+            rest = {"Content-Range": f"bytes 1000-{len(material) - 1}/{len(material)}"}
+            assert c.patch(f"/v1/uploads/{uid}", content=material[1000:], headers=rest).json()["state"] == "ready"
+            jid = c.post("/v1/jobs", json={"upload_id": uid, "tau": [40, 8, 8], "samples": 64}).json()["id"]
+            job = wait_job(c, jid)
+            assert job["state"] == "failed" and "time limit of 2 s" in job["error"], job
+    finally:
+        s.stop()

@@ -7,6 +7,7 @@ from a stale offset or land after the checksum was verified - a ready upload is 
 
 from __future__ import annotations
 
+import asyncio
 import re
 import shutil
 from collections.abc import Iterator
@@ -58,8 +59,19 @@ async def receive(
     with open(layout.upload_data(u["id"]), "r+b") as f:
         f.seek(start)
         f.truncate()
+        chunks = request.stream().__aiter__()
         try:
-            async for chunk in request.stream():
+            while True:
+                try:  # a client that stops sending must not hold the upload (and a descriptor) forever
+                    chunk = await asyncio.wait_for(chunks.__anext__(), settings.body_timeout)
+                except StopAsyncIteration:
+                    break
+                except TimeoutError:
+                    raise Problem(
+                        408,
+                        "Request body stalled",
+                        f"no bytes for {settings.body_timeout:g} s; {got} bytes are kept, HEAD gives the offset",
+                    ) from None
                 if got + len(chunk) > settings.max_upload_bytes:
                     raise Problem(
                         413, "Upload too large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes"
