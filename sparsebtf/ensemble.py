@@ -9,6 +9,7 @@ mode j, the float32 (or, exported, float16) array ``C/U{j}`` of shape (K, n_j, n
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -88,9 +89,11 @@ def random_orthonormal(rng: np.random.Generator, k: int, dims: tuple[int, ...]) 
     return Ensemble(tuple(mats))  # type: ignore[arg-type]
 
 
-def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32"):
+def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32", settings: dict | None = None):
     """Write ``ensembles`` to a path or a binary file object; ``dtype="float16"`` exports them at
-    half size (what an archive stores; loading gives them back as float32).
+    half size (what an archive stores; loading gives them back as float32). ``settings``: the
+    encoding settings the dictionaries were trained for (normalise, domain), which a compress job
+    with ``auto`` settings then uses (:func:`ensemble_settings`).
 
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
     >>> _ = save_ensembles(tmp / "e.sbens", ens)
@@ -105,6 +108,8 @@ def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32")
     for c, e in ensembles.items():
         for j, f in enumerate(e.factors):
             arrays[f"{c}/U{j + 1}"] = f.astype(dtype)
+    if settings is not None:
+        arrays["settings"] = np.array(json.dumps(settings, sort_keys=True))
     if hasattr(path, "write"):
         np.savez(path, **arrays)
         return path
@@ -139,6 +144,19 @@ def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
         if isinstance(err, FormatError):
             raise
         raise CorruptFileError(f"{path}: unreadable ensemble file ({err})") from err
+
+
+def ensemble_settings(path: str | Path) -> dict | None:
+    """The settings an ``.sbens`` was trained for, or None (files from before, imported ones).
+
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> _ = save_ensembles(tmp / "s.sbens", ens, settings={"normalise": "on", "domain": "log"})
+    >>> ensemble_settings(tmp / "s.sbens"), ensemble_settings(save_ensembles(tmp / "n.sbens", ens))
+    ({'domain': 'log', 'normalise': 'on'}, None)
+    """
+    load_ensembles(path)  # the same checks and messages
+    with np.load(Path(path), allow_pickle=False) as z:
+        return json.loads(str(z["settings"])) if "settings" in z.files else None
 
 
 # -- the original implementation's released ensembles ---------------------------------------------

@@ -26,7 +26,7 @@ from . import defaults
 from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
 from .domain import Domain, domain_for
-from .ensemble import Ensemble, load_ensembles, save_ensembles
+from .ensemble import Ensemble, ensemble_settings, load_ensembles, save_ensembles
 from .errors import ParameterError
 from .pca import PCAResult, compress_pca
 from .spec import Job
@@ -210,10 +210,10 @@ def train_ensembles(
     return ens, info
 
 
-def _save_atomic(path: Path, ens: dict[str, Ensemble], dtype: str = "float32") -> None:
+def _save_atomic(path: Path, ens: dict[str, Ensemble], dtype: str = "float32", settings: dict | None = None) -> None:
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        save_ensembles(f, ens, dtype)
+        save_ensembles(f, ens, dtype, settings)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -283,7 +283,9 @@ def run(
         tracker.end()
         if job.kind == "train":
             out = Path(job.output)
-            _save_atomic(out, ens, "float16" if job.float16 else "float32")
+            _save_atomic(
+                out, ens, "float16" if job.float16 else "float32", {"normalise": job.normalise, "domain": job.domain}
+            )
             return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before), settings=settings)
         tracker.begin("encode")
         auto = job.codec == "auto"
@@ -317,7 +319,8 @@ def choose_settings(
     :data:`~sparsebtf.defaults.TRIAL_PATCHES` seeded patches encoded (after one training step
     on them, or with the job's ensemble) in every candidate setting at the job's storage rate,
     the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it). The
-    measurements are returned (and kept in ``ws``, so a resumed run chooses the same).
+    measurements are returned (and kept in ``ws``, so a resumed run chooses the same). An
+    ensemble trained by sparsebtf records its settings; a job using it takes those instead.
 
     >>> job = Job.from_json({"inputs": ["-"], "tau": [20, 4, 4], "patch": 3, "dictionaries": 2, "backend": "numpy"})
     >>> with tiny_store() as st:
@@ -332,6 +335,9 @@ def choose_settings(
 
     if job.codec == "pca":  # the PCA codec has no dictionaries to normalise for
         return replace(job, normalise="off", domain="linear"), None
+    trained = ensemble_settings(job.ensemble) if job.ensemble is not None else None
+    if trained is not None:  # dictionaries trained for given settings: encode as they were trained
+        job = replace(job, **{k: v for k, v in trained.items() if getattr(job, k) == "auto"})
     norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
     doms = (("linear",) if linear_only else ("linear", "log")) if job.domain == "auto" else (job.domain,)

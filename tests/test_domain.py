@@ -173,3 +173,23 @@ def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
     assert {r["domain"] for r in info["trial"]} == {"linear"}  # an absolute target keeps the linear domain
     fixed = Job.from_json({**base, "output": "-", "normalise": "on", "domain": "log"})
     assert choose_settings(fixed, [st], get_backend("numpy"), tmp_path / "ck4") == (fixed, None)
+
+
+def test_trained_ensembles_carry_their_settings(encoded, tmp_path):
+    """A train job records the settings it chose in the .sbens; a compress job with that ensemble
+    and auto settings encodes as the dictionaries were trained, without a trial of its own."""
+    from sparsebtf.ensemble import ensemble_settings
+
+    _, st = encoded
+    common = {"inputs": [str(st.path)], "patch": 4, "dictionaries": 2, "backend": "numpy"}
+    train = run(Job.from_json({**common, "kind": "train", "output": str(tmp_path / "e.sbens"), "samples": 4}))
+    chosen = ensemble_settings(tmp_path / "e.sbens")
+    assert chosen == train.settings["chosen"]
+    res = run(
+        Job.from_json(
+            {**common, "output": str(tmp_path / "a.sbtf"), "tau": [40, 8, 8], "ensemble": str(tmp_path / "e.sbens")}
+        )
+    )
+    header = Decoder(res.output).archive.header
+    assert res.settings is None and "settings" not in header
+    assert header["domain"]["name"] == chosen["domain"] and header["normalised"] == (chosen["normalise"] == "on")
