@@ -124,6 +124,28 @@ def register_ensemble(client: httpx.Client, name: str, dims: tuple, k: int = 4) 
     assert name in [e["name"] for e in client.get("/v1/ensembles").json()]
 
 
+def job_mid_encode(
+    client: httpx.Client, data_dir: Path, tmp: Path, name: str, size: int, tau: list[int], batches: int
+) -> tuple[str, str, dict, Path]:
+    """A ``size`` x ``size`` fabric (81 x 81 directions) encoded with a registered random ensemble,
+    fixed settings (no trial) and numpy, returned once ``batches`` batches are checkpointed:
+    (upload id, job id, the job's body, its checkpoint folder)."""
+    from sparsebtf.directions import builtin
+    from sparsebtf.formats import write
+    from sparsebtf.synth import SynthSource
+
+    data = write(SynthSource("fabric", size, builtin("ubo2003"), seed=4), tmp / "f.btf").read_bytes()
+    body = {"tau": tau, "backend": "numpy", "ensemble": name, "normalise": "off", "domain": "linear"}
+    register_ensemble(client, name, (10, 10, 81, 81))
+    uid = upload(client, data, chunk=1 << 20)["id"]
+    jid = client.post("/v1/jobs", json={"upload_id": uid, **body}).json()["id"]
+    ck = data_dir / "jobs" / jid / "work" / "batches"
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(ck.glob("batch-*.npz"))) < batches:
+        time.sleep(0.02)
+    return uid, jid, body, ck
+
+
 def start_encoding_job(client: httpx.Client, tmp: Path, name: str = "poll", size: int = 40) -> str:
     """A job that encodes for a while (a ``size`` x ``size`` metal, 81 x 81 directions, batch 1: tens
     of seconds at 40), returned once its encode stage has begun."""

@@ -12,11 +12,19 @@ import numpy as np
 import pytest
 
 from sparsebtf.archive import Archive
-from sparsebtf.directions import builtin, ring_set
+from sparsebtf.directions import ring_set
 from sparsebtf.formats import write
 from sparsebtf.synth import SynthSource
 
-from .service_helpers import Service, poll_burst, register_ensemble, start_encoding_job, upload, wait_job
+from .service_helpers import (
+    Service,
+    job_mid_encode,
+    poll_burst,
+    register_ensemble,
+    start_encoding_job,
+    upload,
+    wait_job,
+)
 
 
 @pytest.fixture(scope="module")
@@ -288,19 +296,10 @@ def test_polls_answered_while_encoding(client, tmp_path):
 
 
 def test_sigkill_and_restart_resumes_byte_identical(tmp_path):
-    data = write(SynthSource("fabric", 50, builtin("ubo2003"), seed=4), tmp_path / "f.btf").read_bytes()
     s = Service(tmp_path / "svc").start()
-    params = {"tau": [300, 30, 30], "eps": 1e-6, "backend": "numpy", "ensemble": "kill", "normalise": "off"}
-    params["domain"] = "linear"  # no trial of auto settings: the kill must land in the encoding
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
-            register_ensemble(c, "kill", (10, 10, 81, 81))
-            uid = upload(c, data, chunk=1 << 20)["id"]
-            jid = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
-            ck = tmp_path / "svc" / "jobs" / jid / "work" / "batches"
-            deadline = time.time() + 120
-            while time.time() < deadline and len(list(ck.glob("batch-*.npz"))) < 5:
-                time.sleep(0.05)
+            uid, jid, params, ck = job_mid_encode(c, tmp_path / "svc", tmp_path, "kill", 50, [300, 30, 30], 5)
             done_before = len(list(ck.glob("batch-*.npz")))
             assert 5 <= done_before < 25, "kill must land mid-encode"
         s.kill()
@@ -361,18 +360,10 @@ def _worker_pids(service_pid: int) -> list[int]:
 def test_dead_worker_is_replaced_and_its_job_resumes(tmp_path):
     """SIGKILL the only worker mid-encode: the supervisor starts another, the job resumes from its
     checkpoint and succeeds, /healthz reports the restart, and a later job runs too."""
-    data = write(SynthSource("fabric", 30, builtin("ubo2003"), seed=4), tmp_path / "f.btf").read_bytes()
     s = Service(tmp_path / "svc").start()
-    params = {"tau": [100, 10, 10], "backend": "numpy", "ensemble": "w", "normalise": "off", "domain": "linear"}
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
-            register_ensemble(c, "w", (10, 10, 81, 81))
-            uid = upload(c, data, chunk=1 << 20)["id"]
-            jid = c.post("/v1/jobs", json={"upload_id": uid, **params}).json()["id"]
-            ck = tmp_path / "svc" / "jobs" / jid / "work" / "batches"
-            deadline = time.time() + 120
-            while time.time() < deadline and len(list(ck.glob("batch-*.npz"))) < 2:
-                time.sleep(0.02)
+            uid, jid, params, _ = job_mid_encode(c, tmp_path / "svc", tmp_path, "w", 30, [100, 10, 10], 2)
             (pid,) = _worker_pids(s.proc.pid)
             os.kill(pid, signal.SIGKILL)
             job = wait_job(c, jid)
