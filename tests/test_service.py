@@ -401,7 +401,12 @@ def test_one_writer_per_upload_and_ready_is_read_only(client, material):
 
     writer = threading.Thread(target=slow_patch)
     writer.start()
-    time.sleep(1.0)  # the slow PATCH has claimed the upload and is waiting inside its body
+    # wait until the slow PATCH holds the upload: a probe starting at byte 5 writes nothing either way
+    probe = {"Content-Range": f"bytes 5-9/{size}"}
+    deadline = time.time() + 30
+    while client.patch(f"/v1/uploads/{uid}", content=b"x" * 5, headers=probe).json()["title"] != "Upload busy":
+        assert time.time() < deadline, "the slow PATCH never reached the service"
+        time.sleep(0.05)
     rng = {"Content-Range": f"bytes 0-{half - 1}/{size}"}
     for r in (
         client.patch(f"/v1/uploads/{uid}", content=material[:half], headers=rng),
@@ -429,7 +434,7 @@ def test_stalled_bodies_and_long_jobs_are_cut_off(tmp_path, material):
     bytes that came (HEAD gives the offset); a job past its wall-clock limit fails and says why."""
     import socket
 
-    s = Service(tmp_path / "svc", SPARSEBTF_BODY_TIMEOUT="1", SPARSEBTF_JOB_SECONDS="2").start()
+    s = Service(tmp_path / "svc", SPARSEBTF_BODY_TIMEOUT="1", SPARSEBTF_JOB_SECONDS="0.2").start()
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
             uid = c.post("/v1/uploads", json={"size": len(material)}).json()["id"]
@@ -442,6 +447,10 @@ def test_stalled_bodies_and_long_jobs_are_cut_off(tmp_path, material):
                 t0 = time.monotonic()
                 answer = sock.recv(65536).decode("latin-1")
                 waited = time.monotonic() - t0
+                head_end = answer.find("\r\n\r\n")
+                length = int(answer.lower().split("content-length:")[1].split("\r\n")[0])
+                while len(answer) < head_end + 4 + length:  # the body may come in a later packet
+                    answer += sock.recv(65536).decode("latin-1")
             assert answer.startswith("HTTP/1.1 408") and "application/problem+json" in answer, answer
             assert "Request body stalled" in answer and 0.5 < waited < 10
             assert c.head(f"/v1/uploads/{uid}").headers["upload-offset"] == "1000"
@@ -449,6 +458,6 @@ def test_stalled_bodies_and_long_jobs_are_cut_off(tmp_path, material):
             assert c.patch(f"/v1/uploads/{uid}", content=material[1000:], headers=rest).json()["state"] == "ready"
             jid = c.post("/v1/jobs", json={"upload_id": uid, "tau": [40, 8, 8], "samples": 64}).json()["id"]
             job = wait_job(c, jid)
-            assert job["state"] == "failed" and "time limit of 2 s" in job["error"], job
+            assert job["state"] == "failed" and "time limit of 0.2 s" in job["error"], job
     finally:
         s.stop()
