@@ -317,7 +317,8 @@ def choose_settings(
 ) -> tuple[Job, dict | None]:
     """The job with ``normalise`` and ``domain`` resolved: an ``auto`` one is chosen by a trial -
     :data:`~sparsebtf.defaults.TRIAL_PATCHES` seeded patches encoded (after one training step
-    on them, or with the job's ensemble) in every candidate setting at the job's storage rate,
+    of :data:`~sparsebtf.defaults.TRIAL_DICTIONARIES` dictionaries on them, or with the job's
+    ensemble) in every candidate setting at the job's storage rate,
     the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it). The
     measurements are returned (and kept in ``ws``, so a resumed run chooses the same). An
     ensemble trained by sparsebtf records its settings; a job using it takes those instead.
@@ -365,6 +366,7 @@ def choose_settings(
                 domain=d,
                 codec="sparsebtf",
                 samples=min(job.samples, trial.n_patches),
+                dictionaries=min(job.dictionaries, defaults.TRIAL_DICTIONARIES),
                 max_outer=1,
                 max_inner=1,
                 time_budget=None,
