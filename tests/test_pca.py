@@ -189,3 +189,15 @@ def test_codec_pca_through_the_cli(tmp_path):
 def test_codec_options_refused(options, words):
     with pytest.raises(ParameterError, match=words):
         Job.from_json({"inputs": ["m.btf"], "output": "m.sbtf", **options})
+
+
+def test_scale_values_never_overflow_float16(tmp_path):
+    """A column's norm can pass float16's range while every stored factor fits in it (many
+    texels): the informative scale value is clipped, and the file reads back exactly."""
+    from sparsebtf.formats.dfmf import write_factors
+
+    m = SynthSource("leather", (100, 100), LIGHT, VIEW, seed=1).meta
+    u = np.full((m.n_view * m.n_light, 1), 0.5)
+    sxv = np.full((m.height * m.width, 1), 1000.0)  # norm 1e5 > 65504
+    src = DFMFSource(write_factors(tmp_path / "f.btf", m, [(u, sxv, 2)] * 3))
+    assert float(src.angular_image(1, 1)[7, 3, 0]) == 500.0

@@ -274,7 +274,8 @@ def _write_channel_head(f, scalar: int, u: np.ndarray, cols: int, scales: np.nda
     dt = SCALAR[scalar]
     rows, k = u.shape
     f.write(struct.pack("<BIII", scalar, k, rows, cols))
-    f.write((np.ones(k) if scales is None else np.asarray(scales)).astype(dt).tobytes())
+    scales = np.ones(k) if scales is None else np.minimum(np.asarray(scales), np.finfo(dt).max)  # informative only
+    f.write(scales.astype(dt).tobytes())
     f.write(np.ascontiguousarray(u, dtype=dt).tobytes())
 
 
