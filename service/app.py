@@ -32,9 +32,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         workers.start()
-        watcher = asyncio.create_task(workers.supervise())
+        tasks = [
+            asyncio.create_task(workers.supervise()),
+            asyncio.create_task(uploads.expire_forever(settings, db, layout)),
+        ]
         yield
-        watcher.cancel()
+        for t in tasks:
+            t.cancel()
         workers.stop()
 
     app = FastAPI(
@@ -45,6 +49,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings, app.state.db, app.state.layout, app.state.workers = settings, db, layout, workers
     problems.install(app)
+    app.state.responses = {}
+    app.add_middleware(system.CountResponses, counts=app.state.responses)
     guarded = [Depends(auth)]
     for r in (uploads.router, jobs.router, ensembles.router, system.router):
         app.include_router(r, dependencies=guarded)

@@ -23,7 +23,11 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     workers: int = Field(1, ge=1, le=256, description="encoding worker processes")
-    token: str | None = Field(None, description="bearer token required on every route but /healthz")
+    token: str | None = Field(
+        None,
+        description="bearer token required on every route but /healthz; several, comma-separated, are "
+        "tenants: each sees only its own uploads and jobs and has its own quota",
+    )
     max_upload_bytes: int = Field(64 * 2**30, ge=1)
     max_json_bytes: int = Field(1 << 20, ge=1024, description="largest JSON request body")
     max_members: int = Field(100_000, ge=1, description="members of a zip/tar image set")
@@ -35,8 +39,25 @@ class Settings(BaseSettings):
     job_seconds: float = Field(
         24 * 3600.0, gt=0, description="wall-clock limit of one job; past it the job fails at its next batch"
     )
+    quota_bytes: int | None = Field(
+        None, ge=1, description="upload bytes one token may hold at once (declared or received); none: no quota"
+    )
+    upload_ttl: float = Field(
+        7 * 86400.0,
+        gt=0,
+        description="seconds after its last use (creation, a chunk, a job) that an upload no active job "
+        "uses is deleted",
+    )
+    max_train_samples: int = Field(1024, ge=1, description="training patches a job may sample (samples)")
+    max_train_steps: int = Field(64, ge=1, description="annealing steps a job may run (max_outer x max_inner)")
+    max_train_uploads: int = Field(16, ge=1, le=64, description="uploads one training job may read")
     batch: int = Field(defaults.BATCH, ge=1, le=4096, description="patches per encode batch (and checkpoint)")
     backend: str | None = Field(None, description="jobs' backend when the job names none (numpy, opencl, auto)")
+
+    @property
+    def tokens(self) -> tuple[str, ...]:
+        """The accepted bearer tokens (``token`` split at commas)."""
+        return tuple(t.strip() for t in (self.token or "").split(",") if t.strip())
 
     @field_validator("data_dir")
     @classmethod

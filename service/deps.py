@@ -1,8 +1,10 @@
-"""Dependencies of the routes: the app's settings, job store and data layout, the token check
-(which runs before any body is read) and the capped JSON body."""
+"""Dependencies of the routes: the app's settings, the token check (which runs before any body
+is read and names the tenant), the job store as that tenant sees it, the data layout and the
+capped JSON body."""
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import json
 from typing import Annotated, Any
@@ -12,32 +14,43 @@ from fastapi import Depends, Request
 from .config import Settings
 from .paths import Layout
 from .problems import Problem
-from .store import JobStore
+from .store import TenantStore
 
 
 def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> JobStore:
-    return request.app.state.db
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def owner_of(token: str) -> str:
+    """The tenant a token names, as stored in the rows: a hash, never the token itself."""
+    return hashlib.sha256(token.encode()).hexdigest()[:16]
+
+
+async def auth(request: Request, settings: SettingsDep) -> str:
+    """Bearer-token check (constant-time, every token compared) when tokens are set; the tenant's
+    id ('' without tokens). Routers list it first, so it runs before any body is read."""
+    if not settings.tokens:
+        return ""
+    got = request.headers.get("authorization", "").encode()
+    matches = [hmac.compare_digest(got, f"Bearer {t}".encode()) for t in settings.tokens]
+    if not any(matches):
+        raise Problem(401, "Unauthorized", "a valid bearer token is required")
+    return owner_of(settings.tokens[matches.index(True)])
+
+
+def get_db(request: Request, owner: Annotated[str, Depends(auth)]) -> TenantStore:
+    return TenantStore(request.app.state.db, owner)
 
 
 def get_layout(request: Request) -> Layout:
     return request.app.state.layout
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
-DB = Annotated[JobStore, Depends(get_db)]
+DB = Annotated[TenantStore, Depends(get_db)]
 Paths = Annotated[Layout, Depends(get_layout)]
-
-
-async def auth(request: Request, settings: SettingsDep) -> None:
-    """Bearer-token check (constant-time) when a token is set; routers list it first."""
-    if settings.token:
-        got = request.headers.get("authorization", "")
-        if not hmac.compare_digest(got.encode(), f"Bearer {settings.token}".encode()):
-            raise Problem(401, "Unauthorized", "a valid bearer token is required")
 
 
 async def json_body(request: Request, settings: SettingsDep) -> Any:

@@ -65,6 +65,11 @@ class JobOut(BaseModel):
     timings: dict
     params: dict
     error: str | None = None
+    created: float = Field(description="epoch seconds")
+    started: float | None = Field(None, description="epoch seconds a worker first took it")
+    finished: float | None = Field(
+        None, description="epoch seconds it ended; a cancelled running job gets it when its worker has stopped"
+    )
 
 
 class EnsembleImport(BaseModel):
@@ -107,6 +112,9 @@ def job_out(j: dict) -> JobOut:
         timings=t,
         params=json.loads(j["params"]),
         error=j["error"],
+        created=j["created"],
+        started=j["started"],
+        finished=j["finished"],
     )
 
 

@@ -12,7 +12,7 @@ from .config import Settings
 from .paths import Layout
 from .problems import Problem
 from .schemas import UploadOut, upload_out
-from .store import JobStore
+from .store import TenantStore
 
 
 def validate_btf(settings: Settings, path: Path) -> tuple[str, dict]:
@@ -47,7 +47,7 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def finalize(settings: Settings, layout: Layout, db: JobStore, u: dict) -> UploadOut:
+def finalize(settings: Settings, layout: Layout, db: TenantStore, u: dict) -> UploadOut:
     """Check size and checksum, detect and validate the format: 'ready', or 'invalid' and a 4xx
     problem whose detail names the upload by its filename, never by a server path."""
     uid = u["id"]

@@ -83,6 +83,8 @@ def run_job(settings: Settings, layout: Layout, db: JobStore, job: dict) -> None
         return j is None or j["state"] == "cancelled"
 
     res = run(spec, progress, layout.job_work(jid), cancelled)
+    if cancelled():  # cancelled after its last check: it must not end as succeeded
+        raise InterruptedError("job cancelled")
     timings = {k: earlier.get(k, 0.0) + v for k, v in res.timings.items()}
     if spec.kind == "train":
         p = json.loads(job["params"])

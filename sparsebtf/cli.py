@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import re
+import shutil
 import sys
 import tempfile
 from collections.abc import Iterator
@@ -115,8 +116,14 @@ class StageBars:
             self.bar.close()
 
 
-def run_job(job, show: bool):
-    """Run a pipeline job with progress bars on a terminal.
+#: The file that marks a folder as a ``--checkpoint`` of this tool (so no other folder is ever removed).
+CHECKPOINT_MARK = "sparsebtf-checkpoint"
+
+
+def run_job(job, show: bool, checkpoint: str | None = None):
+    """Run a pipeline job with progress bars on a terminal. With ``checkpoint`` (a folder, empty
+    or an earlier run's) the run resumes from what a killed run left there; it is removed once
+    the run succeeds.
 
     >>> from sparsebtf.spec import Job
     >>> job = Job.from_json({"kind": "train", "inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "e.sbens"),
@@ -126,11 +133,22 @@ def run_job(job, show: bool):
     """
     from .pipeline import run
 
+    if checkpoint is not None:
+        ck = Path(checkpoint)
+        if ck.exists() and any(ck.iterdir()) and not (ck / CHECKPOINT_MARK).exists():
+            raise ParameterError(
+                f"checkpoint = {checkpoint}: a folder that is not empty and not a sparsebtf checkpoint"
+            )
+        ck.mkdir(parents=True, exist_ok=True)
+        (ck / CHECKPOINT_MARK).write_text("rerun the same command to resume; removed when it succeeds\n")
     bars = StageBars(show)
     try:
-        return run(job, progress=bars)
+        res = run(job, progress=bars, checkpoint=checkpoint)
     finally:
         bars.close()
+    if checkpoint is not None:
+        shutil.rmtree(checkpoint, ignore_errors=True)
+    return res
 
 
 def emit(obj: dict, as_json: bool, text: str | None = None) -> None:
@@ -175,7 +193,7 @@ def cmd_train(a: argparse.Namespace) -> None:
     from .spec import from_arguments
 
     job = from_arguments(a, "train", inputs=a.inputs, output=a.output)
-    res = run_job(job, not a.json)
+    res = run_job(job, not a.json, a.checkpoint)
     info = {c: {k: v for k, v in d.items() if k != "trace"} for c, d in (res.training or {}).items()}
     emit(
         {"out": str(res.output), "channels": info, "timings": res.timings},
@@ -190,7 +208,7 @@ def cmd_compress(a: argparse.Namespace) -> None:
     from .spec import from_arguments
 
     job = from_arguments(a, "compress", inputs=[a.input], output=a.output, report=a.report, workdir=a.workdir)
-    res = run_job(job, not a.json)
+    res = run_job(job, not a.json, a.checkpoint)
     suffix = output_suffix(res.output)
     if res.output.suffix in (".sbtf", ".btf") and res.output.suffix != suffix:  # codec auto picked the other
         res.output = res.output.rename(res.output.with_suffix(suffix))
@@ -479,6 +497,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
     s.add_argument("inputs", nargs="+")
     s.add_argument("-o", "--output", required=True)
+    s.add_argument(
+        "--checkpoint",
+        default=None,
+        help="a folder that keeps the run's state (working store, training, batches): a killed run "
+        "resumes when the same command is run again; removed when it succeeds",
+    )
     spec.add_arguments(s, "train")
 
     s = add(
@@ -490,6 +514,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--report", default=None, help="also write the error report (JSON, and a PNG beside it) here")
     s.add_argument("--workdir", default=None, help="where the temporary working store goes")
+    s.add_argument(
+        "--checkpoint",
+        default=None,
+        help="a folder that keeps the run's state (working store, training, batches): a killed run "
+        "resumes when the same command is run again; removed when it succeeds",
+    )
     spec.add_arguments(s, "compress")
 
     s = add("decompress", cmd_decompress, "decode a whole BTF or one angular image")

@@ -17,6 +17,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 
 from .archive import CHANNELS
@@ -69,20 +71,22 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int =
     sq_pu = np.zeros((L, V))
     peak_img = np.zeros((L, V))
     sq_log = 0.0
-    for first, ref in reference.iter_batches(batch):
-        dec = decoded_patches(decoder, reference.patch, reference.cols, first, len(ref))
-        w = valid[first : first + len(ref)][:, None, :, :, None, None]
-        d = (dec.astype(np.float64) - ref) * w
-        sq_rgb += (d * d).sum(axis=(0, 1, 2, 3))
-        dy = to_yuv(dec) - to_yuv(ref)
-        sq_yuv += np.einsum("cnijlv,nij->c", dy.astype(np.float64) ** 2, valid[first : first + len(ref)])
-        peak_img = np.maximum(peak_img, (ref * w).max(axis=(0, 1, 2, 3)))
-        lum_r = np.tensordot(RGB_TO_YUV[0], ref, axes=([0], [1])) * (PU2_WHITE / white)
-        lum_d = np.tensordot(RGB_TO_YUV[0], dec, axes=([0], [1])) * (PU2_WHITE / white)
-        dp = (pu2_encode(lum_d) - pu2_encode(lum_r)) * valid[first : first + len(ref)][:, :, :, None, None]
-        sq_pu += (dp * dp).sum(axis=(0, 1, 2))
-        lg = (np.log(np.maximum(dec, 0) + 1e-5) - np.log(ref + 1e-5)) * w
-        sq_log += float((lg * lg).sum())
+    lum_w = (RGB_TO_YUV[0] * (PU2_WHITE / white)).astype(np.float32)
+    for ls, ref, dec, mask in _slices(decoder, reference, valid, batch):
+        lc = ref.shape[-2]
+        d = _difference(ref, dec, mask)
+        sq_rgb[ls] += _sum_sq(d, lc, V)
+        dy = to_yuv(d)  # linear: the YUV difference is the transformed RGB difference
+        sq_yuv += [float(np.einsum("i,i->", c.reshape(-1), c.reshape(-1), dtype=np.float64)) for c in dy]
+        peak_img[ls] = np.maximum(peak_img[ls], (ref if mask is None else ref * mask).max(axis=(0, 1, 2, 3)))
+        dp = pu2_encode(np.einsum("c,nc...->n...", lum_w, dec)) - pu2_encode(np.einsum("c,nc...->n...", lum_w, ref))
+        if mask is not None:
+            dp *= mask[:, 0]
+        sq_pu[ls] += (dp * dp).reshape(-1, lc, V).sum(axis=0)
+        lg = np.log(np.maximum(dec, 0) + np.float32(1e-5)) - np.log(ref + np.float32(1e-5))
+        if mask is not None:
+            lg *= mask
+        sq_log += float(_sum_sq(lg, lc, V).sum())
     mse_img = sq_rgb / (n_tex * 3)
     mse = float(sq_rgb.sum() / (n_tex * 3 * L * V))
     pu_mse_img = sq_pu / n_tex
@@ -117,6 +121,38 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int =
     return out
 
 
+def _slices(
+    decoder: Decoder | FactorDecoder, reference: BTFStore, valid: np.ndarray, batch: int
+) -> Iterator[tuple[slice, np.ndarray, np.ndarray, np.ndarray | None]]:
+    """(lights, reference, decoded, mask of the real texels or None) in slices of about 8 MB.
+
+    Temporaries of 32 MB and more are fresh pages on every allocation (glibc maps them), which
+    made the error passes several times slower; the slices keep every temporary small."""
+    P, V = reference.patch, reference.meta.n_view
+    for first, ref in reference.iter_batches(batch):
+        dec = decoded_patches(decoder, P, reference.cols, first, len(ref))
+        v = valid[first : first + len(ref)]
+        mask = None if v.all() else v.astype(np.float32)[:, None, :, :, None, None]
+        step = max(1, (8 << 20) // (len(ref) * 3 * P * P * V * 4))
+        for l0 in range(0, reference.meta.n_light, step):
+            ls = slice(l0, l0 + step)
+            yield ls, ref[..., ls, :], dec[..., ls, :], mask
+
+
+def _difference(ref: np.ndarray, dec: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """decoded - reference over the real texels, in float32 (sums of it are taken in float64)."""
+    d = dec - ref
+    if mask is not None:
+        d *= mask
+    return d
+
+
+def _sum_sq(d: np.ndarray, L: int, V: int) -> np.ndarray:
+    """Per angular image, the float64 sum of squares of float32 ``d`` (..., L, V)."""
+    d = d.reshape(-1, L * V)
+    return np.einsum("ij,ij->j", d, d, dtype=np.float64).reshape(L, V)
+
+
 def _check_like(decoder: Decoder | FactorDecoder, reference: BTFStore) -> None:
     a, b = decoder.meta, reference.meta
     if (a.height, a.width, a.n_light, a.n_view) != (b.height, b.width, b.n_light, b.n_view):
@@ -137,11 +173,11 @@ def linear_mse(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int
     """
     _check_like(decoder, reference)
     valid = _valid_mask(reference)
-    total = 0.0
-    for first, ref in reference.iter_batches(batch):
-        d = decoded_patches(decoder, reference.patch, reference.cols, first, len(ref)).astype(np.float64) - ref
-        total += float(np.einsum("ncijlv,nij->", d * d, valid[first : first + len(ref)]))
-    return total / (float(valid.sum()) * 3 * reference.meta.n_light * reference.meta.n_view)
+    L, V = reference.meta.n_light, reference.meta.n_view
+    sq = np.zeros((L, V))  # per angular image, then summed: the very sums evaluate() takes
+    for ls, ref, dec, mask in _slices(decoder, reference, valid, batch):
+        sq[ls] += _sum_sq(_difference(ref, dec, mask), ref.shape[-2], V)
+    return float(sq.sum() / (float(valid.sum()) * 3 * L * V))
 
 
 def seam_visibility(img: np.ndarray, patch: int) -> float:

@@ -78,7 +78,6 @@ class _Tracker:
         self.stage, self.t0 = "", 0.0
 
     def begin(self, stage: str) -> None:
-        self.check()
         self.stage, self.t0 = stage, time.perf_counter()
         self(0, 1)
 
@@ -91,6 +90,8 @@ class _Tracker:
             raise InterruptedError(f"job cancelled{f' during {self.stage}' if self.stage else ''}")
 
     def __call__(self, done: float, total: float) -> None:
+        """Report progress; every report is also a cancel check."""
+        self.check()
         if self.progress is None:
             return
         frac = done / total if total else 1.0
@@ -170,9 +171,17 @@ def train_ensembles(
     progress: Callable[[int, int], None] | None = None,
     norms: list[np.ndarray] | None = None,
     domains: list[Domain] | None = None,
+    check: Callable[[], None] | None = None,
+    workdir: Path | None = None,
 ) -> tuple[dict[str, Ensemble], dict]:
     """Algorithm 1 per channel on a seeded sample of the stores' patches, in the job's domain and
     normalised as they will be encoded; returns the ensembles and a summary per channel.
+
+    With ``workdir`` the sampled points go to one training set per channel there, read back a
+    batch at a time by every update (memory set by the batch, not the sample), and each
+    channel's training checkpoints after every update: a killed run resumes where it stopped.
+    ``check`` runs after every training batch (a cancel raises from it). ``job.time_budget``
+    covers sampling and all three channels: each channel gets an even share of what is left.
 
     >>> job = Job.from_json({"kind": "train", "inputs": ["-"], "dictionaries": 2, "samples": 2, "max_outer": 1,
     ...                      "train_sparsity": [8]})
@@ -181,32 +190,51 @@ def train_ensembles(
     >>> ens["Y"].k, info["Y"]["iterations"]
     (2, 2)
     """
-    from .train import sample_points, train
+    from .train import point_reader, sample_indices, train
+    from .trainset import PointArray, PointFile, write_points
 
+    t0 = time.perf_counter()
     domains = domains or [domain_for(job.domain, st) for st in stores]
     normalise = job.normalise == "on"
     if normalise and norms is None:
         norms = [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)]
-    pts = sample_points(stores, job.samples, job.seed, norms if normalise else None, domains)
-    ens, info = {}, {}
-    for ci, (c, x) in enumerate(pts.items()):
-        cfg = job.train_config(c, int(np.prod(x.shape[1:])))
+    picks = sample_indices(stores, job.samples, job.seed, job.samples_per_material)
+    point = point_reader(stores, picks, norms if normalise else None, domains)
+    dims = (stores[0].patch, stores[0].patch, stores[0].meta.n_light, stores[0].meta.n_view)
+    if workdir is not None:
+        files = write_points([workdir / f"points-{c}.npy" for c in "YUV"], len(picks), dims, point)
+        sets = [PointFile(f) for f in files]
+    else:
+        x = np.stack([point(i) for i in range(len(picks))], axis=1)
+        sets = [PointArray(xc) for xc in x]
+    ens, info, spent = {}, {}, time.perf_counter() - t0
+    for ci, (c, pts) in enumerate(zip("YUV", sets)):
+        cfg = job.train_config(c, int(np.prod(dims)))
+        if job.time_budget is not None:
+            cfg.time_budget = max(0.0, job.time_budget - spent) / (3 - ci)
         steps = cfg.max_outer
 
         def step(rec: dict, ci: int = ci, steps: int = steps) -> None:
             if progress is not None:
                 progress(ci * steps + min(rec["outer"] + 1, steps), 3 * steps)
 
-        res = train(x, cfg, backend, progress=step)
+        ckpt = workdir / f"train-{c}.npz" if workdir is not None else None
+        res = train(pts, cfg, backend, progress=step, check=check, checkpoint=ckpt)
+        spent += res.seconds
         ens[c] = res.ensemble
         info[c] = {
             "stopped": res.stopped,
             "iterations": len(res.trace),
+            "points": pts.n,
+            "seconds": res.seconds,
             "sparsity": cfg.sparsity,
             "objective": res.trace[-1]["objective"] if res.trace else None,
             "cluster_sizes": np.bincount(res.memberships.argmax(1), minlength=cfg.k).tolist(),
             "trace": res.trace,
         }
+    for st in sets:
+        if isinstance(st, PointFile):
+            st.close()
     return ens, info
 
 
@@ -261,6 +289,7 @@ def run(
                 lambda a, b, i=i: tracker(i * b + a, len(job.inputs) * b),
             )
             stack.callback(st.close)
+            st.before_batch = tracker.check
             stores.append(st)
         tracker.end()
         if job.kind == "compress" and job.codec == "pca":
@@ -502,11 +531,7 @@ def _ensembles(
     if saved.exists() and summary.exists():
         return load_ensembles(saved), json.loads(summary.read_text())
 
-    def step(a: int, b: int) -> None:
-        tracker.check()
-        tracker(a, b)
-
-    ens, info = train_ensembles(job, stores, backend, step, norms, domains)
+    ens, info = train_ensembles(job, stores, backend, tracker, norms, domains, tracker.check, ws)
     summary.write_text(json.dumps(info, default=float))
     _save_atomic(saved, ens)
     return ens, info

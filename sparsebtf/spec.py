@@ -181,10 +181,18 @@ class Job:
         lengths=(1, 3),
     )
     samples: int = _opt(defaults.SAMPLES, "int", "training patches drawn (over all inputs)", lo=1, hi=100_000)
+    samples_per_material: int | None = _opt(
+        None,
+        "int",
+        "training patches drawn from each input instead (all of a smaller one); --samples is then ignored",
+        lo=1,
+        hi=100_000,
+    )
     time_budget: float | None = _opt(
         None,
         "float",
-        "seconds of training per channel, stopping at an iteration boundary (default: no limit)",
+        "seconds of training in all (sampling and the three channels; an update running past it is "
+        "dropped and the last finished one kept; the auto-settings trial is not counted; default: no limit)",
         lo=1e-3,
         hi=7 * 86400.0,
     )
@@ -207,6 +215,10 @@ class Job:
         http=False,
     )
     float16: bool = _opt(False, "bool", "store the dictionaries as float16", kinds=TRAIN, http=False)
+
+    def training_samples(self, inputs: int) -> int:
+        """The most training patches this job draws from ``inputs`` inputs."""
+        return self.samples if self.samples_per_material is None else self.samples_per_material * inputs
 
     # -- parsing ----------------------------------------------------------------------------
     @classmethod

@@ -49,6 +49,9 @@ class BTFStore:
         if tuple(shape) != self.shape or np.dtype(dtype) != np.float32:
             raise CorruptFileError(f"{data}: shape {shape} does not match meta.json {self.shape}")
         self._file = open(data, "rb")
+        #: Run before each batch any pass over the store reads (the pipeline's cancel check), so
+        #: every stage that streams the BTF - statistics, PCA, the report - stops within a batch.
+        self.before_batch: Callable[[], None] | None = None
 
     # -- layout ---------------------------------------------------------------------------------
     @property
@@ -112,6 +115,8 @@ class BTFStore:
 
     def iter_batches(self, batch: int) -> Iterator[tuple[int, np.ndarray]]:
         for first in range(0, self.n_patches, batch):
+            if self.before_batch is not None:
+                self.before_batch()
             yield first, self.read_patches(first, min(batch, self.n_patches - first))
 
     def read_texels(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:

@@ -21,9 +21,12 @@ short time budget ends at lower error (BENCHMARKS.md, training start).
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -31,6 +34,7 @@ from . import defaults
 from .backends import Backend, dispatch
 from .ensemble import Ensemble, random_orthonormal
 from .errors import ParameterError
+from .trainset import Points, as_points
 
 STARTS = defaults.STARTS  # TrainConfig.init: the seed's random start, or HOSVD of the data
 
@@ -47,10 +51,10 @@ class TrainConfig:
     max_inner: int = defaults.MAX_INNER
     max_outer: int = defaults.MAX_OUTER
     binary_tol: float = 1e-3  # ||M - round(M)||_F^2 / N_l ending the outer loop
-    time_budget: float | None = None  # seconds; training stops at the next iteration boundary
+    time_budget: float | None = None  # seconds; an update running past it is dropped, the last finished kept
     seed: int = defaults.SEED
     init: str = defaults.START  # "random" (the seed) or "hosvd" (see the module docstring)
-    snapshot_at: tuple[int, ...] = ()  # iteration counts at which to keep a copy of the ensemble
+    batch: int | None = None  # points projected at once; None: as many as TRAIN_MEMORY allows
 
 
 @dataclass
@@ -59,7 +63,11 @@ class TrainResult:
     memberships: np.ndarray
     trace: list[dict] = field(default_factory=list)
     stopped: str = ""
-    snapshots: dict[int, tuple[Ensemble, float]] = field(default_factory=dict)  # iteration -> (ensemble, seconds)
+    seconds: float = 0.0  # of training, over every run that resumed it
+
+
+#: Bytes of projections (points x K x elements x 4) one training batch may hold.
+TRAIN_MEMORY = 256 * 2**20
 
 
 def polar(z: np.ndarray) -> np.ndarray:
@@ -86,30 +94,34 @@ def memberships(err: np.ndarray, beta: float) -> np.ndarray:
     return e / e.sum(axis=1, keepdims=True)
 
 
-def hosvd_start(points: np.ndarray, k: int, rng: np.random.Generator) -> Ensemble:
+def hosvd_start(points: np.ndarray | Points, k: int, rng: np.random.Generator, batch: int = 16) -> Ensemble:
     """K dictionaries, each the HOSVD of one part of a seeded random split of ``points``.
 
     Columns are in decreasing order of the energy they capture, signs fixed so each column's
     largest-magnitude entry is positive (deterministic across LAPACK builds). A dictionary left
-    without points (fewer points than K) starts random orthonormal.
+    without points (fewer points than K) starts random orthonormal. The Gram matrices are summed
+    over ``batch`` points at a time: one pass, memory bounded by the batch.
 
     >>> pts = np.random.default_rng(0).standard_normal((4, 3, 3, 4, 4)).astype(np.float32)
     >>> hosvd_start(pts, 2, np.random.default_rng(0)).orthonormality_error() < 1e-6
     True
     """
-    dims = points.shape[1:]
-    parts = np.array_split(rng.permutation(len(points)), k)
+    points = as_points(points)
+    dims = points.dims
+    part = np.empty(points.n, np.intp)
+    for kk, idx in enumerate(np.array_split(rng.permutation(points.n), k)):
+        part[idx] = kk
     fallback = random_orthonormal(rng, k, dims)
+    grams = [[np.zeros((n, n)) for n in dims] for _ in range(k)]
+    for first in range(0, points.n, batch):
+        for i, x in enumerate(points.read(first, batch).astype(np.float64)):
+            for j, n in enumerate(dims):
+                xm = np.moveaxis(x, j, 0).reshape(n, -1)
+                grams[part[first + i]][j] += xm @ xm.T
     mats = [f.astype(np.float64) for f in fallback.factors]
-    for kk, idx in enumerate(parts):
-        if idx.size == 0:
-            continue
+    for kk in range(min(k, points.n)):
         for j, n in enumerate(dims):
-            gram = np.zeros((n, n))
-            for i in idx:
-                xm = np.moveaxis(points[i].astype(np.float64), j, 0).reshape(n, -1)
-                gram += xm @ xm.T
-            _, vec = np.linalg.eigh(gram)
+            _, vec = np.linalg.eigh(grams[kk][j])
             vec = vec[:, ::-1]
             lead = vec[np.abs(vec).argmax(axis=0), np.arange(n)]
             mats[j][kk] = vec * np.where(lead < 0, -1.0, 1.0)
@@ -124,13 +136,52 @@ def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
     return moved[other]
 
 
+class _OutOfTime(Exception):
+    """The time budget ran out inside an update: it is dropped, the last finished one kept."""
+
+
+@dataclass
+class _State:
+    """Where training stands after a finished update: what a checkpoint holds."""
+
+    ens: Ensemble
+    m: np.ndarray
+    beta: float
+    outer: int = 0  # the annealing step the next update belongs to
+    inner: int = 0  # its index in that step's inner loop
+    trace: list[dict] = field(default_factory=list)
+    stopped: str = ""
+    elapsed: float = 0.0  # seconds of training before this run (a resumed run adds its own)
+
+    def save(self, path: Path) -> None:
+        meta = {k: getattr(self, k) for k in ("beta", "outer", "inner", "trace", "stopped", "elapsed")}
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, m=self.m, meta=np.array(json.dumps(meta)), **{f"u{j}": f for j, f in enumerate(self.ens.factors)})
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> _State:
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            return cls(Ensemble(tuple(z[f"u{j}"] for j in range(4))), z["m"], **meta)  # type: ignore[arg-type]
+
+
 def train(
-    points: np.ndarray,
+    points: np.ndarray | Points,
     config: TrainConfig,
     backend: Backend | None = None,
     progress: Callable[[dict], None] | None = None,
+    check: Callable[[], None] | None = None,
+    checkpoint: str | Path | None = None,
 ) -> TrainResult:
-    """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4), one colour channel.
+    """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4 in memory, or a
+    :class:`~sparsebtf.trainset.PointFile`), one colour channel.
+
+    Each update streams the points in batches: project, keep the tau largest, and add each
+    point's share to the per-dictionary sums G_j; memberships are per point, so the result is
+    the full-batch algorithm's whatever the batch. ``check`` runs after every batch (a cancel
+    raises from it). With ``checkpoint`` (a ``.npz`` path) the state is saved after every
+    finished update and a killed run resumes from it with the same result.
 
     >>> pts = np.random.default_rng(0).standard_normal((6, 3, 3, 4, 4)).astype(np.float32)
     >>> res = train(pts, TrainConfig(k=2, sparsity=20, max_outer=2, max_inner=1))
@@ -138,102 +189,172 @@ def train(
     (2, 2, True)
     """
     backend = dispatch(backend)
-    x = np.ascontiguousarray(points, dtype=np.float32)
-    n_points, dims = x.shape[0], x.shape[1:]
-    n_elem = int(np.prod(dims))
+    points = as_points(points)
+    dims, n_elem = points.dims, int(np.prod(points.dims))
     tau = min(config.sparsity, n_elem)
-    rng = np.random.default_rng(config.seed)
+    batch = config.batch or max(1, TRAIN_MEMORY // (config.k * n_elem * 4))
     if config.init not in STARTS:
         raise ParameterError(f"unknown training start {config.init!r}; choose {' or '.join(STARTS)}")
-    ens = hosvd_start(x, config.k, rng) if config.init == "hosvd" else random_orthonormal(rng, config.k, dims)
-    m = np.full((n_points, config.k), 1.0 / config.k)
-    beta = config.beta0
-    trace: list[dict] = []
-    snapshots: dict[int, tuple[Ensemble, float]] = {}
+    path = Path(checkpoint) if checkpoint is not None else None
     t0 = time.perf_counter()
-    stopped = "max_outer"
-    it = 0
-    for outer in range(config.max_outer):
-        beta *= 2.0
-        for inner in range(config.max_inner):
-            s = backend.project(x, ens)  # (N, K, ...)
-            sel = backend.select(s, tau, 0.0)  # the tau largest per (point, dictionary), on the device too
-            err = sel.tails / n_elem
-            m = memberships(err, beta)
-            new = [f.astype(np.float64).copy() for f in ens.factors]
-            for k in range(config.k):
-                w = m[:, k]
-                if w.sum() <= 1e-12:
-                    continue  # empty cluster: keep its factors
-                for j in range(4):
-                    # Z_j = sum_i w_i X_[j] (kron of the other U) S~_[j]^T = U_j G_j with
-                    # G_j = sum_i w_i S_[j] S~_[j]^T, and S~ is sparse: each kept coefficient adds
-                    # its value times the mode-j fibre of S through it. polar(U_j G_j) = U_j polar(G_j).
-                    g = np.zeros((dims[j], dims[j]))
-                    for i in np.flatnonzero(w > 1e-12):
-                        loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
-                        fib = _fibers(s[i, k], loc, j).astype(np.float64)  # (tau, n_j)
-                        col = np.unravel_index(loc, dims)[j]
-                        np.add.at(g.T, col, w[i] * val[:, None].astype(np.float64) * fib)
-                    if np.linalg.norm(g) > 0:
-                        new[j][k] = ens.factors[j][k].astype(np.float64) @ polar(g)
-            change = max(float(np.abs(a - b).max()) for a, b in zip(new, ens.factors))
-            ens = Ensemble(tuple(new))  # type: ignore[arg-type]
-            it += 1
-            objective = float((m * err).sum(axis=1).mean())
-            rec = {
-                "iteration": it,
-                "outer": outer,
-                "inner": inner,
-                "beta": beta,
-                "objective": objective,
-                "change": change,
-                "elapsed": time.perf_counter() - t0,
-            }
-            trace.append(rec)
-            if it in config.snapshot_at:
-                snapshots[it] = (ens, rec["elapsed"])
-            if progress:
-                progress(rec)
-            if config.time_budget is not None and rec["elapsed"] >= config.time_budget:
-                return TrainResult(ens, m, trace, "time_budget", snapshots)
-            if change < config.inner_tol:
-                break
-        binary = float(((m - np.round(m)) ** 2).sum() / n_points)
-        trace[-1]["binary_gap"] = binary
-        if binary < config.binary_tol:
-            stopped = "binary"
+    if path is not None and path.exists():
+        state = _State.load(path)
+    else:
+        rng = np.random.default_rng(config.seed)
+        ens = hosvd_start(points, config.k, rng) if config.init == "hosvd" else random_orthonormal(rng, config.k, dims)
+        state = _State(ens, np.full((points.n, config.k), 1.0 / config.k), config.beta0 * 2.0)
+        state.elapsed = time.perf_counter() - t0
+        if path is not None:
+            state.save(path)
+    base, t0 = state.elapsed, time.perf_counter()
+
+    def elapsed() -> float:
+        return base + time.perf_counter() - t0
+
+    while not state.stopped:
+        try:
+            new, m, err = _update(points, state, tau, batch, backend, check, config, elapsed)
+        except _OutOfTime:
+            state.stopped = "time_budget"
             break
-    return TrainResult(ens, m, trace, stopped, snapshots)
+        change = max(float(np.abs(a - b).max()) for a, b in zip(new, state.ens.factors))
+        rec = {
+            "iteration": len(state.trace) + 1,
+            "outer": state.outer,
+            "inner": state.inner,
+            "beta": state.beta,
+            "objective": float((m * err).sum(axis=1).mean()),
+            "change": change,
+            "elapsed": elapsed(),
+        }
+        state.ens, state.m = Ensemble(tuple(new)), m  # type: ignore[arg-type]
+        state.trace.append(rec)
+        if change < config.inner_tol or state.inner + 1 >= config.max_inner:  # the annealing step ends
+            rec["binary_gap"] = float(((m - np.round(m)) ** 2).sum() / points.n)
+            if rec["binary_gap"] < config.binary_tol:
+                state.stopped = "binary"
+            elif state.outer + 1 >= config.max_outer:
+                state.stopped = "max_outer"
+            state.outer, state.inner, state.beta = state.outer + 1, 0, state.beta * 2.0
+        else:
+            state.inner += 1
+        if config.time_budget is not None and rec["elapsed"] >= config.time_budget and not state.stopped:
+            state.stopped = "time_budget"
+        state.elapsed = elapsed()
+        if path is not None:
+            state.save(path)
+        if progress:
+            progress(rec)
+    return TrainResult(state.ens, state.m, state.trace, state.stopped, elapsed())
+
+
+def _update(
+    points: Points,
+    state: _State,
+    tau: int,
+    batch: int,
+    backend,
+    check: Callable[[], None] | None,
+    config: TrainConfig,
+    elapsed: Callable[[], float],
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """One dictionary update over all points, a batch at a time: the new factors, the
+    memberships and the per-element errors (N, K) it used."""
+    ens, dims, n_elem = state.ens, points.dims, int(np.prod(points.dims))
+    err = np.empty((points.n, config.k))
+    # Z_j = sum_i w_i X_[j] (kron of the other U) S~_[j]^T = U_j G_j with G_j = sum_i w_i S_[j] S~_[j]^T,
+    # and S~ is sparse: each kept coefficient adds its value times the mode-j fibre of S through
+    # it. polar(U_j G_j) = U_j polar(G_j). Memberships are per point: G sums over batches exactly.
+    g = [[np.zeros((n, n)) for n in dims] for _ in range(config.k)]
+    for first in range(0, points.n, batch):
+        x = points.read(first, batch)
+        s = backend.project(x, ens)  # (B, K, ...)
+        sel = backend.select(s, tau, 0.0)  # the tau largest per (point, dictionary), on the device too
+        e = sel.tails / n_elem
+        err[first : first + len(x)] = e
+        w_all = memberships(e, state.beta)
+        for k in range(config.k):
+            w = w_all[:, k]
+            for i in np.flatnonzero(w > 1e-12):
+                loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
+                cols = np.unravel_index(loc, dims)
+                for j in range(4):
+                    fib = _fibers(s[i, k], loc, j).astype(np.float64)  # (tau, n_j)
+                    np.add.at(g[k][j].T, cols[j], w[i] * val[:, None].astype(np.float64) * fib)
+        if check is not None:
+            check()
+        if config.time_budget is not None and elapsed() >= config.time_budget:
+            raise _OutOfTime
+    m = memberships(err, state.beta)
+    new = [f.astype(np.float64).copy() for f in ens.factors]
+    for k in range(config.k):
+        if m[:, k].sum() <= 1e-12:
+            continue  # empty cluster: keep its factors
+        for j in range(4):
+            if np.linalg.norm(g[k][j]) > 0:
+                new[j][k] = ens.factors[j][k].astype(np.float64) @ polar(g[k][j])
+    return new, m, err
+
+
+def sample_indices(stores: list, n: int, seed: int = 0, per_store: int | None = None) -> list[tuple[int, int]]:
+    """The (store, patch) pairs a training run draws: ``n`` over all stores, or ``per_store`` from
+    each (all of a smaller one), seeded, in store then patch order.
+
+    >>> with tiny_store() as st:
+    ...     sample_indices([st, st], 3, per_store=1)
+    [(0, 3), (1, 2)]
+    """
+    rng = np.random.default_rng(seed)
+    if per_store is not None:
+        return [
+            (si, int(p))
+            for si, st in enumerate(stores)
+            for p in sorted(rng.choice(st.n_patches, size=min(per_store, st.n_patches), replace=False))
+        ]
+    pool = [(si, p) for si, st in enumerate(stores) for p in range(st.n_patches)]
+    return [pool[i] for i in sorted(rng.choice(len(pool), size=min(n, len(pool)), replace=False).tolist())]
+
+
+def point_reader(
+    stores: list,
+    picks: list[tuple[int, int]],
+    normalisations: list[np.ndarray] | None = None,
+    domains: list | None = None,
+) -> Callable[[int], np.ndarray]:
+    """``point(i)``: the (3, P, P, L, V) Y, U, V data points of the i-th picked patch, in its
+    store's domain and normalised by its own store's angular images when given (dictionaries
+    trained on raw patches fit normalised ones badly).
+
+    >>> with tiny_store() as st:
+    ...     point_reader([st], sample_indices([st], 2))(0).shape
+    (3, 3, 3, 4, 4)
+    """
+    from .compress import channels_of
+
+    if normalisations is not None and len(normalisations) != len(stores):
+        raise ParameterError(f"{len(normalisations)} normalisations for {len(stores)} stores")
+
+    def point(i: int) -> np.ndarray:
+        si, p = picks[i]
+        norm = normalisations[si] if normalisations is not None else None
+        return channels_of(stores[si].read_patches(p, 1), norm, domains[si] if domains is not None else None)[:, 0]
+
+    return point
 
 
 def sample_points(
     stores: list, n: int, seed: int = 0, normalisations: list[np.ndarray] | None = None, domains: list | None = None
 ) -> dict[str, np.ndarray]:
-    """A seeded random subsample of patches from one or many stores, as data points per channel
-    (YUV, in each store's ``domains`` entry when given).
-
-    ``normalisations`` (one :func:`~sparsebtf.compress.normalisation_stats` array per store)
-    normalises each store's patches by its own angular images' mean and std, as they will be
-    encoded: dictionaries trained on raw patches fit normalised ones badly.
+    """A seeded random subsample of patches from one or many stores, in memory, as data points
+    per channel (:func:`sample_indices`, :func:`point_reader`); training runs write them to
+    disk instead (:func:`~sparsebtf.trainset.write_points`).
 
     >>> with tiny_store() as st:
     ...     pts = sample_points([st], 3, seed=0)
     >>> sorted(pts), pts["Y"].shape
     (['U', 'V', 'Y'], (3, 3, 3, 4, 4))
     """
-    from .compress import channels_of
-
-    if normalisations is not None and len(normalisations) != len(stores):
-        raise ParameterError(f"{len(normalisations)} normalisations for {len(stores)} stores")
-    rng = np.random.default_rng(seed)
-    pool = [(si, p) for si, st in enumerate(stores) for p in range(st.n_patches)]
-    pick = sorted(rng.choice(len(pool), size=min(n, len(pool)), replace=False).tolist())
-    out: dict[str, list] = {c: [] for c in "YUV"}
-    for idx in pick:
-        si, p = pool[idx]
-        norm = normalisations[si] if normalisations is not None else None
-        yuv = channels_of(stores[si].read_patches(p, 1), norm, domains[si] if domains is not None else None)
-        for ci, c in enumerate("YUV"):
-            out[c].append(yuv[ci, 0])
-    return {c: np.stack(v) for c, v in out.items()}
+    picks = sample_indices(stores, n, seed)
+    point = point_reader(stores, picks, normalisations, domains)
+    x = np.stack([point(i) for i in range(len(picks))], axis=1)
+    return {c: x[ci] for ci, c in enumerate("YUV")}

@@ -51,8 +51,10 @@ def test_training_time_budget_and_empty_cluster():
     pts = rng.standard_normal((3, 2, 2, 3, 3)).astype(np.float32)
     res = train(pts, TrainConfig(k=5, sparsity=4, max_outer=40, max_inner=10, seed=1))  # more dictionaries than points
     assert res.ensemble.orthonormality_error() < 1e-6 and np.all(np.isfinite(res.memberships))
-    res = train(pts, TrainConfig(k=2, sparsity=4, time_budget=0.0, seed=1))
-    assert res.stopped == "time_budget" and len(res.trace) == 1
+    res = train(pts, TrainConfig(k=2, sparsity=4, time_budget=0.0, seed=1))  # the first update is dropped
+    start = hosvd_start(pts, 2, np.random.default_rng(1))  # the default start
+    assert res.stopped == "time_budget" and res.trace == []
+    assert all(np.array_equal(a, b) for a, b in zip(res.ensemble.factors, start.factors))
 
 
 def test_hosvd_start_finds_the_datas_axes():

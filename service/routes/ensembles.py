@@ -12,7 +12,9 @@ from pydantic import ValidationError
 from sparsebtf.errors import ParameterError
 from sparsebtf.spec import Job
 
-from ..deps import DB, JSONBody, Paths, row
+from .. import limits
+from ..config import Settings
+from ..deps import DB, JSONBody, Paths, SettingsDep, row
 from ..problems import Problem
 from ..schemas import ENSEMBLE_BODY, PROBLEMS, EnsembleImport, EnsembleOut, JobOut, body, job_out
 from .jobs import data_point_values, ready_btf
@@ -44,7 +46,7 @@ def _name(data: dict) -> str:
         202: {"model": JobOut, "description": "training job queued"},
     },
 )
-def create(data: JSONBody, response: Response, db: DB, layout: Paths):
+def create(data: JSONBody, response: Response, db: DB, layout: Paths, settings: SettingsDep):
     """``{"name", "upload_id"}`` registers an uploaded ensemble (201); ``{"name", "train": {...}}``
     queues a training job (202 and its Location)."""
     if not isinstance(data, dict):
@@ -57,7 +59,7 @@ def create(data: JSONBody, response: Response, db: DB, layout: Paths):
         )
     name = _name(data)
     if "train" in data:
-        return _train(name, data["train"], response, db)
+        return _train(name, data["train"], response, db, settings)
     u = row(db.upload, "upload", str(data["upload_id"]))
     if u["state"] != "ready" or u["format"] != "ensemble":
         raise Problem(
@@ -71,13 +73,14 @@ def create(data: JSONBody, response: Response, db: DB, layout: Paths):
     return EnsembleOut(name=name, info=json.loads(u["meta"]))
 
 
-def _train(name: str, train: object, response: Response, db: DB) -> JobOut:
+def _train(name: str, train: object, response: Response, db: DB, settings: Settings) -> JobOut:
     if not isinstance(train, dict):
         raise ParameterError(f"train: expected a JSON object of training options, not {type(train).__name__}")
     ids = train.get("upload_ids")
     if not isinstance(ids, list) or not 1 <= len(ids) <= 64:
         raise ParameterError(f"upload_ids = {ids!r}: expected a list of 1 to 64 upload ids")
     job = Job.from_json({k: v for k, v in train.items() if k != "upload_ids"}, http_kind="train")
+    limits.check_training(job, settings, len(ids))
     uploads = [ready_btf(db, uid) for uid in ids]
     sizes = {data_point_values(u, job.patch) for u in uploads}
     if len(sizes) > 1:

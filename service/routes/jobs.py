@@ -19,16 +19,17 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from sparsebtf.errors import ParameterError
 from sparsebtf.spec import Job
 
-from ..deps import DB, JSONBody, Paths, row
+from .. import limits
+from ..deps import DB, JSONBody, Paths, SettingsDep, row
 from ..paths import Layout
 from ..problems import Problem
 from ..schemas import JOB_BODY, PROBLEMS, SCENE_BODY, JobOut, body, job_out
-from ..store import TERMINAL, JobStore
+from ..store import TERMINAL, TenantStore
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], responses=PROBLEMS)
 
 
-def ready_btf(db: JobStore, uid: object) -> dict:
+def ready_btf(db: TenantStore, uid: object) -> dict:
     """The upload a job reads: it must exist and be a valid, complete BTF."""
     if not isinstance(uid, str):
         raise ParameterError(f"upload_id = {uid!r}: expected an upload id")
@@ -48,7 +49,7 @@ def data_point_values(u: dict, patch: int) -> int:
 
 
 @router.post("", status_code=202, response_model=JobOut, openapi_extra=body(JOB_BODY))
-def create(data: JSONBody, response: Response, db: DB) -> JobOut:
+def create(data: JSONBody, response: Response, db: DB, settings: SettingsDep) -> JobOut:
     """Queue a compress job: the same options, checks and messages as ``sparsebtf compress``."""
     if not isinstance(data, dict):
         raise ParameterError(f"a job is a JSON object, not {type(data).__name__}")
@@ -56,7 +57,9 @@ def create(data: JSONBody, response: Response, db: DB) -> JobOut:
     job = Job.from_json(rest, http_kind="compress")
     u = ready_btf(db, data.get("upload_id"))
     job.check_data(data_point_values(u, job.patch))
-    if job.ensemble is not None:
+    if job.ensemble is None and job.codec != "pca":
+        limits.check_training(job, settings)  # without an ensemble the job trains one
+    elif job.ensemble is not None:
         from sparsebtf.compress import check_ensembles
         from sparsebtf.ensemble import load_ensembles
 
@@ -83,14 +86,15 @@ async def get(jid: str, db: DB) -> JobOut:  # async: polls never wait for the th
 
 @router.delete("/{jid}", status_code=204)
 def delete(jid: str, db: DB, layout: Paths) -> Response:
-    """Cancel a queued or running job; delete a finished one and its files."""
+    """Cancel a queued or running job; delete a finished one and its files. A running job's
+    ``finished`` is set by its worker when it has stopped (at its next batch or training update)."""
     j = row(db.job, "job", jid)
     if j["state"] in TERMINAL:
         _decoder.cache_clear()  # no memory map may keep the deleted archive's disk space
         shutil.rmtree(layout.job_dir(jid), ignore_errors=True)
         db.delete_job(jid)
     else:
-        db.update_job(jid, state="cancelled", finished=time.time())
+        db.update_job(jid, state="cancelled", **({"finished": time.time()} if j["state"] == "queued" else {}))
     return Response(status_code=204)
 
 
@@ -116,7 +120,7 @@ async def events(jid: str, request: Request, db: DB) -> StreamingResponse:
     return StreamingResponse(stream(), media_type="text/event-stream")
 
 
-def result(db: JobStore, layout: Layout, jid: str, name: str) -> Path:
+def result(db: TenantStore, layout: Layout, jid: str, name: str) -> Path:
     j = row(db.job, "job", jid)
     if j["state"] != "succeeded":
         raise Problem(409, "Job not finished", f"job {jid} is {j['state']}; results exist once it has succeeded")

@@ -7,9 +7,30 @@ import json
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
-from ..deps import DB, Paths
+from ..deps import Paths
 from ..problems import Problem
 from ..schemas import PROBLEMS
+
+
+class CountResponses:
+    """ASGI middleware: responses counted by status class (``counts``: '2xx' -> n), so an operator
+    sees how many requests were refused (4xx) and how many failed (5xx, the goal is none)."""
+
+    def __init__(self, app, counts: dict[str, int]):
+        self.app, self.counts = app, counts
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+
+        async def counted(message):
+            if message["type"] == "http.response.start":
+                key = f"{message['status'] // 100}xx"
+                self.counts[key] = self.counts.get(key, 0) + 1
+            await send(message)
+
+        await self.app(scope, receive, counted)
+
 
 public = APIRouter(tags=["system"])  # no token: load balancers probe it
 router = APIRouter(tags=["system"])
@@ -27,8 +48,10 @@ def healthz(request: Request) -> dict:
 
 
 @router.get("/metrics", response_class=PlainTextResponse, responses={401: PROBLEMS[401]})
-def metrics(db: DB, layout: Paths) -> str:
-    """Prometheus text: queue depth, jobs per state, encode rate, backend fallbacks per operation."""
+def metrics(request: Request, layout: Paths) -> str:
+    """Prometheus text, over all tenants: queue depth, jobs per state, encode rate, backend
+    fallbacks per operation, HTTP responses per status class."""
+    db = request.app.state.db
     counts = db.counts()
     lines = [
         "# TYPE sparsebtf_queue_depth gauge",
@@ -54,4 +77,7 @@ def metrics(db: DB, layout: Paths) -> str:
     ]
     for op in ("project", "select", "encode", "reconstruct", "angular"):
         lines.append(f'sparsebtf_backend_fallbacks_total{{operation="{op}"}} {fallbacks.get(op, 0)}')
+    lines.append("# TYPE sparsebtf_http_responses_total counter")
+    for key in ("2xx", "3xx", "4xx", "5xx"):
+        lines.append(f'sparsebtf_http_responses_total{{class="{key}"}} {request.app.state.responses.get(key, 0)}')
     return "\n".join(lines) + "\n"

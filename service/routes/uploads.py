@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import re
 import shutil
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -17,12 +18,13 @@ from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
+from .. import limits
 from ..config import Settings
 from ..deps import DB, JSONBody, Paths, SettingsDep, row
 from ..paths import Layout
 from ..problems import Problem
 from ..schemas import PROBLEMS, UploadIn, UploadOut, body, upload_out
-from ..store import TERMINAL, JobStore
+from ..store import JobStore, TenantStore
 from ..validation import finalize
 
 router = APIRouter(prefix="/v1/uploads", tags=["uploads"], responses=PROBLEMS)
@@ -43,6 +45,9 @@ def create(response: Response, data: JSONBody, settings: SettingsDep, db: DB, la
         raise Problem(
             413, "Upload too large", f"declared size {spec.size} exceeds the limit of {settings.max_upload_bytes} bytes"
         )
+    free = limits.room(settings, db)
+    if free is not None and (spec.size or 0) > free:
+        raise limits.quota_problem(settings, spec.size or 0)
     u = db.new_upload(spec.filename, spec.size, spec.sha256.lower() if spec.sha256 else None)
     layout.upload_dir(u["id"]).mkdir(parents=True)
     layout.upload_data(u["id"]).touch()
@@ -52,10 +57,10 @@ def create(response: Response, data: JSONBody, settings: SettingsDep, db: DB, la
 
 
 async def receive(
-    request: Request, settings: Settings, layout: Layout, db: JobStore, u: dict, start: int, limit: int | None
+    request: Request, settings: Settings, layout: Layout, db: TenantStore, u: dict, start: int, limit: int | None
 ) -> int:
     """Append the request body at ``start``; returns the new offset (what arrived is kept)."""
-    got = start
+    got, free = start, limits.room(settings, db, u)
     with open(layout.upload_data(u["id"]), "r+b") as f:
         f.seek(start)
         f.truncate()
@@ -76,6 +81,8 @@ async def receive(
                     raise Problem(
                         413, "Upload too large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes"
                     )
+                if free is not None and max(got + len(chunk), u["size"] or 0) > free:
+                    raise limits.quota_problem(settings, got + len(chunk))
                 if limit is not None and got + len(chunk) > limit:
                     raise Problem(
                         400, "Chunk larger than its range", f"more bytes than Content-Range announced (ends at {limit})"
@@ -84,7 +91,7 @@ async def receive(
                 got += len(chunk)
         finally:
             f.flush()
-            db.update_upload(u["id"], received=got)
+            db.update_upload(u["id"], received=got, touched=time.time())
     return got
 
 
@@ -105,7 +112,7 @@ def _writer(uid: str) -> Iterator[None]:
         WRITING.discard(uid)
 
 
-def _receiving(db: JobStore, uid: str) -> dict:
+def _receiving(db: TenantStore, uid: str) -> dict:
     u = row(db.upload, "upload", uid)
     if u["state"] != "receiving":
         raise Problem(409, "Upload complete", f"upload {uid} is {u['state']}; create a new upload")
@@ -179,8 +186,29 @@ async def delete(uid: str, db: DB, layout: Paths) -> Response:
     """Delete an upload no request is writing and no job uses (it holds the write claim meanwhile)."""
     with _writer(uid):
         row(db.upload, "upload", uid)
-        if any(j["upload_id"] == uid and j["state"] not in TERMINAL for j in db.jobs()):
+        if uid in db.active_uploads():
             raise Problem(409, "Upload in use", f"upload {uid} has an active job; cancel it first")
         await run_in_threadpool(shutil.rmtree, layout.upload_dir(uid), True)
         db.delete_upload(uid)
         return Response(status_code=204)
+
+
+async def expire(settings: Settings, db: JobStore, layout: Layout) -> int:
+    """One expiry round: uploads unused for ``settings.upload_ttl`` seconds, not being written
+    and read by no active job, are deleted with their files. Returns how many."""
+    gone = 0
+    for uid in db.stale_uploads(time.time() - settings.upload_ttl):
+        if uid in WRITING:
+            continue
+        with _writer(uid):
+            await run_in_threadpool(shutil.rmtree, layout.upload_dir(uid), True)
+            db.delete_upload(uid)
+            gone += 1
+    return gone
+
+
+async def expire_forever(settings: Settings, db: JobStore, layout: Layout) -> None:
+    """The app's expiry task: a round every quarter of the TTL (at most a minute apart)."""
+    while True:
+        await asyncio.sleep(min(settings.upload_ttl / 4, 60.0))
+        await expire(settings, db, layout)

@@ -1,0 +1,120 @@
+"""Streaming Algorithm 1: points read from disk a batch at a time give the full-batch result;
+a training run SIGKILLed mid-way resumes from its checkpoint to the same ensemble; the sample
+is drawn per material when asked."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from sparsebtf.directions import ring_set
+from sparsebtf.ensemble import load_ensembles, random_orthonormal
+from sparsebtf.formats import write
+from sparsebtf.store import ingest
+from sparsebtf.synth import SynthSource
+from sparsebtf.train import TrainConfig, sample_indices, train
+from sparsebtf.trainset import PointFile, write_points
+
+
+def _points(n: int = 9) -> np.ndarray:
+    """Points drawn from two dictionaries with a few large coefficients each, plus noise."""
+    rng = np.random.default_rng(5)
+    true = random_orthonormal(rng, 2, (3, 3, 5, 5))
+    from sparsebtf.backends.numpy_backend import mode_products
+
+    pts = []
+    for i in range(n):
+        s = rng.standard_normal((3, 3, 5, 5)).astype(np.float32) * 0.05
+        s.reshape(-1)[rng.choice(225, 6, replace=False)] += rng.standard_normal(6).astype(np.float32) * 3
+        pts.append(mode_products(s[None], tuple(f[i % 2] for f in true.factors), transpose=False)[0])
+    return np.stack(pts).astype(np.float32)
+
+
+def test_streamed_batches_equal_the_full_batch(tmp_path):
+    pts = _points()
+    (path,) = write_points([tmp_path / "y.npy"], len(pts), pts.shape[1:], lambda i: pts[i][None])
+    cfg = dict(k=3, sparsity=8, max_outer=4, max_inner=2, seed=2)
+    full = train(pts, TrainConfig(**cfg))  # every point in one batch
+    for init in ("hosvd", "random"):
+        full = train(pts, TrainConfig(init=init, **cfg))
+        files = PointFile(path)
+        streamed = train(files, TrainConfig(init=init, batch=2, **cfg))  # 5 batches per update, from disk
+        files.close()
+        assert len(streamed.trace) == len(full.trace) >= 4
+        for a, b in zip(streamed.ensemble.factors, full.ensemble.factors):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6 * np.abs(b).max())
+        np.testing.assert_allclose(streamed.memberships, full.memberships, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(
+            [r["objective"] for r in streamed.trace], [r["objective"] for r in full.trace], rtol=1e-6
+        )
+
+
+def test_checkpointed_training_resumes_to_the_same_result(tmp_path):
+    """In process: a run stopped by a raising check after 3 updates, resumed from its
+    checkpoint, ends with exactly the ensemble of a run never stopped."""
+    pts = _points()
+    cfg = TrainConfig(k=2, sparsity=8, max_outer=5, max_inner=2, seed=3, batch=4)
+    whole = train(pts, cfg)
+    calls = []
+
+    def stop_late():
+        calls.append(1)
+        if len(calls) == 3 * 3 + 1:  # 3 batches per update: inside the fourth update
+            raise InterruptedError("killed")
+
+    ck = tmp_path / "t.npz"
+    try:
+        train(pts, cfg, check=stop_late, checkpoint=ck)
+        raise AssertionError("the check did not stop it")
+    except InterruptedError:
+        pass
+    resumed = train(pts, cfg, checkpoint=ck)
+    assert [r["iteration"] for r in resumed.trace] == [r["iteration"] for r in whole.trace]
+    assert all(np.array_equal(a, b) for a, b in zip(resumed.ensemble.factors, whole.ensemble.factors))
+    assert np.array_equal(resumed.memberships, whole.memberships) and resumed.stopped == whole.stopped
+
+
+def test_training_killed_by_sigkill_resumes(tmp_path):
+    """`sparsebtf train --checkpoint` SIGKILLed once a channel has checkpointed an update: the
+    same command resumes and writes the ensemble an uninterrupted run writes, byte for byte."""
+    btf = write(SynthSource("leather", 20, ring_set("l", [0, 40], [1, 6]), seed=4), tmp_path / "m.btf")
+    args = ["train", str(btf), "--dictionaries", "3", "--samples", "4", "--max-outer", "6", "--max-inner", "2"]
+    args += ["--normalise", "off", "--domain", "linear", "--backend", "numpy", "--json"]
+
+    def cmd(out, ck):
+        return [sys.executable, "-m", "sparsebtf.cli", *args, "-o", str(out), "--checkpoint", str(ck)]
+
+    subprocess.run(cmd(tmp_path / "whole.sbens", tmp_path / "ck-whole"), check=True, capture_output=True)
+    assert not (tmp_path / "ck-whole").exists()  # removed on success
+    ck = tmp_path / "ck"
+    p = subprocess.Popen(cmd(tmp_path / "resumed.sbens", ck), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (ck / "train-U.npz").exists():
+        time.sleep(0.01)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert (ck / "train-Y.npz").exists() and not (tmp_path / "resumed.sbens").exists()
+    r = subprocess.run(cmd(tmp_path / "resumed.sbens", ck), capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    a, b = load_ensembles(tmp_path / "whole.sbens"), load_ensembles(tmp_path / "resumed.sbens")
+    assert all(np.array_equal(x, y) for c in "YUV" for x, y in zip(a[c].factors, b[c].factors))
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "keep.txt").write_text("mine")
+    r = subprocess.run(cmd(tmp_path / "x.sbens", tmp_path / "other"), capture_output=True, text=True)
+    assert r.returncode == 2 and "not a sparsebtf checkpoint" in r.stderr and "Traceback" not in r.stderr
+    assert (tmp_path / "other" / "keep.txt").read_text() == "mine"
+
+
+def test_samples_per_material(tmp_path):
+    ds = ring_set("l", [0, 40], [1, 3])
+    stores = [ingest(SynthSource(m, 12, ds, ds, seed=1), tmp_path / m, 4) for m in ("fabric", "metal", "leather")]
+    picks = sample_indices(stores, 100, seed=0, per_store=2)
+    assert [si for si, _ in picks] == [0, 0, 1, 1, 2, 2]
+    assert all(0 <= p < 9 for _, p in picks) and len(set(picks)) == 6
+    assert sample_indices(stores, 100, seed=0, per_store=50) == [(s, p) for s in range(3) for p in range(9)]
+    assert len(sample_indices(stores, 5, seed=0)) == 5
+    for st in stores:
+        st.close()
