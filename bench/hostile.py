@@ -232,6 +232,7 @@ def main() -> None:
         statuses: collections.Counter = collections.Counter()
         worst: list[tuple[float, str, int]] = []
         fives: list[str] = []
+        accepted: list[str] = []  # requests of the catalogue that were answered 2xx
         try:
             c = httpx.Client(base_url=s.url, timeout=600, headers=TOKEN)
             pid = s.proc.pid
@@ -239,14 +240,20 @@ def main() -> None:
             t0 = time.time()
             for name, data in files(a, exr, valid):
                 hwm_mib(pid, reset=True)
-                r = upload(c, data)
+                try:
+                    r = upload(c, data)
+                    if r.get("instance") or r.get("id"):
+                        c.delete(r.get("instance") or f"/v1/uploads/{r['id']}")
+                except httpx.HTTPError as err:  # counted as a failure, then a fresh connection
+                    r = {"status": type(err).__name__}
+                    fives.append(f"{name} ({r['status']})")
+                    c = httpx.Client(base_url=s.url, timeout=600, headers=TOKEN)
                 rss = hwm_mib(pid)
-                statuses[r["status"] if r["status"] != 200 else f"200 {r['state']}"] += 1
-                if r["status"] >= 500:
+                code = r["status"]
+                statuses[f"200 {r['state']}" if code == 200 else code] += 1
+                if isinstance(code, int) and code >= 500:
                     fives.append(name)
-                worst.append((rss, name, r["status"]))
-                if r.get("instance") or r.get("id"):
-                    c.delete(r.get("instance") or f"/v1/uploads/{r['id']}")
+                worst.append((rss, name, code))
             n_files = sum(statuses.values())
             ready = upload(c, valid["btf"])["id"]
             jid = c.post("/v1/jobs", json={"upload_id": ready, "codec": "pca"}).json()["id"]
@@ -262,6 +269,8 @@ def main() -> None:
                 except httpx.HTTPError as err:
                     code = type(err).__name__
                 statuses[code] += 1
+                if isinstance(code, int) and code < 300:
+                    accepted.append(f"{name} -> {code}")
                 if isinstance(code, int) and code >= 500:
                     fives.append(name)
             spent = time.time() - t0
@@ -273,11 +282,12 @@ def main() -> None:
     print(f"{'status':<26}{'count':>7}")
     for k, v in sorted(statuses.items(), key=str):
         print(f"{k!s:<26}{v:>7}")
+    print("requests answered 2xx (each is a valid reading of its request): " + "; ".join(accepted))
     print(f"5xx seen: {len(fives)}{' - ' + '; '.join(fives) if fives else ''}")
     print("service's own count: " + ", ".join(ln for ln in metrics.splitlines() if "http_responses_total{" in ln))
     print(f"\nservice peak RSS while checking an upload (idle: {idle:.0f} MiB); the five worst:")
     print(f"{'MiB':>7}  {'status':>6}  input")
-    for rss, name, code in sorted(worst, reverse=True)[:5]:
+    for rss, name, code in sorted(worst, key=lambda w: w[0], reverse=True)[:5]:
         print(f"{rss:>7.0f}  {code:>6}  {name}")
     print(f"median over all uploads: {np.median([w[0] for w in worst]):.0f} MiB")
     print(f"\ncancel latency ({a.size} x {a.size} metal, 81 x 81 directions): DELETE -> the worker's 'finished'")

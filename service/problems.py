@@ -71,6 +71,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception):
         log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+        # Starlette answers these from its outermost middleware, past the response counter.
+        counts = request.app.state.responses
+        counts["5xx"] = counts.get("5xx", 0) + 1
         return problem_response(
             500, "Internal error", "the service failed on this request; it has been logged", request.url.path
         )

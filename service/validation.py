@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from pathlib import Path
 
 from sparsebtf.errors import SparseBTFError
@@ -13,6 +14,8 @@ from .paths import Layout
 from .problems import Problem
 from .schemas import UploadOut, upload_out
 from .store import TenantStore
+
+log = logging.getLogger("sparsebtf.service")
 
 
 def validate_btf(settings: Settings, path: Path) -> tuple[str, dict]:
@@ -71,5 +74,12 @@ def finalize(settings: Settings, layout: Layout, db: TenantStore, u: dict) -> Up
         detail = str(err).replace(str(path), u["filename"] or "upload")
         db.update_upload(uid, state="invalid", error=detail)
         raise Problem(422, err.title, detail) from err
+    except Exception as err:  # a parser fault on untrusted bytes: the file is refused, the fault logged
+        log.error("upload %s: the format check failed", uid, exc_info=err)
+        detail = (
+            f"the file could not be read ({type(err).__name__} in its format check; the service log has the details)"
+        )
+        db.update_upload(uid, state="invalid", error=detail)
+        raise Problem(422, "Unreadable file", detail) from err
     db.update_upload(uid, state="ready", format=fmt, meta=json.dumps(meta))
     return upload_out(db.upload(uid))

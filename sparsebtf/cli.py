@@ -245,6 +245,7 @@ def cmd_decompress(a: argparse.Namespace) -> None:
 
     dec = open_decoder(a.archive, get_backend(a.backend), clamp=not a.channel)  # a YUV channel is signed
     crop = parse_crop(a.crop)
+    directions.check_interp(a.interp)  # refused even where a sampled image needs no interpolation
     single = a.light is not None or a.theta_l is not None
     if single:
         if a.light is not None:

@@ -18,6 +18,19 @@ from .errors import ParameterError
 
 Interp = Literal["nearest", "bilinear", "gaussian"]
 INTERPOLATIONS: tuple[str, ...] = ("nearest", "bilinear", "gaussian")
+
+
+def check_interp(method: str) -> str:
+    """``method`` if it names an interpolation, else the one message every door gives.
+
+    >>> check_interp("gaussian")
+    'gaussian'
+    """
+    if method not in INTERPOLATIONS:
+        raise ParameterError(f"interp = {method!r}: must be one of {', '.join(INTERPOLATIONS)}")
+    return method
+
+
 #: Directions closer than this (radians) to a sample are that sample: interpolation returns it exactly.
 SNAP_RAD = 1e-6
 
@@ -135,9 +148,7 @@ class DirectionSet:
         light x view neighbourhood follows from applying it to both sets). A query within
         ``SNAP_RAD`` of a sample gets exactly that sample.
         """
-        n = {"nearest": 1, "bilinear": 2, "gaussian": 3}.get(method)
-        if n is None:
-            raise ParameterError(f"interp = {method!r}: must be one of {', '.join(INTERPOLATIONS)}")
+        n = {"nearest": 1, "bilinear": 2, "gaussian": 3}[check_interp(method)]
         check_angles(theta_deg, phi_deg)
         idx, d = self.neighbours(theta_deg, phi_deg, n)
         if method == "nearest" or idx.shape[1] == 1:

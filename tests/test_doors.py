@@ -130,6 +130,11 @@ def test_images_and_scenes_refused_alike(doors):
             "interp = 'cubic': must be one of",
         ),
         (
+            ["--light", "1", "--view", "1", "--interp", "cubic"],
+            {"light": 1, "view": 1, "interp": "cubic"},
+            "interp = 'cubic': must be one of",
+        ),
+        (
             ["--light", "1", "--view", "1", "--crop", "1,2,3"],
             {"light": 1, "view": 1, "crop": "1,2,3"},
             "crop = '1,2,3'",

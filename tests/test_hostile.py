@@ -57,6 +57,8 @@ def _cases(exr: bytes) -> dict[str, tuple[bytes, str]]:
     central_crc[good.find(b"PK\x01\x02") + 16] ^= 0xFF
     corrupt = bytearray(good)
     corrupt[60:62] = bytes(b ^ 0xFF for b in corrupt[60:62])
+    version = bytearray(good)
+    version[good.find(b"PK\x01\x02") + 6] = 106  # "version needed to extract" 10.6
     method = bytearray(good)
     method[good.find(b"PK\x01\x02") + 10] = 99
     method[good.find(b"PK\x03\x04") + 8] = 99
@@ -75,6 +77,7 @@ def _cases(exr: bytes) -> dict[str, tuple[bytes, str]]:
         "zip with a bad CRC": (bytes(central_crc), "Bad CRC-32"),
         "zip with a corrupt deflate stream": (bytes(corrupt), "is damaged"),
         "zip with an unknown method": (bytes(method), "compression method 99"),
+        "zip needing version 10.6": (bytes(version), "zip file version 10.6"),
         "zip with a member twice": (bytes(_zip({NAMES[0]: exr, NAMES[1]: exr, "x/" + NAMES[0]: exr})), "duplicated"),
         "truncated tar": (tar[: 512 * 3 + 100], "tar"),
         "tar with a symbolic link": (_tar([regular[0], link], exr), "symbolic link"),

@@ -209,9 +209,11 @@ async def images(
     """One angular image (sampled, or interpolated at any direction); directions, interpolation
     and crop are checked by the library, as for ``sparsebtf decompress``."""
     from sparsebtf.decode import parse_crop
+    from sparsebtf.directions import check_interp
 
     path = result(db, layout, jid, "archive.sbtf")
     box = parse_crop(crop)
+    check_interp(interp)  # refused even where a sampled image needs no interpolation
     if light is not None and view is not None:
         args: tuple = ("sample", light, view)
     elif None not in (theta_l, phi_l, theta_v, phi_v):

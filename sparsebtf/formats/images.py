@@ -13,6 +13,7 @@ import io
 import lzma
 import re
 import shutil
+import struct
 import tarfile
 import tempfile
 import zipfile
@@ -57,7 +58,20 @@ ZIP_METHODS = {
     zipfile.ZIP_LZMA: "lzma",
 }
 #: What inflating a damaged member can raise (each becomes a CorruptFileError naming the member).
-MEMBER_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, tarfile.TarError, lzma.LZMAError, ValueError)
+#: What zipfile, tarfile and the decompressors raise on damaged or unsupported input (zipfile
+#: refuses a "version needed" past its own with NotImplementedError; struct errors on short records).
+MEMBER_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    EOFError,
+    OSError,
+    tarfile.TarError,
+    lzma.LZMAError,
+    ValueError,
+    NotImplementedError,
+    OverflowError,
+    struct.error,
+)
 
 
 ZIP_SIGNATURES = (b"PK\x03\x04", b"PK\x05\x06")
@@ -125,8 +139,8 @@ class _Container:
         elif head[:2] == b"PK":
             try:
                 self._zip = zipfile.ZipFile(path)
-            except zipfile.BadZipFile as err:
-                raise CorruptFileError(f"{path}: broken zip archive ({err})") from err
+            except MEMBER_ERRORS as err:
+                raise CorruptFileError(f"{path}: broken or unsupported zip archive ({err})") from err
             infos = [i for i in self._zip.infolist() if not i.is_dir()]
             for i in infos:
                 if i.compress_type not in ZIP_METHODS:
@@ -142,7 +156,7 @@ class _Container:
             try:
                 self._tar = tarfile.open(path, "r:")
                 members = [m for m in self._tar.getmembers() if not m.isdir()]
-            except tarfile.TarError as err:
+            except MEMBER_ERRORS as err:
                 raise CorruptFileError(f"{path}: broken tar archive ({err})") from err
             end = path.stat().st_size
             for m in members:

@@ -1,0 +1,142 @@
+"""Streaming training at scale: peak memory against the number of training patches, the update's
+rate against the same process's sgemm, and how closely ``time_budget`` is kept.
+
+Synthesises ``--materials`` at ``--size`` x ``--size`` texels and ``--sampling`` directions into
+working stores, then trains (all three channels, ``--dictionaries`` K, random start, one update) on
+each of ``--samples`` patches drawn over all materials, each run in a fresh process so its peak RSS
+(``ru_maxrss``) is its own; the training sets stream from disk (``sparsebtf.trainset``). The
+``in memory`` row holds the smallest sample in memory instead, as training did before. The last
+row trains the largest sample for up to ``--budget`` seconds and reports the time it took.
+
+    python bench/train.py --size 160 --materials fabric,leather,metal,uniform --samples 64,1024
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.common import median_time  # noqa: E402
+from sparsebtf.backends import get_backend  # noqa: E402
+from sparsebtf.directions import builtin  # noqa: E402
+from sparsebtf.pipeline import train_ensembles  # noqa: E402
+from sparsebtf.spec import Job  # noqa: E402
+from sparsebtf.store import BTFStore, ingest  # noqa: E402
+from sparsebtf.synth import SynthSource  # noqa: E402
+
+
+def sgemm_gflops(n: int = 2048) -> float:
+    a = np.random.default_rng(0).standard_normal((n, n)).astype(np.float32)
+    return 2 * n**3 / median_time(lambda: a @ a, 3) / 1e9
+
+
+def child(a: argparse.Namespace) -> None:
+    """One training run; prints a JSON line."""
+    stores = [BTFStore(p) for p in a.stores.split(",")]
+    job = Job.from_json(
+        {
+            "kind": "train",
+            "inputs": ["-"],
+            "dictionaries": a.dictionaries,
+            "samples": a.n,
+            "max_outer": a.max_outer,
+            "max_inner": a.max_inner,
+            "init": "random",
+            "normalise": "off",
+            "domain": "linear",
+            "backend": a.backend,
+            **({"time_budget": a.budget} if a.budget else {}),
+        }
+    )
+    rate = sgemm_gflops()
+    backend = get_backend(a.backend)
+    t = time.perf_counter()
+    _, info = train_ensembles(job, stores, backend, workdir=Path(a.workdir) if a.workdir else None)
+    wall = time.perf_counter() - t
+    dims = (stores[0].patch, stores[0].patch, stores[0].meta.n_light, stores[0].meta.n_view)
+    flops = 2 * int(np.prod(dims)) * sum(dims) * a.dictionaries  # projection of one point, all K
+    updates = [r for c in info.values() for r in c["trace"]]
+    first = [c["trace"][0]["elapsed"] for c in info.values() if c["trace"]]
+    print(
+        json.dumps(
+            {
+                "wall": wall,
+                "rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "points": info["Y"]["points"],
+                "updates": len(updates),
+                "update_s": float(np.median(first)) if first else None,
+                "update_gflops": info["Y"]["points"] * flops / np.median(first) / 1e9 if first else None,
+                "sgemm_gflops": rate,
+                "train_s": sum(c["seconds"] for c in info.values()),
+            }
+        )
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--size", type=int, default=160)
+    ap.add_argument("--materials", default="fabric,leather,metal,uniform")
+    ap.add_argument("--sampling", default="ubo2003")
+    ap.add_argument("--samples", default="64,1024")
+    ap.add_argument("--dictionaries", type=int, default=4)
+    ap.add_argument("--backend", default="numpy")
+    ap.add_argument("--budget", type=float, default=60.0, help="time budget of the last row (0: no budget row)")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--stores", help=argparse.SUPPRESS)
+    ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--workdir", help=argparse.SUPPRESS)
+    ap.add_argument("--max-outer", type=int, default=1, help=argparse.SUPPRESS)
+    ap.add_argument("--max-inner", type=int, default=1, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        return child(a)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        t = time.perf_counter()
+        paths = []
+        for m in a.materials.split(","):
+            ingest(SynthSource(m, a.size, builtin(a.sampling), seed=1), tmp / m, 10).close()
+            paths.append(str(tmp / m))
+        print(f"stores: {len(paths)} x {a.size} x {a.size} texels, {a.sampling}, {time.perf_counter() - t:.0f} s")
+        sizes = [int(s) for s in a.samples.split(",")]
+        runs = [(f"{min(sizes)} in memory", min(sizes), None, 1, 1, 0.0)]
+        runs += [(f"{n} streamed", n, str(tmp / f"w{n}"), 1, 1, 0.0) for n in sizes]
+        if a.budget:
+            runs.append((f"{max(sizes)} budget {a.budget:g} s", max(sizes), str(tmp / "wb"), 6, 2, a.budget))
+        print(
+            f"{'run':<22}{'points':>7}{'updates':>8}{'peak RSS MiB':>13}{'update s':>9}"
+            f"{'GFLOP/s':>8}{'sgemm':>7}{'ratio':>6}{'train s':>8}{'wall s':>7}"
+        )
+        for name, n, wd, outer, inner, budget in runs:
+            cmd = [sys.executable, __file__, "--child", "--stores", ",".join(paths), "--n", str(n)]
+            cmd += ["--dictionaries", str(a.dictionaries), "--backend", a.backend]
+            cmd += ["--max-outer", str(outer), "--max-inner", str(inner), "--budget", str(budget)]
+            if wd:
+                cmd += ["--workdir", wd]
+                Path(wd).mkdir()
+            out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+            r = json.loads(out)
+            if wd:
+                shutil.rmtree(wd)  # the training sets: as large as the sample
+            ratio = r["update_gflops"] / r["sgemm_gflops"] if r["update_gflops"] else float("nan")
+            print(
+                f"{name:<22}{r['points']:>7}{r['updates']:>8}{r['rss_mib']:>13.0f}{r['update_s'] or 0:>9.1f}"
+                f"{r['update_gflops'] or 0:>8.1f}{r['sgemm_gflops']:>7.1f}{ratio:>6.2f}{r['train_s']:>8.1f}{r['wall']:>7.1f}"
+            )
+
+
+if __name__ == "__main__":
+    main()
