@@ -6,7 +6,8 @@ working stores, then trains (all three channels, ``--dictionaries`` K, random st
 each of ``--samples`` patches drawn over all materials, each run in a fresh process so its peak RSS
 (``ru_maxrss``) is its own; the training sets stream from disk (``sparsebtf.trainset``). The
 ``in memory`` row holds the smallest sample in memory instead, as training did before. The last
-row trains the largest sample for up to ``--budget`` seconds and reports the time it took.
+row trains the largest sample for up to ``--budget`` seconds and reports the time it took. A last
+table times an update's projection and selection on one warm batch, numpy and OpenCL.
 
     python bench/train.py --size 160 --materials fabric,leather,metal,uniform --samples 64,1024
 """
@@ -35,11 +36,35 @@ from sparsebtf.pipeline import train_ensembles  # noqa: E402
 from sparsebtf.spec import Job  # noqa: E402
 from sparsebtf.store import BTFStore, ingest  # noqa: E402
 from sparsebtf.synth import SynthSource  # noqa: E402
+from sparsebtf.train import TRAIN_MEMORY  # noqa: E402
 
 
 def sgemm_gflops(n: int = 2048) -> float:
     a = np.random.default_rng(0).standard_normal((n, n)).astype(np.float32)
     return 2 * n**3 / median_time(lambda: a @ a, 3) / 1e9
+
+
+def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[str]) -> None:
+    """An update's two device operations on one warm batch of random points, per backend."""
+    from sparsebtf.ensemble import random_orthonormal
+
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((batch, *dims)).astype(np.float32)
+    ens = random_orthonormal(rng, k, dims)
+    rate = sgemm_gflops()
+    flops = 2 * int(np.prod(dims)) * sum(dims) * k * batch
+    print(f"\none batch of {batch} points {dims}, K = {k}, tau {tau} (warm; sgemm {rate:.0f} GFLOP/s)")
+    print(f"{'backend':<10}{'project s':>10}{'of sgemm':>9}{'select s':>9}")
+    for name in backends:
+        try:
+            be = get_backend(name)
+        except Exception as err:  # a benchmark reports what it could not run
+            print(f"{name:<10} not run ({err})")
+            continue
+        tp = median_time(lambda: be.project(x, ens), 3)
+        s = be.project(x, ens)
+        ts = median_time(lambda: be.select(s, tau, 0.0), 3)
+        print(f"{name:<10}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}")
 
 
 def child(a: argparse.Namespace) -> None:
@@ -136,6 +161,11 @@ def main() -> None:
                 f"{name:<22}{r['points']:>7}{r['updates']:>8}{r['rss_mib']:>13.0f}{r['update_s'] or 0:>9.1f}"
                 f"{r['update_gflops'] or 0:>8.1f}{r['sgemm_gflops']:>7.1f}{ratio:>6.2f}{r['train_s']:>8.1f}{r['wall']:>7.1f}"
             )
+        st = BTFStore(paths[0])
+        dims = (st.patch, st.patch, st.meta.n_light, st.meta.n_view)
+        st.close()
+    batch = max(1, TRAIN_MEMORY // (a.dictionaries * int(np.prod(dims)) * 4))
+    parts(dims, a.dictionaries, batch, 885, ["numpy", "opencl"])
 
 
 if __name__ == "__main__":

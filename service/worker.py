@@ -117,6 +117,14 @@ def _register(layout: Layout, db: JobStore, name: str, res, timings: dict, d) ->
     )
 
 
+def _public(msg: str, settings: Settings, layout: Layout, job: dict) -> str:
+    """A job's error as a client may read it: its inputs named by upload id, no server path."""
+    p = json.loads(job["params"])
+    for uid in {job["upload_id"], *p.get("upload_ids", [])}:
+        msg = msg.replace(str(layout.upload_data(uid)), f"upload {uid}")
+    return msg.replace(str(layout.job_dir(job["id"])), "the job").replace(str(settings.data_dir), "<data>")
+
+
 def _finish(layout: Layout, db: JobStore, jid: str, state: str, error: str | None = None) -> None:
     """Record a job's end; a job deleted meanwhile (its row gone) is left alone."""
     if db.job(jid) is not None:
@@ -142,8 +150,7 @@ def worker_main(settings: Settings, index: int) -> None:
         except TimeLimitError as err:
             _finish(layout, db, job["id"], "failed", str(err))
         except SparseBTFError as err:
-            msg = str(err).replace(str(settings.data_dir), "<data>")
-            _finish(layout, db, job["id"], "failed", msg)
+            _finish(layout, db, job["id"], "failed", _public(str(err), settings, layout, job))
         except Exception as err:  # never lose the worker: record the failure, keep serving
             log.error("job %s failed:\n%s", job["id"], traceback.format_exc())
             _finish(

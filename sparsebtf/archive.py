@@ -183,7 +183,8 @@ def write_archive(
         ]
     if normalisation is not None:
         blobs.append(("normalisation", normalisation.astype("<f4")))
-    header = dict(header, location_bytes=loc_bytes, count_dtype=count_dtype)
+    dictionaries = {c: ensembles[c].k for c in CHANNELS}  # the reader rebuilds the used columns from it
+    header = dict(header, location_bytes=loc_bytes, count_dtype=count_dtype, dictionaries=dictionaries)
     return write_sections(path, header, blobs)
 
 

@@ -366,7 +366,6 @@ def archive_header(
         "normalised": params.normalise,
         "domain": (domain or Domain()).to_json(),
         "params": asdict(params),
-        "dictionaries": {c: ensembles[c].k for c in CHANNELS},
         "encode": encode,
     }
 

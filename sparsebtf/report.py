@@ -121,17 +121,19 @@ def report_png(report: dict, path: Path) -> None:
         ax[1].plot([r["elapsed"] for r in t], [r["objective"] for r in t], label=f"training {c}")
     ax[1].set_xlabel("seconds")
     ax[1].set_ylabel("mean representation error")
-    ax[1].set_yscale("log")
+    if any(r["objective"] > 0 for t in tr.values() for r in t):  # a log axis needs a positive value
+        ax[1].set_yscale("log")
     ax[1].set_title(f"error vs run time (encode {report['timings'].get('encode', 0):.1f} s, MSE {report['mse']:.3g})")
     if tr:
         ax[1].legend()
     for c, sp in report.get("sparsity", {}).items():
         ax[2].plot(sp["tau"], sp["mse"], label=f"{c} (chosen tau {sp['chosen_tau']})")
+    positive = any(v > 0 for sp in report.get("sparsity", {}).values() for v in sp["mse"])
     ax[2].set(
         xlabel="coefficients per patch (tau)",
         ylabel="MSE per element",
         xscale="symlog",
-        yscale="log",
+        yscale="log" if positive else "linear",
         title="error vs sparsity (this job's coefficients)",
     )
     if report.get("sparsity"):

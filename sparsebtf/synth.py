@@ -123,7 +123,9 @@ class SynthSource:
             weave = 0.5 + 0.25 * (np.sin(2 * np.pi * xx / period) + np.sin(2 * np.pi * yy / period))
             height = (1 - m.weave) * height + m.weave * weave
         self.height = height * m.bump
-        gy, gx = np.gradient(self.height)
+        # np.gradient needs two samples per axis: a one-texel side is flat along it
+        gy = np.gradient(self.height, axis=0) if h > 1 else np.zeros_like(self.height)
+        gx = np.gradient(self.height, axis=1) if w > 1 else np.zeros_like(self.height)
         n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
         self.normal = n / np.linalg.norm(n, axis=-1, keepdims=True)
         mix = _noise(rng, h, w, m.feature * 0.7) * m.variation + (1 - m.variation) * 0.5

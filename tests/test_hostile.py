@@ -5,6 +5,7 @@ mutated files of every format."""
 import io
 import struct
 import tarfile
+import tracemalloc
 import zipfile
 
 import numpy as np
@@ -133,6 +134,7 @@ def test_fuzzed_uploads_are_accepted_or_refused_never_crash(tmp_path, valid_file
     p = tmp_path / f"fuzz.{fmt}"
     p.write_bytes(bytes(data))
     cfg = Settings(data_dir=str(tmp_path / "data"))
+    tracemalloc.start()
     try:
         validate_btf(cfg, p)
         src = open_source(p)
@@ -141,3 +143,30 @@ def test_fuzzed_uploads_are_accepted_or_refused_never_crash(tmp_path, valid_file
         src.close()
     except SparseBTFError:
         pass
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert peak < 16 << 20, f"{peak / 2**20:.1f} MiB to check a {len(data)}-byte file"
+
+
+def test_a_large_member_is_checked_in_bounded_memory(tmp_path, exr):
+    """A valid image set whose second member carries 256 MiB of zeros after its image (honestly
+    declared, under the member cap) is read through in chunks: the check's Python allocations
+    peak far below the member's size."""
+    p = tmp_path / "big.zip"
+    with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr(NAMES[0], exr)
+        with z.open(NAMES[1], "w", force_zip64=True) as m:
+            m.write(exr)
+            block = bytes(1 << 24)
+            for _ in range(16):
+                m.write(block)
+    assert p.stat().st_size < 2 << 20
+    tracemalloc.start()
+    try:
+        fmt, meta = validate_btf(Settings(data_dir=str(tmp_path / "data")), p)
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert fmt == "images" and (meta["lights"], meta["views"]) == (2, 1)
+    assert peak < 32 << 20, f"{peak / 2**20:.1f} MiB"

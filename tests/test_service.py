@@ -208,6 +208,7 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     j2 = client.post("/v1/jobs", json={"upload_id": good["id"], "tau": [20, 5, 5]}).json()
     f1, f2 = wait_job(client, j1["id"]), wait_job(client, j2["id"])
     assert f1["state"] == "failed" and "light 5, view 6" in f1["error"] and "y 1, x 2" in f1["error"]
+    assert f"upload {u['id']}" in f1["error"] and "/" not in f1["error"], f1["error"]  # no server path
     assert f2["state"] == "succeeded"
     assert client.get(f"/v1/uploads/{good['id']}").json()["state"] == "ready"
     # disk hygiene: a finished job's files go with it; an upload can be deleted once unused
