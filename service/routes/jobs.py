@@ -8,6 +8,7 @@ import functools
 import json
 import shutil
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Literal
@@ -196,6 +197,7 @@ async def images(
     jid: str,
     db: DB,
     layout: Paths,
+    settings: SettingsDep,
     light: int | None = Query(None, ge=0, lt=2**31),
     view: int | None = Query(None, ge=0, lt=2**31),
     theta_l: float | None = None,
@@ -222,28 +224,42 @@ async def images(
         raise Problem(
             400, "Missing direction", "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees"
         )
-    data = await run_in_threadpool(_render, path, args, interp, box, format)
+    data = await run_in_threadpool(_render, path, args, interp, box, format, settings.backend)
     return Response(data, media_type="image/x-exr" if format == "exr" else "image/png")
 
 
+@functools.cache
+def _image_backend(name: str | None):
+    """One backend for every image the API decodes: with OpenCL, the angular kernel decodes
+    straight from the sparse coefficients (2.5 to 4.5x numpy's time, BENCHMARKS.md, decode)."""
+    from sparsebtf.backends import get_backend
+
+    return get_backend(name)
+
+
+#: The image backend's device buffers are reused from call to call: one image at a time.
+_RENDERING = threading.Lock()
+
+
 @functools.lru_cache(maxsize=8)
-def _decoder(path: str, mtime_ns: int):
+def _decoder(path: str, mtime_ns: int, backend: str | None):
     """Decoders of recently viewed archives: each keeps per-coefficient offsets prepared on its
     first image, so further images of the same job decode about 4x faster."""
     from sparsebtf.decode import open_decoder
 
-    return open_decoder(path)
+    return open_decoder(path, _image_backend(backend))
 
 
-def _render(path: Path, args: tuple, interp: str, crop, fmt: str) -> bytes:
+def _render(path: Path, args: tuple, interp: str, crop, fmt: str, backend: str | None) -> bytes:
     from sparsebtf.formats.images import write_exr, write_png
 
-    dec = _decoder(str(path), path.stat().st_mtime_ns)
-    img = (
-        dec.angular_image(args[1], args[2], crop)
-        if args[0] == "sample"
-        else dec.interpolated_image(*args[1:], interp, crop)
-    )
+    with _RENDERING:
+        dec = _decoder(str(path), path.stat().st_mtime_ns, backend)
+        img = (
+            dec.angular_image(args[1], args[2], crop)
+            if args[0] == "sample"
+            else dec.interpolated_image(*args[1:], interp, crop)
+        )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"img.{fmt}"
         (write_exr if fmt == "exr" else write_png)(out, img)
