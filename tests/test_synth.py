@@ -26,3 +26,34 @@ def test_metal_is_high_dynamic_range():
 def test_angular_image_matches_texels(small_light, small_view):
     s = SynthSource("fabric", (6, 8), small_light, small_view, seed=1)
     np.testing.assert_allclose(s.angular_image(4, 3), s.read_texels(0, 6, 0, 8)[:, :, 4, 3], rtol=1e-6)
+
+
+def test_one_texel_material_compresses(tmp_path, small_light, small_view):
+    """A one-texel side has no gradient to take (synthesis used to crash on it); a 1 x 1
+    material then goes through the whole pipeline and decodes finite and non-negative."""
+    from sparsebtf.decode import open_decoder
+    from sparsebtf.formats import write
+    from sparsebtf.pipeline import run
+    from sparsebtf.spec import Job
+
+    src = SynthSource("leather", 1, small_light, small_view, seed=1)
+    t = src.read_texels(0, 1, 0, 1)
+    assert t.shape == (1, 1, len(small_light.theta_deg), len(small_view.theta_deg), 3) and np.all(np.isfinite(t)) and t.min() >= 0
+    assert SynthSource("fabric", (1, 5), small_light, small_view, seed=1).read_texels(0, 1, 0, 5).shape[1] == 5
+    path = write(src, tmp_path / "one.btf")
+    job = Job.from_json(
+        {
+            "inputs": [str(path)],
+            "output": str(tmp_path / "one.sbtf"),
+            "tau": [8, 2, 2],
+            "dictionaries": 2,
+            "samples": 1,
+            "max_outer": 1,
+            "max_inner": 1,
+            "normalise": "off",
+            "domain": "linear",
+            "backend": "numpy",
+        }
+    )
+    img = open_decoder(run(job).output).angular_image(0, 0)
+    assert img.shape == (1, 1, 3) and np.all(np.isfinite(img)) and img.min() >= 0
