@@ -199,8 +199,19 @@ def cmd_train(a: argparse.Namespace) -> None:
         {"out": str(res.output), "channels": info, "timings": res.timings},
         a.json,
         f"wrote {res.output}: K={job.dictionaries} per channel; "
-        + "; ".join(f"{c}: {v['iterations']} iterations, objective {v['objective']:.3g}" for c, v in info.items()),
+        + "; ".join(f"{c}: {_trained(v)}" for c, v in info.items()),
     )
+
+
+def _trained(v: dict) -> str:
+    """One channel's training in words.
+
+    >>> _trained({"iterations": 0, "objective": None, "stopped": "time_budget"})
+    'no update finished within the time budget (the start kept)'
+    """
+    if v["objective"] is None:
+        return "no update finished within the time budget (the start kept)"
+    return f"{v['iterations']} iterations, objective {v['objective']:.3g} (stopped: {v['stopped']})"
 
 
 def cmd_compress(a: argparse.Namespace) -> None:

@@ -118,3 +118,35 @@ def test_samples_per_material(tmp_path):
     assert len(sample_indices(stores, 5, seed=0)) == 5
     for st in stores:
         st.close()
+
+
+def test_a_budget_too_small_for_one_update_keeps_the_start(tmp_path):
+    """The budget covers sampling and training; when it ends before any update finishes, the CLI
+    says so (it used to fail formatting a missing objective) and writes the starting dictionaries."""
+    btf = write(SynthSource("leather", 10, ring_set("l", [0, 40], [1, 6]), seed=4), tmp_path / "m.btf")
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sparsebtf.cli",
+            "train",
+            str(btf),
+            "-o",
+            str(tmp_path / "e.sbens"),
+            "--time-budget",
+            "0.001",
+            "--samples",
+            "2",
+            "--dictionaries",
+            "2",
+            "--normalise",
+            "off",
+            "--domain",
+            "linear",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.count("no update finished within the time budget") == 3, r.stdout
+    assert load_ensembles(tmp_path / "e.sbens")["Y"].k == 2
