@@ -483,7 +483,7 @@ def compress(
         from .decode import Decoder
         from .metrics import linear_mse
 
-        actual = linear_mse(Decoder(path, backend), store, params.batch)
+        actual = linear_mse(Decoder(path, backend), store)
         result.allocation.measured_mse = actual
         if abs(actual / params.target_mse - 1) <= CALIBRATION_TOLERANCE or actual <= 0:
             break
@@ -512,7 +512,7 @@ def _search_pu2(goal: float, result: EncodeResult, store: BTFStore, params: Para
         if target is None:  # every candidate
             result.channels, result.tails = full, rests
         path = write()
-        return path, evaluate(Decoder(path, backend), store, params.batch, pca=False)["pu2_psnr"]
+        return path, evaluate(Decoder(path, backend), store, pca=False)["pu2_psnr"]
 
     path, pu2 = measure(None)
     result.allocation = allocate(full, rests, weights, samples, budget=sum(int(full[c].counts.sum()) for c in CHANNELS))

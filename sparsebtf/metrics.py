@@ -51,7 +51,7 @@ def _quartiles(v: np.ndarray) -> dict:
     return dict(zip(("min", "p25", "median", "p75", "max"), map(float, q)))
 
 
-def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int = 4, pca: bool = True) -> dict:
+def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int | None = None, pca: bool = True) -> dict:
     """All error figures of ``decoder`` against the reference store, streamed patch batch by batch.
 
     >>> from sparsebtf.decode import Decoder
@@ -121,14 +121,22 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int =
     return out
 
 
+#: Bytes of patches one error pass reads and decodes at once (``batch=None``): larger blocks are
+#: fresh pages on every allocation here, and batch 1 ran linear_mse 2-3.5x faster than batch 4
+#: on a 40 x 40 UBO2014 material.
+PASS_BYTES = 16 << 20
+
+
 def _slices(
-    decoder: Decoder | FactorDecoder, reference: BTFStore, valid: np.ndarray, batch: int
+    decoder: Decoder | FactorDecoder, reference: BTFStore, valid: np.ndarray, batch: int | None
 ) -> Iterator[tuple[slice, np.ndarray, np.ndarray, np.ndarray | None]]:
     """(lights, reference, decoded, mask of the real texels or None) in slices of about 8 MB.
 
     Temporaries of 32 MB and more are fresh pages on every allocation (glibc maps them), which
     made the error passes several times slower; the slices keep every temporary small."""
     P, V = reference.patch, reference.meta.n_view
+    if batch is None:  # patches of at most 16 MB in all: a 27 MB UBO2014 patch goes one at a time
+        batch = max(1, PASS_BYTES // (reference.patch_values * 3 * 4))
     for first, ref in reference.iter_batches(batch):
         dec = decoded_patches(decoder, P, reference.cols, first, len(ref))
         v = valid[first : first + len(ref)]
@@ -162,7 +170,7 @@ def _check_like(decoder: Decoder | FactorDecoder, reference: BTFStore) -> None:
         )
 
 
-def linear_mse(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int = 4) -> float:
+def linear_mse(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int | None = None) -> float:
     """Linear-RGB MSE of the decoded BTF (clamped, as decoded) over the real texels: one pass.
 
     >>> from sparsebtf.decode import Decoder

@@ -211,7 +211,6 @@ def compress_pca(
     out: str | Path,
     budget_bytes: int | None = None,
     target_mse: float | None = None,
-    batch: int = 4,
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
 ) -> PCAResult:
@@ -255,7 +254,7 @@ def compress_pca(
     for attempt in range(CALIBRATION_STEPS + 1):
         counts = choose_counts(sub, cost, budget_bytes, target)  # type: ignore[arg-type]
         _write(store, out, sub, counts, scalar)
-        measured = linear_mse(FactorDecoder(out), store, batch)
+        measured = linear_mse(FactorDecoder(out), store)
         if target_mse is None or measured <= target_mse or attempt == CALIBRATION_STEPS:
             break
         target *= target_mse / measured  # float16 rounding: ask the prediction for a little more

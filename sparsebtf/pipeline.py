@@ -297,7 +297,7 @@ def run(
             tracker.end()
             tracker.begin("encode")
             budget, target = pca_budget(job, stores[0])
-            pca = compress_pca(stores[0], job.output, budget, target, job.batch, job.seed, tracker)
+            pca = compress_pca(stores[0], job.output, budget, target, job.seed, tracker)
             tracker.end()
             return _finish(job, stores[0], RunResult(Path(job.output), tracker.timings, pca=pca), tracker, backend)
         tracker.begin("train")
@@ -405,7 +405,7 @@ def choose_settings(
                 budget_bytes=None if job.budget_bytes is None else max(1, int(job.budget_bytes * share)),
             )
             out = run(trial_job, cancelled=cancelled, backend=backend).output
-            ev = evaluate(Decoder(out, backend), trial, job.batch, pca=False)
+            ev = evaluate(Decoder(out, backend), trial, pca=False)
             rows.append({"normalise": n, "domain": d, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"]})
     best = min(rows, key=lambda r: r["mse"]) if objective == "mse" else max(rows, key=lambda r: r["pu2_psnr"])
     info = {
@@ -473,14 +473,14 @@ def _choose_codec(job: Job, store: BTFStore, res: RunResult, backend: Dispatch, 
     trial, out = res.output, Path(job.output)
     dec = Decoder(trial, backend)
     storage = dec.storage()
-    sparse = {"mse": linear_mse(dec, store, job.batch), "total_bytes": storage["total_bytes"]}
+    sparse = {"mse": linear_mse(dec, store), "total_bytes": storage["total_bytes"]}
     dec.close()
     spent = storage["payload_bytes"] + storage["scales_bytes"] + storage["normalisation_bytes"]
     target = target_mse_of(job.params(), store)
     pca_out = out.with_name(out.name + ".btf-trial")
     pca, figures = None, {"sparsebtf": sparse}
     try:
-        pca = compress_pca(store, pca_out, None if target else spent, target, job.batch, job.seed, progress)
+        pca = compress_pca(store, pca_out, None if target else spent, target, job.seed, progress)
         figures["pca"] = {"mse": pca.measured_mse, "total_bytes": FactorDecoder(pca_out).storage()["total_bytes"]}
     except ParameterError as err:  # too small a budget for one component per channel
         figures["pca"] = {"error": str(err)}

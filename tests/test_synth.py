@@ -38,7 +38,11 @@ def test_one_texel_material_compresses(tmp_path, small_light, small_view):
 
     src = SynthSource("leather", 1, small_light, small_view, seed=1)
     t = src.read_texels(0, 1, 0, 1)
-    assert t.shape == (1, 1, len(small_light.theta_deg), len(small_view.theta_deg), 3) and np.all(np.isfinite(t)) and t.min() >= 0
+    assert (
+        t.shape == (1, 1, len(small_light.theta_deg), len(small_view.theta_deg), 3)
+        and np.all(np.isfinite(t))
+        and t.min() >= 0
+    )
     assert SynthSource("fabric", (1, 5), small_light, small_view, seed=1).read_texels(0, 1, 0, 5).shape[1] == 5
     path = write(src, tmp_path / "one.btf")
     job = Job.from_json(
