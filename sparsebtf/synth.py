@@ -28,6 +28,7 @@ class Material:
     roughness: tuple[float, float]  # GGX roughness range
     specular: tuple[float, float, float]  # F0
     variation: float  # albedo noise strength
+    bricks: float = 0.0  # brick height in texels (a running bond, bricks twice as wide); 0: none
 
 
 MATERIALS: dict[str, Material] = {
@@ -43,7 +44,24 @@ MATERIALS: dict[str, Material] = {
     "uniform": Material(
         "uniform", 0.05, 8.0, 0.0, ((0.50, 0.50, 0.48), (0.52, 0.51, 0.49)), (0.5, 0.55), (0.04, 0.04, 0.04), 0.05
     ),
+    # albedo: mortar, then brick; bricks 7 texels high, so 10 x 10 patches cut across the joints
+    "brick": Material(
+        "brick", 1.5, 2.0, 0.0, ((0.52, 0.50, 0.46), (0.50, 0.17, 0.10)), (0.6, 0.9), (0.03, 0.03, 0.03), 0.3, 7.0
+    ),
 }
+
+
+def _bricks(yy: np.ndarray, xx: np.ndarray, size: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A running bond: (inside, tone), inside 1 on a brick's face and 0 in the mortar joints
+    (about one texel wide, with a one-texel bevel), tone a seeded shade per brick in [0, 1]."""
+    row = np.floor(yy / size)
+    xs = xx + (row % 2) * size  # every other course shifted by half a brick (bricks are 2 x size wide)
+    col = np.floor(xs / (2 * size))
+    fy, fx = yy - row * size, xs - col * 2 * size
+    edge = np.minimum(np.minimum(fy, size - fy), np.minimum(fx, 2 * size - fx))  # texels to the nearest joint
+    inside = np.clip(edge - 0.5, 0.0, 1.0)
+    shades = np.random.default_rng([seed, 7]).random((int(row.max()) + 1, int(col.max()) + 1))
+    return inside, shades[row.astype(int), col.astype(int)]
 
 
 def _noise(rng: np.random.Generator, h: int, w: int, feature: float) -> np.ndarray:
@@ -122,6 +140,9 @@ class SynthSource:
             period = max(4.0, m.feature * 2)
             weave = 0.5 + 0.25 * (np.sin(2 * np.pi * xx / period) + np.sin(2 * np.pi * yy / period))
             height = (1 - m.weave) * height + m.weave * weave
+        if m.bricks:
+            inside, tone = _bricks(yy, xx, m.bricks, seed)
+            height = 0.25 * height + 0.75 * inside  # joints are grooves
         self.height = height * m.bump
         # np.gradient needs two samples per axis: a one-texel side is flat along it
         gy = np.gradient(self.height, axis=0) if h > 1 else np.zeros_like(self.height)
@@ -129,6 +150,8 @@ class SynthSource:
         n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
         self.normal = n / np.linalg.norm(n, axis=-1, keepdims=True)
         mix = _noise(rng, h, w, m.feature * 0.7) * m.variation + (1 - m.variation) * 0.5
+        if m.bricks:  # mortar colour in the joints, a brick's own shade on its face, grain from the noise
+            mix = inside * (0.55 + 0.45 * tone) * (1 - m.variation + mix * m.variation)
         a0, a1 = np.array(m.albedo[0]), np.array(m.albedo[1])
         self.albedo = a0 * (1 - mix[..., None]) + a1 * mix[..., None]
         r = _noise(rng, h, w, m.feature * 1.3)

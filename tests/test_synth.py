@@ -61,3 +61,20 @@ def test_one_texel_material_compresses(tmp_path, small_light, small_view):
     )
     img = open_decoder(run(job).output).angular_image(0, 0)
     assert img.shape == (1, 1, 3) and np.all(np.isfinite(img)) and img.min() >= 0
+
+
+def test_brick_has_courses_and_joints(small_light, small_view):
+    """Brick: mortar joints every 7 texels down the texture, offset by half a brick on every
+    other course; the joints are grooves with the mortar's colour."""
+    src = SynthSource("brick", 28, small_light, small_view, seed=3)
+    red = src.albedo[..., 0] - src.albedo[..., 2]  # the brick face is red, the mortar grey
+    joints = [y for y in range(28) if red[y].mean() < 0.15]
+    assert joints and all(y % 7 in (0, 6) for y in joints), joints
+    assert 0.15 < float((red < 0.1).mean()) < 0.5  # joints cover a fraction of the texture
+    course = red[3] < 0.1  # vertical joints of one course sit half a brick from the next one's
+    nxt = red[10] < 0.1
+    assert course.any() and nxt.any() and not np.array_equal(course, nxt)
+    assert src.height[red < 0.1].mean() < 0.5 * src.height[red > 0.25].mean()  # grooves
+    img = src.angular_image(0, 0)
+    assert np.all(np.isfinite(img)) and img.min() >= 0
+    assert MATERIALS["brick"].bricks == 7.0
