@@ -206,6 +206,17 @@ class PCAResult:
         }
 
 
+def smallest_budget(store: BTFStore) -> int:
+    """Factor bytes of the smallest file the PCA codec writes: one float16 component per channel.
+
+    >>> with tiny_store() as st:   # 36 texels, 16 directions
+    ...     smallest_budget(st)
+    318
+    """
+    m = store.meta
+    return 3 * 2 * (m.height * m.width + m.n_light * m.n_view + 1)
+
+
 def compress_pca(
     store: BTFStore,
     out: str | Path,
@@ -235,7 +246,7 @@ def compress_pca(
     step = (lambda a, b: progress(a, b + 2)) if progress else None
     if budget_bytes is not None:
         rank = min(full, budget_bytes // (2 * (T + A + 1)))
-        if rank < 3:
+        if budget_bytes < smallest_budget(store):
             raise ParameterError(
                 f"budget = {budget_bytes} bytes: the PCA codec needs one component per RGB channel, "
                 f"{2 * (T + A + 1)} bytes each for this BTF"

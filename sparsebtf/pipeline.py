@@ -28,7 +28,7 @@ from .compress import EncodeResult, check_ensembles, compress, normalisation_sta
 from .domain import Domain, domain_for
 from .ensemble import Ensemble, ensemble_settings, load_ensembles, save_ensembles
 from .errors import ParameterError
-from .pca import PCAResult, compress_pca
+from .pca import PCAResult, compress_pca, smallest_budget
 from .spec import Job
 from .store import BTFStore
 
@@ -441,7 +441,8 @@ def _trial_store(stores: list[BTFStore], where: Path, patch: int, seed: int) -> 
 def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:
     """The PCA codec's (factor bytes, target MSE): the job's budget or target, else what the
     preset's SparseBTF archive spends on coefficients (its dictionaries' used columns come on top,
-    known only after encoding; ``codec auto`` compares at the archive's measured size).
+    known only after encoding; ``codec auto`` compares at the archive's measured size), and at
+    least the smallest file the codec writes: a preset is not a budget the user set.
 
     >>> with tiny_store() as st:
     ...     pca_budget(Job.from_json({"inputs": ["-"], "codec": "pca", "bits_per_texel": 8}), st)
@@ -459,7 +460,7 @@ def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:
     if job.bits_per_texel is not None:
         return int(job.bits_per_texel * m.height * m.width / 8), None
     dims = (store.patch, store.patch, m.n_light, m.n_view)
-    return coefficient_bytes(store.n_patches, dims, job.tau_resolved), None
+    return max(coefficient_bytes(store.n_patches, dims, job.tau_resolved), smallest_budget(store)), None
 
 
 def _choose_codec(job: Job, store: BTFStore, res: RunResult, backend: Dispatch, progress) -> None:

@@ -201,3 +201,24 @@ def test_scale_values_never_overflow_float16(tmp_path):
     sxv = np.full((m.height * m.width, 1), 1000.0)  # norm 1e5 > 65504
     src = DFMFSource(write_factors(tmp_path / "f.btf", m, [(u, sxv, 2)] * 3))
     assert float(src.angular_image(1, 1)[7, 3, 0]) == 500.0
+
+
+def test_a_preset_below_one_component_gets_the_smallest_file(tmp_path):
+    """A preset's coefficient storage is not a budget the user set: on a small texture where it
+    cannot buy one component per channel, --codec pca writes the smallest file it can (an
+    explicit budget that small is still refused)."""
+    from sparsebtf.archive import coefficient_bytes
+    from sparsebtf.directions import builtin
+    from sparsebtf.pca import smallest_budget
+    from sparsebtf.pipeline import pca_budget
+
+    btf = write(SynthSource("brick", 10, builtin("ubo2003"), seed=2), tmp_path / "b.btf")
+    st = ingest(open_source(btf), tmp_path / "st", 10)
+    job = Job.from_json({"inputs": [str(btf)], "output": str(tmp_path / "b-pca.btf"), "codec": "pca", "preset": 16})
+    assert coefficient_bytes(st.n_patches, (10, 10, 81, 81), job.tau_resolved) < smallest_budget(st)
+    assert pca_budget(job, st) == (smallest_budget(st), None)
+    res = run(job)
+    assert res.pca.counts == (1, 1, 1) and np.isfinite(res.pca.measured_mse)
+    with pytest.raises(ParameterError, match="needs one component per RGB channel"):
+        run(Job.from_json({**job.to_json(), "preset": None, "budget_bytes": smallest_budget(st) - 1}))
+    st.close()
