@@ -116,7 +116,8 @@ class StageBars:
             self.bar.close()
 
 
-#: The file that marks a folder as a ``--checkpoint`` of this tool (so no other folder is ever removed).
+#: The file that marks a folder as a ``--checkpoint`` of this tool (so no other folder is ever
+#: removed); it holds the job that made it, and only that job may resume from it.
 CHECKPOINT_MARK = "sparsebtf-checkpoint"
 
 
@@ -134,13 +135,22 @@ def run_job(job, show: bool, checkpoint: str | None = None):
     from .pipeline import run
 
     if checkpoint is not None:
-        ck = Path(checkpoint)
-        if ck.exists() and any(ck.iterdir()) and not (ck / CHECKPOINT_MARK).exists():
+        ck, this = Path(checkpoint), job.to_json()
+        mark = ck / CHECKPOINT_MARK
+        if ck.exists() and any(ck.iterdir()) and not mark.exists():
             raise ParameterError(
                 f"checkpoint = {checkpoint}: a folder that is not empty and not a sparsebtf checkpoint"
             )
+        if mark.exists():  # its state is only valid for the job that made it
+            before = json.loads(mark.read_text())
+            diff = sorted(k for k in set(before) | set(this) if before.get(k) != this.get(k))
+            if diff:
+                raise ParameterError(
+                    f"checkpoint = {checkpoint}: made by a different command ({diff[0]} = {before.get(diff[0])!r}, "
+                    f"now {this.get(diff[0])!r}); rerun that command, or remove the folder"
+                )
         ck.mkdir(parents=True, exist_ok=True)
-        (ck / CHECKPOINT_MARK).write_text("rerun the same command to resume; removed when it succeeds\n")
+        mark.write_text(json.dumps(this))
     bars = StageBars(show)
     try:
         res = run(job, progress=bars, checkpoint=checkpoint)

@@ -101,6 +101,16 @@ def test_training_killed_by_sigkill_resumes(tmp_path):
     assert r.returncode == 0, r.stderr
     a, b = load_ensembles(tmp_path / "whole.sbens"), load_ensembles(tmp_path / "resumed.sbens")
     assert all(np.array_equal(x, y) for c in "YUV" for x, y in zip(a[c].factors, b[c].factors))
+    other = cmd(tmp_path / "x.sbens", tmp_path / "ck2")
+    p = subprocess.Popen(other, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while p.poll() is None and not (tmp_path / "ck2" / "train-Y.npz").exists():
+        time.sleep(0.01)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert (tmp_path / "ck2" / "train-Y.npz").exists()
+    k = other.index("--dictionaries")
+    r = subprocess.run([*other[: k + 1], "4", *other[k + 2 :]], capture_output=True, text=True)
+    assert r.returncode == 2 and "made by a different command (dictionaries = 3, now 4)" in r.stderr, r.stderr
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "keep.txt").write_text("mine")
     r = subprocess.run(cmd(tmp_path / "x.sbens", tmp_path / "other"), capture_output=True, text=True)
