@@ -104,6 +104,7 @@ def run_job(settings: Settings, layout: Layout, db: JobStore, job: dict) -> None
 def _register(layout: Layout, db: JobStore, name: str, res, timings: dict, d) -> None:
     """A trained ensemble goes under its name; the job's report holds its training trace."""
     from sparsebtf.ensemble import load_ensembles
+    from sparsebtf.report import training_report, write_training_report
 
     dest = layout.ensemble(name)
     tmp = dest.with_name(dest.name + ".tmp")
@@ -111,10 +112,8 @@ def _register(layout: Layout, db: JobStore, name: str, res, timings: dict, d) ->
     os.replace(tmp, dest)
     info = {c: {"k": e.k, "dims": list(e.dims)} for c, e in load_ensembles(dest).items()}
     db.add_ensemble(name, str(dest), info)
-    traces = {c: {"stopped": v["stopped"], "trace": v["trace"]} for c, v in (res.training or {}).items()}
-    (d / "report.json").write_text(
-        json.dumps({"ensemble": name, "info": info, "timings": timings, "training_trace": traces}, default=float)
-    )
+    report = {"ensemble": name, **training_report(res.training or {}, timings, info)}
+    write_training_report(report, d / "report.json")
 
 
 def _public(msg: str, settings: Settings, layout: Layout, job: dict) -> str:

@@ -205,6 +205,12 @@ def cmd_train(a: argparse.Namespace) -> None:
     job = from_arguments(a, "train", inputs=a.inputs, output=a.output)
     res = run_job(job, not a.json, a.checkpoint)
     info = {c: {k: v for k, v in d.items() if k != "trace"} for c, d in (res.training or {}).items()}
+    if a.report:
+        from .ensemble import load_ensembles
+        from .report import training_report, write_training_report
+
+        dicts = {c: {"k": e.k, "dims": list(e.dims)} for c, e in load_ensembles(res.output).items()}
+        write_training_report(training_report(res.training or {}, res.timings, dicts), a.report)
     emit(
         {"out": str(res.output), "channels": info, "timings": res.timings},
         a.json,
@@ -519,6 +525,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = add("train", cmd_train, "learn a dictionary ensemble (Algorithm 1)")
     s.add_argument("inputs", nargs="+")
     s.add_argument("-o", "--output", required=True)
+    s.add_argument(
+        "--report", default=None, help="also write the training report (JSON: traces per channel; a PNG beside it)"
+    )
     s.add_argument(
         "--checkpoint",
         default=None,

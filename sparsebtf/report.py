@@ -98,6 +98,55 @@ def write_report(report: dict, path: str | Path) -> None:
     report_png(report, path.with_suffix(".png"))
 
 
+def _trace_panel(ax, traces: dict[str, list[dict]], title: str) -> None:
+    """Training objective against seconds, one line per channel (log axis when it can be)."""
+    for c, t in traces.items():
+        ax.plot([r["elapsed"] for r in t], [r["objective"] for r in t], "o-", label=f"training {c}")
+    ax.set_xlabel("seconds")
+    ax.set_ylabel("mean representation error")
+    if any(r["objective"] > 0 for t in traces.values() for r in t):  # a log axis needs a positive value
+        ax.set_yscale("log")
+    ax.set_title(title)
+    if traces:
+        ax.legend()
+
+
+def training_report(training: dict, timings: dict, info: dict) -> dict:
+    """What a training run reports: the dictionaries (``info``: K and dims per channel), the
+    stage timings, and per channel how training stopped and its trace (objective against time).
+
+    >>> rep = training_report({"Y": {"stopped": "binary", "trace": [], "iterations": 0}}, {"train": 1.0}, {})
+    >>> rep["training_trace"]["Y"]["stopped"]
+    'binary'
+    """
+    traces = {c: {"stopped": v["stopped"], "trace": v["trace"]} for c, v in training.items()}
+    return {"info": info, "timings": timings, "training_trace": traces}
+
+
+def write_training_report(report: dict, path: str | Path) -> None:
+    """A training report as JSON at ``path`` and its objective-against-time plot beside it (.png).
+
+    >>> rec = [{"elapsed": 0.5, "objective": 0.2}, {"elapsed": 1.0, "objective": 0.1}]
+    >>> write_training_report(training_report({"Y": {"stopped": "binary", "trace": rec}}, {}, {}), tmp / "t.json")
+    >>> (tmp / "t.png").read_bytes()[:4]
+    b'\\x89PNG'
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.write_text(json.dumps(report, indent=1, default=float))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    traces = {c: v["trace"] for c, v in report["training_trace"].items()}
+    stops = ", ".join(f"{c}: {v['stopped']}" for c, v in report["training_trace"].items())
+    _trace_panel(ax, traces, f"training (stopped {stops})")
+    fig.tight_layout()
+    fig.savefig(path.with_suffix(".png"), dpi=80)
+    plt.close(fig)
+
+
 def report_png(report: dict, path: Path) -> None:
     """Three panels: PSNR per angular image, training objective against time, error against tau.
 
@@ -116,16 +165,11 @@ def report_png(report: dict, path: Path) -> None:
     q = report["per_image"]["psnr"]
     ax[0].boxplot([[q["min"], q["p25"], q["median"], q["p75"], q["max"]]], whis=(0, 100))
     ax[0].set_title("PSNR per angular image (dB)")
-    tr = report.get("training_trace") or {}
-    for c, t in tr.items():
-        ax[1].plot([r["elapsed"] for r in t], [r["objective"] for r in t], label=f"training {c}")
-    ax[1].set_xlabel("seconds")
-    ax[1].set_ylabel("mean representation error")
-    if any(r["objective"] > 0 for t in tr.values() for r in t):  # a log axis needs a positive value
-        ax[1].set_yscale("log")
-    ax[1].set_title(f"error vs run time (encode {report['timings'].get('encode', 0):.1f} s, MSE {report['mse']:.3g})")
-    if tr:
-        ax[1].legend()
+    _trace_panel(
+        ax[1],
+        report.get("training_trace") or {},
+        f"error vs run time (encode {report['timings'].get('encode', 0):.1f} s, MSE {report['mse']:.3g})",
+    )
     for c, sp in report.get("sparsity", {}).items():
         ax[2].plot(sp["tau"], sp["mse"], label=f"{c} (chosen tau {sp['chosen_tau']})")
     positive = any(v > 0 for sp in report.get("sparsity", {}).values() for v in sp["mse"])

@@ -160,3 +160,45 @@ def test_a_budget_too_small_for_one_update_keeps_the_start(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("no update finished within the time budget") == 3, r.stdout
     assert load_ensembles(tmp_path / "e.sbens")["Y"].k == 2
+
+
+def test_train_report_has_the_trace(tmp_path):
+    """`train --report` writes each channel's trace (objective against seconds) and a plot."""
+    import json
+
+    btf = write(SynthSource("fabric", 10, ring_set("l", [0, 40], [1, 6]), seed=4), tmp_path / "m.btf")
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sparsebtf.cli",
+            "train",
+            str(btf),
+            "-o",
+            str(tmp_path / "e.sbens"),
+            "--report",
+            str(tmp_path / "t.json"),
+            "--samples",
+            "1",
+            "--dictionaries",
+            "2",
+            "--max-outer",
+            "3",
+            "--max-inner",
+            "1",
+            "--normalise",
+            "off",
+            "--domain",
+            "linear",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "t.json").read_text())
+    assert rep["info"]["Y"] == {"k": 2, "dims": [10, 10, 7, 7]}
+    for c in "YUV":
+        trace = rep["training_trace"][c]["trace"]
+        assert 1 <= len(trace) <= 3 and rep["training_trace"][c]["stopped"] in ("binary", "max_outer")
+        assert all(b["elapsed"] >= a["elapsed"] for a, b in zip(trace, trace[1:]))
+    assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
