@@ -67,7 +67,10 @@ class Workers:
     async def supervise(self) -> None:
         while True:
             await asyncio.sleep(SUPERVISE_SECONDS)
-            self.replace_dead()
+            try:
+                self.replace_dead()
+            except Exception:  # e.g. the database busy past its timeout: the next round retries
+                log.exception("supervisor round failed")
 
     def stop(self) -> None:
         for pr in self.procs:

@@ -8,6 +8,7 @@ from a stale offset or land after the checksum was verified - a ready upload is 
 from __future__ import annotations
 
 import asyncio
+import logging
 import re
 import shutil
 import time
@@ -27,6 +28,7 @@ from ..schemas import PROBLEMS, UploadIn, UploadOut, body, upload_out
 from ..store import JobStore, TenantStore
 from ..validation import finalize
 
+log = logging.getLogger("sparsebtf.service")
 router = APIRouter(prefix="/v1/uploads", tags=["uploads"], responses=PROBLEMS)
 CONTENT_RANGE = re.compile(r"^bytes (\d{1,19})-(\d{1,19})/(\d{1,19}|\*)$")
 
@@ -211,4 +213,7 @@ async def expire_forever(settings: Settings, db: JobStore, layout: Layout) -> No
     """The app's expiry task: a round every quarter of the TTL (at most a minute apart)."""
     while True:
         await asyncio.sleep(min(settings.upload_ttl / 4, 60.0))
-        await expire(settings, db, layout)
+        try:
+            await expire(settings, db, layout)
+        except Exception:  # a busy database or a file in use: the next round tries again
+            log.exception("upload expiry round failed")
