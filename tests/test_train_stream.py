@@ -130,33 +130,18 @@ def test_samples_per_material(tmp_path):
         st.close()
 
 
+def train_cli(tmp_path, material: str, *flags: str) -> subprocess.CompletedProcess:
+    """`sparsebtf train` on a 10 x 10 synthetic material (7 x 7 directions), fixed settings."""
+    btf = write(SynthSource(material, 10, ring_set("l", [0, 40], [1, 6]), seed=4), tmp_path / "m.btf")
+    args = ["train", str(btf), "-o", str(tmp_path / "e.sbens"), "--dictionaries", "2"]
+    args += ["--normalise", "off", "--domain", "linear", *flags]
+    return subprocess.run([sys.executable, "-m", "sparsebtf.cli", *args], capture_output=True, text=True)
+
+
 def test_a_budget_too_small_for_one_update_keeps_the_start(tmp_path):
     """The budget covers sampling and training; when it ends before any update finishes, the CLI
     says so (it used to fail formatting a missing objective) and writes the starting dictionaries."""
-    btf = write(SynthSource("leather", 10, ring_set("l", [0, 40], [1, 6]), seed=4), tmp_path / "m.btf")
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sparsebtf.cli",
-            "train",
-            str(btf),
-            "-o",
-            str(tmp_path / "e.sbens"),
-            "--time-budget",
-            "0.001",
-            "--samples",
-            "2",
-            "--dictionaries",
-            "2",
-            "--normalise",
-            "off",
-            "--domain",
-            "linear",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    r = train_cli(tmp_path, "leather", "--time-budget", "0.001", "--samples", "2")
     assert r.returncode == 0, r.stderr
     assert r.stdout.count("no update finished within the time budget") == 3, r.stdout
     assert load_ensembles(tmp_path / "e.sbens")["Y"].k == 2
@@ -166,34 +151,8 @@ def test_train_report_has_the_trace(tmp_path):
     """`train --report` writes each channel's trace (objective against seconds) and a plot."""
     import json
 
-    btf = write(SynthSource("fabric", 10, ring_set("l", [0, 40], [1, 6]), seed=4), tmp_path / "m.btf")
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sparsebtf.cli",
-            "train",
-            str(btf),
-            "-o",
-            str(tmp_path / "e.sbens"),
-            "--report",
-            str(tmp_path / "t.json"),
-            "--samples",
-            "1",
-            "--dictionaries",
-            "2",
-            "--max-outer",
-            "3",
-            "--max-inner",
-            "1",
-            "--normalise",
-            "off",
-            "--domain",
-            "linear",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    flags = ["--report", str(tmp_path / "t.json"), "--samples", "1", "--max-outer", "3", "--max-inner", "1"]
+    r = train_cli(tmp_path, "fabric", *flags)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "t.json").read_text())
     assert rep["info"]["Y"] == {"k": 2, "dims": [10, 10, 7, 7]}
