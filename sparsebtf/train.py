@@ -201,7 +201,11 @@ def train(
         state = _State.load(path)
     else:
         rng = np.random.default_rng(config.seed)
-        ens = hosvd_start(points, config.k, rng) if config.init == "hosvd" else random_orthonormal(rng, config.k, dims)
+        ens = (
+            hosvd_start(points, config.k, rng, batch)
+            if config.init == "hosvd"
+            else random_orthonormal(rng, config.k, dims)
+        )
         state = _State(ens, np.full((points.n, config.k), 1.0 / config.k), config.beta0 * 2.0)
         state.elapsed = time.perf_counter() - t0
         if path is not None:

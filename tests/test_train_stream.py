@@ -161,3 +161,25 @@ def test_train_report_has_the_trace(tmp_path):
         assert 1 <= len(trace) <= 3 and rep["training_trace"][c]["stopped"] in ("binary", "max_outer")
         assert all(b["elapsed"] >= a["elapsed"] for a, b in zip(trace, trace[1:]))
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_training_memory_is_set_by_the_batch(tmp_path):
+    """Python allocations while training from disk in batches of 4 (tracemalloc sees numpy's):
+    eight times the points, about the same peak."""
+    import tracemalloc
+
+    rng = np.random.default_rng(8)
+    dims = (6, 6, 20, 20)  # 56 KiB a point
+    peaks = []
+    for n in (8, 64):
+        pts = rng.standard_normal((n, *dims)).astype(np.float32)
+        (path,) = write_points([tmp_path / f"p{n}.npy"], n, dims, lambda i, pts=pts: pts[i][None])
+        files = PointFile(path)
+        cfg = TrainConfig(k=2, sparsity=20, max_outer=2, max_inner=1, init="hosvd", batch=4)
+        tracemalloc.start()
+        train(files, cfg)
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+        files.close()
+    assert peaks[1] < 1.3 * peaks[0], peaks
+    assert peaks[1] < 0.5 * 64 * 14400 * 4, peaks  # under half the 64 points themselves (3.7 MB)
