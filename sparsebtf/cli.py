@@ -143,7 +143,7 @@ def run_job(job, show: bool, checkpoint: str | None = None):
             )
         if mark.exists():  # its state is only valid for the job that made it
             before = json.loads(mark.read_text())
-            diff = sorted(k for k in set(before) | set(this) if before.get(k) != this.get(k))
+            diff = sorted(k for k in (set(before) | set(this)) - {"scheduler"} if before.get(k) != this.get(k))
             if diff:
                 raise ParameterError(
                     f"checkpoint = {checkpoint}: made by a different command ({diff[0]} = {before.get(diff[0])!r}, "
@@ -212,11 +212,25 @@ def cmd_train(a: argparse.Namespace) -> None:
         dicts = {c: {"k": e.k, "dims": list(e.dims)} for c, e in load_ensembles(res.output).items()}
         write_training_report(training_report(res.training or {}, res.timings, dicts), a.report)
     emit(
-        {"out": str(res.output), "channels": info, "timings": res.timings},
+        {"out": str(res.output), "channels": info, "timings": res.timings, "executor": res.executor},
         a.json,
         f"wrote {res.output}: K={job.dictionaries} per channel; "
-        + "; ".join(f"{c}: {_trained(v)}" for c, v in info.items()),
+        + "; ".join(f"{c}: {_trained(v)}" for c, v in info.items())
+        + _ran_on(res.executor),
     )
+
+
+def _ran_on(ex: dict | None) -> str:
+    """Where a run's batches ran, in words (nothing for this process).
+
+    >>> _ran_on({"scheduler": "local:2", "workers": 2, "tasks": 12, "shared": True})
+    '; on Dask local:2 (2 workers, 12 tasks, the store read by the workers from a shared filesystem)'
+    """
+    if ex is None:
+        return ""
+    how = {True: "read by the workers from a shared filesystem", False: "sent to the workers with each task"}
+    where = f", the store {how[ex['shared']]}" if ex["shared"] is not None else ""
+    return f"; on Dask {ex['scheduler']} ({ex['workers']} workers, {ex['tasks']} tasks{where})"
 
 
 def _trained(v: dict) -> str:
@@ -249,8 +263,9 @@ def cmd_compress(a: argparse.Namespace) -> None:
         "timings": res.timings,
         "backend": backend,
         "fallbacks": res.fallbacks,
+        "executor": res.executor,
     }
-    text = f"wrote {res.output}: {s['total_bytes']} bytes ({codec} codec, {backend} backend)"
+    text = f"wrote {res.output}: {s['total_bytes']} bytes ({codec} codec, {backend} backend)" + _ran_on(res.executor)
     if res.codecs is not None:
         obj["codecs"] = res.codecs
         text += "; " + ", ".join(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from collections.abc import Callable
@@ -168,12 +169,15 @@ def encode_store(
     checkpoint: Path | None = None,
     cancelled: Callable[[], bool] | None = None,
     domain: Domain | None = None,
+    executor=None,
 ) -> EncodeResult:
     """Encode every patch of every channel (in ``domain``, normalised by ``norm``); batches
     already in ``checkpoint`` are reused.
 
     Each finished batch is written to ``checkpoint`` atomically (temp file + rename), so a run
-    killed at any point resumes from the batches done and gives byte-identical results.
+    killed at any point resumes from the batches done and gives byte-identical results. An
+    ``executor`` (:class:`sparsebtf.cluster.DaskExecutor`) encodes the batches on a cluster, in
+    any order; the result is assembled in patch order, identical to a local run's.
 
     >>> from sparsebtf.ensemble import random_orthonormal
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
@@ -185,53 +189,43 @@ def encode_store(
     params.check(store.patch_values)
     backend = dispatch(backend)
     fallbacks_before = sum(backend.fallbacks.values())
-    parts: dict[str, list] = {c: [] for c in CHANNELS}
     t0 = time.perf_counter()
     if checkpoint is not None:
         checkpoint.mkdir(parents=True, exist_ok=True)
-
-    def load(first: int) -> np.ndarray:
-        """Read and convert one batch: runs in a helper thread while the previous batch encodes
-        (pread and numpy release the GIL), so disk, host and device work overlap."""
-        return channels_of(store.read_patches(first, min(params.batch, store.n_patches - first)), norm, domain)
 
     def ckpt(first: int) -> Path | None:
         return checkpoint / f"batch-{first:08d}.npz" if checkpoint is not None else None
 
     todo = list(range(0, store.n_patches, params.batch))
-    pending = [f for f in todo if not (ckpt(f) is not None and ckpt(f).exists())]
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        ahead = {f: pool.submit(load, f) for f in pending[:1]}
-        for first in todo:
+    done: dict[int, dict[str, np.ndarray]] = {}
+    for first in todo:
+        ck = ckpt(first)
+        if ck is not None and ck.exists():
+            with np.load(ck) as z:
+                done[first] = dict(z)
+    pending = [f for f in todo if f not in done]
+    if pending and cancelled is not None and cancelled():
+        raise InterruptedError("encoding cancelled")
+    if executor is None:
+        parts = _local_parts(store, pending, ensembles, params, norm, domain, backend)
+    else:
+        parts = executor.encode(store, pending, params.batch, ensembles, params, norm, domain, backend)
+    with contextlib.closing(parts):
+        for first, saved in parts:
             if cancelled is not None and cancelled():
-                for fut in ahead.values():
-                    fut.cancel()
                 raise InterruptedError("encoding cancelled")
             ck = ckpt(first)
-            if first not in ahead:
-                with np.load(ck) as z:
-                    for c in CHANNELS:
-                        parts[c].append(tuple(z[f"{c}.{f}"] for f in FIELDS))
-            else:
-                yuv = ahead.pop(first).result()
-                nxt = pending.index(first) + 1
-                if nxt < len(pending):
-                    ahead[pending[nxt]] = pool.submit(load, pending[nxt])
-                saved = {}
-                for ci, c in enumerate(CHANNELS):
-                    part = _encode_batch(np.ascontiguousarray(yuv[ci]), ensembles[c], params, ci, backend)
-                    parts[c].append(part)
-                    for f, a in zip(FIELDS, part):
-                        saved[f"{c}.{f}"] = a
-                if ck is not None:
-                    tmp = ck.with_name(ck.name + ".tmp")
-                    with open(tmp, "wb") as fh:
-                        np.savez(fh, **saved)
-                        fh.flush()
-                        os.fsync(fh.fileno())
-                    os.replace(tmp, ck)
+            if ck is not None:
+                tmp = ck.with_name(ck.name + ".tmp")
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, **saved)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+                os.replace(tmp, ck)
+            done[first] = saved
             if progress:
-                progress(min(first + params.batch, store.n_patches), store.n_patches)
+                progress(min(params.batch * len(done), store.n_patches), store.n_patches)
+    parts = {c: [tuple(done[first][f"{c}.{f}"] for f in FIELDS) for first in todo] for c in CHANNELS}
     channels, tails, curves = {}, {}, {}
     for c in CHANNELS:
         cols = list(zip(*parts[c]))
@@ -244,6 +238,44 @@ def encode_store(
         result.candidates = (channels, tails)
         reallocate(result, store, params, norm, params.target_mse)
     return result
+
+
+def encode_part(yuv: np.ndarray, ensembles: dict[str, Ensemble], params: Params, backend) -> dict[str, np.ndarray]:
+    """Every channel of one batch of (3, n, ...) channels, as the arrays a batch checkpoint holds
+    (``"Y.counts"``, ...): what a local run and a cluster task each compute.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> part = encode_part(np.ones((3, 2, 3, 3, 4, 4), np.float32), ens, Params.make(tau=(5,), allocate="patch"), dispatch(None))
+    >>> part["Y.counts"].tolist(), len(part)
+    ([5, 5], 18)
+    """
+    saved = {}
+    for ci, c in enumerate(CHANNELS):
+        part = _encode_batch(np.ascontiguousarray(yuv[ci]), ensembles[c], params, ci, backend)
+        for f, a in zip(FIELDS, part):
+            saved[f"{c}.{f}"] = a
+    return saved
+
+
+def _local_parts(store: BTFStore, pending: list[int], ensembles, params: Params, norm, domain, backend):
+    """(first, part) of each pending batch, in order, encoded in this process. The next batch is
+    read and converted in a helper thread while one encodes (pread and numpy release the GIL),
+    so disk, host and device work overlap."""
+
+    def load(first: int) -> np.ndarray:
+        return channels_of(store.read_patches(first, min(params.batch, store.n_patches - first)), norm, domain)
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        ahead = pool.submit(load, pending[0]) if pending else None
+        try:
+            for i, first in enumerate(pending):
+                yuv = ahead.result()
+                ahead = pool.submit(load, pending[i + 1]) if i + 1 < len(pending) else None
+                yield first, encode_part(yuv, ensembles, params, backend)
+        finally:
+            if ahead is not None:
+                ahead.cancel()
 
 
 def _encode_batch(x: np.ndarray, ens: Ensemble, params: Params, ci: int, backend) -> tuple:
@@ -447,6 +479,7 @@ def compress(
     norm: np.ndarray | None = None,
     domain: Domain | None = None,
     settings: dict | None = None,
+    executor=None,
 ) -> tuple[Path, EncodeResult]:
     """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
@@ -466,7 +499,7 @@ def compress(
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     if params.target_psnr is not None:
         params = replace(params, target_mse=target_mse_of(params, store), target_psnr=None)
-    result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled, domain)
+    result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled, domain, executor)
     t0 = time.perf_counter()
 
     def write() -> Path:

@@ -27,7 +27,7 @@ from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
 from .domain import Domain, domain_for
 from .ensemble import Ensemble, ensemble_settings, load_ensembles, save_ensembles
-from .errors import ParameterError
+from .errors import BackendUnavailableError, ParameterError
 from .pca import PCAResult, compress_pca, smallest_budget
 from .spec import Job
 from .store import BTFStore
@@ -67,6 +67,7 @@ class RunResult:
     pca: PCAResult | None = None  # the PCA codec's result, when the output is its .btf
     settings: dict | None = None  # auto normalise / domain: what the trial measured and chose
     codecs: dict | None = None  # codec auto: both codecs' measured figures and the choice
+    executor: dict | None = None  # a Dask run: the scheduler, its workers and what the tasks moved
 
 
 class _Tracker:
@@ -115,6 +116,25 @@ def _workspace(checkpoint: str | Path | None, workdir: str | None) -> Iterator[P
         yield Path(tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def open_executor(scheduler: str | None):
+    """The executor of a job's ``scheduler``: None (this process) or a
+    :class:`~sparsebtf.cluster.DaskExecutor`, as a context manager.
+
+    >>> with open_executor(None) as ex:
+    ...     ex is None
+    True
+    """
+    if scheduler is None:
+        return contextlib.nullcontext(None)
+    try:
+        from .cluster import DaskExecutor
+    except ImportError as err:
+        raise BackendUnavailableError(
+            f"scheduler = {scheduler}: Dask is not installed ({err.name}); pip install 'sparsebtf[dask]'"
+        ) from None
+    return DaskExecutor(scheduler)
 
 
 def data_point(path: str | Path, patch: int) -> tuple[int, int, int, int]:
@@ -173,6 +193,7 @@ def train_ensembles(
     domains: list[Domain] | None = None,
     check: Callable[[], None] | None = None,
     workdir: Path | None = None,
+    executor=None,
 ) -> tuple[dict[str, Ensemble], dict]:
     """Algorithm 1 per channel on a seeded sample of the stores' patches, in the job's domain and
     normalised as they will be encoded; returns the ensembles and a summary per channel.
@@ -182,6 +203,7 @@ def train_ensembles(
     channel's training checkpoints after every update: a killed run resumes where it stopped.
     ``check`` runs after every training batch (a cancel raises from it). ``job.time_budget``
     covers sampling and all three channels: each channel gets an even share of what is left.
+    An ``executor`` computes each update's batch sums on a cluster (:mod:`sparsebtf.cluster`).
 
     >>> job = Job.from_json({"kind": "train", "inputs": ["-"], "dictionaries": 2, "samples": 2, "max_outer": 1,
     ...                      "train_sparsity": [8]})
@@ -219,7 +241,7 @@ def train_ensembles(
                 progress(ci * steps + min(rec["outer"] + 1, steps), 3 * steps)
 
         ckpt = workdir / f"train-{c}.npz" if workdir is not None else None
-        res = train(pts, cfg, backend, progress=step, check=check, checkpoint=ckpt)
+        res = train(pts, cfg, backend, progress=step, check=check, checkpoint=ckpt, executor=executor)
         spent += res.seconds
         ens[c] = res.ensemble
         info[c] = {
@@ -279,6 +301,7 @@ def run(
     backend = backend or get_backend(job.backend)
     before = dict(backend.fallbacks)
     with _workspace(checkpoint, job.workdir) as ws, contextlib.ExitStack() as stack:
+        executor = stack.enter_context(open_executor(job.scheduler))
         tracker.begin("ingest")
         stores = []
         for i, path in enumerate(job.inputs):
@@ -307,7 +330,9 @@ def run(
             [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise == "on" else None
         )
         ens, training = (
-            (given, None) if given is not None else _ensembles(job, stores, backend, ws, tracker, norms, domains)
+            (given, None)
+            if given is not None
+            else _ensembles(job, stores, backend, ws, tracker, norms, domains, executor)
         )
         tracker.end()
         if job.kind == "train":
@@ -315,7 +340,9 @@ def run(
             _save_atomic(
                 out, ens, "float16" if job.float16 else "float32", {"normalise": job.normalise, "domain": job.domain}
             )
-            return RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before), settings=settings)
+            res = RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before), settings=settings)
+            res.executor = executor.info() if executor is not None else None
+            return res
         tracker.begin("encode")
         auto = job.codec == "auto"
         out, result = compress(
@@ -330,9 +357,11 @@ def run(
             norm=norms[0] if norms else None,
             domain=domains[0],
             settings=settings,
+            executor=executor,
         )
         res = RunResult(Path(out), tracker.timings, training, result, fallbacks=_delta(backend, before))
         res.settings = settings
+        res.executor = executor.info() if executor is not None else None
         if auto:
             _choose_codec(job, stores[0], res, backend, lambda a, b: tracker(0.8 + 0.2 * a / b, 1))
         tracker.end()
@@ -394,6 +423,7 @@ def choose_settings(
                 normalise=n,
                 domain=d,
                 codec="sparsebtf",
+                scheduler=None,  # a trial of a few patches: not worth a cluster
                 samples=min(job.samples, trial.n_patches),
                 dictionaries=min(job.dictionaries, defaults.TRIAL_DICTIONARIES),
                 max_outer=1,
@@ -526,13 +556,14 @@ def _ensembles(
     tracker: _Tracker,
     norms: list[np.ndarray] | None,
     domains: list[Domain],
+    executor=None,
 ) -> tuple[dict[str, Ensemble], dict | None]:
     """The ensemble a killed run already trained, or a new one."""
     saved, summary = ws / "ensemble.sbens", ws / "training.json"
     if saved.exists() and summary.exists():
         return load_ensembles(saved), json.loads(summary.read_text())
 
-    ens, info = train_ensembles(job, stores, backend, tracker, norms, domains, tracker.check, ws)
+    ens, info = train_ensembles(job, stores, backend, tracker, norms, domains, tracker.check, ws, executor)
     summary.write_text(json.dumps(info, default=float))
     _save_atomic(saved, ens)
     return ens, info

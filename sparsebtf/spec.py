@@ -167,6 +167,13 @@ class Job:
     backend: str | None = _opt(
         None, "choice", "compute backend (default: SPARSEBTF_BACKEND, else the best available)", choices=BACKENDS
     )
+    scheduler: str | None = _opt(
+        None,
+        "str",
+        "where the batches run: tcp://HOST:PORT (a Dask scheduler), local:N (N local Dask worker processes "
+        "for this run), or none: this process (the default); Dask needs the extra sparsebtf[dask]",
+        http=False,
+    )
     patch: int = _opt(defaults.PATCH, "int", "texels per patch side", lo=1, hi=64)
     batch: int = _opt(
         defaults.BATCH, "int", "patches per encode batch and checkpoint", lo=1, hi=4096, kinds=COMPRESS, http=False
@@ -252,6 +259,7 @@ class Job:
             raise ParameterError(f"{given[0]} and {given[1]}: give at most one budget or target")
         if given and job.allocate == "patch":
             raise ParameterError(f"{given[0]} = {getattr(job, given[0])}: needs allocate = global")
+        check_scheduler(job.scheduler)
         if job.codec != "sparsebtf":
             _check_codec(job)
         if job.domain == "log" and (job.target_mse is not None or job.target_psnr is not None):
@@ -337,6 +345,28 @@ class Job:
                 f"train_sparsity = {list(self.train_sparsity)}: {max(self.train_sparsity)} is larger "
                 f"than the data point ({patch_values} coefficients)"
             )
+
+
+_LOCAL_CLUSTER = re.compile(r"local:(\d{1,3})")
+_SCHEDULER = re.compile(r"(tcp|tls)://[^\s/]+")
+
+
+def check_scheduler(value: str | None) -> int | None:
+    """Refuses a malformed scheduler; for ``local:N``, N (the workers to start), else None.
+
+    >>> check_scheduler("local:2"), check_scheduler("tcp://10.0.0.5:8786")
+    (2, None)
+    >>> check_scheduler("10.0.0.5")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: scheduler = '10.0.0.5': expected tcp://HOST:PORT, tls://HOST:PORT or local:N (N workers, 1 to 256)
+    """
+    m = _LOCAL_CLUSTER.fullmatch(value or "")
+    if value is None or (m and 1 <= int(m.group(1)) <= 256) or _SCHEDULER.fullmatch(value):
+        return int(m.group(1)) if m else None
+    raise ParameterError(
+        f"scheduler = {value!r}: expected tcp://HOST:PORT, tls://HOST:PORT or local:N (N workers, 1 to 256)"
+    )
 
 
 def _check_codec(job: Job) -> None:

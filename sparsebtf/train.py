@@ -173,6 +173,7 @@ def train(
     progress: Callable[[dict], None] | None = None,
     check: Callable[[], None] | None = None,
     checkpoint: str | Path | None = None,
+    executor=None,
 ) -> TrainResult:
     """Learn K dictionaries from ``points`` (N, n1, n2, n3, n4 in memory, or a
     :class:`~sparsebtf.trainset.PointFile`), one colour channel.
@@ -181,7 +182,8 @@ def train(
     point's share to the per-dictionary sums G_j; memberships are per point, so the result is
     the full-batch algorithm's whatever the batch. ``check`` runs after every batch (a cancel
     raises from it). With ``checkpoint`` (a ``.npz`` path) the state is saved after every
-    finished update and a killed run resumes from it with the same result.
+    finished update and a killed run resumes from it with the same result. An ``executor``
+    (:class:`sparsebtf.cluster.DaskExecutor`) computes the batches' sums on a cluster.
 
     >>> pts = np.random.default_rng(0).standard_normal((6, 3, 3, 4, 4)).astype(np.float32)
     >>> res = train(pts, TrainConfig(k=2, sparsity=20, max_outer=2, max_inner=1))
@@ -217,7 +219,7 @@ def train(
 
     while not state.stopped:
         try:
-            new, m, err = _update(points, state, tau, batch, backend, check, config, elapsed)
+            new, m, err = _update(points, state, tau, batch, backend, check, config, elapsed, executor)
         except _OutOfTime:
             state.stopped = "time_budget"
             break
@@ -252,6 +254,39 @@ def train(
     return TrainResult(state.ens, state.m, state.trace, state.stopped, elapsed())
 
 
+def batch_sums(
+    x: np.ndarray, ens: Ensemble, tau: int, beta: float, backend
+) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+    """One batch's share of a dictionary update: the per-element errors (B, K) and, per
+    dictionary and mode, the sum G_j its points add (float64). Memberships are per point, so an
+    update is the sum of these over batches, whichever process computes each.
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> x = np.random.default_rng(0).standard_normal((2, 2, 2, 3, 3)).astype(np.float32)
+    >>> e, g = batch_sums(x, random_orthonormal(np.random.default_rng(1), 2, (2, 2, 3, 3)), 4, 1.0, dispatch(None))
+    >>> e.shape, [m.shape for m in g[0]]
+    ((2, 2), [(2, 2), (2, 2), (3, 3), (3, 3)])
+    """
+    dims, n_elem = ens.dims, int(np.prod(ens.dims))
+    # Z_j = sum_i w_i X_[j] (kron of the other U) S~_[j]^T = U_j G_j with G_j = sum_i w_i S_[j] S~_[j]^T,
+    # and S~ is sparse: each kept coefficient adds its value times the mode-j fibre of S through
+    # it. polar(U_j G_j) = U_j polar(G_j).
+    g = [[np.zeros((n, n)) for n in dims] for _ in range(ens.k)]
+    s = backend.project(x, ens)  # (B, K, ...)
+    sel = backend.select(s, tau, 0.0)  # the tau largest per (point, dictionary), on the device too
+    e = sel.tails / n_elem
+    w_all = memberships(e, beta)
+    for k in range(ens.k):
+        w = w_all[:, k]
+        for i in np.flatnonzero(w > 1e-12):
+            loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
+            cols = np.unravel_index(loc, dims)
+            for j in range(4):
+                fib = _fibers(s[i, k], loc, j).astype(np.float64)  # (tau, n_j)
+                np.add.at(g[k][j].T, cols[j], w[i] * val[:, None].astype(np.float64) * fib)
+    return e, g
+
+
 def _update(
     points: Points,
     state: _State,
@@ -261,30 +296,25 @@ def _update(
     check: Callable[[], None] | None,
     config: TrainConfig,
     elapsed: Callable[[], float],
+    executor=None,
 ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """One dictionary update over all points, a batch at a time: the new factors, the
-    memberships and the per-element errors (N, K) it used."""
-    ens, dims, n_elem = state.ens, points.dims, int(np.prod(points.dims))
+    memberships and the per-element errors (N, K) it used. The batches' sums are added in batch
+    order, so an ``executor`` (:mod:`sparsebtf.cluster`) that computes them elsewhere gives the
+    same update bit for bit."""
+    ens, dims = state.ens, points.dims
     err = np.empty((points.n, config.k))
-    # Z_j = sum_i w_i X_[j] (kron of the other U) S~_[j]^T = U_j G_j with G_j = sum_i w_i S_[j] S~_[j]^T,
-    # and S~ is sparse: each kept coefficient adds its value times the mode-j fibre of S through
-    # it. polar(U_j G_j) = U_j polar(G_j). Memberships are per point: G sums over batches exactly.
     g = [[np.zeros((n, n)) for n in dims] for _ in range(config.k)]
-    for first in range(0, points.n, batch):
-        x = points.read(first, batch)
-        s = backend.project(x, ens)  # (B, K, ...)
-        sel = backend.select(s, tau, 0.0)  # the tau largest per (point, dictionary), on the device too
-        e = sel.tails / n_elem
-        err[first : first + len(x)] = e
-        w_all = memberships(e, state.beta)
+    firsts = range(0, points.n, batch)
+    if executor is None:
+        parts = ((f, *batch_sums(points.read(f, batch), ens, tau, state.beta, backend)) for f in firsts)
+    else:
+        parts = executor.train_sums(points, list(firsts), batch, ens, tau, state.beta, backend.name)
+    for first, e, gb in parts:
+        err[first : first + len(e)] = e
         for k in range(config.k):
-            w = w_all[:, k]
-            for i in np.flatnonzero(w > 1e-12):
-                loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
-                cols = np.unravel_index(loc, dims)
-                for j in range(4):
-                    fib = _fibers(s[i, k], loc, j).astype(np.float64)  # (tau, n_j)
-                    np.add.at(g[k][j].T, cols[j], w[i] * val[:, None].astype(np.float64) * fib)
+            for j in range(4):
+                g[k][j] += gb[k][j]
         if check is not None:
             check()
         if config.time_budget is not None and elapsed() >= config.time_budget:

@@ -65,7 +65,10 @@ def threshold(
     flat = s.reshape(-1)
     mag = np.abs(flat)  # exact in float32: ordering and ties use it, sums use float64 squares
     n = flat.size
-    total = rest + float(np.dot(flat.astype(np.float64), flat.astype(np.float64)))
+    # einsum's own loop, not BLAS: a threaded ddot splits the sum by thread count, and the result
+    # must not depend on it (a Dask worker runs BLAS on one thread; sparsebtf.cluster).
+    f64 = flat.astype(np.float64)
+    total = rest + float(np.einsum("i,i->", f64, f64))
     if tau == 0:
         return 0, total, np.empty(0, np.int64), np.empty(0, np.float32), np.full(1, total)
     if tau >= n:
@@ -75,9 +78,9 @@ def threshold(
         above = np.flatnonzero(mag > kth)
         ties = np.flatnonzero(mag == kth)[: tau - above.size]
         cand = np.concatenate([above, ties])
-        dropped = flat.astype(np.float64)
+        dropped = f64.copy()
         dropped[cand] = 0.0
-        rest += float(np.dot(dropped, dropped))
+        rest += float(np.einsum("i,i->", dropped, dropped))
     cand = cand[mag[cand] > 0]  # exact zeros are never candidates (as on the device)
     where = np.arange(n) if index is None else np.asarray(index, dtype=np.int64)
     order = np.lexsort((where[cand], -mag[cand]))
