@@ -18,6 +18,7 @@ an OpenCL context does not pickle).
 from __future__ import annotations
 
 import concurrent.futures
+import logging
 import threading
 import time
 from collections.abc import Iterator
@@ -130,6 +131,9 @@ class DaskExecutor:
     """
 
     def __init__(self, scheduler: str):
+        for name in ("distributed.client", "distributed.core", "distributed.utils"):
+            # A lost scheduler is reported once, as a ClusterError; not as their tracebacks.
+            logging.getLogger(name).setLevel(logging.CRITICAL + 1)
         local = check_scheduler(scheduler)
         self.scheduler, self._cluster = scheduler, None
         try:
@@ -181,7 +185,10 @@ class DaskExecutor:
         return self.stats["shared"]
 
     def _lost(self, err: BaseException) -> ClusterError:
-        return ClusterError(f"scheduler {self.scheduler} was lost while the job ran ({type(err).__name__}: {err})")
+        return ClusterError(
+            f"scheduler {self.scheduler} was lost while the job ran ({type(err).__name__}); the batches "
+            "already finished stay in the job's checkpoint, and running the job again resumes from them"
+        )
 
     def _run(self, fn, firsts: list[int], payload, common: tuple, backend: str) -> Iterator[tuple[int, object, dict]]:
         """(first, result, fallbacks) of ``fn`` for every batch, in batch order; at most twice
@@ -245,8 +252,9 @@ class DaskExecutor:
 
     def train_sums(self, points, firsts: list[int], batch: int, ens, tau: int, beta: float, backend: str):
         """(first, errors, sums) of every training batch, in order (see :func:`sparsebtf.train.batch_sums`)."""
-        path = getattr(points, "path", None)
+        path = getattr(points, "path", None)  # a PointFile; points in memory always travel
         shared = path is not None and self._shared(path)
+        self.stats["shared"] = shared
 
         def payload(first: int):
             return (str(path) if shared else points.read(first, batch)), batch

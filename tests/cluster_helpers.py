@@ -1,0 +1,80 @@
+"""A real Dask cluster on 127.0.0.1: a ``dask scheduler`` and ``dask worker`` processes, for the
+cluster tests and ``bench/scale.py``."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+class Cluster:
+    """``workers`` worker processes of one thread each, without nannies (a SIGKILLed worker stays
+    dead), each started in ``cwd`` (a relative path the client uses is then not theirs)."""
+
+    def __init__(self, folder: Path, workers: int = 2, cwd: Path | None = None):
+        self.folder, self.n, self.cwd = folder, workers, cwd or folder
+        self.file = folder / "scheduler.json"
+        self.scheduler: subprocess.Popen | None = None
+        self.workers: list[subprocess.Popen] = []
+
+    def _spawn(self, *args: str) -> subprocess.Popen:
+        env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+        log = open(self.folder / f"{args[0]}-{len(self.workers)}.log", "ab")
+        return subprocess.Popen(
+            [sys.executable, "-m", "dask", *args], cwd=self.cwd, env=env, stdout=log, stderr=log, start_new_session=True
+        )
+
+    def start(self) -> Cluster:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.file.unlink(missing_ok=True)
+        self.scheduler = self._spawn(
+            "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", str(self.file)
+        )
+        deadline = time.time() + 60
+        while not self.file.exists() and time.time() < deadline:
+            time.sleep(0.1)
+        for _ in range(self.n):
+            self.add_worker()
+        self.wait_for_workers(self.n)
+        return self
+
+    def add_worker(self) -> subprocess.Popen:
+        w = self._spawn(
+            "worker",
+            "--scheduler-file",
+            str(self.file),
+            "--host",
+            "127.0.0.1",
+            "--nthreads",
+            "1",
+            "--no-nanny",
+            "--no-dashboard",
+        )
+        self.workers.append(w)
+        return w
+
+    @property
+    def address(self) -> str:
+        return json.loads(self.file.read_text())["address"]
+
+    def wait_for_workers(self, n: int) -> None:
+        from distributed import Client
+
+        with Client(self.address, timeout=30) as c:
+            c.wait_for_workers(n, timeout=60)
+
+    def kill_scheduler(self) -> None:
+        assert self.scheduler is not None
+        os.killpg(self.scheduler.pid, signal.SIGKILL)
+        self.scheduler.wait(10)
+
+    def stop(self) -> None:
+        for p in [*self.workers, self.scheduler]:
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
