@@ -31,6 +31,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        link = None
+        if settings.dask_scheduler:
+            from .cluster import ClusterLink
+
+            link = ClusterLink(settings.dask_scheduler)
+            address = await link.start()  # local:N: the cluster starts now, the jobs get its address
+            workers.settings = settings.model_copy(update={"dask_scheduler": address})
+        app.state.cluster = link
         workers.start()
         tasks = [
             asyncio.create_task(workers.supervise()),
@@ -40,6 +48,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         for t in tasks:
             t.cancel()
         workers.stop()
+        if link is not None:
+            await link.stop()
 
     app = FastAPI(
         title="sparsebtf",

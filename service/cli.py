@@ -21,6 +21,8 @@ def cmd_serve(a: argparse.Namespace) -> None:
     }
     if a.data is not None:
         given["data_dir"] = a.data
+    if a.scheduler is not None:
+        given["dask_scheduler"] = a.scheduler
     try:
         settings = Settings(**given)
     except ValidationError as err:
@@ -38,3 +40,8 @@ def register(add) -> None:
     s.add_argument("--workers", type=int, default=None)
     s.add_argument("--token", default=None, help="bearer token required on every route but /healthz")
     s.add_argument("--max-upload-bytes", type=int, default=None)
+    s.add_argument(
+        "--scheduler",
+        default=None,
+        help="run jobs' batches on Dask: tcp://HOST:PORT, or local:N worker processes (SPARSEBTF_DASK_SCHEDULER)",
+    )

@@ -53,6 +53,11 @@ class Settings(BaseSettings):
     max_train_uploads: int = Field(16, ge=1, le=64, description="uploads one training job may read")
     batch: int = Field(defaults.BATCH, ge=1, le=4096, description="patches per encode batch (and checkpoint)")
     backend: str | None = Field(None, description="jobs' backend when the job names none (numpy, opencl, auto)")
+    dask_scheduler: str | None = Field(
+        None,
+        description="run jobs' batches on Dask: tcp://HOST:PORT of a scheduler, or local:N to start N local "
+        "worker processes with the service; none: in the service's own workers",
+    )
 
     @property
     def tokens(self) -> tuple[str, ...]:
@@ -64,7 +69,7 @@ class Settings(BaseSettings):
     def _absolute(cls, v: Path) -> Path:
         return Path(v).resolve()
 
-    @field_validator("token", "backend")
+    @field_validator("token", "backend", "dask_scheduler")
     @classmethod
     def _empty_is_none(cls, v: str | None) -> str | None:
         return v or None
@@ -75,3 +80,11 @@ class Settings(BaseSettings):
         from sparsebtf.spec import parse
 
         return parse("backend", v)
+
+    @field_validator("dask_scheduler")
+    @classmethod
+    def _known_scheduler(cls, v: str | None) -> str | None:
+        from sparsebtf.spec import check_scheduler
+
+        check_scheduler(v)
+        return v

@@ -149,6 +149,14 @@ class JobStore:
         """A running job back to the queue (its checkpoint stays, so it resumes)."""
         return self._exec("UPDATE jobs SET state='queued', worker=NULL WHERE id=? AND state='running'", (jid,))
 
+    def retry(self, jid: str) -> int:
+        """A failed or cancelled job back to the queue: its checkpoint stays, so it resumes."""
+        return self._exec(
+            "UPDATE jobs SET state='queued', worker=NULL, error=NULL, finished=NULL "
+            "WHERE id=? AND state IN ('failed', 'cancelled') AND finished IS NOT NULL",
+            (jid,),
+        )
+
     def requeue_running(self) -> int:
         """At start-up no worker is alive: jobs left running by a killed service go back to the queue."""
         return self._exec("UPDATE jobs SET state='queued', worker=NULL WHERE state='running'")

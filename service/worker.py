@@ -50,6 +50,7 @@ def job_spec(settings: Settings, layout: Layout, job: dict) -> Job:
         http_kind=kind,
     )
     d = layout.job_dir(job["id"])
+    spec = replace(spec, scheduler=settings.dask_scheduler)
     if kind == "train":
         return spec.with_paths(inputs=[layout.upload_data(u) for u in p["upload_ids"]], output=d / "ensemble.sbens")
     spec = replace(spec, batch=settings.batch, backend=spec.backend or settings.backend)

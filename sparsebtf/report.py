@@ -45,7 +45,10 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     report["storage"] = dec.storage()
     report["seams"] = seams(dec, store)
     report["timings"] = {**timings, "decode_one_image": one_image}
-    report["job"] = {k: v for k, v in job.to_json().items() if k not in ("inputs", "output", "report", "workdir")}
+    hidden = ("inputs", "output", "report", "workdir", "scheduler")  # paths, and a service's own address
+    report["job"] = {k: v for k, v in job.to_json().items() if k not in hidden}
+    if res.executor is not None:  # where the batches ran and what moved (the address is the operator's)
+        report["executor"] = {k: v for k, v in res.executor.items() if k != "scheduler"}
     if res.codecs is not None:
         report["codecs"] = res.codecs
     if res.settings is not None:

@@ -5,6 +5,7 @@ resumes from its checkpoint."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -12,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
@@ -23,6 +25,7 @@ from sparsebtf.train import TrainConfig, train
 from sparsebtf.trainset import PointArray, PointFile, write_points
 
 from .cluster_helpers import Cluster
+from .service_helpers import Service, upload, wait_job
 
 #: A small job with one patch per batch: 36 encode tasks.
 OPTIONS = ["--preset", "16", "-K", "4", "--samples", "6", "--max-outer", "1", "--batch", "1", "--backend", "numpy"]
@@ -40,8 +43,9 @@ def material(tmp_path_factory) -> dict[str, Path]:
     """A 60 x 60 fabric and its archive from a local run (the reference every cluster run matches)."""
     d = tmp_path_factory.mktemp("material")
     cli("synth", str(d / "m.npy"), "--material", "fabric", "--size", "60", "--sampling", "rings:3/3:16/16")
-    cli("compress", str(d / "m.npy"), "-o", str(d / "local.sbtf"), *OPTIONS)
-    return {"input": d / "m.npy", "archive": d / "local.sbtf", "dir": d}
+    cli("convert", str(d / "m.npy"), str(d / "m.btf"))  # one file, as the service takes it
+    cli("compress", str(d / "m.btf"), "-o", str(d / "local.sbtf"), *OPTIONS)
+    return {"input": d / "m.btf", "archive": d / "local.sbtf", "dir": d}
 
 
 @pytest.fixture(scope="module")
@@ -176,3 +180,70 @@ def test_a_lost_scheduler_fails_by_name_and_a_rerun_resumes(material, tmp_path):
     res = cli(*args, "--scheduler", "local:1")
     assert f'"tasks": {36 - kept}' in res.stdout  # only the batches not yet done were encoded
     assert out.read_bytes() == material["archive"].read_bytes()
+
+
+def _scheduler_tasks(address: str) -> int:
+    from distributed import Client
+
+    with Client(address, timeout=30) as c:
+        return c.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+
+
+def test_the_service_on_the_cluster(material, tmp_path):
+    """Through ``sparsebtf serve`` with SPARSEBTF_DASK_SCHEDULER: the same archive as the CLI's
+    local run; a cancel cancels the job's tasks; a lost scheduler fails the job by name, and after
+    a restart on a new scheduler a retry resumes it from its checkpoint."""
+    body = {"preset": 16, "dictionaries": 4, "samples": 6, "max_outer": 1, "backend": "numpy"}
+    cl = Cluster(tmp_path / "c1", workers=2).start()
+    svc = Service(tmp_path / "data", SPARSEBTF_DASK_SCHEDULER=cl.address).start()
+    try:
+        with httpx.Client(base_url=svc.url, timeout=60) as c:
+            health = c.get("/healthz").json()
+            assert health["executor"] == "dask" and health["dask_workers"] == 2
+            uid = upload(c, material["input"].read_bytes())["id"]
+            jid = c.post("/v1/jobs", json={"upload_id": uid, **body}).json()["id"]
+            assert wait_job(c, jid)["state"] == "succeeded"
+            assert c.get(f"/v1/jobs/{jid}/archive").content == material["archive"].read_bytes()
+            ran = c.get(f"/v1/jobs/{jid}/report").json()["executor"]
+            assert ran["workers"] == 2 and ran["tasks"] >= 36 and ran["shared"] is True
+            assert cl.address not in json.dumps(c.get(f"/v1/jobs/{jid}/report").json())
+
+            def mid_encode() -> tuple[str, Path]:
+                jid = c.post("/v1/jobs", json={"upload_id": uid, **body}).json()["id"]
+                ck = tmp_path / "data" / "jobs" / jid / "work" / "batches"
+                deadline = time.time() + 120
+                while len(list(ck.glob("batch-*.npz"))) < 3 and time.time() < deadline:
+                    time.sleep(0.02)
+                return jid, ck
+
+            jid, _ = mid_encode()
+            assert c.delete(f"/v1/jobs/{jid}").status_code == 204
+            assert wait_job(c, jid, until=("cancelled",))["state"] == "cancelled"
+            deadline = time.time() + 20
+            while _scheduler_tasks(cl.address) and time.time() < deadline:
+                time.sleep(0.2)
+            assert _scheduler_tasks(cl.address) == 0
+
+            jid, ck = mid_encode()
+            cl.kill_scheduler()
+            failed = wait_job(c, jid, timeout=120)
+            assert failed["state"] == "failed" and f"scheduler {cl.address} was lost" in failed["error"], failed
+            kept = len(list(ck.glob("batch-*.npz")))
+            assert 3 <= kept < 36
+            assert c.post(f"/v1/jobs/{jid}/retry").status_code == 200  # no scheduler yet: fails again
+            assert wait_job(c, jid, timeout=120)["state"] == "failed"
+    finally:
+        svc.stop()
+        cl.stop()
+    cl = Cluster(tmp_path / "c2", workers=1).start()
+    svc = Service(tmp_path / "data", SPARSEBTF_DASK_SCHEDULER=cl.address).start()
+    try:
+        with httpx.Client(base_url=svc.url, timeout=60) as c:
+            assert c.post(f"/v1/jobs/{jid}/retry").json()["state"] == "queued"
+            assert wait_job(c, jid)["state"] == "succeeded"
+            assert c.get(f"/v1/jobs/{jid}/archive").content == material["archive"].read_bytes()
+            assert c.get(f"/v1/jobs/{jid}/report").json()["executor"]["tasks"] <= 36 - kept
+            assert c.post(f"/v1/jobs/{jid}/retry").status_code == 409
+    finally:
+        svc.stop()
+        cl.stop()

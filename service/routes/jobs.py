@@ -99,6 +99,22 @@ def delete(jid: str, db: DB, layout: Paths) -> Response:
     return Response(status_code=204)
 
 
+@router.post("/{jid}/retry", response_model=JobOut)
+def retry(jid: str, db: DB) -> JobOut:
+    """Queue a failed or cancelled job again under the same id. It resumes from what it had
+    finished (its checkpoint stays until it succeeds): after a lost Dask scheduler, say."""
+    j = row(db.job, "job", jid)
+    if j["state"] not in ("failed", "cancelled") or j["finished"] is None:
+        state = j["state"] if j["finished"] is not None or j["state"] != "cancelled" else "cancelled but still stopping"
+        raise Problem(409, "Job not retryable", f"job {jid} is {state}; only a failed or cancelled job is retried")
+    p = json.loads(j["params"])
+    for uid in {j["upload_id"], *p.get("upload_ids", [])}:
+        if db.upload(uid) is None:
+            raise Problem(409, "Job not retryable", f"job {jid} reads upload {uid}, which is gone")
+    db.retry(jid)
+    return job_out(row(db.job, "job", jid))
+
+
 @router.get("/{jid}/events")
 async def events(jid: str, request: Request, db: DB) -> StreamingResponse:
     """Server-sent events: the job's state whenever it changes, until it ends."""

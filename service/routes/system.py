@@ -44,7 +44,9 @@ def healthz(request: Request) -> dict:
     alive, wanted = workers.alive, workers.settings.workers
     if alive < wanted:
         raise Problem(503, "Workers down", f"{alive} of {wanted} workers alive; a dead worker is being replaced")
-    return {"status": "ok", "workers_alive": alive, "worker_restarts": workers.restarts}
+    out = {"status": "ok", "workers_alive": alive, "worker_restarts": workers.restarts, "executor": "local"}
+    link = request.app.state.cluster
+    return out if link is None else out | link.info()
 
 
 @router.get("/metrics", response_class=PlainTextResponse, responses={401: PROBLEMS[401]})
