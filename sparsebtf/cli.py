@@ -436,6 +436,7 @@ def cmd_sweep(a: argparse.Namespace) -> None:
         a.train_iterations,
         a.samples,
         keep_store=a.keep_store,
+        scheduler=a.scheduler,
         progress=None
         if a.json
         else lambda r: print(
@@ -604,6 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--samples", default="8", help="training patches")
     s.add_argument("--keep-store", action="store_true", help="keep the working store under OUTPUT/store")
+    s.add_argument("--scheduler", default=None, help=spec.OPTIONS["scheduler"].help)
 
     s = add("subset", cmd_subset, "write an archive holding only what a scene needs (texel rectangle, directions)")
     s.add_argument("archive")

@@ -275,12 +275,14 @@ def run(
     checkpoint: str | Path | None = None,
     cancelled: Callable[[], bool] | None = None,
     backend: Dispatch | None = None,
+    executor=None,
 ) -> RunResult:
     """Run a compress or a train job end to end.
 
     ``progress`` gets a :class:`Step` at each stage boundary and batch; ``checkpoint`` (a
     directory) makes the run resumable; ``cancelled`` is polled between stages and batches, and a
-    True ends the run with :class:`InterruptedError`. ``backend`` overrides ``job.backend``.
+    True ends the run with :class:`InterruptedError`. ``backend`` overrides ``job.backend``, and
+    ``executor`` (an open :class:`~sparsebtf.cluster.DaskExecutor`, kept open) ``job.scheduler``.
 
     >>> path = write(tiny, tmp / "m.npy")   # tiny: a 6 x 6 synthetic fabric
     >>> job = Job.from_json({"inputs": [str(path)], "output": str(tmp / "m.sbtf"), "tau": [20, 4, 4], "patch": 3,
@@ -301,7 +303,8 @@ def run(
     backend = backend or get_backend(job.backend)
     before = dict(backend.fallbacks)
     with _workspace(checkpoint, job.workdir) as ws, contextlib.ExitStack() as stack:
-        executor = stack.enter_context(open_executor(job.scheduler))
+        if executor is None:
+            executor = stack.enter_context(open_executor(job.scheduler))
         tracker.begin("ingest")
         stores = []
         for i, path in enumerate(job.inputs):

@@ -7,6 +7,7 @@ with the archive's storage and the error figures of :func:`sparsebtf.metrics.eva
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import shutil
@@ -18,8 +19,8 @@ import numpy as np
 from . import defaults
 from .decode import Decoder
 from .errors import ParameterError
-from .pipeline import data_point, run, working_store
-from .spec import Job, parse
+from .pipeline import data_point, open_executor, run, working_store
+from .spec import Job, check_scheduler, parse
 
 FIELDS = (
     "backend",
@@ -64,12 +65,14 @@ def sweep(
     k: int = defaults.DICTIONARIES,
     progress=None,
     keep_store: bool = False,
+    scheduler: str | None = None,
 ) -> dict:
     """Every (training length, backend, preset) through :func:`sparsebtf.pipeline.run`: one
     ingest, one training job per length (train_s is what that training took), then one compress
     job per backend and preset with its report, plus decoding one image and the whole BTF. Every
     argument is checked before any work starts; the working store is removed at the end unless
-    ``keep_store``.
+    ``keep_store``. With ``scheduler`` every job's batches run on that Dask cluster (one client,
+    or one ``local:N`` cluster, for the whole sweep).
 
     >>> res = sweep(write(tiny, tmp / "m.npy"), tmp / "sw", "16", "bad-backend")
     Traceback (most recent call last):
@@ -81,7 +84,8 @@ def sweep(
     iters = sorted(
         set(_listed("max_outer", [train_iterations] if isinstance(train_iterations, int) else train_iterations))
     )
-    eps, samples = parse("eps", eps), parse("samples", samples)
+    eps, samples, scheduler = parse("eps", eps), parse("samples", samples), parse("scheduler", scheduler)
+    check_scheduler(scheduler)
     values = int(np.prod(data_point(path, defaults.PATCH)))
     for preset in presets:
         Job.from_json({"inputs": [str(path)], "preset": preset}).check_data(values)
@@ -90,7 +94,11 @@ def sweep(
     t = time.perf_counter()
     store = working_store(path, defaults.PATCH, out / "store")
     t_ingest = time.perf_counter() - t
-    try:
+    with contextlib.ExitStack() as stack:
+        stack.callback(store.close)
+        if not keep_store:
+            stack.callback(shutil.rmtree, out / "store", ignore_errors=True)
+        executor = stack.enter_context(open_executor(scheduler))
         rows, curves, traces = [], {}, {}
         train_tau = list(defaults.PRESETS[min(presets)])
         for it_count in iters:
@@ -107,7 +115,7 @@ def sweep(
                     "backend": backends[0],
                 }
             )
-            res = run(job)
+            res = run(job, executor=executor)
             traces = {c: v["trace"] for c, v in res.training.items()}
             rows += _encode_rows(
                 store,
@@ -121,11 +129,8 @@ def sweep(
                 res.timings["train"],
                 curves,
                 progress,
+                executor,
             )
-    finally:
-        store.close()
-        if not keep_store:
-            shutil.rmtree(out / "store", ignore_errors=True)
     result = {"input": str(path), "rows": rows, "training_trace": traces, "sparsity": curves}
     (out / "sweep.json").write_text(json.dumps(result, indent=1))
     with open(out / "sweep.csv", "w", newline="") as f:
@@ -148,6 +153,7 @@ def _encode_rows(
     t_train: float,
     curves: dict,
     progress,
+    executor=None,
 ) -> list[dict]:
     rows = []
     for name in backends:
@@ -164,7 +170,7 @@ def _encode_rows(
                     "backend": name,
                 }
             )
-            res = run(job)
+            res = run(job, executor=executor)
             rep, params = res.report, job.params()
             dec = Decoder(arc)
             t = time.perf_counter()

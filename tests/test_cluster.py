@@ -247,3 +247,14 @@ def test_the_service_on_the_cluster(material, tmp_path):
     finally:
         svc.stop()
         cl.stop()
+
+
+def test_sweep_on_the_cluster_writes_the_local_archives(material, cluster, tmp_path):
+    from sparsebtf.sweep import sweep
+
+    args = (material["input"], "16", "numpy")
+    local = sweep(args[0], tmp_path / "local", *args[1:], train_iterations=1, samples=4, k=2)
+    far = sweep(args[0], tmp_path / "far", *args[1:], train_iterations=1, samples=4, k=2, scheduler=cluster.address)
+    name = "numpy-16-it1.sbtf"
+    assert (tmp_path / "far" / name).read_bytes() == (tmp_path / "local" / name).read_bytes()
+    assert [r["mse"] for r in far["rows"]] == [r["mse"] for r in local["rows"]]
