@@ -61,13 +61,16 @@ def _backend(name: str):
     return get_worker().plugins[PLUGIN].get(name)
 
 
-def _fingerprint(path: Path) -> tuple[int, bytes]:
-    """What identifies a file across machines: its size and first 64 KiB."""
+def _fingerprint(path: Path) -> tuple[int, bytes, bytes]:
+    """What identifies a file across machines: its size, first and last 64 KiB."""
+    size = path.stat().st_size
     with open(path, "rb") as f:
-        return path.stat().st_size, f.read(65536)
+        head = f.read(65536)
+        f.seek(max(0, size - 65536))
+        return size, head, f.read(65536)
 
 
-def _sees(path: str, fingerprint: tuple[int, bytes]) -> bool:
+def _sees(path: str, fingerprint: tuple[int, bytes, bytes]) -> bool:
     """On a worker: is the file at ``path`` the client's file?"""
     try:
         return _fingerprint(Path(path)) == fingerprint
@@ -199,13 +202,14 @@ class DaskExecutor:
         (common,) = self.client.scatter([common], broadcast=True, hash=False)
         window = 2 * max(1, self.info()["threads"])
         queue, futures, results = list(firsts), {}, {}
-        done = as_completed()
+        done = as_completed(loop=self.client.loop)  # not the default client's: that may be another one
 
         def submit() -> None:
             first = queue.pop(0)
             src, count = payload(first)
-            if not isinstance(src, str):
+            if not isinstance(src, str):  # the batch goes to a worker first, not into the task graph
                 self.stats["bytes_sent"] += src.nbytes
+                (src,) = self.client.scatter([src], hash=False)
             fut = self.client.submit(fn, src, first, count, common, backend, pure=False)
             futures[fut.key] = (fut, first)
             done.add(fut)
@@ -237,7 +241,7 @@ class DaskExecutor:
 
     def encode(self, store, pending: list[int], batch: int, ensembles, params, norm, domain, backend):
         """(first, part) of every pending encode batch, in order (see :func:`sparsebtf.compress.encode_store`)."""
-        shared = self._shared(store.path / "meta.json")
+        shared = self._shared(store.path / "data.npy")
 
         def payload(first: int):
             count = min(batch, store.n_patches - first)

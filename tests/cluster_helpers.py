@@ -23,7 +23,8 @@ class Cluster:
         self.workers: list[subprocess.Popen] = []
 
     def _spawn(self, *args: str) -> subprocess.Popen:
-        env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+        # What a nanny would set (one BLAS thread per single-threaded worker), since these run without one.
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         log = open(self.folder / f"{args[0]}-{len(self.workers)}.log", "ab")
         return subprocess.Popen(
             [sys.executable, "-m", "dask", *args], cwd=self.cwd, env=env, stdout=log, stderr=log, start_new_session=True
