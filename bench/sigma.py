@@ -9,7 +9,7 @@ iterations) on 16 patches of another texture of the same material (seed 101, 40 
 at the preset's tau, so the material encoded was never seen in training.
 
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
-                          [--presets 32,256] [--ensemble released|trained] [--init random|hosvd]
+                          [--presets 32,256] [--ensemble released|trained|FILE] [--init random|hosvd]
                           [--normalise on|off] [--allocate patch,global] [--codec sparsebtf,pca,auto]
                           [--domain linear,log]
 
@@ -71,7 +71,11 @@ def main() -> None:
     ap.add_argument("--seeds", default="1,2")
     ap.add_argument("--materials", default="fabric,leather,metal,uniform")
     ap.add_argument("--presets", default="32", help="SparseBTF(n) presets, comma-separated")
-    ap.add_argument("--ensemble", choices=("released", "trained"), default="released")
+    ap.add_argument(
+        "--ensemble",
+        default="released",
+        help="released, trained (on another texture of each material), or a .sbens file (bench/train_many.py)",
+    )
     ap.add_argument("--init", choices=("random", "hosvd"), default="random", help="training start (--ensemble trained)")
     ap.add_argument("--normalise", choices=("on", "off"), default="on", help="per-angular-image mean/std normalisation")
     ap.add_argument("--allocate", default="patch", help="allocations side by side: patch, global, or patch,global")
@@ -80,6 +84,9 @@ def main() -> None:
     a = ap.parse_args()
     normalise = a.normalise == "on"
     ds = builtin("ubo2014")
+    given = Path(a.ensemble) if a.ensemble not in ("released", "trained") else None
+    if given is not None and not given.is_file():
+        raise SystemExit(f"--ensemble {a.ensemble}: not released, trained or an ensemble file")
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
     runs = [
@@ -91,7 +98,11 @@ def main() -> None:
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
     where = (
-        "released (18 real materials)" if released else f"trained on another texture of each material, {a.init} start"
+        "released (18 real materials)"
+        if released
+        else f"the file {given}"
+        if given is not None
+        else f"trained on another texture of each material, {a.init} start"
     )
     print(
         f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, ensemble: {where}"
@@ -105,7 +116,7 @@ def main() -> None:
         tmp = Path(tmp_name)
         for m in a.materials.split(","):
             other = None
-            if not released:
+            if not released and given is None:
                 other = tmp / f"{m}-train"
                 ingest(SynthSource(m, 40, ds, ds, seed=101), other, 10).close()
             for seed in (int(s) for s in a.seeds.split(",")):
@@ -115,7 +126,7 @@ def main() -> None:
                     for codec, alloc, dom in runs:
                         method = {}
                         if codec != "pca":
-                            ens = str(ensemble_file(tmp, other, n, a.init, normalise, dom))
+                            ens = str(given or ensemble_file(tmp, other, n, a.init, normalise, dom))
                             method = {"normalise": normalise, "ensemble": ens, "allocate": alloc, "domain": dom}
                         t0 = time.perf_counter()
                         job = Job.from_json(

@@ -41,7 +41,13 @@ class ClusterError(SparseBTFError, ConnectionError):
 
 
 class BackendPlugin(WorkerPlugin):
-    """Builds each named backend once per worker thread, on first use."""
+    """Builds each named backend once per worker thread, on first use.
+
+    >>> plugin = BackendPlugin()
+    >>> plugin.setup(worker=None)
+    >>> plugin.get("numpy") is plugin.get("numpy"), plugin.get("numpy").name
+    (True, 'numpy')
+    """
 
     name = PLUGIN
 
