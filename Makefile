@@ -20,7 +20,12 @@ serve: $(VENV)/.installed
 	$(BIN)/sparsebtf serve --host $(HOST) --port $(PORT)
 
 # Lint and format checks, then the suite (tests/ and the library's docstring examples).
+# The console's browser tests drive Debian's Chromium (Playwright's own browser download is not used).
+CHROMIUM := $(shell command -v chromium || command -v chromium-browser)
+
 test: $(VENV)/.installed
+	@if [ -z "$(CHROMIUM)" ] && [ "$$(id -u)" = 0 ]; then \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; fi
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q

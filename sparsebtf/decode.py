@@ -62,11 +62,7 @@ class _Images:
 
     def angular_image(self, light: int, view: int, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """The sampled angular image (light index, view index), optionally a crop (x, y, w, h)."""
-        m = self.meta
-        if not (0 <= light < m.n_light and 0 <= view < m.n_view):
-            raise ParameterError(
-                f"angular image (light {light}, view {view}) outside 0..{m.n_light - 1} x 0..{m.n_view - 1}"
-            )
+        check_image(self.meta, light, view)
         one = np.ones(1)
         return self.mixed_image(np.array([light]), one, np.array([view]), one, crop)
 
@@ -103,11 +99,35 @@ class _Images:
         return self.mixed_images(Mixes(*(np.asarray(v)[None] for v in (lidx, lw, vidx, vw))), crop)[0]
 
     def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
-        m = self.meta
-        if not (0 <= y0 < y1 <= m.height and 0 <= x0 < x1 <= m.width):
-            raise ParameterError(
-                f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {m.width} x {m.height} texture"
-            )
+        check_rect(self.meta, y0, y1, x0, x1)
+
+
+def check_image(meta, light: int, view: int) -> None:
+    """A sampled angular image's indices, within the BTF's.
+
+    >>> check_image(tiny.meta, 4, 0)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: angular image (light 4, view 0) outside 0..3 x 0..3
+    """
+    if not (0 <= light < meta.n_light and 0 <= view < meta.n_view):
+        raise ParameterError(
+            f"angular image (light {light}, view {view}) outside 0..{meta.n_light - 1} x 0..{meta.n_view - 1}"
+        )
+
+
+def check_rect(meta, y0: int, y1: int, x0: int, x1: int) -> None:
+    """A texel rectangle within the texture.
+
+    >>> check_rect(tiny.meta, 0, 7, 0, 1)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: texel rectangle x 0..0, y 0..6 is outside the 6 x 6 texture
+    """
+    if not (0 <= y0 < y1 <= meta.height and 0 <= x0 < x1 <= meta.width):
+        raise ParameterError(
+            f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {meta.width} x {meta.height} texture"
+        )
 
 
 class Decoder(_Images):

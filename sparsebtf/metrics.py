@@ -101,6 +101,8 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int |
             "mse": _quartiles(mse_img.reshape(-1)),
             "psnr": _quartiles(psnr(mse_img, peak_img).reshape(-1)),
             "pu2_psnr": _quartiles(psnr(pu_mse_img, pu_peak).reshape(-1)),
+            # The light x view map (4 significant digits): the console's heat map.
+            "mse_map": [[float(f"{v:.4g}") for v in row] for row in mse_img.tolist()],
         },
         "peak": float(peak_img.max()),
         "white_luminance": white,

@@ -43,6 +43,11 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     small = m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES
     report = evaluate(dec, store, pca=job.pca == "on" or (job.pca == "auto" and small))
     report["storage"] = dec.storage()
+    m = store.meta  # the sampled directions, for pickers that show them
+    report["directions"] = {
+        k: {"theta_deg": d.theta_deg.tolist(), "phi_deg": d.phi_deg.tolist()}
+        for k, d in (("light", m.light), ("view", m.view))
+    }
     report["seams"] = seams(dec, store)
     report["timings"] = {**timings, "decode_one_image": one_image}
     hidden = ("inputs", "output", "report", "workdir", "scheduler")  # paths, and a service's own address

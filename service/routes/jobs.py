@@ -222,10 +222,11 @@ async def images(
     phi_v: float | None = None,
     interp: str = Query("gaussian", description="nearest, bilinear or gaussian"),
     crop: str | None = Query(None, description="x,y,w,h", max_length=64),
-    format: Literal["exr", "png"] = "exr",
+    format: Literal["exr", "png", "f32"] = "exr",
 ) -> Response:
     """One angular image (sampled, or interpolated at any direction); directions, interpolation
-    and crop are checked by the library, as for ``sparsebtf decompress``."""
+    and crop are checked by the library, as for ``sparsebtf decompress``. ``f32``: raw
+    little-endian float32 RGB rows, shape in ``X-Image-Shape`` (what the console tone-maps)."""
     from sparsebtf.decode import parse_crop
     from sparsebtf.directions import check_interp
 
@@ -240,8 +241,28 @@ async def images(
         raise Problem(
             400, "Missing direction", "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees"
         )
-    data = await run_in_threadpool(_render, path, args, interp, box, format, settings.backend)
-    return Response(data, media_type="image/x-exr" if format == "exr" else "image/png")
+    img = await run_in_threadpool(_render, path, args, interp, box, settings.backend)
+    return await run_in_threadpool(image_response, img, format)
+
+
+@router.get("/{jid}/texel")
+async def texel(
+    jid: str,
+    db: DB,
+    layout: Paths,
+    settings: SettingsDep,
+    x: int = Query(ge=0, lt=2**31),
+    y: int = Query(ge=0, lt=2**31),
+    format: Literal["exr", "png", "f32"] = "f32",
+) -> Response:
+    """One texel's decoded light x view table, as an image of L rows and V columns (RGB)."""
+    path = result(db, layout, jid, "archive.sbtf")
+
+    def table():
+        with _RENDERING:
+            return _decoder(str(path), path.stat().st_mtime_ns, settings.backend).texel(y, x)
+
+    return await run_in_threadpool(image_response, await run_in_threadpool(table), format)
 
 
 @functools.cache
@@ -266,17 +287,27 @@ def _decoder(path: str, mtime_ns: int, backend: str | None):
     return open_decoder(path, _image_backend(backend))
 
 
-def _render(path: Path, args: tuple, interp: str, crop, fmt: str, backend: str | None) -> bytes:
-    from sparsebtf.formats.images import write_exr, write_png
-
+def _render(path: Path, args: tuple, interp: str, crop, backend: str | None):
     with _RENDERING:
         dec = _decoder(str(path), path.stat().st_mtime_ns, backend)
-        img = (
+        return (
             dec.angular_image(args[1], args[2], crop)
             if args[0] == "sample"
             else dec.interpolated_image(*args[1:], interp, crop)
         )
+
+
+def image_response(img, fmt: str) -> Response:
+    """An (H, W, 3) image as EXR, PNG or raw float32 (``X-Image-Shape: H,W,3``)."""
+    import numpy as np
+
+    from sparsebtf.formats.images import write_exr, write_png
+
+    if fmt == "f32":
+        data = np.ascontiguousarray(img, dtype="<f4").tobytes()
+        shape = ",".join(map(str, img.shape))
+        return Response(data, media_type="application/octet-stream", headers={"X-Image-Shape": shape})
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / f"img.{fmt}"
         (write_exr if fmt == "exr" else write_png)(out, img)
-        return out.read_bytes()
+        return Response(out.read_bytes(), media_type="image/x-exr" if fmt == "exr" else "image/png")

@@ -45,6 +45,7 @@ def healthz(request: Request) -> dict:
     if alive < wanted:
         raise Problem(503, "Workers down", f"{alive} of {wanted} workers alive; a dead worker is being replaced")
     out = {"status": "ok", "workers_alive": alive, "worker_restarts": workers.restarts, "executor": "local"}
+    out["token_required"] = bool(workers.settings.tokens)  # what the console asks for before calling /v1
     link = request.app.state.cluster
     return out if link is None else out | link.info()
 

@@ -14,8 +14,9 @@ import shutil
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Literal
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 
@@ -181,6 +182,44 @@ def head(uid: str, db: DB) -> Response:
 @router.get("/{uid}", response_model=UploadOut)
 def get(uid: str, db: DB) -> UploadOut:
     return upload_out(row(db.upload, "upload", uid))
+
+
+@router.get("/{uid}/images")
+async def images(
+    uid: str,
+    db: DB,
+    layout: Paths,
+    light: int = Query(ge=0, lt=2**31),
+    view: int = Query(ge=0, lt=2**31),
+    crop: str | None = Query(None, description="x,y,w,h", max_length=64),
+    format: Literal["exr", "png", "f32"] = "exr",
+) -> Response:
+    """One sampled angular image of a ready BTF upload, as measured: the original the console
+    shows beside a job's decoded image (same formats as a job's images)."""
+    from sparsebtf.decode import parse_crop
+
+    from .jobs import image_response, ready_btf
+
+    ready_btf(db, uid)
+    box = parse_crop(crop)
+    img = await run_in_threadpool(_original, layout.upload_data(uid), light, view, box)
+    return await run_in_threadpool(image_response, img, format)
+
+
+def _original(path, light: int, view: int, box):
+    from sparsebtf.decode import check_image, check_rect
+    from sparsebtf.formats import open_source
+
+    src = open_source(path)
+    try:
+        check_image(src.meta, light, view)
+        if box is not None:
+            x, y, w, h = box
+            check_rect(src.meta, y, y + h, x, x + w)
+        img = src.angular_image(light, view)
+    finally:
+        src.close()
+    return img if box is None else img[y : y + h, x : x + w]
 
 
 @router.delete("/{uid}", status_code=204)
