@@ -140,3 +140,42 @@ def test_console_upload_compress_view(browser, material, tmp_path, token):
         page.close()
         svc.stop()
     assert not errors, errors
+
+
+def test_console_resumes_an_upload_from_the_servers_offset(browser, material, tmp_path):
+    """An upload a reload interrupted: the page finds it by the file and sends only the rest."""
+    import hashlib
+
+    import httpx
+
+    data = material.read_bytes()
+    svc = Service(tmp_path / "data").start()
+    errors: list[str] = []
+    page = browser.new_page()
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        with httpx.Client(base_url=svc.url) as c:
+            u = c.post(
+                "/v1/uploads",
+                json={"size": len(data), "filename": material.name, "sha256": hashlib.sha256(data).hexdigest()},
+            ).json()
+            half = len(data) // 2
+            r = c.patch(
+                f"/v1/uploads/{u['id']}",
+                content=data[:half],
+                headers={"Content-Range": f"bytes 0-{half - 1}/{len(data)}"},
+            )
+            assert r.json()["offset"] == half
+        page.goto(svc.url + "/")
+        mtime = int(material.stat().st_mtime * 1000)
+        page.evaluate(
+            "([k, v]) => localStorage.setItem(k, v)", [f"sbtf-file:{material.name}:{len(data)}:{mtime}", u["id"]]
+        )
+        page.set_input_files("#file", str(material))
+        page.wait_for_selector("#upload-list tbody tr:has-text('ready')", timeout=60000)
+        assert u["id"] in page.inner_text("#upload-list")
+        assert "checksumming" not in page.inner_text("#upload-status")
+    finally:
+        page.close()
+        svc.stop()
+    assert not errors, errors

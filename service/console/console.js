@@ -59,13 +59,20 @@ const upload = guard(async (file) => {
     localStorage.setItem(key, id);
   }
   remember({ id });
-  let u = await json(`/v1/uploads/${id}`);
+  let u = await json(`/v1/uploads/${id}`), drops = 0;
   while (offset < file.size && u.state === "receiving") {
     const end = Math.min(file.size, offset + CHUNK);
     status.textContent = `uploading ${file.name}: ${(offset / 2 ** 20).toFixed(1)} of ${(file.size / 2 ** 20).toFixed(1)} MiB`;
-    u = await json(`/v1/uploads/${id}`, { method: "PATCH", body: file.slice(offset, end),
-      headers: { "Content-Range": `bytes ${offset}-${end - 1}/${file.size}` } });
-    offset = u.offset;
+    try {
+      u = await json(`/v1/uploads/${id}`, { method: "PATCH", body: file.slice(offset, end),
+        headers: { "Content-Range": `bytes ${offset}-${end - 1}/${file.size}` } });
+      offset = u.offset;
+    } catch (e) {  // a dropped connection: ask the server where it stands and go on from there
+      if (!(e instanceof TypeError) || ++drops > 5) throw e;
+      await new Promise((ok) => setTimeout(ok, 1000 * drops));
+      const r = await fetch(`/v1/uploads/${id}`, { method: "HEAD", headers: headers() });
+      if (r.ok) offset = Number(r.headers.get("Upload-Offset") || offset);
+    }
     bar.value = offset / file.size;
   }
   localStorage.removeItem(key);
@@ -293,7 +300,8 @@ function paint() {
   }
   putImage($("view-a"), a, zoom);
   const at = state.images.decodedPath.includes("theta_l") ? `interpolated (${$("interp").value})` : "sampled";
-  $("caption-a").textContent = `${ca}: ${at}; original at the nearest sample, light ${state.images.li}, view ${state.images.vi}`;
+  $("caption-a").textContent = `${ca}, ${at}`;
+  $("view-info").textContent = `original: the nearest sample, light ${state.images.li}, view ${state.images.vi}`;
   $("view-b").parentElement.hidden = !b;
   if (b) { putImage($("view-b"), b, zoom); $("caption-b").textContent = cb; }
   $("scale-fig").hidden = mode !== "difference";
