@@ -177,8 +177,9 @@ const openJob = guard(async (jid) => {
   $("report").hidden = false;
   $("report-job").textContent = jid;
   const rows = [["MSE", r.mse?.toExponential(3)], ["PSNR", `${r.psnr?.toFixed(2)} dB`], ["PU2-PSNR", `${r.pu2_psnr?.toFixed(2)} dB`],
-    ["sigma against PCA", r.sigma_pca?.toFixed(3)], ["total bytes", s.total_bytes], ["payload bytes", s.payload_bytes],
-    ["dictionary bytes", s.dictionary_bytes], ["backend", r.backend?.name]];
+    ["sigma against PCA", r.sigma_pca?.toFixed(3)], ["sigma, dictionaries shared", r.sigma_pca_shared_dictionaries?.toFixed(3)],
+    ...Object.entries(s).filter(([, v]) => typeof v === "number").map(([k, v]) => [k.replace(/_/g, " "), v]),
+    ...Object.entries(s.sections || {}).map(([k, v]) => [`  section ${k}`, `${v} bytes`]), ["backend", r.backend?.name]];
   $("metrics").innerHTML = `<table>${rows.filter((x) => x[1] !== undefined).map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`).join("")}</table>`;
   const png = await api(`/v1/jobs/${jid}/report.png`);
   $("report-png").src = URL.createObjectURL(await png.blob());
