@@ -4,7 +4,9 @@
 The archive's coefficients are random (decoding cost does not depend on their values), so no
 22 GB BTF is needed. Prints medians of one sampled angular image, one interpolated (gaussian, 3 x 3
 directions) image, a batch of 16 interpolated images, a crop and one texel's full table, numpy and
-OpenCL side by side (ratio = numpy / OpenCL time), and per backend a data point's reconstruction
+OpenCL side by side (ratio = numpy / OpenCL time): called back to back (a renderer's sequence of
+requests) and, round robin, each after a pause (a request after idle: worker threads asleep,
+caches cold). Then per backend a data point's reconstruction
 (one channel) and full decode (three channels to RGB) beside its projection on K = 8 dictionaries.
 
     python bench/decode.py [--repeats 5]
@@ -13,6 +15,7 @@ OpenCL side by side (ratio = numpy / OpenCL time), and per backend a data point'
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import tempfile
 from pathlib import Path
@@ -20,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import median_time  # noqa: E402
+from common import median_time, round_robin  # noqa: E402
 
 from sparsebtf.archive import ChannelData, write_archive
 from sparsebtf.backends import NumpyBackend, get_backend
@@ -29,6 +32,7 @@ from sparsebtf.decode import Decoder
 from sparsebtf.directions import builtin
 from sparsebtf.ensemble import random_orthonormal
 
+IDLE_S = 0.2  # a pause before each timed call of the idle columns: worker threads asleep again
 FLOP_PER_POINT_K = 2 * (2 * 151**3 * 100 + 2 * 10**3 * 22801)
 
 
@@ -66,7 +70,15 @@ def main() -> None:
         except Exception as err:  # a benchmark reports what it could not run
             print(f"opencl: not run ({err})")
         print(f"archive: {path.stat().st_size} bytes (paper configuration, SparseBTF(32))")
-        print(f"{'operation':<52}" + "".join(f"{d.backend.name + ' ms':>12}" for d in decoders) + f"{'ratio':>8}")
+        names = [d.backend.name for d in decoders]
+        print(
+            f"in sequence (back to back), then after {IDLE_S} s idle (round robin); ratio = numpy / opencl in sequence"
+        )
+        print(
+            f"{'operation':<52}"
+            + "".join(f"{n + ' ms':>15}" for n in names + [n + " idle" for n in names])
+            + f"{'ratio':>8}"
+        )
         dirs = np.column_stack(
             [rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16), rng.uniform(0, 75, 16), rng.uniform(-180, 180, 16)]
         )
@@ -82,9 +94,11 @@ def main() -> None:
         ]
         for name, fn in rows:
             per = 16 if name.startswith("16") else 1
-            ts = [median_time(lambda: fn(d), a.repeats) / per for d in decoders]
-            ratio = f"{ts[0] / ts[1]:>8.2f}" if len(ts) > 1 else ""
-            print(f"{name:<52}" + "".join(f"{t * 1e3:>12.1f}" for t in ts) + ratio)
+            ts = [median_time(functools.partial(fn, d), a.repeats) / per for d in decoders]
+            idle = round_robin({d.backend.name: functools.partial(fn, d) for d in decoders}, a.repeats, IDLE_S)
+            ts += [t / per for t in idle.values()]
+            ratio = f"{ts[0] / ts[1]:>8.2f}" if len(decoders) > 1 else ""
+            print(f"{name:<52}" + "".join(f"{t * 1e3:>15.1f}" for t in ts) + ratio)
         ids = np.arange(4)
         y = chans["Y"]
         x = rng.random((4,) + dims, dtype=np.float32)

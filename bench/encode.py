@@ -12,10 +12,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
+import sys
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import round_robin  # noqa: E402
 
 from sparsebtf.backends import NumpyBackend
 from sparsebtf.ensemble import import_reference_bin, random_orthonormal
@@ -66,17 +69,7 @@ def main() -> None:
             split.append(dict(ocl.last_timings))
 
         stages["opencl encode tau=885"] = encode_split
-    # Round robin: every stage once per round, so the machine's slow and fast spells hit all alike.
-    times = {name: [] for name in stages}
-    for fn in stages.values():
-        fn()  # warm-up: compilation, buffers, page faults
-    for _ in range(a.repeats):
-        for name, fn in stages.items():
-            time.sleep(0.5)  # PoCL's worker threads spin for a while after a kernel; let them settle
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
-    med = {name: statistics.median(v) for name, v in times.items()}
+    med = round_robin(stages, a.repeats)
     gemm = 2 * 4096**3 / med["numpy sgemm 4096^2"] / 1e9
     print(
         f"dictionaries: {'reference Y (K=8)' if ref.exists() else 'random (K=8)'}; batch {a.batch} full-size data points; "

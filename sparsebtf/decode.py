@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .archive import CHANNELS, Archive
-from .backends import Backend, Mixes, PatchCoefficients, dispatch
+from .backends import Backend, ImageRequest, Mixes, PatchCoefficients, dispatch
 from .btf import BTFMeta
 from .color import YUV_TO_RGB
 from .domain import Domain
@@ -215,34 +215,39 @@ class Decoder(_Images):
         self.archive.check_directions(np.asarray(mixes.light).reshape(-1), np.asarray(mixes.view).reshape(-1))
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
         P, n_mix = self.archive.patch, len(mixes.light)
+        window = (y - py0 * P, x - px0 * P, h, w)
         if self._norm is None and self._domain.linear:
-            yuv = self._coefficient_space(ids, mixes)
-        else:
-            # Normalised per angular image, or a non-linear domain: mix decoded samples, all pairs
-            # decoded in one batch.
-            lidx, vidx = np.asarray(mixes.light), np.asarray(mixes.view)
-            ml, mv = lidx.shape[1], vidx.shape[1]
-            li = np.repeat(lidx, mv, axis=1).reshape(-1, 1)
-            vi = np.tile(vidx, (1, ml)).reshape(-1, 1)
-            one = np.ones_like(li, dtype=np.float64)
-            samples = self._coefficient_space(ids, Mixes(li, one, vi, one))  # (3, D * ml * mv, n, P, P)
-            if self._norm is not None:
-                std, mean = self._norm[1][:, li[:, 0], vi[:, 0]], self._norm[0][:, li[:, 0], vi[:, 0]]
-                samples = samples * std[:, :, None, None, None] + mean[:, :, None, None, None]
-            samples = self._domain.inverse(samples)
-            wts = (np.asarray(mixes.light_w)[:, :, None] * np.asarray(mixes.view_w)[:, None, :]).reshape(n_mix, ml * mv)
-            samples = samples.reshape(3, n_mix, ml * mv, len(ids), P, P)
-            yuv = np.einsum("cdsnij,ds->cdnij", samples, wts.astype(np.float32))
-        rgb = np.tensordot(YUV_TO_RGB.astype(np.float32), yuv, axes=([1], [0]))  # (3, D, n, P, P)
-        img = rgb.reshape(3, n_mix, py1 - py0, px1 - px0, P, P).transpose(1, 2, 4, 3, 5, 0)
-        img = img.reshape(n_mix, (py1 - py0) * P, (px1 - px0) * P, 3)
-        return self._clamped(np.ascontiguousarray(img[:, y - py0 * P : y - py0 * P + h, x - px0 * P : x - px0 * P + w]))
+            floor = 0.0 if self.clamp else None
+            return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, floor)
+        # Normalised per angular image, or a non-linear domain: mix decoded samples, all pairs
+        # decoded in one batch.
+        lidx, vidx = np.asarray(mixes.light), np.asarray(mixes.view)
+        ml, mv = lidx.shape[1], vidx.shape[1]
+        li = np.repeat(lidx, mv, axis=1).reshape(-1)
+        vi = np.tile(vidx, (1, ml)).reshape(-1)
+        one = np.ones((len(li), 1))
+        samples = self._request(ids, px1 - px0, window, Mixes(li[:, None], one, vi[:, None], one), np.eye(3), None)
+        if self._norm is not None:  # (D ml mv, h, w, 3) * per (image, channel) std + mean
+            samples = samples * self._norm[1][:, li, vi].T[:, None, None] + self._norm[0][:, li, vi].T[:, None, None]
+        samples = np.moveaxis(self._domain.inverse(np.moveaxis(samples, 3, 0)), 0, 3).reshape(n_mix, ml * mv, h, w, 3)
+        wts = (np.asarray(mixes.light_w)[:, :, None] * np.asarray(mixes.view_w)[:, None, :]).reshape(n_mix, ml * mv)
+        yuv = np.einsum("dshwc,ds->dhwc", samples, wts.astype(np.float32))
+        rgb = np.tensordot(yuv, YUV_TO_RGB.astype(np.float32), axes=([3], [1]))
+        return self._clamped(np.ascontiguousarray(rgb, dtype=np.float32))
 
-    def _coefficient_space(self, ids: np.ndarray, mixes: Mixes) -> np.ndarray:
-        """(3, D, n, P, P) YUV of the patches for the mixed U3/U4 rows (no denormalisation)."""
-        return np.stack(
-            [self.backend.angular(self._prepare(c, ids), self.archive.ensembles[c], mixes) for c in CHANNELS]
+    def _request(self, ids: np.ndarray, cols: int, window, mixes: Mixes, matrix, floor) -> np.ndarray:
+        """(D, h, w, 3) from the backend: the patches ``ids`` (a block ``cols`` wide) under ``mixes``."""
+        arc = self.archive
+        req = ImageRequest(
+            tuple(self._prepare(c, ids) for c in CHANNELS),
+            tuple(arc.ensembles[c] for c in CHANNELS),
+            mixes,
+            cols,
+            window,
+            np.asarray(matrix, np.float32),
+            floor,
         )
+        return self.backend.images(req)
 
     def _default_rect(self) -> tuple[int, int, int, int]:
         """All texels, or in a subset archive the texels it holds."""

@@ -7,6 +7,7 @@ phi = +-180 degree seam and directions below the last sampled ring need no speci
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from importlib import resources
@@ -131,13 +132,18 @@ class DirectionSet:
         order = np.argsort(d, axis=1, kind="stable")[:, :n]
         return order, np.take_along_axis(d, order, axis=1)
 
-    def spacing_rad(self) -> float:
-        """Mean distance from each sample to its nearest other sample (the set's angular resolution)."""
+    @functools.cached_property
+    def _spacing(self) -> float:
         if len(self) < 2:
             return float(np.pi / 2)
         d = angular_distance(self._vectors[:, None, :], self._vectors[None, :, :])
         np.fill_diagonal(d, np.inf)
         return float(np.mean(d.min(axis=1)))
+
+    def spacing_rad(self) -> float:
+        """Mean distance from each sample to its nearest other sample (the set's angular resolution),
+        computed once per set: every gaussian interpolation asks for it."""
+        return self._spacing
 
     def weights(self, theta_deg: np.ndarray, phi_deg: np.ndarray, method: str) -> tuple[np.ndarray, np.ndarray]:
         """Interpolation indices and weights (each (M, n), weights summing to one) for queries.

@@ -92,10 +92,10 @@ def test_decoder_angular_falls_back_visibly(tmp_path, rng):
     ens = {c: random_orthonormal(rng, 2, (4, 4, 6, 6)) for c in "YUV"}
     arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(30, 6, 6)), NumpyBackend())
     be = Dispatch(OpenCLBackend(config=OpenCLConfig(max_alloc=64)))
-    with pytest.warns(BackendFallbackWarning, match="declined angular"):
+    with pytest.warns(BackendFallbackWarning, match="declined images"):
         img = Decoder(arc, be).angular_image(2, 3)
     np.testing.assert_array_equal(img, Decoder(arc).angular_image(2, 3))
-    assert be.fallbacks["angular"] == 3  # one per channel
+    assert be.fallbacks["images"] == 1  # one request for all three channels
     st.close()
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.backends import Mixes, NumpyBackend, get_backend
 from sparsebtf.backends.opencl import OpenCLBackend, pick_device
 from sparsebtf.ensemble import Ensemble, import_reference_bin, random_orthonormal
 from sparsebtf.errors import BackendUnavailableError
@@ -199,3 +199,30 @@ def test_angular_decode_matches_numpy(ocl, tmp_path, tiny_source, rng, normalise
     a, b = dev.interpolated_images(dirs, "gaussian"), ref.interpolated_images(dirs, "gaussian")
     assert a.shape == (3, 7, 9, 3) and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
     np.testing.assert_allclose(a[1], ref.interpolated_image(5.0, -170.0, 44.0, 179.0), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("n_mix", [1, 2, 9, 17])
+def test_angular_kernels_match_numpy_on_a_wider_block(ocl, tmp_path, small_light, small_view, rng, n_mix):
+    """Both decode kernels (patches in the vector lanes for one mix, mixes in the lanes for
+    more), on 5 x 4 = 20 patches (two full lane groups and a partial one) and 9 or 17 mixes (a
+    partial group of mixes), for the whole texture and an offset crop, clamped and not: within
+    1e-5 of the numpy decode."""
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.store import ingest
+    from sparsebtf.synth import SynthSource
+
+    st = ingest(SynthSource("metal", (18, 15), small_light, small_view, seed=4), tmp_path / "st", 4)
+    ens = {c: random_orthonormal(rng, 3, (4, 4, st.meta.n_light, st.meta.n_view)) for c in "YUV"}
+    arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(20, 4, 4), normalise=False), NumpyBackend())
+    li, vi = rng.integers(0, st.meta.n_light, (n_mix, 3)), rng.integers(0, st.meta.n_view, (n_mix, 2))
+    lw, vw = rng.random((n_mix, 3)), rng.random((n_mix, 2))
+    mixes = Mixes(li, lw / lw.sum(1, keepdims=True), vi, vw / vw.sum(1, keepdims=True))
+    ref, dev, raw = Decoder(arc, clamp=False), Decoder(arc, backend=ocl), Decoder(arc, backend=ocl, clamp=False)
+    for crop in (None, (3, 6, 9, 11)):
+        b = ref.mixed_images(mixes, crop)
+        assert b.shape == (n_mix,) + ((18, 15) if crop is None else (11, 9)) + (3,) and b.min() < 0
+        a = raw.mixed_images(mixes, crop)
+        assert a.shape == b.shape and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+        np.testing.assert_array_equal(dev.mixed_images(mixes, crop), np.maximum(a, 0))
+    st.close()

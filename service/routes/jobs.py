@@ -268,7 +268,8 @@ async def texel(
 @functools.cache
 def _image_backend(name: str | None):
     """One backend for every image the API decodes: with OpenCL, the angular kernel decodes
-    straight from the sparse coefficients (2.5 to 4.5x numpy's time, BENCHMARKS.md, decode)."""
+    straight from the sparse coefficients (about 11x faster than numpy for one image, 35x per
+    image in a batch of 16: BENCHMARKS.md, decode)."""
     from sparsebtf.backends import get_backend
 
     return get_backend(name)

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError, DeviceMemoryError, ParameterError
-from .base import Backend, Declined, Encoded, Mixes, PatchCoefficients, Selection, choose_dictionary
+from .base import Backend, Declined, Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, choose_dictionary
 from .numpy_backend import NumpyBackend
 
 __all__ = [
@@ -27,6 +27,7 @@ __all__ = [
     "Declined",
     "Dispatch",
     "Encoded",
+    "ImageRequest",
     "Mixes",
     "NAMES",
     "PatchCoefficients",
@@ -86,8 +87,8 @@ class Dispatch:
     ) -> np.ndarray:
         return self._call("reconstruct", dictionary, counts, locations, values, ens)
 
-    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
-        return self._call("angular", pc, ens, mixes)
+    def images(self, req: ImageRequest) -> np.ndarray:
+        return self._call("images", req)
 
     def close(self) -> None:
         close = getattr(self.fast, "close", None)

@@ -142,6 +142,24 @@ class Mixes:
     view_w: np.ndarray
 
 
+@dataclass(eq=False)
+class ImageRequest:
+    """What a decoder asks a backend for: D angular images (``mixes``) of a rows x cols block of
+    patches, every channel (``channels[c]`` holds the block's patches in row-major order, decoded
+    with ``ensembles[c]``), cut to ``window`` = (y, x, h, w) in the block's texels, each texel's
+    channel vector multiplied by ``matrix`` (C_out, C) (YUV -> RGB, or the identity) and clamped
+    below at ``floor`` unless it is None. One call for everything, so a backend can convert and
+    lay out the images where it computed them."""
+
+    channels: tuple[PatchCoefficients, ...]
+    ensembles: tuple[Ensemble, ...]
+    mixes: Mixes
+    cols: int
+    window: tuple[int, int, int, int]
+    matrix: np.ndarray
+    floor: float | None = None
+
+
 class Backend(Protocol):
     name: str
 
@@ -164,8 +182,8 @@ class Backend(Protocol):
         """Dense data points (B, n1..n4) from sparse coefficients (the inverse mode products)."""
         ...
 
-    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
-        """(D, n, P1, P2) one channel's angular images of the patches, mixed in coefficient space."""
+    def images(self, req: ImageRequest) -> np.ndarray:
+        """(D, h, w, C_out) float32: the angular images of :class:`ImageRequest`."""
         ...
 
 
@@ -191,3 +209,18 @@ def choose_dictionary(counts: np.ndarray, tails: np.ndarray, tau: int, rtol: flo
     tmin = t.min(axis=1, keepdims=True)
     near = cand & (t <= tmin + rtol * np.abs(tmin))
     return np.argmax(near, axis=1).astype(np.int64)
+
+
+def mixed_rows(u: np.ndarray, idx: np.ndarray, w: np.ndarray, width: int) -> np.ndarray:
+    """(K, n, width) float32: ``[k, l, d] = sum_i w[d, i] u[k, idx[d, i], l]``, the rows of one
+    angular factor mixed for each of D images (:class:`Mixes`), zero past D. A decoder reads
+    one such small table per coefficient instead of gathering m rows of the factor.
+
+    >>> u = np.arange(8.0).reshape(1, 2, 4)
+    >>> mixed_rows(u, np.array([[0, 1]]), np.array([[0.5, 0.5]]), 2)[0].tolist()
+    [[2.0, 0.0], [3.0, 0.0], [4.0, 0.0], [5.0, 0.0]]
+    """
+    idx, w = np.asarray(idx), np.asarray(w, np.float32)
+    out = np.zeros((u.shape[0], u.shape[2], width), np.float32)
+    out[:, :, : len(idx)] = np.einsum("kdil,di->kld", np.asarray(u, np.float32)[:, idx], w)
+    return out

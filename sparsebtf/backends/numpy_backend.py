@@ -7,7 +7,7 @@ import weakref
 import numpy as np
 
 from ..ensemble import Ensemble
-from .base import Encoded, Mixes, PatchCoefficients, Selection
+from .base import Encoded, ImageRequest, Mixes, PatchCoefficients, Selection
 
 
 def mode_products(
@@ -176,7 +176,19 @@ class NumpyBackend:
             out[sel] = mode_products(s[sel], tuple(f[k] for f in ens.factors), transpose=False)
         return out
 
-    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
+    def images(self, req: ImageRequest) -> np.ndarray:
+        planes = [self._angular(pc, ens, req.mixes) for pc, ens in zip(req.channels, req.ensembles)]
+        d, n, p1, p2 = planes[0].shape
+        rows, (y, x, h, w) = n // req.cols, req.window
+        block = np.stack(planes).reshape(len(planes), d, rows, req.cols, p1, p2).transpose(1, 2, 4, 3, 5, 0)
+        block = block.reshape(d, rows * p1, req.cols * p2, len(planes))[:, y : y + h, x : x + w]
+        out = np.ascontiguousarray(np.tensordot(block, np.asarray(req.matrix, np.float32), axes=([3], [1])))
+        if req.floor is not None:
+            np.maximum(out, np.float32(req.floor), out=out)
+        return out
+
+    def _angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
+        """(D, n, P1, P2): one channel's images of the patches, mixed in coefficient space."""
         u1, u2, u3, u4 = ens.factors
         n, (p1, p2, n3, n4) = len(pc.dictionary), ens.dims
         flat = self._flat.get(pc)

@@ -21,7 +21,10 @@ candidates - merge sort by magnitude then index, tails summed from the discarded
 count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
 counts, locations and membership follow numpy's definition; only energy summation order differs.
 The host reads back the counts, tails, curves and the chosen patches' coefficients. Decoding
-(:meth:`OpenCLBackend.angular`) runs ``kernels/decode.cl``. Encoding runs in passes whose input
+(:meth:`OpenCLBackend.images`) runs ``kernels/decode.cl``: one kernel per channel writes its
+images where they belong in the block of patches (patches in the vector lanes for a single mix,
+else 8 mixes per lane group), then ``mix_channels`` converts YUV to RGB, clamps and crops
+straight into the caller's array (shared with the CPU device, so nothing is copied back). Encoding runs in passes whose input
 is double-buffered and uploaded on a second queue, so a pass's upload overlaps the previous
 pass's kernels. The dictionaries go to the device once per ensemble. One backend object is not
 thread-safe (it reuses its buffers): use one per thread.
@@ -50,10 +53,11 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError, DeviceMemoryError
-from .base import MEMBERSHIP_RTOL, Declined, Encoded, Mixes, PatchCoefficients, Selection
+from .base import MEMBERSHIP_RTOL, Declined, Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, mixed_rows
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
+FEW_MIXES = 2  # below this many mixes decode puts patches in the vector lanes (measured: bench/decode.py)
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
@@ -702,7 +706,41 @@ class OpenCLBackend:
         )
 
     @device_errors
-    def angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes) -> np.ndarray:
+    def images(self, req: ImageRequest) -> np.ndarray:
+        nd, nc, (y, x, h, w), mo = len(req.mixes.light), len(req.channels), req.window, len(req.matrix)
+        n, (p1, p2) = len(req.channels[0].dictionary), req.ensembles[0].dims[:2]
+        H, W = n // req.cols * p1, req.cols * p2
+        res = np.empty((nd, h, w, mo), np.float32)
+        if not res.size:
+            return res
+        if (nc, mo) != (3, 3) or nc * nd * H * W >= 2**31:
+            raise Declined(f"{nc} -> {mo} channels of {nd} images of {H} x {W} texels: not the decode kernels' shape")
+        planes = self._buf("planes", 4 * nc * nd * H * W)
+        for c, (pc, ens) in enumerate(zip(req.channels, req.ensembles)):
+            self._angular(pc, ens, req.mixes, planes, c * nd * H * W, req.cols)
+        # Written in place into ``res`` where the device shares host memory (the CPU device): no copy.
+        out = cl.Buffer(self.ctx, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=res)
+        floor = -np.inf if req.floor is None else req.floor
+        self._kernel("mix_channels", p1, p2)(
+            self.queue,
+            (h, nd),
+            None,
+            planes,
+            i64(H * W),
+            i32(W),
+            i32(y),
+            i32(x),
+            i32(w),
+            self._const(req.matrix, np.float32),
+            np.float32(floor),
+            out,
+        )
+        mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0, res.shape, res.dtype)
+        mapped.base.release()  # mapping makes ``res`` current (a copy only where memory is not shared)
+        return res
+
+    def _angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes, out: cl.Buffer, base: int, cols: int):
+        """One channel's images of the block into ``out`` from ``base`` (kernels/decode.cl)."""
         n, (p1, p2, n3, n4) = len(pc.dictionary), ens.dims
         if len(pc.values) >= 2**31:
             raise Declined("too many coefficients for 32-bit device indices")
@@ -720,30 +758,33 @@ class OpenCLBackend:
                 )
             )
             self._coeff_bufs[pc] = coeffs
-        facs = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors))
-        nd, ml, mv = len(mixes.light), np.shape(mixes.light)[1], np.shape(mixes.view)[1]
-        out = self._buf("angular", 4 * max(nd * n * p1 * p2, 1))
-        if n and nd:
-            self._kernel("angular", p1, p2)(
-                self.queue,
-                (n, nd),
-                (1, 1) if self.cpu else None,
-                *facs,
-                i32(n3),
-                i32(n4),
-                *coeffs,
-                self._const(mixes.light, np.int32),
-                self._const(mixes.light_w, np.float32),
-                i32(ml),
-                self._const(mixes.view, np.int32),
-                self._const(mixes.view_w, np.float32),
-                i32(mv),
-                out,
-            )
-        res = np.empty((nd, n, p1, p2), np.float32)
-        if res.size:
-            cl.enqueue_copy(self.queue, res, out)
-        return res
+        u1, u2 = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors[:2]))
+        nd, groups = len(mixes.light), -(-len(mixes.light) // 8)
+        rows = [
+            self._const(mixed_rows(u, idx, wt, 8 * groups), np.float32)
+            for u, idx, wt in zip(ens.factors[2:], (mixes.light, mixes.view), (mixes.light_w, mixes.view_w))
+        ]
+        few = nd < FEW_MIXES  # lanes = patches, else lanes = mixes
+        W = cols * p2
+        self._kernel("angular_patches" if few else "angular", p1, p2)(
+            self.queue,
+            (-(-n // 8), nd) if few else (n, groups),
+            (1, 1) if self.cpu else None,
+            u1,
+            u2,
+            rows[0],
+            i32(n3),
+            rows[1],
+            i32(n4),
+            i32(8 * groups),
+            *coeffs,
+            i32(n if few else nd),
+            i64(base),
+            i32(cols),
+            i32(W),
+            i64(n // cols * p1 * W),
+            out,
+        )
 
     def close(self) -> None:
         self.transfer_queue.finish()
