@@ -48,6 +48,31 @@ def test_threshold_against_sorted_float64(rng):
             assert np.all(np.abs(val[:-1]) >= np.abs(val[1:]))
 
 
+@pytest.mark.parametrize("kind", ["ties and zeros", "only every 16th non-zero"])
+def test_threshold_on_large_tensors_equals_a_full_sort(rng, kind):
+    """Large tensors take the one-pass path (a cut from a sample, the exact choice among the
+    candidates above it); the second kind leaves the sampled cut too few candidates, so the full
+    path runs. Either way: the same coefficients in the same order (magnitude, then index) and
+    the same discarded energies as sorting everything in float64."""
+    n = 300_000
+    if kind == "ties and zeros":  # quantised: many equal magnitudes at every cut, a third zeros
+        s = (np.round(rng.standard_normal(n) * 8) / 8 * (rng.random(n) > 0.3)).astype(np.float32)
+    else:
+        s = np.zeros(n, np.float32)
+        s[::16] = rng.standard_normal(-(-n // 16)).astype(np.float32)
+    mag, sq = np.abs(s).astype(np.float64), s.astype(np.float64) ** 2
+    order = np.lexsort((np.arange(n), -mag))
+    order = order[mag[order] > 0]
+    for tau in (1, 64, 885, 3000):
+        count, tail, loc, val, curve = threshold(s, tau, 0.0)
+        want = order[:tau]
+        assert count == tau and np.array_equal(loc, want) and np.array_equal(val, s[want])
+        rest = np.delete(sq, want)
+        tails = [rest.sum() + sq[want[c:]].sum() for c in (0, tau // 2, tau)]
+        np.testing.assert_allclose(curve[[0, tau // 2, tau]], tails, rtol=1e-12)
+        assert tail == curve[tau] and np.isclose(curve[0], sq.sum(), rtol=1e-12)
+
+
 def test_threshold_ties_take_lower_index():
     s = np.array([1.0, -3.0, 3.0, 2.0, -3.0, 0.5], np.float32)
     count, _, loc, _, _ = threshold(s, 2, 0.0)

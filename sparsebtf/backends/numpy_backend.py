@@ -63,36 +63,85 @@ def threshold(
     (2, 0.25, [1, 0, 2], [-4.0, 3.0, 0.5], [25.25, 9.25, 0.25, 0.0])
     """
     flat = s.reshape(-1)
-    mag = np.abs(flat)  # exact in float32: ordering and ties use it, sums use float64 squares
     n = flat.size
-    # einsum's own loop, not BLAS: a threaded ddot splits the sum by thread count, and the result
-    # must not depend on it (a Dask worker runs BLAS on one thread; sparsebtf.cluster).
-    f64 = flat.astype(np.float64)
-    total = rest + float(np.einsum("i,i->", f64, f64))
     if tau == 0:
+        total = rest + _energy(flat)
         return 0, total, np.empty(0, np.int64), np.empty(0, np.float32), np.full(1, total)
-    if tau >= n:
-        cand = np.arange(n)
+    split = _split(flat, tau) if tau < n else None
+    if split is not None:  # the tau largest among a few candidates, found in one pass
+        cand, below, pool_sq = split
+        total = rest + below + float(pool_sq.sum())
+        rest += below + float(pool_sq[tau:].sum())  # the discarded squares, never total minus kept
+        cand = cand[:tau]
     else:
-        kth = np.partition(mag, n - tau)[n - tau]
-        above = np.flatnonzero(mag > kth)
-        ties = np.flatnonzero(mag == kth)[: tau - above.size]
-        cand = np.concatenate([above, ties])
-        dropped = f64.copy()
-        dropped[cand] = 0.0
-        rest += float(np.einsum("i,i->", dropped, dropped))
-    cand = cand[mag[cand] > 0]  # exact zeros are never candidates (as on the device)
-    where = np.arange(n) if index is None else np.asarray(index, dtype=np.int64)
-    order = np.lexsort((where[cand], -mag[cand]))
-    cand = cand[order]
+        total = rest + _energy(flat)
+        if tau >= n:
+            cand = np.arange(n)
+        else:
+            cand = _largest(np.abs(flat), np.arange(n), tau)
+            sq = np.square(flat, dtype=np.float64)
+            sq[cand] = 0.0
+            rest += float(sq.sum())
+    mags = np.abs(flat[cand])
+    nonzero = mags > 0  # exact zeros are never candidates (as on the device)
+    cand, mags = cand[nonzero], mags[nonzero]
+    where = cand if index is None else np.asarray(index, dtype=np.int64)[cand]
+    order = np.lexsort((where, -mags))
+    cand, where = cand[order], where[order]
     csq = flat[cand].astype(np.float64) ** 2
     # tails[c] = rest + sum(csq[c:]) for c = 0..tau: a suffix sum of the discarded part only.
     tails = rest + np.concatenate([np.cumsum(csq[::-1])[::-1], [0.0]])
     if total <= eps_sum:  # the whole tensor is within eps: nothing kept, the candidates still ranked
-        return 0, total, where[cand], flat[cand], np.full(cand.size + 1, total)
+        return 0, total, where, flat[cand], np.full(cand.size + 1, total)
     ok = np.flatnonzero(tails <= eps_sum)
     count = int(ok[0]) if ok.size else cand.size
-    return count, float(tails[count]), where[cand], flat[cand], tails
+    return count, float(tails[count]), where, flat[cand], tails
+
+
+CHUNK = 1 << 16  # elements per pass of the selection: its float64 squares stay in cache
+STEP = 16  # the selection's cut is estimated from every STEP-th magnitude
+
+
+def _energy(flat: np.ndarray) -> float:
+    """Sum of squares in float64 (exact squares), a chunk at a time. Numpy's pairwise sums, not
+    BLAS: a threaded ddot splits the sum by thread count, and the result must not depend on it
+    (a Dask worker runs BLAS on one thread)."""
+    return float(sum(np.square(flat[i : i + CHUNK], dtype=np.float64).sum() for i in range(0, flat.size, CHUNK)))
+
+
+def _largest(mag: np.ndarray, pool: np.ndarray, tau: int) -> np.ndarray:
+    """The tau largest of ``mag`` (the magnitudes at ascending positions ``pool``), ties at the
+    cut taken in position order."""
+    kth = np.partition(mag, mag.size - tau)[mag.size - tau]
+    above = pool[mag > kth]
+    return np.concatenate([above, pool[mag == kth][: tau - above.size]])
+
+
+def _split(flat: np.ndarray, tau: int) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """One pass over a large tensor: a cut from a sample of the magnitudes leaves a few times tau
+    candidates at or above it. Returns the candidates (the tau largest first, ties in position
+    order), the float64 energy of everything below the cut and the candidates' squares; None
+    where the tensor is small or the cut left fewer than tau (the caller's full path runs)."""
+    n = flat.size
+    if n < 64 * STEP or 4 * STEP * tau >= n:
+        return None
+    sample = np.abs(flat[::STEP])
+    m = min(sample.size - 1, 4 * tau // STEP)  # aim at about 4 tau magnitudes at or above the cut
+    cut = np.partition(sample, sample.size - 1 - m)[sample.size - 1 - m]
+    below, found = 0.0, []
+    for i in range(0, n, CHUNK):
+        part = flat[i : i + CHUNK]
+        hit = np.abs(part) >= cut
+        sq = np.square(part, dtype=np.float64)
+        sq[hit] = 0.0
+        below += float(sq.sum())
+        found.append(np.flatnonzero(hit) + i)
+    pool = np.concatenate(found)
+    if pool.size < tau:
+        return None
+    top = _largest(np.abs(flat[pool]), pool, tau)
+    cand = np.concatenate([top, pool[np.isin(pool, top, invert=True)]])
+    return cand, below, np.square(flat[cand], dtype=np.float64)
 
 
 def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
