@@ -136,6 +136,20 @@ def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
     return moved[other]
 
 
+def _add_rows(dst: np.ndarray, rows: np.ndarray, x: np.ndarray) -> None:
+    """``dst[rows[t]] += x[t]`` for every t, repeated rows adding up (what ``np.add.at`` does, a
+    few times faster): the rows grouped, each group summed in t order, so the result does not
+    depend on who runs it.
+
+    >>> d = np.zeros((3, 2)); _add_rows(d, np.array([2, 0, 2]), np.ones((3, 2))); d.tolist()
+    [[1.0, 1.0], [0.0, 0.0], [2.0, 2.0]]
+    """
+    order = np.argsort(rows, kind="stable")
+    r = rows[order]
+    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+    dst[r[starts]] += np.add.reduceat(x[order], starts, axis=0)
+
+
 class _OutOfTime(Exception):
     """The time budget ran out inside an update: it is dropped, the last finished one kept."""
 
@@ -281,9 +295,9 @@ def batch_sums(
         for i in np.flatnonzero(w > 1e-12):
             loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
             cols = np.unravel_index(loc, dims)
+            wv = (w[i] * val.astype(np.float64))[:, None]
             for j in range(4):
-                fib = _fibers(s[i, k], loc, j).astype(np.float64)  # (tau, n_j)
-                np.add.at(g[k][j].T, cols[j], w[i] * val[:, None].astype(np.float64) * fib)
+                _add_rows(g[k][j].T, cols[j], wv * _fibers(s[i, k], loc, j))  # (tau, n_j) fibres
     return e, g
 
 
