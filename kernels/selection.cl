@@ -17,8 +17,10 @@
 #ifdef USE_DOUBLE
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 typedef double acc_t;
+typedef double8 acc8_t;
 #else
 typedef float acc_t;
+typedef float8 acc8_t;
 #endif
 
 /* Bucket counts of chunk c of tensor t over rows c*chunk, c*chunk + stride, ...: keys with
@@ -65,6 +67,7 @@ __kernel void compact(__global const float *S, const int rows, const int chunk, 
     const uint16 ct16 = (uint16)(ct);
     const int r1 = (c + 1) * chunk < rows ? (c + 1) * chunk : rows;
     acc_t e = 0;
+    acc8_t e8 = (acc8_t)(0);
     for (int r = c * chunk; r < r1; ++r) {
         __global const float *s = S + ((long)t * rows + r) * VP_;
         for (int v0 = 0; v0 < VP_; v0 += 16) {
@@ -74,11 +77,13 @@ __kernel void compact(__global const float *S, const int rows, const int chunk, 
             const int4 h4 = h8.lo | h8.hi;
             const int2 h2 = h4.lo | h4.hi;
             if ((h2.x | h2.y) == 0) {  /* no candidate in the block (padding is zero) */
-                /* squares in acc_t lane by lane (convert_double8 is a call on pip's PoCL) */
-#define SQ(l) ((acc_t)x.s##l * (acc_t)x.s##l)
-                e += ((SQ(0) + SQ(1)) + (SQ(2) + SQ(3))) + ((SQ(4) + SQ(5)) + (SQ(6) + SQ(7)))
-                   + ((SQ(8) + SQ(9)) + (SQ(a) + SQ(b))) + ((SQ(c) + SQ(d)) + (SQ(e) + SQ(f)));
-#undef SQ
+                /* squares in 8 acc_t lanes, widened lane by lane (convert_double8 is a call on
+                 * pip's PoCL; a vector of casts compiles to one widening instruction) */
+                const acc8_t lo = (acc8_t)((acc_t)x.s0, (acc_t)x.s1, (acc_t)x.s2, (acc_t)x.s3,
+                                           (acc_t)x.s4, (acc_t)x.s5, (acc_t)x.s6, (acc_t)x.s7);
+                const acc8_t hi = (acc8_t)((acc_t)x.s8, (acc_t)x.s9, (acc_t)x.sa, (acc_t)x.sb,
+                                           (acc_t)x.sc, (acc_t)x.sd, (acc_t)x.se, (acc_t)x.sf);
+                e8 += lo * lo + hi * hi;
                 continue;
             }
             const int vend = V_ - v0 < 16 ? V_ - v0 : 16;
@@ -93,7 +98,7 @@ __kernel void compact(__global const float *S, const int rows, const int chunk, 
             }
         }
     }
-    rest[(long)t * nchunks + c] = e;
+    rest[(long)t * nchunks + c] = e + (((e8.s0 + e8.s1) + (e8.s2 + e8.s3)) + ((e8.s4 + e8.s5) + (e8.s6 + e8.s7)));
 }
 
 /* (|a|, ia) sorts before (|b|, ib): larger magnitude first, then lower index - the reference's order.
