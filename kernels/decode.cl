@@ -9,12 +9,35 @@
  * coefficients alternate between two partial cores, so two that hit the same cell do not wait on
  * each other's add. U1, U2 are (K, P, P) row-major; out is (D, n, P1, P2).
  */
-__kernel void angular(
-    __global const float *U1, __global const float *U2,
-    __global const float *A, const int n3, __global const float *B, const int n4, const int dp,
-    __global const int *dic, __global const int *start,
-    __global const int *cell, __global const int *l3, __global const int *l4, __global const float *val,
-    const int nd, const long base, const int cols, const int W, const long plane, __global float *out)
+/* Both decode kernels' arguments but the count (mixes or patches) before `base`. */
+#define ANGULAR_PARAMS(COUNT) \
+    __global const float *U1, __global const float *U2, \
+    __global const float *A, const int n3, __global const float *B, const int n4, const int dp, \
+    __global const int *dic, __global const int *start, \
+    __global const int *cell, __global const int *l3, __global const int *l4, __global const float *val, \
+    const int COUNT, const long base, const int cols, const int W, const long plane, __global float *out
+
+/* res[x P2 + y] = sum_l1 v1[x P1 + l1] sum_l2 (c0 + c1)[l1 P2 + l2] v2[y P2 + l2], per lane: U1 core
+ * U2^T (2 P^3 multiply-adds) for 8 cores at once, in lanes of mixes or of patches. */
+static void core_product(const float8 *c0, const float8 *c1, const float8 *v1, const float8 *v2, float8 *res)
+{
+    float8 part[P1 * P2];  /* part[l1, y] = sum_l2 core[l1, l2] U2[y, l2] */
+    for (int l1 = 0; l1 < P1; ++l1) {
+        for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = (float8)(0.0f);
+        for (int l2 = 0; l2 < P2; ++l2) {
+            const float8 s = c0[l1 * P2 + l2] + c1[l1 * P2 + l2];
+            for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = s * v2[y * P2 + l2] + part[l1 * P2 + y];
+        }
+    }
+    for (int x = 0; x < P1; ++x)
+        for (int y = 0; y < P2; ++y) {
+            float8 s = (float8)(0.0f);
+            for (int l1 = 0; l1 < P1; ++l1) s = v1[x * P1 + l1] * part[l1 * P2 + y] + s;
+            res[x * P2 + y] = s;
+        }
+}
+
+__kernel void angular(ANGULAR_PARAMS(nd))
 {
     const int p = get_global_id(0), g = get_global_id(1), n = get_global_size(0);
     const int k = dic[p];
@@ -31,38 +54,24 @@ __kernel void angular(
             val[c + 1] * a[l3[c + 1] * rg] * b[l4[c + 1] * rg] + core1[cell[c + 1]];
     }
     if (c < end) core0[cell[c]] = val[c] * a[l3[c] * rg] * b[l4[c] * rg] + core0[cell[c]];
-    __global const float *u1 = U1 + (long)k * P1 * P1;
-    __global const float *u2 = U2 + (long)k * P2 * P2;
-    float8 part[P1 * P2];  /* part[l1, y] = sum_l2 core[l1, l2] U2[y, l2] */
-    for (int l1 = 0; l1 < P1; ++l1) {
-        for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = (float8)(0.0f);
-        for (int l2 = 0; l2 < P2; ++l2) {
-            const float8 s = core0[l1 * P2 + l2] + core1[l1 * P2 + l2];
-            for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = s * u2[y * P2 + l2] + part[l1 * P2 + y];
-        }
-    }
+    float8 v1[P1 * P1], v2[P2 * P2], res[P1 * P2];  /* this patch's U1 and U2 in every lane */
+    for (int q = 0; q < P1 * P1; ++q) v1[q] = (float8)(U1[(long)k * P1 * P1 + q]);
+    for (int q = 0; q < P2 * P2; ++q) v2[q] = (float8)(U2[(long)k * P2 * P2 + q]);
+    core_product(core0, core1, v1, v2, res);
     const int lanes = min(8, nd - 8 * g);
     __global float *o = out + base + 8 * g * plane + (long)(p / cols) * P1 * W + p % cols * P2;
-    for (int x = 0; x < P1; ++x)
-        for (int y = 0; y < P2; ++y) {
-            float8 s = (float8)(0.0f);
-            for (int l1 = 0; l1 < P1; ++l1) s = u1[x * P1 + l1] * part[l1 * P2 + y] + s;
-            float lane[8];
-            vstore8(s, 0, lane);
-            for (int d = 0; d < lanes; ++d) o[d * plane + x * W + y] = lane[d];
-        }
+    for (int q = 0; q < P1 * P2; ++q) {
+        float lane[8];
+        vstore8(res[q], 0, lane);
+        for (int d = 0; d < lanes; ++d) o[d * plane + q / P2 * W + q % P2] = lane[d];
+    }
 }
 
 /* The same images for few mixes: work-item (g, d) decodes patches 8g .. 8g + 7 (one float8 lane
  * per patch) under mix d. The coefficient sums are scalar here, but the final U1 core U2^T runs
  * on all 8 patches' cores at once, each lane with its own dictionary's U1 and U2 (gathered into
  * lanes first), where `angular` would use one lane of eight for a single mix. */
-__kernel void angular_patches(
-    __global const float *U1, __global const float *U2,
-    __global const float *A, const int n3, __global const float *B, const int n4, const int dp,
-    __global const int *dic, __global const int *start,
-    __global const int *cell, __global const int *l3, __global const int *l4, __global const float *val,
-    const int n, const long base, const int cols, const int W, const long plane, __global float *out)
+__kernel void angular_patches(ANGULAR_PARAMS(n))
 {
     const int g = get_global_id(0), d = get_global_id(1);
     const int lanes = min(8, n - 8 * g);
@@ -85,27 +94,16 @@ __kernel void angular_patches(
         }
         if (c < end) core0[8 * cell[c] + j] += val[c] * a[l3[c] * dp] * b[l4[c] * dp];
     }
-    const float8 *c0 = (const float8 *)core0, *c1 = (const float8 *)core1;
-    const float8 *v1 = (const float8 *)u1, *v2 = (const float8 *)u2;
-    float8 part[P1 * P2];  /* part[l1, y] = sum_l2 core[l1, l2] U2[y, l2], per lane */
-    for (int l1 = 0; l1 < P1; ++l1) {
-        for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = (float8)(0.0f);
-        for (int l2 = 0; l2 < P2; ++l2) {
-            const float8 s = c0[l1 * P2 + l2] + c1[l1 * P2 + l2];
-            for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = s * v2[y * P2 + l2] + part[l1 * P2 + y];
-        }
-    }
+    float8 res[P1 * P2];
+    core_product((const float8 *)core0, (const float8 *)core1, (const float8 *)u1, (const float8 *)u2, res);
     __global float *o[8];
     for (int j = 0; j < lanes; ++j)
         o[j] = out + base + d * plane + (long)((8 * g + j) / cols) * P1 * W + (8 * g + j) % cols * P2;
-    for (int x = 0; x < P1; ++x)
-        for (int y = 0; y < P2; ++y) {
-            float8 s = (float8)(0.0f);
-            for (int l1 = 0; l1 < P1; ++l1) s = v1[x * P1 + l1] * part[l1 * P2 + y] + s;
-            float lane[8];
-            vstore8(s, 0, lane);
-            for (int j = 0; j < lanes; ++j) o[j][x * W + y] = lane[j];
-        }
+    for (int q = 0; q < P1 * P2; ++q) {
+        float lane[8];
+        vstore8(res[q], 0, lane);
+        for (int j = 0; j < lanes; ++j) o[j][q / P2 * W + q % P2] = lane[j];
+    }
 }
 
 /* Work-item (y, d): row y0 + y of image d, texels x0 .. x0 + w - 1, from the 3 channel planes
