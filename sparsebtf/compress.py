@@ -288,7 +288,7 @@ def _encode_batch(x: np.ndarray, ens: Ensemble, params: Params, ci: int, backend
     else:
         n = int(np.prod(x.shape[1:]))
         cap = candidate_cap(params.tau[ci], n)
-        sel = backend.select(backend.project(x, ens), cap, 0.0)
+        sel = backend.candidates(x, ens, cap)
         choice = sel.choice_at(params.tau[ci], params.eps[ci] * n)
         rows = np.arange(len(x))
         curve = sel.curves[rows, choice]

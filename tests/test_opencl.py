@@ -75,6 +75,21 @@ def test_selection_estimate_miss_falls_back_exactly(rng):
     be.close()
 
 
+def test_selection_underestimate_is_caught_by_a_second_compaction(rng):
+    """The sample (every 16th device row: texel 0 only) sees values 3x smaller than the other
+    texels', so its cut lets through far more candidates than the room it sized. The compaction
+    counted them all, so a second one with that room must finish the job (no full histograms)
+    and give numpy's result exactly."""
+    be = OpenCLBackend()
+    dims = (4, 4, 40, 40)
+    x = rng.standard_normal((2,) + dims).astype(np.float32) * 3.0
+    x[:, 0, 0] /= 3.0  # texel 0, the only one the sample reads
+    be.sample_stride = 16
+    _agree(be, x, _identity(dims), 100, 0.0)
+    assert (be.selection_recompactions, be.selection_fallbacks) == (1, 0)
+    be.close()
+
+
 def _identity(dims, k=1):
     """K identity dictionaries: the projection is exact in both backends, so selection sees
     bit-identical coefficients."""
@@ -226,3 +241,17 @@ def test_angular_kernels_match_numpy_on_a_wider_block(ocl, tmp_path, small_light
         assert a.shape == b.shape and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
         np.testing.assert_array_equal(dev.mixed_images(mixes, crop), np.maximum(a, 0))
     st.close()
+
+
+def test_candidates_match_numpy_and_select(ocl, rng):
+    """The global allocation's candidates (projection and selection on the device, nothing read
+    back but the candidates) equal numpy's and the device's own select(project(x))."""
+    dims = (4, 4, 11, 6)
+    ens = random_orthonormal(rng, 3, dims)
+    x = rng.standard_normal((5,) + dims).astype(np.float32)
+    a, b = ocl.candidates(x, ens, 120), NumpyBackend().candidates(x, ens, 120)
+    c = ocl.select(ocl.project(x, ens), 120, 0.0)
+    for got in (a, c):
+        assert np.array_equal(got.counts, b.counts) and np.array_equal(got.locations, b.locations)
+        np.testing.assert_allclose(got.values, b.values, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(got.curves, b.curves, rtol=1e-4)

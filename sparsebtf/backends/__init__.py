@@ -79,6 +79,9 @@ class Dispatch:
     def select(self, s: np.ndarray, tau: int, eps: float) -> Selection:
         return self._call("select", s, tau, eps)
 
+    def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
+        return self._call("candidates", x, ens, cap)
+
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         return self._call("encode", x, ens, tau, eps)
 

@@ -172,6 +172,11 @@ class Backend(Protocol):
         """Threshold every (b, k) tensor of a projection ``s`` (B, K, n1..n4) at tau and eps."""
         ...
 
+    def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
+        """``select(project(x, ens), cap, 0.0)``, the projections kept where they were computed:
+        up to ``cap`` candidates per (point, dictionary) for the global allocation."""
+        ...
+
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         """Algorithm 2 for a batch: project, select, choose, compact (``select(project(x)).encoded()``)."""
         ...

@@ -206,6 +206,9 @@ class NumpyBackend:
                 out.curves[i, j] = sparsity_curves([curve], tau)[0]
         return out
 
+    def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
+        return self.select(self.project(x, ens), cap, 0.0)
+
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         return self.select(self.project(x, ens), tau, eps).encoded()
 

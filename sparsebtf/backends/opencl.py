@@ -220,6 +220,7 @@ class OpenCLBackend:
         # bucket holding more is split by the next histogram level (selection_levels counts the
         # full-histogram passes per level).
         self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
+        self.selection_recompactions = 0  # sampled cuts whose room was too small, caught by a second pass
         self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
         self.memory_budget = config.memory if config.memory is not None else self.device.global_mem_size // 2
         self.max_alloc = min(config.max_alloc or self.device.max_mem_alloc_size, self.device.max_mem_alloc_size)
@@ -430,9 +431,19 @@ class OpenCLBackend:
             buf = self._buf("s", host.nbytes)
             cl.enqueue_copy(self.queue, buf, host)
             self._projected = None
-        counts, tails, curves, _, cvals, cidx, base, got = self._threshold(
-            (b, n1, n2, n3, n4), buf, tsize, k, tau, eps, False
-        )
+        return self._selection((b, n1, n2, n3, n4), buf, tsize, k, tau, eps)
+
+    @device_errors
+    def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        s, tsize = self._project_device(x, ens)
+        self._projected = None  # nothing on the host refers to the device copy
+        return self._selection(x.shape, s, tsize, ens.k, cap, 0.0)
+
+    def _selection(self, shape: tuple[int, ...], buf, tsize: int, k: int, tau: int, eps: float) -> Selection:
+        """:class:`Selection` of the device projections ``buf`` of points of ``shape``."""
+        b = shape[0]
+        counts, tails, curves, _, cvals, cidx, base, got = self._threshold(shape, buf, tsize, k, tau, eps, False)
         out = Selection(
             counts,
             tails,
@@ -614,17 +625,33 @@ class OpenCLBackend:
         # kept when it catches at least tau candidates (or every non-zero one) and no more than
         # its room, which is checked. Else, or when the sample shows the cut bucket far fuller
         # than the allowance, exact cuts from full histograms, refined by levels.
-        st = self.sample_stride
+        st, ts = self.sample_stride, np.arange(nt)
+        want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         sampled = self._histogram(s, nt, rows, vp, n4, p, st, np.zeros(nt, np.int64), 31, SHIFT)
         est = np.cumsum(sampled[:, ::-1], axis=1)[:, ::-1] * st
-        want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
-        cut = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
-        at_cut = est[np.arange(nt), cut]
-        cut, cap = np.maximum(cut << SHIFT, 1), np.minimum(n, 2 * at_cut + self.candidate_slack)
+        q = np.array([int(np.flatnonzero(e >= want)[-1]) if e[0] >= want else 0 for e in est], np.int64)
+        at_cut, cut = est[ts, q], q << SHIFT
+        full = at_cut > 2 * allowance
+        if full.any():  # a cut bucket far fuller than the room: split it by the next 11 bits, same sample
+            self.selection_levels[1] += 1
+            finer = self._histogram(s, nt, rows, vp, n4, p, st, q, SHIFT, LEVEL_SHIFTS[1])
+            est2 = (est[ts, q] - sampled[ts, q] * st)[:, None] + np.cumsum(finer[:, ::-1], axis=1)[:, ::-1] * st
+            q2 = np.array([int(np.flatnonzero(e >= want)[-1]) for e in est2], np.int64)  # est2[:, 0] >= want
+            cut = np.where(full, cut | (q2 << LEVEL_SHIFTS[1]), cut)
+            at_cut = np.where(full, est2[ts, q2], at_cut)
+        cut, cap = np.maximum(cut, 1), np.minimum(n, 2 * at_cut + self.candidate_slack)
         ok = not (at_cut > 2 * allowance).any()
         if ok:
             got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-            ok = bool((((got >= need) | (cut == 1)) & (got <= cap)).all())
+            enough = bool(((got >= need) | (cut == 1)).all())
+            ok = enough and bool((got <= cap).all())
+            if enough and not ok and (got <= 4 * allowance).all():
+                # The sample underestimated some tensors: `got` counted every value at or above
+                # their cut, so one more compaction with that much room catches them all.
+                self.selection_recompactions += 1
+                cap = np.maximum(cap, got)
+                got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
+                ok = True
         if not ok:
             self.selection_fallbacks += 1
             cut, cap = self._exact_cuts(s, nt, rows, vp, n4, p, need, allowance)
