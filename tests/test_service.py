@@ -338,11 +338,11 @@ def test_backend_fallbacks_reach_metrics(tmp_path, material):
                 for ln in text.splitlines()
                 if ln.startswith("sparsebtf_backend_fallbacks_total{")
             }
-            # global allocation projects and selects apart: 3 channels x 4 batches of one patch each
-            assert counts["project"] == counts["select"] == 3 * 4 and counts["encode"] == 0
+            # global allocation asks for candidates: 3 channels x 4 batches of one patch each
+            assert counts["candidates"] == 3 * 4 and counts.get("encode", 0) == counts.get("project", 0) == 0
             assert c.get(f"/v1/jobs/{j.json()['id']}/report").json()["backend"] == {
                 "name": "opencl",
-                "fallback_batches": 24,
+                "fallback_batches": 12,
             }
     finally:
         s.stop()

@@ -7,6 +7,8 @@ import json
 from fastapi import APIRouter, Request
 from fastapi.responses import PlainTextResponse
 
+from sparsebtf.backends import OPERATIONS
+
 from ..deps import Paths
 from ..problems import Problem
 from ..schemas import PROBLEMS
@@ -78,7 +80,7 @@ def metrics(request: Request, layout: Paths) -> str:
         f"sparsebtf_encode_archive_bytes_per_second {sum(rates) / len(rates) if rates else 0}",
         "# TYPE sparsebtf_backend_fallbacks_total counter",
     ]
-    for op in ("project", "select", "encode", "reconstruct", "angular"):
+    for op in OPERATIONS:
         lines.append(f'sparsebtf_backend_fallbacks_total{{operation="{op}"}} {fallbacks.get(op, 0)}')
     lines.append("# TYPE sparsebtf_http_responses_total counter")
     for key in ("2xx", "3xx", "4xx", "5xx"):

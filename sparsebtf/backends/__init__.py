@@ -30,6 +30,7 @@ __all__ = [
     "ImageRequest",
     "Mixes",
     "NAMES",
+    "OPERATIONS",
     "PatchCoefficients",
     "Selection",
     "choose_dictionary",
@@ -38,6 +39,8 @@ __all__ = [
     "NumpyBackend",
 ]
 NAMES = ("numpy", "opencl", "auto")
+#: The contract's operations (:class:`.base.Backend`): what a fallback is counted by.
+OPERATIONS = ("project", "select", "candidates", "encode", "reconstruct", "images")
 
 
 class BackendFallbackWarning(RuntimeWarning):
