@@ -52,8 +52,8 @@ def main() -> None:
     for be in backends:
         stages[f"{be.name} projection"] = lambda be=be: be.project(x, ens)
         stages[f"{be.name} encode tau=885"] = lambda be=be: be.encode(x, ens, 885, 1e-5)
-        # what the global allocation runs instead: projection, then selection of 4 tau candidates
-        stages[f"{be.name} global: select 4x885"] = lambda be=be: be.select(be.project(x, ens), 4 * 885, 0.0)
+        # what the global allocation runs instead: projection and 4 tau candidates, kept on the device
+        stages[f"{be.name} global: candidates 4x885"] = lambda be=be: be.candidates(x, ens, 4 * 885)
     if len(backends) > 1:
         ocl = backends[1]
 
