@@ -1,15 +1,13 @@
-/* CPU-oriented GEMM with explicit register tiles: C = A (M x K) * B (K x N).
+/* The mode products of the projection (and of reconstruction).
  *
- * Each work-item computes TM rows x (16 * TN) columns in TM * TN float16 accumulators, sweeping
- * `mt` row tiles down one column panel of B (K x 16 TN floats, L1-resident) so per-work-item
- * overhead is paid once per panel. TM and TN are build options chosen per device: the tile must
- * fit the vector registers, or the accumulators spill to the stack and the rate halves (pip's
- * PoCL 3.0 compiles for znver3 here, 16 ymm registers: 6 x 16 leaves room for B and the
- * broadcast; 8 x 32 spilled). N, ldb and ldc must be multiples of 16 TN and operand offsets
- * multiples of 16 floats (64-byte aligned vector access); rows past M are guarded. Batch i adds
- * (i / inner) * s_o + (i % inner) * s_i to each operand's offset. Plain a * b + c and direct vector
- * pointer access: pip's PoCL 3.0 does not inline fma() or vload16. Launch with local size
- * (1, 1, 1) on CPU devices.
+ * CPU devices: `modes43` (modes 4 and 3 fused, register tiles) then `spatial` (modes 1 and 2).
+ * GPU devices: `gemm_local` for modes 4 and 3, then `spatial`.
+ *
+ * Register tiles: a work-item keeps TM rows x (16 * TN) columns in TM * TN float16 accumulators.
+ * TM and TN are build options chosen per device: the tile must fit the vector registers, or the
+ * accumulators spill to the stack and the rate halves (AVX2's 16 ymm registers: 6 x 16; AVX-512's
+ * 32 zmm registers: 8 x 32). Plain a * b + c and direct vector pointer access: pip's PoCL 3.0
+ * does not inline fma() or vload16.
  */
 #ifndef TM
 #define TM 6
@@ -17,60 +15,82 @@
 #ifndef TN
 #define TN 1
 #endif
-/* Both GEMM variants' arguments: operands, offsets, sizes, leading dimensions, the batch rule. */
-#define GEMM_PARAMS \
-    __global const float *A, __global const float *B, __global float *C, \
-    const long oa, const long ob, const long oc, \
-    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner, \
-    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i, \
-    const int mt
 
-__kernel void gemm(GEMM_PARAMS)
+/* Modes 4 and 3 of one slice X_s (N3 x VP: a point's spatial cell s, view axis padded) in one
+ * pass, C_s = A3 (X_s B4) for one 16 TN-column panel, so the intermediate X_s B4 never leaves the
+ * work-group's local memory (N3 x 16 TN floats, L1-resident and reused by the next work-group on
+ * the same thread) where two GEMM launches would write it to memory and read it back (1.35 to
+ * 1.45x faster on the development machine's AVX-512 Xeon). X_s is at X + s * N3 * VP; C_s is the column block
+ * (s % p) * VP of row l3 at C + (s / p) * sc_b + l3 * ldc. Launch (VP / 16 TN, slices) with
+ * local size (1, 1) (one work-item per `t`) and `t` of N3 * TN float16.
+ */
+__kernel void modes43(
+    __global const float *X, __global const float *A3, __global const float *B4, __global float *C,
+    const long sc_b, const int ldc, const int n3, const int n4, const int vp, const int p,
+    __local float16 *t)
 {
-    const int n0 = get_global_id(1) * (16 * TN);
-    const int i = get_global_id(2);
-    const int io = i / inner, ii = i % inner;
-    __global const float *abase = A + oa + io * sa_o + ii * sa_i;
-    __global const float *b = B + ob + io * sb_o + ii * sb_i + n0;
-    __global float *cbase = C + oc + io * sc_o + ii * sc_i + n0;
-    for (int t = 0; t < mt; ++t) {
-        const int m0 = (get_global_id(0) * mt + t) * TM;
-        if (m0 >= M) return;
-        __global const float *a = abase + (long)m0 * lda;
-        __global float *c = cbase + (long)m0 * ldc;
-        const int rows = (M - m0) < TM ? (M - m0) : TM;
-        long off[TM];
-#pragma unroll
-        for (int r = 0; r < TM; ++r) off[r] = (r < rows ? r : 0) * (long)lda;  /* past M: re-read row 0 */
+    const int n0 = get_global_id(0) * (16 * TN);
+    const int s = get_global_id(1);
+    __global const float *x = X + (long)s * n3 * vp;
+    __global const float16 *b4 = (__global const float16 *)(B4 + n0);
+    const int bstride = vp / 16;
+    for (int r0 = 0; r0 < n3; r0 += TM) {  /* t = X_s B4, rows past n3 re-read row r0 */
         float16 acc[TM][TN];
 #pragma unroll
         for (int r = 0; r < TM; ++r)
 #pragma unroll
             for (int j = 0; j < TN; ++j) acc[r][j] = 0;
-        for (int k = 0; k < K; ++k) {
-            __global const float16 *bk = (__global const float16 *)(b + (long)k * ldb);
+        long off[TM];
+#pragma unroll
+        for (int r = 0; r < TM; ++r) off[r] = (long)(r0 + r < n3 ? r0 + r : r0) * vp;
+        for (int k = 0; k < n4; ++k) {
             float16 bv[TN];
 #pragma unroll
-            for (int j = 0; j < TN; ++j) bv[j] = bk[j];
+            for (int j = 0; j < TN; ++j) bv[j] = b4[k * bstride + j];
 #pragma unroll
             for (int r = 0; r < TM; ++r) {
-                const float av = a[off[r] + k];
+                const float av = x[off[r] + k];
 #pragma unroll
                 for (int j = 0; j < TN; ++j) acc[r][j] = av * bv[j] + acc[r][j];
             }
         }
 #pragma unroll
         for (int r = 0; r < TM; ++r)
-            if (r < rows) {
-                __global float16 *cr = (__global float16 *)(c + (long)r * ldc);
+            if (r0 + r < n3)
 #pragma unroll
-                for (int j = 0; j < TN; ++j) cr[j] = acc[r][j];
+                for (int j = 0; j < TN; ++j) t[(r0 + r) * TN + j] = acc[r][j];
+    }
+    __global float *c = C + (long)(s / p) * sc_b + (long)(s % p) * vp + n0;
+    for (int a0 = 0; a0 < n3; a0 += TM) {  /* C_s panel = A3 t */
+        float16 acc[TM][TN];
+#pragma unroll
+        for (int r = 0; r < TM; ++r)
+#pragma unroll
+            for (int j = 0; j < TN; ++j) acc[r][j] = 0;
+        long off[TM];
+#pragma unroll
+        for (int r = 0; r < TM; ++r) off[r] = (long)(a0 + r < n3 ? a0 + r : a0) * n3;
+        for (int i = 0; i < n3; ++i) {
+            float16 tv[TN];
+#pragma unroll
+            for (int j = 0; j < TN; ++j) tv[j] = t[i * TN + j];
+#pragma unroll
+            for (int r = 0; r < TM; ++r) {
+                const float av = A3[off[r] + i];
+#pragma unroll
+                for (int j = 0; j < TN; ++j) acc[r][j] = av * tv[j] + acc[r][j];
             }
+        }
+#pragma unroll
+        for (int r = 0; r < TM; ++r)
+            if (a0 + r < n3)
+#pragma unroll
+                for (int j = 0; j < TN; ++j) ((__global float16 *)(c + (long)(a0 + r) * ldc))[j] = acc[r][j];
     }
 }
 
-/* GPU-oriented variant of `gemm` (same arguments and batch rule; `mt` unused): classic
- * local-memory tiles. A work-group of TS x TS work-items computes a TS x TS block of C, one
+/* GPU-oriented GEMM C = A (M x K) * B (K x N), batched (batch i adds (i / inner) * s_o +
+ * (i % inner) * s_i to each operand's offset), with classic local-memory tiles. A work-group of TS x TS work-items computes a TS x TS block of C, one
  * element each; local id 0 runs along the columns so global reads and writes coalesce. Any
  * M, N, K; launch with global size (N, M) rounded up to TS, times the batch, and local size
  * (TS, TS, 1). On pip's PoCL CPU device it is correct but slow (the barriers); GPUs are its target.
@@ -78,16 +98,19 @@ __kernel void gemm(GEMM_PARAMS)
 #ifndef TS
 #define TS 16
 #endif
-__kernel void gemm_local(GEMM_PARAMS)
+__kernel void gemm_local(
+    __global const float *A, __global const float *B, __global float *C,
+    const int M, const int N, const int K, const int lda, const int ldb, const int ldc, const int inner,
+    const long sa_o, const long sa_i, const long sb_o, const long sb_i, const long sc_o, const long sc_i)
 {
     __local float As[TS][TS + 1], Bs[TS][TS + 1];  /* +1: no bank conflicts on the column reads */
     const int tx = get_local_id(0), ty = get_local_id(1);
     const int n = get_group_id(0) * TS + tx, m = get_group_id(1) * TS + ty;
     const int i = get_global_id(2);
     const int io = i / inner, ii = i % inner;
-    __global const float *a = A + oa + io * sa_o + ii * sa_i;
-    __global const float *b = B + ob + io * sb_o + ii * sb_i;
-    __global float *c = C + oc + io * sc_o + ii * sc_i;
+    __global const float *a = A + io * sa_o + ii * sa_i;
+    __global const float *b = B + io * sb_o + ii * sb_i;
+    __global float *c = C + io * sc_o + ii * sc_i;
     float acc = 0.0f;
     for (int k0 = 0; k0 < K; k0 += TS) {
         As[ty][tx] = (m < M && k0 + tx < K) ? a[(long)m * lda + k0 + tx] : 0.0f;

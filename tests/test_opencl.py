@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from sparsebtf.backends import Mixes, NumpyBackend, get_backend
-from sparsebtf.backends.opencl import OpenCLBackend, pick_device
+from sparsebtf.backends.base import Declined
+from sparsebtf.backends.opencl import OpenCLBackend, OpenCLConfig, pick_device
 from sparsebtf.ensemble import Ensemble, import_reference_bin, random_orthonormal
 from sparsebtf.errors import BackendUnavailableError
 
@@ -22,6 +23,24 @@ def test_projection_matches_numpy(ocl, rng, dims, b, k):
     x = rng.standard_normal((b,) + dims).astype(np.float32)
     a, r = ocl.project(x, ens), NumpyBackend().project(x, ens)
     assert np.abs(a - r).max() <= 1e-5 * np.abs(r).max()
+
+
+@pytest.mark.parametrize("tile", ["6x16", "8x32", "5x32"])
+def test_fused_mode_kernel_tiles_match_numpy(rng, tile):
+    """``modes43`` for register tiles that do (8 x 32 at 16 light directions) and do not (6, 5)
+    divide the light axis, one and two vectors wide; a tile wider than the padded view axis is
+    declined, so the dispatcher runs numpy."""
+    be = OpenCLBackend(config=OpenCLConfig(tile=tile))
+    for dims in ((4, 4, 16, 6), (3, 5, 19, 37)):
+        ens = random_orthonormal(rng, 3, dims)
+        x = rng.standard_normal((2,) + dims).astype(np.float32)
+        a, r = be.project(x, ens), NumpyBackend().project(x, ens)
+        assert np.abs(a - r).max() <= 1e-5 * np.abs(r).max()
+    be.close()
+    wide = OpenCLBackend(config=OpenCLConfig(tile="4x48"))
+    with pytest.raises(Declined, match="32 columns are not a multiple of the 48-column tile"):
+        wide.project(x[:, :, :, :, :6], random_orthonormal(rng, 1, (3, 5, 19, 6)))
+    wide.close()
 
 
 def test_local_memory_gemm_variant_matches_numpy(rng):

@@ -3,13 +3,16 @@
 Device layout of a batch: per data point (light, patch texel, view), the view axis padded from V to
 a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 
-1. mode 4: ``X[b, p] (L x V) @ U4`` batched over (b, p), written transposed to (b, l, p, v);
-2. mode 3: ``U3^T @ T[b]`` (L x L times L x P*V), one large product per data point;
-3. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers;
+1. modes 4 and 3: on CPUs (``SPARSEBTF_OPENCL_GEMM=register``) one ``modes43`` kernel per
+   dictionary computes ``U3^T (X[b, p] U4)`` slice by slice, the intermediate kept in local memory
+   (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 8x32 where the device's
+   native float vector is 16 wide, else 6x16); on GPUs (``local``) two ``gemm_local`` products
+   (16 x 16 local-memory tiles) through an intermediate buffer;
+2. modes 1 and 2: the ``spatial`` kernel, two P x P products per (b, l) in registers,
 
-with ``gemm`` (register tiles sized per device: ``SPARSEBTF_OPENCL_TILE``, default 6x16 on CPUs,
-local size (1, 1, 1)) or, the GPU default, ``gemm_local`` (16 x 16 local-memory tiles;
-``SPARSEBTF_OPENCL_GEMM`` chooses). Selection stays on the device: a histogram of the top 11 bits of the
+all written in the layout (b, l, p, v).
+
+Selection stays on the device: a histogram of the top 11 bits of the
 magnitudes of every 32nd row of each tensor gives a cut aimed at about 2 tau candidates, and one
 compaction pass gathers the candidates at or above it and sums the squares of all the others
 directly (double where the device has fp64). Too few candidates (checked), or a sampled cut
@@ -101,12 +104,11 @@ class OpenCLConfig:
     ``None`` means the device's default (CPU and GPU defaults differ); README: Configuration."""
 
     device: str = ""  # platform:device indices or a name substring
-    tile: str | None = None  # register tile ROWSxCOLS (6x16 on CPUs, 4x16 on GPUs)
-    gemm: str | None = None  # "register" (CPU default) or "local" (GPU default)
+    tile: str | None = None  # register tile ROWSxCOLS (CPUs: 8x32 with 16-wide vectors, else 6x16)
+    gemm: str | None = None  # "register" (fused modes43, CPU default) or "local" (GPU default)
     pass_points: int | None = None  # points per encode pass, 0 = no limit (CPU default; GPUs 2)
     memory: int | None = None  # device bytes one encode pass may use (half the device's)
     max_alloc: int | None = None  # largest single buffer (the device's limit); a call needing more is declined
-    row_tiles: int | None = None  # row tiles per work-item, 0 = all (CPU default; GPUs 1)
     pitch_pad: int = 16  # floats added to each intermediate row (see OpenCLBackend)
     options: tuple[str, ...] = ()  # extra build options
 
@@ -136,7 +138,6 @@ class OpenCLConfig:
             pass_points=num("PASS_POINTS"),
             memory=num("MEMORY"),
             max_alloc=num("MAX_ALLOC"),
-            row_tiles=num("ROW_TILES"),
             pitch_pad=16 if pad is None else pad,
             options=tuple(env.get("SPARSEBTF_OPENCL_OPTIONS", "").split()),
         )
@@ -200,7 +201,7 @@ class OpenCLBackend:
         self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
         self._staging: list = [None, None]  # per input slot: (point shape, padded host buffer)
         self._projected: tuple | None = None  # (last project() result, its device buffer, tensor size)
-        tile = config.tile or ("6x16" if self.cpu else "4x16")
+        tile = config.tile or ("8x32" if self.device.native_vector_width_float >= 16 else "6x16")
         try:
             self.tile_rows, cols = (int(v) for v in tile.lower().split("x"))
         except ValueError as err:
@@ -224,10 +225,8 @@ class OpenCLBackend:
         self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
         self.memory_budget = config.memory if config.memory is not None else self.device.global_mem_size // 2
         self.max_alloc = min(config.max_alloc or self.device.max_mem_alloc_size, self.device.max_mem_alloc_size)
-        # Row tiles per work-item: 0 = all of them (CPU: one work-item per column panel).
-        self.row_tiles = config.row_tiles if config.row_tiles is not None else (0 if self.cpu else 1)
-        # Rows of the mode-3 operand are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
-        # multiple of 8 cache lines, so a GEMM column panel falls into a few L1 sets and thrashes.
+        # Rows of the intermediates are P * VP floats apart (64,000 bytes for 10 x 10 x 160): a
+        # multiple of 8 cache lines, so a column panel falls into a few L1 sets and thrashes.
         # One extra cache line per row spreads it over all sets.
         self.pitch_pad = config.pitch_pad
 
@@ -268,38 +267,25 @@ class OpenCLBackend:
             self._bufs[name] = (nbytes, cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, max(nbytes, 4)))
         return self._bufs[name][1]
 
-    def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, offs=(0, 0, 0), p=(1, 1)) -> None:
-        args = (
+    def _gemm(self, a, b, c, m, n, k, lda, ldb, ldc, batch, inner, sa, sb, sc, p=(1, 1)) -> None:
+        """``gemm_local`` (kernels/projection.cl): C = A B batched, each (s_o, s_i) a stride pair."""
+        ts = LOCAL_TILE
+        self._kernel("gemm_local", *p)(
+            self.queue,
+            (-(-n // ts) * ts, -(-m // ts) * ts, batch),
+            (ts, ts, 1),
             a,
             b,
             c,
-            *(i64(o) for o in offs),
-            i32(m),
-            i32(n),
-            i32(k),
-            i32(lda),
-            i32(ldb),
-            i32(ldc),
-            i32(inner),
+            *(i32(v) for v in (m, n, k, lda, ldb, ldc, inner)),
             *(i64(v) for v in (*sa, *sb, *sc)),
         )
-        if self.gemm_variant == "local":
-            ts = LOCAL_TILE
-            self._kernel("gemm_local", *p)(
-                self.queue, (-(-n // ts) * ts, -(-m // ts) * ts, batch), (ts, ts, 1), *args, i32(0)
-            )
-            return
-        tiles = -(-m // self.tile_rows)
-        mt = min(tiles, self.row_tiles) if self.row_tiles > 0 else tiles
+
+    def _panels(self, n: int) -> int:
+        """Column panels of a register-tiled product with ``n`` columns (16 TN each)."""
         if n % (16 * self.tile_vecs):
             raise Declined(f"{n} columns are not a multiple of the {16 * self.tile_vecs}-column tile")
-        self._kernel("gemm", *p)(
-            self.queue,
-            (-(-tiles // mt), n // (16 * self.tile_vecs), batch),
-            (1, 1, 1) if self.cpu else None,
-            *args,
-            i32(mt),
-        )
+        return n // (16 * self.tile_vecs)
 
     # -- the pipeline of four mode products ----------------------------------------------------
     def _stage(self, x: np.ndarray, slot: int = 0) -> tuple[cl.Buffer, cl.Event]:
@@ -361,12 +347,30 @@ class OpenCLBackend:
         p, vp = n1 * n2, -(-n4 // 32) * 32
         a1b, a2b, a3b, a4b = mats
         rp = p * vp + self.pitch_pad  # row pitch of the intermediates; see __init__
-        t1 = self._buf("t1", 4 * b * n3 * rp)
         t2 = self._buf("t2", 4 * b * n3 * rp)
         sl = n3 * rp
-        # K = n4: the padded input columns are zero and add nothing
-        self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
-        self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
+        if self.gemm_variant == "register":  # modes 4 and 3 fused: the intermediate stays in cache
+            self._kernel("modes43", n1, n2)(
+                self.queue,
+                (self._panels(vp), b * p),
+                (1, 1),
+                xb,
+                a3b,
+                a4b,
+                t2,
+                i64(sl),
+                i32(rp),
+                i32(n3),
+                i32(n4),
+                i32(vp),
+                i32(p),
+                cl.LocalMemory(4 * n3 * 16 * self.tile_vecs),
+            )
+        else:
+            t1 = self._buf("t1", 4 * b * n3 * rp)
+            # K = n4: the padded input columns are zero and add nothing
+            self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+            self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
         spatial = self._kernel("spatial", n1, n2)
         spatial(
             self.queue,
