@@ -17,23 +17,27 @@
 #endif
 
 /* Modes 4 and 3 of one slice X_s (N3 x VP: a point's spatial cell s, view axis padded) in one
- * pass, C_s = A3 (X_s B4) for one 16 TN-column panel, so the intermediate X_s B4 never leaves the
+ * pass, C_s = A3 (X_s B4) for one 16 TN-column panel and each of nk dictionaries in turn (A3 and
+ * B4 stacked, N3 x N3 and VP x VP each, from dictionary k0 on), so X_s is read from memory once
+ * for all of them (1.2x faster than a launch per dictionary) and the intermediate X_s B4 never leaves the
  * work-group's local memory (N3 x 16 TN floats, L1-resident and reused by the next work-group on
  * the same thread) where two GEMM launches would write it to memory and read it back (1.35 to
  * 1.45x faster on the development machine's AVX-512 Xeon). X_s is at X + s * N3 * VP; C_s is the column block
- * (s % p) * VP of row l3 at C + (s / p) * sc_b + l3 * ldc. Launch (VP / 16 TN, slices) with
+ * (s % p) * VP of row l3 at C + j * sc_k + (s / p) * sc_b + l3 * ldc for the j-th dictionary. Launch (VP / 16 TN, slices) with
  * local size (1, 1) (one work-item per `t`) and `t` of N3 * TN float16.
  */
 __kernel void modes43(
     __global const float *X, __global const float *A3, __global const float *B4, __global float *C,
     const long sc_b, const int ldc, const int n3, const int n4, const int vp, const int p,
-    __local float16 *t)
+    const int k0, const int nk, const long sc_k, __local float16 *t)
 {
     const int n0 = get_global_id(0) * (16 * TN);
     const int s = get_global_id(1);
     __global const float *x = X + (long)s * n3 * vp;
-    __global const float16 *b4 = (__global const float16 *)(B4 + n0);
     const int bstride = vp / 16;
+    for (int j = 0; j < nk; ++j) {
+    __global const float *a3 = A3 + (long)(k0 + j) * n3 * n3;
+    __global const float16 *b4 = (__global const float16 *)(B4 + (long)(k0 + j) * vp * vp + n0);
     for (int r0 = 0; r0 < n3; r0 += TM) {  /* t = X_s B4, rows past n3 re-read row r0 */
         float16 acc[TM][TN];
 #pragma unroll
@@ -60,7 +64,7 @@ __kernel void modes43(
 #pragma unroll
                 for (int j = 0; j < TN; ++j) t[(r0 + r) * TN + j] = acc[r][j];
     }
-    __global float *c = C + (long)(s / p) * sc_b + (long)(s % p) * vp + n0;
+    __global float *c = C + j * sc_k + (long)(s / p) * sc_b + (long)(s % p) * vp + n0;
     for (int a0 = 0; a0 < n3; a0 += TM) {  /* C_s panel = A3 t */
         float16 acc[TM][TN];
 #pragma unroll
@@ -76,7 +80,7 @@ __kernel void modes43(
             for (int j = 0; j < TN; ++j) tv[j] = t[i * TN + j];
 #pragma unroll
             for (int r = 0; r < TM; ++r) {
-                const float av = A3[off[r] + i];
+                const float av = a3[off[r] + i];
 #pragma unroll
                 for (int j = 0; j < TN; ++j) acc[r][j] = av * tv[j] + acc[r][j];
             }
@@ -86,6 +90,7 @@ __kernel void modes43(
             if (a0 + r < n3)
 #pragma unroll
                 for (int j = 0; j < TN; ++j) ((__global float16 *)(c + (long)(a0 + r) * ldc))[j] = acc[r][j];
+    }
     }
 }
 
@@ -125,7 +130,8 @@ __kernel void gemm_local(
 
 /* The two spatial modes of a 10 x 10 patch (or any P1 x P2), applied directly:
  * Y[a, b', v] = sum_i sum_j A1[a, i] A2[b', j] X[i, j, v] for a 16-wide block of v.
- * X and Y hold (P1 * P2) rows of ldx floats per slice; slice s is at s_o * (s / inner) + s_i * (s % inner).
+ * X and Y hold (P1 * P2) rows of ldx floats per slice; slice s is at o + s_o * (s / inner) + s_i * (s % inner).
+ * Y may be X (in place): a work-item reads all of its block before it writes any of it.
  * Two small products instead of one kron(U1, U2) product: 2 P^3 instead of P^4 multiply-adds.
  * AB (a divisor of P1 and P2, a build option) output rows share each loaded vector; AB = 5 made
  * the kernel 19 % faster than AB = 1 on PoCL's CPU device (acc[5] fits the 16 ymm registers).
@@ -136,11 +142,11 @@ __kernel void gemm_local(
 __kernel void spatial(
     __global const float *X, __global float *Y, __constant float *A1, __constant float *A2,
     const int ldx, const int ldy, const int inner,
-    const long sx_o, const long sx_i, const long sy_o, const long sy_i, const long oy)
+    const long sx_o, const long sx_i, const long ox, const long sy_o, const long sy_i, const long oy)
 {
     const int v0 = get_global_id(0) * 16;
     const int s = get_global_id(1);
-    __global const float *x = X + (s / inner) * sx_o + (s % inner) * sx_i + v0;
+    __global const float *x = X + ox + (s / inner) * sx_o + (s % inner) * sx_i + v0;
     __global float *y = Y + oy + (s / inner) * sy_o + (s % inner) * sy_i + v0;
     float16 z[P1 * P2];
     /* AB output rows per pass share every loaded vector: AB multiply-adds per load, not one */

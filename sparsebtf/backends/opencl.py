@@ -311,19 +311,21 @@ class OpenCLBackend:
         buf = self._buf(f"x{slot}", host.nbytes)
         return buf, cl.enqueue_copy(self.transfer_queue, buf, host, is_blocking=False)
 
-    def _factors(self, ens: Ensemble, transpose: bool) -> list[tuple[cl.Buffer, ...]]:
-        """Per dictionary the device matrices (A1, A2, A3, padded A4^T) of :meth:`_pipeline`,
-        uploaded once per ensemble: no host round trip between the K dictionaries' kernels."""
+    def _factors(self, ens: Ensemble, transpose: bool) -> tuple[list[tuple[cl.Buffer, ...]], tuple[cl.Buffer, ...]]:
+        """The device matrices of :meth:`_pipeline`, uploaded once per ensemble (no host round
+        trip between the K dictionaries' kernels): per dictionary (A1, A2, A3, padded A4^T), and
+        all K A3 and padded A4^T stacked, which ``modes43`` indexes by dictionary."""
 
-        def build() -> list[tuple[cl.Buffer, ...]]:
+        def build() -> tuple[list[tuple[cl.Buffer, ...]], tuple[cl.Buffer, ...]]:
             n4, vp = ens.dims[3], -(-ens.dims[3] // 32) * 32
-            out = []
+            mats = []
             for k in range(ens.k):
                 a1, a2, a3, a4 = (f[k].T if transpose else f[k] for f in ens.factors)
                 a4p = np.zeros((vp, vp), np.float32)
                 a4p[:n4, :n4] = a4.T  # right product: row v of X times column d = sum_v X[v] A4[d, v]
-                out.append(tuple(self._const(a, np.float32) for a in (a1, a2, a3, a4p)))
-            return out
+                mats.append((a1, a2, a3, a4p))
+            per_k = [tuple(self._const(a, np.float32) for a in m) for m in mats]
+            return per_k, tuple(self._const(np.stack([m[j] for m in mats]), np.float32) for j in (2, 3))
 
         return self._per_ensemble(ens, ("factors", transpose), build)
 
@@ -338,57 +340,69 @@ class OpenCLBackend:
         return have[1]
 
     def _pipeline(
-        self, xb, shape: tuple[int, ...], mats: tuple[cl.Buffer, ...], out, out_off: int, out_stride: int
+        self, xb, shape: tuple[int, ...], ens: Ensemble, transpose: bool, k0: int, nk: int, out, out_stride: int
     ) -> None:
-        """out[b] = x[b] x1 A1 x2 A2 x3 A3 x4 A4 in device layout (l, p, v padded) for matrices
-        A_j given as 'multiply along mode j by A_j' (y[a] = sum_i A[a, i] x[i]), ``mats`` one
-        entry of :meth:`_factors`; ``xb`` from :meth:`_stage`."""
+        """Dictionaries k0 .. k0 + nk - 1 of ``ens`` applied to points x[b] (``xb`` from
+        :meth:`_stage`): x[b] x1 A1 x2 A2 x3 A3 x4 A4 with A_j = U_j^T (``transpose``, the
+        projection) or U_j, written in device layout (l, p, v padded) for point b and the j-th
+        dictionary at ``out`` + b * ``out_stride`` + j * tensor size."""
         b, n1, n2, n3, n4 = shape
         p, vp = n1 * n2, -(-n4 // 32) * 32
-        a1b, a2b, a3b, a4b = mats
-        rp = p * vp + self.pitch_pad  # row pitch of the intermediates; see __init__
-        t2 = self._buf("t2", 4 * b * n3 * rp)
-        sl = n3 * rp
-        if self.gemm_variant == "register":  # modes 4 and 3 fused: the intermediate stays in cache
+        tsize = n3 * p * vp
+        per_k, (a3s, b4s) = self._factors(ens, transpose)
+        if self.gemm_variant == "register":  # modes 4 and 3 fused, straight into ``out``
+            local = 4 * n3 * 16 * self.tile_vecs
+            if local > self.device.local_mem_size:
+                raise Declined(f"{n3} light directions need {local} bytes of local memory, more than the device's")
             self._kernel("modes43", n1, n2)(
                 self.queue,
                 (self._panels(vp), b * p),
                 (1, 1),
                 xb,
-                a3b,
-                a4b,
-                t2,
-                i64(sl),
-                i32(rp),
+                a3s,
+                b4s,
+                out,
+                i64(out_stride),
+                i32(p * vp),
                 i32(n3),
                 i32(n4),
                 i32(vp),
                 i32(p),
-                cl.LocalMemory(4 * n3 * 16 * self.tile_vecs),
+                i32(k0),
+                i32(nk),
+                i64(tsize),
+                cl.LocalMemory(local),
             )
         else:
-            t1 = self._buf("t1", 4 * b * n3 * rp)
-            # K = n4: the padded input columns are zero and add nothing
-            self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
-            self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
-        spatial = self._kernel("spatial", n1, n2)
-        spatial(
-            self.queue,
-            (vp // 16, b * n3),
-            (1, 1) if self.cpu else None,
-            t2,
-            out,
-            a1b,
-            a2b,
-            i32(vp),
-            i32(vp),
-            i32(n3),
-            i64(sl),
-            i64(rp),
-            i64(out_stride),
-            i64(p * vp),
-            i64(out_off),
-        )
+            rp = p * vp + self.pitch_pad  # row pitch of the intermediates; see __init__
+            sl = n3 * rp
+            t1, t2 = self._buf("t1", 4 * b * sl), self._buf("t2", 4 * b * sl)
+        for j in range(nk):
+            a1b, a2b, a3b, a4b = per_k[k0 + j]
+            if self.gemm_variant == "register":  # modes 1 and 2 in place
+                src, src_off, src_pitch, src_stride = out, j * tsize, p * vp, out_stride
+            else:  # K = n4: the padded input columns are zero and add nothing
+                self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+                self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
+                src, src_off, src_pitch, src_stride = t2, 0, rp, sl
+            self._kernel("spatial", n1, n2)(
+                self.queue,
+                (vp // 16, b * n3),
+                (1, 1) if self.cpu else None,
+                src,
+                out,
+                a1b,
+                a2b,
+                i32(vp),
+                i32(vp),
+                i32(n3),
+                i64(src_stride),
+                i64(src_pitch),
+                i64(src_off),
+                i64(out_stride),
+                i64(p * vp),
+                i64(j * tsize),
+            )
 
     def _project_device(self, x: np.ndarray, ens: Ensemble, staged: tuple | None = None):
         """Enqueue the K projections of x (staged by :meth:`_stage`, else now); returns at once."""
@@ -398,8 +412,7 @@ class OpenCLBackend:
         s = self._buf("s", 4 * b * ens.k * tsize)
         xb, ready = staged if staged is not None else self._stage(x)
         cl.enqueue_barrier(self.queue, wait_for=[ready])
-        for k, mats in enumerate(self._factors(ens, transpose=True)):
-            self._pipeline(xb, x.shape, mats, s, k * tsize, ens.k * tsize)
+        self._pipeline(xb, x.shape, ens, True, 0, ens.k, s, ens.k * tsize)
         return s, tsize
 
     # -- the backend contract ------------------------------------------------------------------
@@ -723,7 +736,7 @@ class OpenCLBackend:
             xb, ready = self._send(host, 0)
             cl.enqueue_barrier(self.queue, wait_for=[ready])
             ob = self._buf("r", 4 * len(sel) * n3 * p * vp)
-            self._pipeline(xb, (len(sel),) + dims, self._factors(ens, transpose=False)[k], ob, 0, n3 * p * vp)
+            self._pipeline(xb, (len(sel),) + dims, ens, False, int(k), 1, ob, n3 * p * vp)
             dev = np.empty((len(sel), n3, p, vp), np.float32)
             cl.enqueue_copy(self.queue, dev, ob)
             out[sel] = np.moveaxis(dev[..., :n4], 1, 2)  # (l, p, v) -> (p, l, v): one copy
