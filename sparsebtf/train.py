@@ -128,28 +128,6 @@ def hosvd_start(points: np.ndarray | Points, k: int, rng: np.random.Generator, b
     return Ensemble(tuple(mats))  # type: ignore[arg-type]
 
 
-def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
-    """(len(loc), n_j): the mode-j fibre of tensor s through each flat location."""
-    idx = np.unravel_index(loc, s.shape)
-    moved = np.moveaxis(s, j, -1)
-    other = tuple(ix for m, ix in enumerate(idx) if m != j)
-    return moved[other]
-
-
-def _add_rows(dst: np.ndarray, rows: np.ndarray, x: np.ndarray) -> None:
-    """``dst[rows[t]] += x[t]`` for every t, repeated rows adding up (what ``np.add.at`` does, a
-    few times faster): the rows grouped, each group summed in t order, so the result does not
-    depend on who runs it.
-
-    >>> d = np.zeros((3, 2)); _add_rows(d, np.array([2, 0, 2]), np.ones((3, 2))); d.tolist()
-    [[1.0, 1.0], [0.0, 0.0], [2.0, 2.0]]
-    """
-    order = np.argsort(rows, kind="stable")
-    r = rows[order]
-    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
-    dst[r[starts]] += np.add.reduceat(x[order], starts, axis=0)
-
-
 class _OutOfTime(Exception):
     """The time budget ran out inside an update: it is dropped, the last finished one kept."""
 
@@ -281,24 +259,12 @@ def batch_sums(
     >>> e.shape, [m.shape for m in g[0]]
     ((2, 2), [(2, 2), (2, 2), (3, 3), (3, 3)])
     """
-    dims, n_elem = ens.dims, int(np.prod(ens.dims))
+    n_elem = int(np.prod(ens.dims))
     # Z_j = sum_i w_i X_[j] (kron of the other U) S~_[j]^T = U_j G_j with G_j = sum_i w_i S_[j] S~_[j]^T,
     # and S~ is sparse: each kept coefficient adds its value times the mode-j fibre of S through
     # it. polar(U_j G_j) = U_j polar(G_j).
-    g = [[np.zeros((n, n)) for n in dims] for _ in range(ens.k)]
-    s = backend.project(x, ens)  # (B, K, ...)
-    sel = backend.select(s, tau, 0.0)  # the tau largest per (point, dictionary), on the device too
-    e = sel.tails / n_elem
-    w_all = memberships(e, beta)
-    for k in range(ens.k):
-        w = w_all[:, k]
-        for i in np.flatnonzero(w > 1e-12):
-            loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
-            cols = np.unravel_index(loc, dims)
-            wv = (w[i] * val.astype(np.float64))[:, None]
-            for j in range(4):
-                _add_rows(g[k][j].T, cols[j], wv * _fibers(s[i, k], loc, j))  # (tau, n_j) fibres
-    return e, g
+    tails, g = backend.train_sums(x, ens, tau, lambda t: memberships(t / n_elem, beta))
+    return tails / n_elem, g
 
 
 def _update(

@@ -274,3 +274,25 @@ def test_candidates_match_numpy_and_select(ocl, rng):
         assert np.array_equal(got.counts, b.counts) and np.array_equal(got.locations, b.locations)
         np.testing.assert_allclose(got.values, b.values, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(got.curves, b.curves, rtol=1e-4)
+
+
+def test_train_sums_match_numpy(ocl, rng):
+    """Algorithm 1's batch sums with projection, selection and the fibre sums on the device: the
+    reference's tails and sums to float32 accuracy, points whose weight is negligible skipped."""
+    dims = (4, 3, 11, 6)
+    ens = random_orthonormal(rng, 3, dims)
+    x = rng.standard_normal((5,) + dims).astype(np.float32)
+
+    def weights(tails):
+        w = np.exp(-(tails - tails.min(axis=1, keepdims=True)))
+        w[1, :] = 0.0  # one point weighs nothing: it adds nothing
+        w[3, 2] = 1e-13
+        return w / np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+
+    t1, g1 = ocl.train_sums(x, ens, 25, weights)
+    t2, g2 = NumpyBackend().train_sums(x, ens, 25, weights)
+    np.testing.assert_allclose(t1, t2, rtol=1e-5)
+    for k in range(ens.k):
+        for a, b in zip(g1[k], g2[k]):
+            assert a.shape == b.shape and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+    assert ocl.fallbacks == {}

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections import Counter
+from collections.abc import Callable
 
 import numpy as np
 
@@ -40,7 +41,7 @@ __all__ = [
 ]
 NAMES = ("numpy", "opencl", "auto")
 #: The contract's operations (:class:`.base.Backend`): what a fallback is counted by.
-OPERATIONS = ("project", "select", "candidates", "encode", "reconstruct", "images")
+OPERATIONS = ("project", "select", "candidates", "train_sums", "encode", "reconstruct", "images")
 
 
 class BackendFallbackWarning(RuntimeWarning):
@@ -84,6 +85,11 @@ class Dispatch:
 
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         return self._call("candidates", x, ens, cap)
+
+    def train_sums(
+        self, x: np.ndarray, ens: Ensemble, tau: int, weights: Callable[[np.ndarray], np.ndarray]
+    ) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+        return self._call("train_sums", x, ens, tau, weights)
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         return self._call("encode", x, ens, tau, eps)

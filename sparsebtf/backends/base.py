@@ -6,6 +6,7 @@ decline a case by raising :class:`Declined`, in which case the caller runs numpy
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Protocol
 
@@ -175,6 +176,16 @@ class Backend(Protocol):
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         """``select(project(x, ens), cap, 0.0)``, the projections kept where they were computed:
         up to ``cap`` candidates per (point, dictionary) for the global allocation."""
+        ...
+
+    def train_sums(
+        self, x: np.ndarray, ens: Ensemble, tau: int, weights: Callable[[np.ndarray], np.ndarray]
+    ) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+        """Algorithm 1's share of a batch: the tails (B, K) of ``select(project(x), tau, 0)`` and,
+        with ``w = weights(tails)`` (B, K), per dictionary k and mode j the float64 sum
+        G_j = sum_i w[i, k] S_[j] S~_[j]^T, S~ the kept coefficients: each adds its value times
+        the mode-j fibre of S through it to the column of its mode-j index (points with
+        w <= 1e-12 skipped)."""
         ...
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import weakref
+from collections.abc import Callable
 
 import numpy as np
 
@@ -159,6 +160,28 @@ def sparsity_curves(curves: list[np.ndarray], tau: int) -> np.ndarray:
     return out
 
 
+def _fibers(s: np.ndarray, loc: np.ndarray, j: int) -> np.ndarray:
+    """(len(loc), n_j): the mode-j fibre of tensor s through each flat location."""
+    idx = np.unravel_index(loc, s.shape)
+    moved = np.moveaxis(s, j, -1)
+    other = tuple(ix for m, ix in enumerate(idx) if m != j)
+    return moved[other]
+
+
+def _add_rows(dst: np.ndarray, rows: np.ndarray, x: np.ndarray) -> None:
+    """``dst[rows[t]] += x[t]`` for every t, repeated rows adding up (what ``np.add.at`` does, a
+    few times faster): the rows grouped, each group summed in t order, so the result does not
+    depend on who runs it.
+
+    >>> d = np.zeros((3, 2)); _add_rows(d, np.array([2, 0, 2]), np.ones((3, 2))); d.tolist()
+    [[1.0, 1.0], [0.0, 0.0], [2.0, 2.0]]
+    """
+    order = np.argsort(rows, kind="stable")
+    r = rows[order]
+    starts = np.flatnonzero(np.r_[True, r[1:] != r[:-1]])
+    dst[r[starts]] += np.add.reduceat(x[order], starts, axis=0)
+
+
 class NumpyBackend:
     """The reference backend: every operation of the contract (:class:`.base.Backend`), exactly.
 
@@ -208,6 +231,22 @@ class NumpyBackend:
 
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         return self.select(self.project(x, ens), cap, 0.0)
+
+    def train_sums(
+        self, x: np.ndarray, ens: Ensemble, tau: int, weights: Callable[[np.ndarray], np.ndarray]
+    ) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+        s = self.project(x, ens)
+        sel = self.select(s, tau, 0.0)
+        w_all = weights(sel.tails)
+        g = [[np.zeros((n, n)) for n in ens.dims] for _ in range(ens.k)]
+        for k in range(ens.k):
+            for i in np.flatnonzero(w_all[:, k] > 1e-12):
+                loc, val = sel.locations[i, k], sel.values[i, k]  # zero-padded: adds nothing
+                cols = np.unravel_index(loc, ens.dims)
+                wv = (w_all[i, k] * val.astype(np.float64))[:, None]
+                for j in range(4):
+                    _add_rows(g[k][j].T, cols[j], wv * _fibers(s[i, k], loc, j))  # (tau, n_j) fibres
+        return sel.tails, g
 
     def encode(self, x: np.ndarray, ens: Ensemble, tau: int, eps: float) -> Encoded:
         return self.select(self.project(x, ens), tau, eps).encoded()

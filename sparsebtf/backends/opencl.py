@@ -29,7 +29,9 @@ images where they belong in the block of patches (patches in the vector lanes fo
 else 8 mixes per lane group), then ``mix_channels`` converts YUV to RGB, clamps and crops
 straight into the caller's array (shared with the CPU device, so nothing is copied back). Encoding runs in passes whose input
 is double-buffered and uploaded on a second queue, so a pass's upload overlaps the previous
-pass's kernels. The dictionaries go to the device once per ensemble. One backend object is not
+pass's kernels. Training (:meth:`OpenCLBackend.train_sums`) keeps the projection on the device
+too: ``gram`` (``kernels/train.cl``) sums each tensor's kept coefficients times their fibres, and
+only those small sums come back. The dictionaries go to the device once per ensemble. One backend object is not
 thread-safe (it reuses its buffers): use one per thread.
 
 Device: ``SPARSEBTF_OPENCL_DEVICE`` (``platform:device`` indices or a name substring), default a
@@ -62,7 +64,7 @@ NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
 FEW_MIXES = 2  # below this many mixes decode puts patches in the vector lanes (measured: bench/decode.py)
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
-KERNEL_FILES = ("projection.cl", "selection.cl", "decode.cl")
+KERNEL_FILES = ("projection.cl", "selection.cl", "train.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
 MEMORY_CODES = (
     cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE,
@@ -456,6 +458,47 @@ class OpenCLBackend:
         s, tsize = self._project_device(x, ens)
         self._projected = None  # nothing on the host refers to the device copy
         return self._selection(x.shape, s, tsize, ens.k, cap, 0.0)
+
+    @device_errors
+    def train_sums(
+        self, x: np.ndarray, ens: Ensemble, tau: int, weights: Callable[[np.ndarray], np.ndarray]
+    ) -> tuple[np.ndarray, list[list[np.ndarray]]]:
+        """Projection, selection and each tensor's sums (``gram`` in kernels/train.cl) on the
+        device; only the candidates and the small per-tensor sums come back. The host weighs
+        the sums in float64."""
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        b, n1, n2, n3, n4 = x.shape
+        s, tsize = self._project_device(x, ens)
+        self._projected = None  # nothing on the host refers to the device copy
+        sel = self._selection(x.shape, s, tsize, ens.k, tau, 0.0)
+        w = weights(sel.tails)
+        dims = ens.dims
+        gsize = sum(n * n for n in dims)
+        loc = self._const(sel.locations, np.int64)
+        val = self._const(sel.values, np.float32)
+        gb = self._buf("gram", 4 * b * ens.k * gsize)
+        self._kernel("gram", n1, n2)(
+            self.queue,
+            (sum(dims), b * ens.k),
+            None,
+            s,
+            i64(tsize),
+            loc,
+            val,
+            i32(tau),
+            *(i32(n) for n in dims),
+            i32(-(-n4 // 32) * 32),
+            gb,
+        )
+        per = np.empty((b, ens.k, gsize), np.float32)
+        cl.enqueue_copy(self.queue, per, gb)
+        bounds = np.cumsum([0] + [n * n for n in dims])
+        g = [[np.zeros((n, n)) for n in dims] for _ in range(ens.k)]
+        for k in range(ens.k):
+            for i in np.flatnonzero(w[:, k] > 1e-12):
+                for j, n in enumerate(dims):
+                    g[k][j] += w[i, k] * per[i, k, bounds[j] : bounds[j + 1]].reshape(n, n).astype(np.float64)
+        return sel.tails, g
 
     def _selection(self, shape: tuple[int, ...], buf, tsize: int, k: int, tau: int, eps: float) -> Selection:
         """:class:`Selection` of the device projections ``buf`` of points of ``shape``."""
