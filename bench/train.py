@@ -45,16 +45,20 @@ def sgemm_gflops(n: int = 2048) -> float:
 
 
 def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[str]) -> None:
-    """An update's two device operations on one warm batch of random points, per backend."""
+    """An update's device work on one warm batch of random points, per backend: the projection
+    and selection alone, and ``train_sums`` (projection, selection and the fibre sums: what one
+    batch of an update costs), each rate against the same process's sgemm."""
     from sparsebtf.ensemble import random_orthonormal
+    from sparsebtf.train import memberships
 
     rng = np.random.default_rng(0)
     x = rng.standard_normal((batch, *dims)).astype(np.float32)
     ens = random_orthonormal(rng, k, dims)
     rate = sgemm_gflops()
     flops = 2 * int(np.prod(dims)) * sum(dims) * k * batch
+    n = int(np.prod(dims))
     print(f"\none batch of {batch} points {dims}, K = {k}, tau {tau} (warm; sgemm {rate:.0f} GFLOP/s)")
-    print(f"{'backend':<10}{'project s':>10}{'of sgemm':>9}{'select s':>9}")
+    print(f"{'backend':<10}{'project s':>10}{'of sgemm':>9}{'select s':>9}{'train_sums s':>13}{'of sgemm':>9}")
     for name in backends:
         try:
             be = get_backend(name)
@@ -64,7 +68,10 @@ def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[st
         tp = median_time(lambda: be.project(x, ens), 3)
         s = be.project(x, ens)
         ts = median_time(lambda: be.select(s, tau, 0.0), 3)
-        print(f"{name:<10}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}")
+        tt = median_time(lambda: be.train_sums(x, ens, tau, lambda t: memberships(t / n, 1.0)), 3)
+        print(
+            f"{name:<10}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}{tt:>13.3f}{flops / tt / 1e9 / rate:>9.2f}"
+        )
 
 
 def child(a: argparse.Namespace) -> None:

@@ -74,10 +74,11 @@ def test_encode_and_reconstruct_match_numpy(ocl, rng):
         assert np.abs(r1 - r2).max() <= 1e-5 * max(1.0, np.abs(r2).max())
 
 
-def test_selection_estimate_miss_falls_back_exactly(rng):
+def test_selection_estimate_miss_is_recut_exactly(rng):
     """Large coefficients only in the rows the estimate samples make it overestimate the count
-    above its cut (fewer than tau candidates); the full histogram must take over and give numpy's
-    result exactly."""
+    above its cut (fewer than tau candidates); the cut must be lowered from the same sample,
+    scaled by what the compaction found, and a second compaction give numpy's result exactly
+    (no full histograms)."""
     be = OpenCLBackend()
     dims = (4, 4, 11, 6)
     eye = Ensemble(tuple(np.eye(n, dtype=np.float32)[None] for n in dims))  # projection = identity
@@ -85,12 +86,12 @@ def test_selection_estimate_miss_falls_back_exactly(rng):
     x[:, 0, 0] *= 100.0  # device rows (light, texel 0): every 16th row holds all the large values
     be.sample_stride = 16
     e1, e2 = be.encode(x, eye, 200, 0.0), NumpyBackend().encode(x, eye, 200, 0.0)
-    assert be.selection_fallbacks == 1
+    assert (be.selection_recuts, be.selection_fallbacks) == (1, 0)
     assert np.array_equal(e1.all_counts, e2.all_counts) and np.array_equal(e1.locations, e2.locations)
     np.testing.assert_allclose(e1.all_tails, e2.all_tails, rtol=1e-5)
     x = rng.standard_normal((3,) + dims).astype(np.float32)  # no structure: the estimate holds
     assert np.array_equal(be.encode(x, eye, 200, 0.0).locations, NumpyBackend().encode(x, eye, 200, 0.0).locations)
-    assert be.selection_fallbacks == 1
+    assert (be.selection_recuts, be.selection_fallbacks) == (1, 0)
     be.close()
 
 

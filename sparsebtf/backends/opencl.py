@@ -224,6 +224,7 @@ class OpenCLBackend:
         # full-histogram passes per level).
         self.candidate_slack, self.selection_levels = 4096, [0] * len(LEVEL_SHIFTS)
         self.selection_recompactions = 0  # sampled cuts whose room was too small, caught by a second pass
+        self.selection_recuts = 0  # sampled cuts too high for some tensor, lowered before a second pass
         self.last_timings: dict = {}  # the last encode call's seconds of projection and selection, points, passes
         self.memory_budget = config.memory if config.memory is not None else self.device.global_mem_size // 2
         self.max_alloc = min(config.max_alloc or self.device.max_mem_alloc_size, self.device.max_mem_alloc_size)
@@ -683,8 +684,10 @@ class OpenCLBackend:
         allowance = min(n, 2 * need + self.candidate_slack)
         # Cut from a histogram of every sample_stride-th row, aimed at about twice the tau needed;
         # kept when it catches at least tau candidates (or every non-zero one) and no more than
-        # its room, which is checked. Else, or when the sample shows the cut bucket far fuller
-        # than the allowance, exact cuts from full histograms, refined by levels.
+        # its room, which is checked. A tensor with too few is cut lower from the same sample and
+        # one with too many given the room it turned out to need, in one second compaction. Else,
+        # or when the sample shows the cut bucket far fuller than the allowance, exact cuts from
+        # full histograms, refined by levels.
         st, ts = self.sample_stride, np.arange(nt)
         want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         sampled = self._histogram(s, nt, rows, vp, n4, p, st, np.zeros(nt, np.int64), 31, SHIFT)
@@ -699,19 +702,28 @@ class OpenCLBackend:
             q2 = np.array([int(np.flatnonzero(e >= want)[-1]) for e in est2], np.int64)  # est2[:, 0] >= want
             cut = np.where(full, cut | (q2 << LEVEL_SHIFTS[1]), cut)
             at_cut = np.where(full, est2[ts, q2], at_cut)
-        cut, cap = np.maximum(cut, 1), np.minimum(n, 2 * at_cut + self.candidate_slack)
+        # Room for twice the estimate (rooms cost memory only, not work)
+        cut, cap = np.maximum(cut, 1), np.minimum(n, 4 * at_cut + self.candidate_slack)
         ok = not (at_cut > 2 * allowance).any()
         if ok:
             got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-            enough = bool(((got >= need) | (cut == 1)).all())
-            ok = enough and bool((got <= cap).all())
-            if enough and not ok and (got <= 4 * allowance).all():
-                # The sample underestimated some tensors: `got` counted every value at or above
-                # their cut, so one more compaction with that much room catches them all.
+            low = np.flatnonzero((got < need) & (cut > 1))
+            over = (got > cap) & (got <= 4 * allowance)
+            if low.size:  # the sample overestimated these tensors: lower their cuts
+                self.selection_recuts += 1
+                for t in low:
+                    # the sampled counts at or above each bucket, scaled by what the compaction
+                    # found at the old cut; the highest bucket below that cut reaching the target
+                    e = est[t] * (got[t] / max(at_cut[t], 1))
+                    below = np.flatnonzero(e[: (int(cut[t]) - 1 >> SHIFT) + 1] >= want)
+                    qt = int(below[-1]) if below.size else 0
+                    cut[t], cap[t] = max(qt << SHIFT, 1), min(n, 4 * int(e[qt]) + self.candidate_slack)
+            if over.any():  # underestimated: the compaction counted every value at or above the cut
                 self.selection_recompactions += 1
-                cap = np.maximum(cap, got)
+                cap[over] = got[over]
+            if low.size or over.any():
                 got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
-                ok = True
+            ok = bool(((got >= need) | (cut == 1)).all() and (got <= cap).all())
         if not ok:
             self.selection_fallbacks += 1
             cut, cap = self._exact_cuts(s, nt, rows, vp, n4, p, need, allowance)
