@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import median_time  # noqa: E402
+from bench.common import median_time, round_robin  # noqa: E402
 from sparsebtf.backends import get_backend  # noqa: E402
 from sparsebtf.directions import builtin  # noqa: E402
 from sparsebtf.pipeline import train_ensembles  # noqa: E402
@@ -44,31 +44,39 @@ def sgemm_gflops(n: int = 2048) -> float:
     return 2 * n**3 / median_time(lambda: a @ a, 3) / 1e9
 
 
-def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[str]) -> None:
-    """An update's device work on one warm batch of random points, per backend: the projection
-    and selection alone, and ``train_sums`` (projection, selection and the fibre sums: what one
-    batch of an update costs), each rate against the same process's sgemm."""
+def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[str], repeats: int = 5) -> None:
+    """An update's device work on one batch of random points, per backend: the projection, the
+    selection (timed after a projection, less the projection's median), and ``train_sums`` (projection, selection and the fibre sums: what one
+    batch of an update costs), each rate against an sgemm timed round robin with them."""
     from sparsebtf.ensemble import random_orthonormal
     from sparsebtf.train import memberships
 
     rng = np.random.default_rng(0)
     x = rng.standard_normal((batch, *dims)).astype(np.float32)
     ens = random_orthonormal(rng, k, dims)
-    rate = sgemm_gflops()
+    m = rng.random((2048, 2048), dtype=np.float32)
     flops = 2 * int(np.prod(dims)) * sum(dims) * k * batch
     n = int(np.prod(dims))
-    print(f"\none batch of {batch} points {dims}, K = {k}, tau {tau} (warm; sgemm {rate:.0f} GFLOP/s)")
-    print(f"{'backend':<10}{'project s':>10}{'of sgemm':>9}{'select s':>9}{'train_sums s':>13}{'of sgemm':>9}")
+    stages, names = {"sgemm": lambda: m @ m}, []
     for name in backends:
         try:
             be = get_backend(name)
         except Exception as err:  # a benchmark reports what it could not run
             print(f"{name:<10} not run ({err})")
             continue
-        tp = median_time(lambda: be.project(x, ens), 3)
-        s = be.project(x, ens)
-        ts = median_time(lambda: be.select(s, tau, 0.0), 3)
-        tt = median_time(lambda: be.train_sums(x, ens, tau, lambda t: memberships(t / n, 1.0)), 3)
+        names.append(name)
+        stages[f"{name} project"] = lambda be=be: be.project(x, ens)
+        stages[f"{name} select"] = lambda be=be: be.select(be.project(x, ens), tau, 0.0)  # less project
+        stages[f"{name} train_sums"] = lambda be=be: be.train_sums(x, ens, tau, lambda t: memberships(t / n, 1.0))
+    t = round_robin(stages, repeats)
+    rate = 2 * 2048**3 / t["sgemm"] / 1e9
+    print(
+        f"\none batch of {batch} points {dims}, K = {k}, tau {tau} (medians of {repeats} rounds; sgemm {rate:.0f} GFLOP/s)"
+    )
+    print(f"{'backend':<10}{'project s':>10}{'of sgemm':>9}{'select s':>9}{'train_sums s':>13}{'of sgemm':>9}")
+    for name in names:
+        tp, ts, tt = (t[f"{name} {op}"] for op in ("project", "select", "train_sums"))
+        ts -= tp
         print(
             f"{name:<10}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}{tt:>13.3f}{flops / tt / 1e9 / rate:>9.2f}"
         )

@@ -353,59 +353,67 @@ class OpenCLBackend:
         p, vp = n1 * n2, -(-n4 // 32) * 32
         tsize = n3 * p * vp
         per_k, (a3s, b4s) = self._factors(ens, transpose)
-        if self.gemm_variant == "register":  # modes 4 and 3 fused, straight into ``out``
+        register = self.gemm_variant == "register"
+        if register:
             local = 4 * n3 * 16 * self.tile_vecs
             if local > self.device.local_mem_size:
                 raise Declined(f"{n3} light directions need {local} bytes of local memory, more than the device's")
-            self._kernel("modes43", n1, n2)(
-                self.queue,
-                (self._panels(vp), b * p),
-                (1, 1),
-                xb,
-                a3s,
-                b4s,
-                out,
-                i64(out_stride),
-                i32(p * vp),
-                i32(n3),
-                i32(n4),
-                i32(vp),
-                i32(p),
-                i32(k0),
-                i32(nk),
-                i64(tsize),
-                cl.LocalMemory(local),
-            )
         else:
             rp = p * vp + self.pitch_pad  # row pitch of the intermediates; see __init__
             sl = n3 * rp
             t1, t2 = self._buf("t1", 4 * b * sl), self._buf("t2", 4 * b * sl)
-        for j in range(nk):
-            a1b, a2b, a3b, a4b = per_k[k0 + j]
-            if self.gemm_variant == "register":  # modes 1 and 2 in place
-                src, src_off, src_pitch, src_stride = out, j * tsize, p * vp, out_stride
-            else:  # K = n4: the padded input columns are zero and add nothing
-                self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
-                self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
-                src, src_off, src_pitch, src_stride = t2, 0, rp, sl
-            self._kernel("spatial", n1, n2)(
-                self.queue,
-                (vp // 16, b * n3),
-                (1, 1) if self.cpu else None,
-                src,
-                out,
-                a1b,
-                a2b,
-                i32(vp),
-                i32(vp),
-                i32(n3),
-                i64(src_stride),
-                i64(src_pitch),
-                i64(src_off),
-                i64(out_stride),
-                i64(p * vp),
-                i64(j * tsize),
-            )
+        # CPUs: point by point, so a point's K tensors (77 MB at full size) are still in cache for
+        # the spatial modes (3-5 % faster than the whole batch per kernel on the development machine)
+        for first, m in [(i, 1) for i in range(b)] if register else [(0, b)]:
+            o = first * out_stride
+            if register:  # modes 4 and 3 fused, straight into ``out``
+                self._kernel("modes43", n1, n2)(
+                    self.queue,
+                    (self._panels(vp), m * p),
+                    (1, 1),
+                    xb,
+                    a3s,
+                    b4s,
+                    out,
+                    i64(first * p * n3 * vp),
+                    i64(o),
+                    i64(out_stride),
+                    i32(p * vp),
+                    i32(n3),
+                    i32(n4),
+                    i32(vp),
+                    i32(p),
+                    i32(k0),
+                    i32(nk),
+                    i64(tsize),
+                    cl.LocalMemory(local),
+                )
+            for j in range(nk):
+                a1b, a2b, a3b, a4b = per_k[k0 + j]
+                if register:  # modes 1 and 2 in place
+                    src, src_off, src_pitch, src_stride = out, o + j * tsize, p * vp, out_stride
+                else:  # K = n4: the padded input columns are zero and add nothing
+                    self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+                    self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
+                    src, src_off, src_pitch, src_stride = t2, 0, rp, sl
+                self._kernel("spatial", n1, n2)(
+                    self.queue,
+                    (vp // 16, m * n3),
+                    (1, 1) if self.cpu else None,
+                    src,
+                    out,
+                    a1b,
+                    a2b,
+                    i32(vp),
+                    i32(vp),
+                    i32(n3),
+                    i64(src_stride),
+                    i64(src_pitch),
+                    i64(src_off),
+                    i64(out_stride),
+                    i64(p * vp),
+                    i64(o + j * tsize),
+                )
 
     def _project_device(self, x: np.ndarray, ens: Ensemble, staged: tuple | None = None):
         """Enqueue the K projections of x (staged by :meth:`_stage`, else now); returns at once."""
@@ -469,14 +477,17 @@ class OpenCLBackend:
         the sums in float64."""
         x = np.ascontiguousarray(x, dtype=np.float32)
         b, n1, n2, n3, n4 = x.shape
+        if int(np.prod(x.shape[1:])) >= 2**31:
+            raise Declined("data point too large for 32-bit device indices")
         s, tsize = self._project_device(x, ens)
         self._projected = None  # nothing on the host refers to the device copy
         sel = self._selection(x.shape, s, tsize, ens.k, tau, 0.0)
         w = weights(sel.tails)
-        dims = ens.dims
+        dims, vp = ens.dims, -(-n4 // 32) * 32
         gsize = sum(n * n for n in dims)
-        loc = self._const(sel.locations, np.int64)
-        val = self._const(sel.values, np.float32)
+        cols = np.stack(np.unravel_index(sel.locations, dims))  # (4, B, K, tau): l_j of each coefficient
+        strides = np.array([n2 * vp, vp, n1 * n2 * vp, 1]).reshape(4, 1, 1, 1)
+        offs = (cols * strides).sum(axis=0) - cols * strides  # device offset with l_j set to 0
         gb = self._buf("gram", 4 * b * ens.k * gsize)
         self._kernel("gram", n1, n2)(
             self.queue,
@@ -484,11 +495,12 @@ class OpenCLBackend:
             None,
             s,
             i64(tsize),
-            loc,
-            val,
+            self._const(cols, np.int32),
+            self._const(offs, np.int32),
+            self._const(sel.values, np.float32),
             i32(tau),
             *(i32(n) for n in dims),
-            i32(-(-n4 // 32) * 32),
+            i32(vp),
             gb,
         )
         per = np.empty((b, ens.k, gsize), np.float32)
