@@ -16,25 +16,25 @@
 #define TN 1
 #endif
 
-/* Modes 4 and 3 of one slice X_s (N3 x VP: a point's spatial cell s, view axis padded) in one
+/* Modes 4 and 3 of one slice X_s (N3 x N4 with row pitch ldx: a point's spatial cell s) in one
  * pass, C_s = A3 (X_s B4) for one 16 TN-column panel and each of nk dictionaries in turn (A3 and
  * B4 stacked, N3 x N3 and VP x VP each, from dictionary k0 on), so X_s is read from memory once
  * for all of them (1.2x faster than a launch per dictionary) and the intermediate X_s B4 never
  * leaves the work-group's local memory (N3 x 16 TN floats, L1-resident and reused by the next
  * work-group on the same thread), where two GEMM launches would write it to memory and read it
  * back (1.35 to 1.45x faster on the development machine's AVX-512 Xeon). X_s is at
- * X + ox + s * N3 * VP; for the j-th dictionary, row l3 of C_s is column block (s % p) * VP of
+ * X + ox + s * N3 * ldx; for the j-th dictionary, row l3 of C_s is column block (s % p) * VP of
  * C + oc + j * sc_k + (s / p) * sc_b + l3 * ldc. Launch (VP / 16 TN, slices) with local size
  * (1, 1) (one work-item per `t`) and `t` of N3 * TN float16.
  */
 __kernel void modes43(
     __global const float *X, __global const float *A3, __global const float *B4, __global float *C,
-    const long ox, const long oc, const long sc_b, const int ldc, const int n3, const int n4, const int vp, const int p,
+    const long ox, const int ldx, const long oc, const long sc_b, const int ldc, const int n3, const int n4, const int vp, const int p,
     const int k0, const int nk, const long sc_k, __local float16 *t)
 {
     const int n0 = get_global_id(0) * (16 * TN);
     const int s = get_global_id(1);
-    __global const float *x = X + ox + (long)s * n3 * vp;
+    __global const float *x = X + ox + (long)s * n3 * ldx;
     const int bstride = vp / 16;
     for (int j = 0; j < nk; ++j) {
     __global const float *a3 = A3 + (long)(k0 + j) * n3 * n3;
@@ -47,7 +47,7 @@ __kernel void modes43(
             for (int j = 0; j < TN; ++j) acc[r][j] = 0;
         long off[TM];
 #pragma unroll
-        for (int r = 0; r < TM; ++r) off[r] = (long)(r0 + r < n3 ? r0 + r : r0) * vp;
+        for (int r = 0; r < TM; ++r) off[r] = (long)(r0 + r < n3 ? r0 + r : r0) * ldx;
         for (int k = 0; k < n4; ++k) {
             float16 bv[TN];
 #pragma unroll

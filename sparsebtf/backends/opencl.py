@@ -1,7 +1,8 @@
 """The OpenCL backend: pyopencl host side of ``kernels/*.cl`` (projection, selection, decode).
 
-Device layout of a batch: per data point (light, patch texel, view), the view axis padded from V to
-a multiple of 32 so every row is 64-byte aligned. The four mode products run as
+Device layout of a batch: the input as the caller holds it (patch texel, light, view), read with
+its own row pitch; the coefficients per data point (light, patch texel, view), the view axis padded
+from V to a multiple of 32 so every row is 64-byte aligned. The four mode products run as
 
 1. modes 4 and 3: on CPUs (``SPARSEBTF_OPENCL_GEMM=register``) one ``modes43`` kernel per
    dictionary computes ``U3^T (X[b, p] U4)`` slice by slice, the intermediate kept in local memory
@@ -201,7 +202,7 @@ class OpenCLBackend:
         self._coeff_bufs: weakref.WeakKeyDictionary[PatchCoefficients, tuple] = weakref.WeakKeyDictionary()
         self._ens_bufs: dict[tuple, tuple] = {}  # (id(ensemble), tag) -> (ensemble, device copies)
         self._host: np.ndarray | None = None  # host buffer project() reads coefficients into
-        self._staging: list = [None, None]  # per input slot: (point shape, padded host buffer)
+        self._scatter: np.ndarray | None = None  # host buffer reconstruct() scatters coefficients into
         self._projected: tuple | None = None  # (last project() result, its device buffer, tensor size)
         tile = config.tile or ("8x32" if self.device.native_vector_width_float >= 16 else "6x16")
         try:
@@ -292,23 +293,21 @@ class OpenCLBackend:
 
     # -- the pipeline of four mode products ----------------------------------------------------
     def _stage(self, x: np.ndarray, slot: int = 0) -> tuple[cl.Buffer, cl.Event]:
-        """Start copying data points (b, n1, n2, n3, n4), view axis zero-padded to a multiple of
-        32, to device input buffer ``slot`` on the transfer queue; returns the buffer and the
-        copy's event. Two slots let the next pass's upload overlap this pass's kernels."""
-        b, n1, n2, n3, n4 = x.shape
-        host = self._staging_host(b, (n1, n2, n3, n4), slot)
-        host[..., :n4] = x.reshape(b, n1 * n2, n3, n4)
-        return self._send(host, slot)
+        """Start copying data points (b, n1, n2, n3, n4), contiguous float32 and unpadded (the
+        kernels read the input with its own row pitch, so there is no host-side copy), to device
+        input buffer ``slot`` on the transfer queue; returns the buffer and the copy's event. Two
+        slots let the next pass's upload overlap this pass's kernels."""
+        return self._send(x, slot)
 
-    def _staging_host(self, b: int, dims: tuple[int, ...], slot: int) -> np.ndarray:
-        """Host buffer (b, n1 n2, n3, VP) of input slot ``slot``; its padding columns stay zero."""
-        n1, n2, n3, n4 = dims
-        point = (n1 * n2, n3, -(-n4 // 32) * 32)
-        size = b * int(np.prod(point))
-        have = self._staging[slot]
-        if have is None or have[0] != point or have[1].size < size:  # kept: fresh pages are slow
-            self._staging[slot] = have = (point, np.zeros(size, np.float32))
-        return have[1][:size].reshape((b,) + point)
+    def _scatter_host(self, shape: tuple[int, ...]) -> np.ndarray:
+        """A zeroed host buffer of ``shape`` for :meth:`reconstruct`'s coefficients, kept for the
+        next call: fresh pages are slow."""
+        size = int(np.prod(shape))
+        if self._scatter is None or self._scatter.size < size:
+            self._scatter = np.zeros(size, np.float32)
+        out = self._scatter[:size].reshape(shape)
+        out.fill(0.0)
+        return out
 
     def _send(self, host: np.ndarray, slot: int) -> tuple[cl.Buffer, cl.Event]:
         buf = self._buf(f"x{slot}", host.nbytes)
@@ -375,7 +374,8 @@ class OpenCLBackend:
                     a3s,
                     b4s,
                     out,
-                    i64(first * p * n3 * vp),
+                    i64(first * p * n3 * n4),
+                    i32(n4),
                     i64(o),
                     i64(out_stride),
                     i32(p * vp),
@@ -392,8 +392,8 @@ class OpenCLBackend:
                 a1b, a2b, a3b, a4b = per_k[k0 + j]
                 if register:  # modes 1 and 2 in place
                     src, src_off, src_pitch, src_stride = out, o + j * tsize, p * vp, out_stride
-                else:  # K = n4: the padded input columns are zero and add nothing
-                    self._gemm(xb, a4b, t1, n3, vp, n4, vp, vp, rp, b * p, p, (p * n3 * vp, n3 * vp), (0, 0), (sl, vp))
+                else:  # mode 4 (K = n4, the input's row pitch), then mode 3
+                    self._gemm(xb, a4b, t1, n3, vp, n4, n4, vp, rp, b * p, p, (p * n3 * n4, n3 * n4), (0, 0), (sl, vp))
                     self._gemm(a3b, t1, t2, n3, p * vp, n3, n3, rp, rp, b, 1, (0, 0), (sl, 0), (sl, 0))
                     src, src_off, src_pitch, src_stride = t2, 0, rp, sl
                 self._kernel("spatial", n1, n2)(
@@ -789,17 +789,14 @@ class OpenCLBackend:
         p, vp = n1 * n2, -(-n4 // 32) * 32
         out = np.empty((b, p, n3, n4), np.float32)
         point = np.repeat(np.arange(b), counts)
-        # canonical flat index (texel, light, view) -> the padded input layout, same axis order
-        loc = np.asarray(locations, np.int64)
-        padded = (loc // n4) * vp + loc % n4
+        loc = np.asarray(locations, np.int64)  # canonical flat index (texel, light, view): the input layout
         for k in np.unique(dictionary):
             sel = np.flatnonzero(dictionary == k)
-            host = self._staging_host(len(sel), dims, 0)
-            host.fill(0.0)  # the coefficients scatter straight into the zeroed staging buffer
+            host = self._scatter_host((len(sel),) + dims)
             rank = np.full(b, -1)
             rank[sel] = np.arange(len(sel))
             mine = rank[point] >= 0
-            host.reshape(len(sel), -1)[rank[point[mine]], padded[mine]] = values[mine]
+            host.reshape(len(sel), -1)[rank[point[mine]], loc[mine]] = values[mine]
             xb, ready = self._send(host, 0)
             cl.enqueue_barrier(self.queue, wait_for=[ready])
             ob = self._buf("r", 4 * len(sel) * n3 * p * vp)
