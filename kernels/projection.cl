@@ -27,71 +27,54 @@
  * C + oc + j * sc_k + (s / p) * sc_b + l3 * ldc. Launch (VP / 16 TN, slices) with local size
  * (1, 1) (one work-item per `t`) and `t` of N3 * TN float16.
  */
+/* acc = rows r0 .. r0 + TM - 1 of A (n3 rows of pitch lda; rows past n3 re-read row r0) times the
+ * kdim x 16 TN matrix B (float16 rows bstride apart): one register tile of `modes43`. */
+#define TILE_PRODUCT(acc, A, r0, n3, lda, B, bstride, kdim)                                \
+    {                                                                                      \
+        long off_[TM];                                                                     \
+        _Pragma("unroll") for (int r_ = 0; r_ < TM; ++r_) {                                \
+            off_[r_] = (long)((r0) + r_ < (n3) ? (r0) + r_ : (r0)) * (lda);                \
+            _Pragma("unroll") for (int v_ = 0; v_ < TN; ++v_) acc[r_][v_] = 0;             \
+        }                                                                                  \
+        for (int k_ = 0; k_ < (kdim); ++k_) {                                              \
+            float16 bv_[TN];                                                               \
+            _Pragma("unroll") for (int v_ = 0; v_ < TN; ++v_) bv_[v_] = (B)[k_ * (bstride) + v_]; \
+            _Pragma("unroll") for (int r_ = 0; r_ < TM; ++r_) {                            \
+                const float av_ = (A)[off_[r_] + k_];                                      \
+                _Pragma("unroll") for (int v_ = 0; v_ < TN; ++v_) acc[r_][v_] = av_ * bv_[v_] + acc[r_][v_]; \
+            }                                                                              \
+        }                                                                                  \
+    }
+
 __kernel void modes43(
     __global const float *X, __global const float *A3, __global const float *B4, __global float *C,
-    const long ox, const int ldx, const long oc, const long sc_b, const int ldc, const int n3, const int n4, const int vp, const int p,
-    const int k0, const int nk, const long sc_k, __local float16 *t)
+    const long ox, const int ldx, const long oc, const long sc_b, const int ldc, const int n3, const int n4,
+    const int vp, const int p, const int k0, const int nk, const long sc_k, __local float16 *t)
 {
     const int n0 = get_global_id(0) * (16 * TN);
     const int s = get_global_id(1);
     __global const float *x = X + ox + (long)s * n3 * ldx;
-    const int bstride = vp / 16;
-    for (int j = 0; j < nk; ++j) {
-    __global const float *a3 = A3 + (long)(k0 + j) * n3 * n3;
-    __global const float16 *b4 = (__global const float16 *)(B4 + (long)(k0 + j) * vp * vp + n0);
-    for (int r0 = 0; r0 < n3; r0 += TM) {  /* t = X_s B4, rows past n3 re-read row r0 */
+    for (int d = 0; d < nk; ++d) {
+        __global const float *a3 = A3 + (long)(k0 + d) * n3 * n3;
+        __global const float16 *b4 = (__global const float16 *)(B4 + (long)(k0 + d) * vp * vp + n0);
+        __global float *c = C + oc + d * sc_k + (long)(s / p) * sc_b + (long)(s % p) * vp + n0;
         float16 acc[TM][TN];
+        for (int r0 = 0; r0 < n3; r0 += TM) {  /* t = X_s B4 */
+            TILE_PRODUCT(acc, x, r0, n3, ldx, b4, vp / 16, n4)
 #pragma unroll
-        for (int r = 0; r < TM; ++r)
+            for (int r = 0; r < TM; ++r)
+                if (r0 + r < n3)
 #pragma unroll
-            for (int j = 0; j < TN; ++j) acc[r][j] = 0;
-        long off[TM];
-#pragma unroll
-        for (int r = 0; r < TM; ++r) off[r] = (long)(r0 + r < n3 ? r0 + r : r0) * ldx;
-        for (int k = 0; k < n4; ++k) {
-            float16 bv[TN];
-#pragma unroll
-            for (int j = 0; j < TN; ++j) bv[j] = b4[k * bstride + j];
-#pragma unroll
-            for (int r = 0; r < TM; ++r) {
-                const float av = x[off[r] + k];
-#pragma unroll
-                for (int j = 0; j < TN; ++j) acc[r][j] = av * bv[j] + acc[r][j];
-            }
+                    for (int v = 0; v < TN; ++v) t[(r0 + r) * TN + v] = acc[r][v];
         }
+        for (int a0 = 0; a0 < n3; a0 += TM) {  /* C_s panel = A3 t */
+            TILE_PRODUCT(acc, a3, a0, n3, n3, t, TN, n3)
 #pragma unroll
-        for (int r = 0; r < TM; ++r)
-            if (r0 + r < n3)
+            for (int r = 0; r < TM; ++r)
+                if (a0 + r < n3)
 #pragma unroll
-                for (int j = 0; j < TN; ++j) t[(r0 + r) * TN + j] = acc[r][j];
-    }
-    __global float *c = C + oc + j * sc_k + (long)(s / p) * sc_b + (long)(s % p) * vp + n0;
-    for (int a0 = 0; a0 < n3; a0 += TM) {  /* C_s panel = A3 t */
-        float16 acc[TM][TN];
-#pragma unroll
-        for (int r = 0; r < TM; ++r)
-#pragma unroll
-            for (int j = 0; j < TN; ++j) acc[r][j] = 0;
-        long off[TM];
-#pragma unroll
-        for (int r = 0; r < TM; ++r) off[r] = (long)(a0 + r < n3 ? a0 + r : a0) * n3;
-        for (int i = 0; i < n3; ++i) {
-            float16 tv[TN];
-#pragma unroll
-            for (int j = 0; j < TN; ++j) tv[j] = t[i * TN + j];
-#pragma unroll
-            for (int r = 0; r < TM; ++r) {
-                const float av = a3[off[r] + i];
-#pragma unroll
-                for (int j = 0; j < TN; ++j) acc[r][j] = av * tv[j] + acc[r][j];
-            }
+                    for (int v = 0; v < TN; ++v) ((__global float16 *)(c + (long)(a0 + r) * ldc))[v] = acc[r][v];
         }
-#pragma unroll
-        for (int r = 0; r < TM; ++r)
-            if (a0 + r < n3)
-#pragma unroll
-                for (int j = 0; j < TN; ++j) ((__global float16 *)(c + (long)(a0 + r) * ldc))[j] = acc[r][j];
-    }
     }
 }
 
