@@ -287,7 +287,15 @@ def _update(
     g = [[np.zeros((n, n)) for n in dims] for _ in range(config.k)]
     firsts = range(0, points.n, batch)
     if executor is None:
-        parts = ((f, *batch_sums(points.read(f, batch), ens, tau, state.beta, backend)) for f in firsts)
+
+        def local():
+            buf = None  # one buffer for every batch
+            for f in firsts:
+                x = points.read(f, batch, buf)
+                buf = x if buf is None else buf
+                yield (f, *batch_sums(x, ens, tau, state.beta, backend))
+
+        parts = local()
     else:
         parts = executor.train_sums(points, list(firsts), batch, ens, tau, state.beta, backend.name)
     for first, e, gb in parts:

@@ -27,7 +27,11 @@ class Points(Protocol):
     n: int
     dims: tuple[int, ...]
 
-    def read(self, first: int, count: int) -> np.ndarray: ...
+    def read(self, first: int, count: int, out: np.ndarray | None = None) -> np.ndarray:
+        """Points ``first .. first + count - 1``: possibly a view of the points, or of ``out``
+        (a buffer a previous call returned, reused: fresh pages are slow), valid until the next
+        call that is given the same buffer."""
+        ...
 
 
 class PointArray:
@@ -42,7 +46,7 @@ class PointArray:
         self.points = np.ascontiguousarray(points, dtype=np.float32)
         self.n, self.dims = len(self.points), tuple(self.points.shape[1:])
 
-    def read(self, first: int, count: int) -> np.ndarray:
+    def read(self, first: int, count: int, out: np.ndarray | None = None) -> np.ndarray:
         return self.points[first : first + count]
 
 
@@ -63,9 +67,10 @@ class PointFile:
         self._size = int(np.prod(self.dims))
         self._file = open(self.path, "rb")
 
-    def read(self, first: int, count: int) -> np.ndarray:
+    def read(self, first: int, count: int, out: np.ndarray | None = None) -> np.ndarray:
         count = max(0, min(count, self.n - first))
-        buf = np.empty((count, *self.dims), np.float32)
+        fits = out is not None and out.dtype == np.float32 and out.shape[1:] == self.dims and len(out) >= count
+        buf = out[:count] if fits and out.flags.c_contiguous else np.empty((count, *self.dims), np.float32)
         got = os.preadv(self._file.fileno(), [memoryview(buf).cast("B")], self._offset + first * self._size * 4)
         if got != buf.nbytes:
             raise CorruptFileError(f"{self.path}: training set truncated at point {first}")

@@ -183,3 +183,18 @@ def test_training_memory_is_set_by_the_batch(tmp_path):
         files.close()
     assert peaks[1] < 1.3 * peaks[0], peaks
     assert peaks[1] < 0.5 * 64 * 14400 * 4, peaks  # under half the 64 points themselves (3.7 MB)
+
+
+def test_point_file_reads_into_the_buffer_it_is_given(tmp_path):
+    """Each update reads every batch into one buffer (fresh pages are slow): the values of each
+    range, the last one short, in the memory given; a buffer that does not fit is not used."""
+    pts = np.arange(5 * 2 * 2 * 3 * 3, dtype=np.float32).reshape(5, 2, 2, 3, 3)
+    (path,) = write_points([tmp_path / "p.npy"], 5, (2, 2, 3, 3), lambda i: pts[i : i + 1])
+    f = PointFile(path)
+    buf = f.read(0, 2)
+    for first in (2, 4):
+        got = f.read(first, 2, buf)
+        assert np.shares_memory(got, buf) and np.array_equal(got, pts[first : first + 2])
+    wrong = np.zeros((2, 2, 2, 3, 4), np.float32)
+    got = f.read(1, 2, wrong)
+    assert not np.shares_memory(got, wrong) and np.array_equal(got, pts[1:3])
