@@ -3,16 +3,22 @@
 Algorithm 2 keeps, per patch and channel, coefficients until the error is under eps or their count
 reaches tau. With ``allocate="global"`` each patch's dictionary is still chosen by that rule, but
 the encoder keeps a longer list of candidates (:func:`candidate_cap`) and then every stored
-coefficient is chosen by the largest error reduction per stored byte, over the whole BTF: each
-coefficient costs the same bytes, so that is the largest weighted square w_c v^2, where w_c turns a
-channel's (normalised) YUV error into linear-RGB error. Within a patch the candidates are sorted
-by magnitude, so the choice keeps a prefix of each patch's list, and for a given budget it is the
-exact minimiser of the total (weighted) discarded energy over those dictionary choices. Flat
-patches give their coefficients to complex ones.
+coefficient is chosen over the whole BTF by the error it removes per stored byte. A candidate's
+error reduction is its weighted square w_c v^2 (w_c turns a channel's, possibly normalised, YUV
+error into linear-RGB error). Its bytes are its own (location and value) plus those of the
+dictionary columns it needs that nothing else ships: the archive stores only the columns in use,
+and a light or view column costs as much as about 60 coefficients. Flat patches give their
+coefficients to complex ones, and a column that only a few weak coefficients would use is not
+shipped at all.
 
-The budget is a coefficient count (the payload of the seed's storage formula: location and value
-bytes per coefficient); a target MSE picks the smallest count whose predicted linear-RGB MSE,
-the weighted discarded energy summed from the discarded end, meets it.
+The choice minimises D + lambda R (discarded energy plus a price per byte): for a price lambda a
+candidate is worth keeping when w_c v^2 > lambda x its bytes, and a column is shipped when the
+coefficients that need it remove more than lambda x its bytes (:func:`_select`, which drops such
+columns until none is left). The price is bisected for a budget in bytes (then the room left is
+filled with the best candidates on columns already shipped) or for a target MSE, predicted as the
+weighted discarded energy summed over what is discarded. The default budget is the preset's
+storage: the bytes its coefficient count (every patch at tau) takes with the columns it uses when
+chosen by magnitude alone; the column-aware choice spends them better.
 """
 
 from __future__ import annotations
@@ -21,12 +27,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .archive import CHANNELS, ChannelData
+from .archive import CHANNELS, ChannelData, coefficient_cost, column_costs
 from .color import YUV_TO_RGB
 
 #: Candidates per patch kept for the global allocation, as a multiple of the channel's tau.
 CAP_FACTOR = 4
 MAX_COUNT = 0xFFFF  # the archive's 2-byte count
+PRICE_STEPS = 24  # bisections of the price per byte, in log scale over the gains' range
 
 
 def candidate_cap(tau: int, elements: int) -> int:
@@ -54,15 +61,113 @@ def channel_weights(norm: np.ndarray | None) -> np.ndarray:
 
 @dataclass
 class Allocation:
-    """Counts per patch and channel, and what they were chosen for: the coefficient count used,
-    the predicted linear-RGB MSE and, when a target was given, whether the candidates met it."""
+    """What the allocation keeps (per channel, a mask over the candidates, and the counts per
+    patch), what it costs (coefficients; payload bytes: their locations and values and the
+    dictionary columns they use), the predicted linear-RGB MSE and, when a target was given,
+    whether the candidates met it."""
 
+    keep: dict[str, np.ndarray]
     counts: dict[str, np.ndarray]
     coefficients: int
+    payload_bytes: int
     predicted_mse: float
     target_met: bool | None = None
     measured_mse: float | None = None  # target mode: the archive's linear-RGB MSE, measured
     measured_pu2_psnr: float | None = None  # PU2 target mode: the archive's PU2-PSNR, measured
+
+
+class _Candidates:
+    """Every candidate with a gain, in a deterministic order (gain down, then channel, patch,
+    rank), as flat arrays: gain, where it came from (``index`` into the channels' candidates laid
+    end to end) and, mode by mode, the ids of the four dictionary columns it needs. Selections
+    are positions in this order."""
+
+    def __init__(self, channels: dict[str, ChannelData], weights: np.ndarray, dims: tuple[int, ...], k: int):
+        self.per = coefficient_cost(int(np.prod(dims)))
+        base = np.concatenate([[0], np.cumsum(dims)])[:-1]  # a dictionary's columns: mode after mode
+        span = int(sum(dims))
+        self.cost = np.tile(np.repeat(np.array(column_costs(dims)), dims), len(CHANNELS) * k).astype(np.float64)
+        gains, chan, patch, cols = [], [], [], []
+        for ci, c in enumerate(CHANNELS):
+            ch = channels[c]
+            p = np.repeat(np.arange(ch.counts.size), ch.counts)
+            owner = (ci * k + np.asarray(ch.dictionary, np.int64)[p]) * span
+            modes = np.unravel_index(np.asarray(ch.locations, np.int64), dims)
+            gains.append(weights[ci] * ch.values.astype(np.float64) ** 2)
+            chan.append(np.full(p.size, ci, np.int8))
+            patch.append(p)
+            cols.append(np.stack([owner + base[j] + modes[j] for j in range(len(dims))]))
+        g, chan_, patch_ = (np.concatenate(x) for x in (gains, chan, patch))
+        # laid out by channel, patch and rank already: a stable sort keeps that order among ties
+        order = np.argsort(-g, kind="stable")
+        self.index = order[g[order] > 0]  # a zero candidate reduces nothing
+        self.g, self.chan, self.patch = g[self.index], chan_[self.index], patch_[self.index]
+        self.cols = np.concatenate(cols, axis=1)[:, self.index]  # (modes, candidates), intp for bincount
+        self.size = g.size
+        self.sizes = [channels[c].values.size for c in CHANNELS]
+        # prices from the largest gain per byte (nothing is kept) down to where everything pays
+        # for its bytes and for every column it needs
+        self.prices = (self.g[0] / self.per, self.g[-1] / (self.per + self.cost.max())) if self.g.size else (1.0, 1.0)
+
+    def payload(self, kept: np.ndarray) -> int:
+        """Bytes of the kept candidates (positions): their own and their columns'."""
+        used = np.zeros(self.cost.size, bool)
+        used[self.cols[:, kept].reshape(-1)] = True
+        return int(self.per * kept.size + self.cost[used].sum())
+
+    def discarded(self, kept: np.ndarray) -> float:
+        """The weighted energy of every candidate not kept, summed over those (no cancellation)."""
+        mask = np.ones(self.g.size, bool)
+        mask[kept] = False
+        return float(self.g[mask].sum())
+
+
+def _select(cand: _Candidates, price: float) -> np.ndarray:
+    """Positions of the candidates kept at ``price`` per byte: those whose gain beats their own
+    bytes, minus those on a column whose users together do not pay for it (dropped until none)."""
+    n = int(np.searchsorted(-cand.g, -price * cand.per, side="left"))
+    net, cols = cand.g[:n] - price * cand.per, cand.cols[:, :n]
+    alive, kept = np.ones(cand.cost.size, bool), np.ones(n, bool)
+    while True:
+        value = sum(np.bincount(c, weights=net, minlength=alive.size) for c in cols)
+        weak = (value > 0) & (value < price * cand.cost)
+        if not weak.any():
+            return np.flatnonzero(kept)
+        alive[weak] = False
+        kept &= alive[cols].all(axis=0)
+        net = np.where(kept, net, 0.0)
+
+
+def _fill(cand: _Candidates, kept: np.ndarray, room: int) -> np.ndarray:
+    """``kept`` plus the best candidates on columns already shipped, ``room`` bytes' worth."""
+    used = np.zeros(cand.cost.size, bool)
+    used[cand.cols[:, kept].reshape(-1)] = True
+    free = np.ones(cand.g.size, bool)
+    free[kept] = False
+    more = np.flatnonzero(free & used[cand.cols].all(axis=0))
+    return np.sort(np.concatenate([kept, more[: max(room, 0) // cand.per]]))
+
+
+def _trim(cand: _Candidates, kept: np.ndarray, allowed: float) -> np.ndarray:
+    """``kept`` less its weakest candidates while the discarded energy stays within ``allowed``: a
+    price only reaches the points where a column and its coefficients come in together, and the
+    smallest archive for a target lies between them. ``kept`` is sorted (strongest first)."""
+    spare = allowed - cand.discarded(kept)
+    dropped = np.cumsum(cand.g[kept][::-1])  # the weakest first, summed as they are dropped
+    return kept[: kept.size - int(np.searchsorted(dropped, spare, side="right"))]
+
+
+def _boundary(holds, prices: tuple[float, float]) -> tuple[float, float]:
+    """Prices (below, above) either side of where ``holds`` turns true, bisected in log scale
+    between ``prices`` (top: nothing is kept, and ``holds`` is true; bottom: everything is); both
+    are the bottom price when it holds there too."""
+    hi, lo = np.log(prices[0]), np.log(prices[1])
+    if holds(float(np.exp(lo))):
+        return float(np.exp(lo)), float(np.exp(lo))
+    for _ in range(PRICE_STEPS):
+        mid = (hi + lo) / 2
+        hi, lo = (mid, lo) if holds(float(np.exp(mid))) else (hi, mid)
+    return float(np.exp(lo)), float(np.exp(hi))
 
 
 def allocate(
@@ -70,77 +175,82 @@ def allocate(
     rests: dict[str, np.ndarray],
     weights: np.ndarray,
     samples: int,
+    dims: tuple[int, ...],
+    k: int,
     budget: int | None = None,
     target_mse: float | None = None,
+    count: int | None = None,
 ) -> Allocation:
-    """Choose how many of each patch's sorted candidates to keep (see the module docstring).
+    """Choose which of each patch's candidates to keep (see the module docstring).
 
     ``channels`` hold every candidate (``counts`` = candidates per patch), ``rests`` the energy
-    each patch left beyond its candidates, ``samples`` the number of RGB samples the MSE is over.
-    Exactly one of ``budget`` (coefficients) and ``target_mse`` is given. Ties go to the lower
-    channel, then patch, then rank, so the result is deterministic.
+    each patch left beyond its candidates, ``samples`` the number of RGB samples the MSE is over,
+    ``dims`` and ``k`` the dictionaries' shape. Exactly one of ``budget`` (payload bytes),
+    ``target_mse`` and ``count`` (the bytes that many best candidates take with their columns,
+    the preset's storage) is given. Ties go to the lower channel, then patch, then rank, so the
+    result is deterministic.
 
-    >>> ch = {c: ChannelData(np.zeros(2, np.int64), np.array([2, 2]), np.zeros(4, np.int64),
+    >>> ch = {c: ChannelData(np.zeros(2, np.int64), np.array([2, 2]), np.array([0, 1, 0, 1]),
     ...                      np.array([4.0, 1.0, 3.0, 0.5], np.float32)) for c in CHANNELS}
     >>> rest = {c: np.zeros(2) for c in CHANNELS}
-    >>> allocate(ch, rest, np.array([1.0, 0.0, 0.0]), 10, budget=2).counts["Y"].tolist()
-    [1, 1]
+    >>> a = allocate(ch, rest, np.array([1.0, 0.0, 0.0]), 10, (1, 1, 1, 2), 1, budget=2 * 5 + 10)
+    >>> a.counts["Y"].tolist(), a.payload_bytes   # both patches' first candidate, on shared columns
+    ([1, 1], 20)
     """
-    if (budget is None) == (target_mse is None):
-        raise ValueError("give a budget or a target MSE")
-    gains, chan, patch, rank = [], [], [], []
-    for ci, c in enumerate(CHANNELS):
-        ch = channels[c]
-        starts = np.concatenate([[0], np.cumsum(ch.counts)])
-        p = np.repeat(np.arange(ch.counts.size), ch.counts)
-        gains.append(weights[ci] * ch.values.astype(np.float64) ** 2)
-        chan.append(np.full(p.size, ci))
-        patch.append(p)
-        rank.append(np.arange(p.size) - starts[p])
-    g, cidx, pidx, ridx = (np.concatenate(a) for a in (gains, chan, patch, rank))
-    order = np.lexsort((ridx, pidx, cidx, -g))
-    order = order[g[order] > 0]  # a zero candidate reduces nothing
-    sorted_g = g[order]
+    if sum(x is not None for x in (budget, target_mse, count)) != 1:
+        raise ValueError("give one of a budget, a target MSE and a count")
+    cand = _Candidates(channels, weights, dims, k)
     rest = sum(weights[ci] * float(rests[c].sum()) for ci, c in enumerate(CHANNELS))
-    # discarded[m] = what keeping the best m leaves: summed from the discarded end, never total minus kept
-    discarded = rest + np.concatenate([np.cumsum(sorted_g[::-1])[::-1], [0.0]])
     met = None
+    if count is not None:
+        budget = cand.payload(np.arange(min(max(count, 0), cand.g.size)))
     if budget is not None:
-        m = int(min(max(budget, 0), sorted_g.size))
+        kept = _select(cand, _boundary(lambda p: cand.payload(_select(cand, p)) <= budget, cand.prices)[1])
+        kept = _fill(cand, kept, budget - cand.payload(kept))
     else:
-        ok = np.flatnonzero(discarded / samples <= target_mse)
-        met = bool(ok.size)
-        m = int(ok[0]) if ok.size else sorted_g.size
-    keep = order[:m]
-    counts = {
-        c: np.bincount(pidx[keep][cidx[keep] == ci], minlength=channels[c].counts.size) for ci, c in enumerate(CHANNELS)
-    }
-    return Allocation(counts, m, float(discarded[m] / samples), met)
+
+        def misses(kept: np.ndarray) -> bool:
+            return (rest + cand.discarded(kept)) / samples > target_mse
+
+        every = np.arange(cand.g.size)
+        met = not misses(every)
+        kept = every[:0]
+        if met and misses(kept):  # the highest price (the smallest archive) that still meets it
+            kept = _select(cand, _boundary(lambda p: misses(_select(cand, p)), cand.prices)[0])
+            kept = every if misses(kept) else _trim(cand, kept, target_mse * samples - rest)
+        elif not met:
+            kept = every
+    mask = np.zeros(cand.size, bool)
+    mask[cand.index[kept]] = True
+    keep, counts, start = {}, {}, 0
+    for ci, c in enumerate(CHANNELS):
+        keep[c] = mask[start : start + cand.sizes[ci]]
+        counts[c] = np.bincount(cand.patch[kept][cand.chan[kept] == ci], minlength=channels[c].counts.size)
+        start += cand.sizes[ci]
+    return Allocation(keep, counts, int(kept.size), cand.payload(kept), (rest + cand.discarded(kept)) / samples, met)
 
 
-def truncate(ch: ChannelData, counts: np.ndarray) -> ChannelData:
-    """The first ``counts[p]`` candidates of every patch p.
+def keep_only(ch: ChannelData, keep: np.ndarray) -> ChannelData:
+    """The candidates ``keep`` marks, in their order (each patch stays in descending magnitude).
 
     >>> ch = ChannelData(np.zeros(2, np.int64), np.array([3, 2]), np.arange(5), np.arange(5, dtype=np.float32))
-    >>> truncate(ch, np.array([1, 2])).locations.tolist()
-    [0, 3, 4]
+    >>> part = keep_only(ch, np.array([True, False, True, False, True]))
+    >>> part.counts.tolist(), part.locations.tolist()
+    ([2, 1], [0, 2, 4])
     """
-    starts = np.concatenate([[0], np.cumsum(ch.counts)])[:-1]
-    take = np.concatenate([np.arange(s, s + n) for s, n in zip(starts, counts)]) if counts.size else np.zeros(0, int)
-    return ChannelData(ch.dictionary, counts.astype(np.int64), ch.locations[take], ch.values[take])
+    owner = np.repeat(np.arange(ch.counts.size), ch.counts)
+    counts = np.bincount(owner[keep], minlength=ch.counts.size)
+    return ChannelData(ch.dictionary, counts.astype(np.int64), ch.locations[keep], ch.values[keep])
 
 
-def discarded_energy(ch: ChannelData, rest: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Per patch the energy left once it keeps ``counts`` of its candidates (rest plus the
+def discarded_energy(ch: ChannelData, rest: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Per patch the energy left once it keeps the candidates ``keep`` marks (rest plus the
     squares of the dropped candidates).
 
     >>> ch = ChannelData(np.zeros(1, np.int64), np.array([3]), np.arange(3), np.array([3.0, 2.0, 1.0], np.float32))
-    >>> discarded_energy(ch, np.array([0.5]), np.array([1])).tolist()
+    >>> discarded_energy(ch, np.array([0.5]), np.array([True, False, False])).tolist()
     [5.5]
     """
-    starts = np.concatenate([[0], np.cumsum(ch.counts)])
+    owner = np.repeat(np.arange(ch.counts.size), ch.counts)
     sq = ch.values.astype(np.float64) ** 2
-    out = rest.astype(np.float64).copy()
-    for p in range(ch.counts.size):
-        out[p] += sq[starts[p] + counts[p] : starts[p + 1]].sum()
-    return out
+    return rest.astype(np.float64) + np.bincount(owner[~keep], weights=sq[~keep], minlength=ch.counts.size)

@@ -118,6 +118,33 @@ def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
     return b.view("<u4").reshape(-1).astype(np.int64)
 
 
+def location_bytes(elements: int) -> int:
+    """Bytes per stored location: 3 while a data point's flat index fits in 24 bits.
+
+    >>> location_bytes(10 * 10 * 151 * 151), location_bytes(2**24 + 1)
+    (3, 4)
+    """
+    return 3 if elements <= 2**24 else 4
+
+
+def coefficient_cost(elements: int) -> int:
+    """Bytes per stored coefficient: its location and its float16 value.
+
+    >>> coefficient_cost(10 * 10 * 151 * 151)
+    5
+    """
+    return location_bytes(elements) + 2
+
+
+def column_costs(dims: tuple[int, ...]) -> tuple[int, ...]:
+    """Bytes per shipped dictionary column, per mode (float16 rows; see ``C.U1`` .. ``C.U4``).
+
+    >>> column_costs((10, 10, 151, 151))
+    (20, 20, 302, 302)
+    """
+    return tuple(2 * n for n in dims)
+
+
 def coefficient_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tuple[int, ...]) -> int:
     """Bytes an archive spends on coefficients, per-patch index and scales when every patch keeps
     ``tau`` (Y, U, V) coefficients: what a preset costs before its dictionaries' used columns,
@@ -126,8 +153,7 @@ def coefficient_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tupl
     >>> coefficient_bytes(1600, (10, 10, 151, 151), (885, 64, 64))   # SparseBTF(32) at 400 x 400
     8123200
     """
-    elements = int(np.prod(dims))
-    per_coeff = (3 if elements <= 2**24 else 4) + 2  # location and float16 value
+    per_coeff = coefficient_cost(int(np.prod(dims)))
     per_patch = 1 + (2 if max(tau) <= 0xFFFF else 4) + 1  # dictionary index, count, scale
     return int(sum(n_patches * (per_patch + t * per_coeff) for t in tau))
 
@@ -163,8 +189,7 @@ def write_archive(
     ['U.U1', 'U.U1.used', 'U.U2']
     """
     path = Path(path)
-    data_elems = int(np.prod(header["data_point"]))
-    loc_bytes = 3 if data_elems <= 2**24 else 4
+    loc_bytes = location_bytes(int(np.prod(header["data_point"])))
     max_count = max((int(ch.counts.max()) if ch.counts.size else 0) for ch in channels.values())
     count_dtype = "<u2" if max_count <= 0xFFFF else "<u4"
     blobs: list[tuple[str, np.ndarray]] = []
@@ -395,11 +420,15 @@ class Archive:
             "dictionaries": sum(v[1] for k, v in secs.items() if ".U" in k),
         }
         payload = sum(groups.values())
+        # what the global allocation charges: locations, values and the shipped column rows
+        rows = sum(v[1] for k, v in secs.items() if ".U" in k and not k.endswith(".used"))
+        allocated = groups["locations"] + groups["values"] + rows
         extra = {"scales": total(".scale"), "normalisation": secs.get("normalisation", [0, 0])[1]}
         size = self.path.stat().st_size
         return {
             "total_bytes": size,
             "payload_bytes": payload,
+            "allocated_bytes": allocated,
             "sections": groups,
             "scales_bytes": extra["scales"],
             "normalisation_bytes": extra["normalisation"],

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
-from .allocation import Allocation, allocate, candidate_cap, channel_weights, discarded_energy, truncate
+from .allocation import Allocation, allocate, candidate_cap, channel_weights, discarded_energy, keep_only
 from .archive import CHANNELS, ChannelData, write_archive
 from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
@@ -38,7 +38,7 @@ class Params:
     normalise: bool = False
     batch: int = defaults.BATCH
     allocate: str = defaults.ALLOCATE  # "patch": Algorithm 2 per patch; "global": see sparsebtf.allocation
-    budget_bytes: int | None = None  # global: bytes of coefficients (locations and values)
+    budget_bytes: int | None = None  # global: bytes of coefficients (locations, values) and their dictionary columns
     bits_per_texel: float | None = None  # global: the same budget per texel, in bits
     target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
     target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
@@ -320,28 +320,33 @@ def reallocate(
 
     >>> from sparsebtf.ensemble import random_orthonormal
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
-    >>> p = Params((10, 2, 2), allocate="global", budget_bytes=5 * 30)
+    >>> p = Params((10, 2, 2), allocate="global", budget_bytes=600)
     >>> with tiny_store() as st:
     ...     res = encode_store(st, ens, p, None)
     ...     reallocate(res, st, p, None, target_mse=None)
-    >>> res.allocation.coefficients, sum(int(res.channels[c].counts.sum()) for c in "YUV")
-    (30, 30)
+    >>> res.allocation.payload_bytes <= 600, res.allocation.coefficients == sum(int(res.channels[c].counts.sum()) for c in "YUV")
+    (True, True)
     """
-    elements = store.patch_values
-    per_coeff = (3 if elements <= 2**24 else 4) + 2  # the archive's location and value bytes
-    budget = None
+    budget = count = None
     if target_mse is None:
         if params.budget_bytes is not None:
-            budget = params.budget_bytes // per_coeff
+            budget = params.budget_bytes
         elif params.bits_per_texel is not None:
-            budget = int(params.bits_per_texel * store.meta.height * store.meta.width / 8) // per_coeff
-        else:  # the preset's storage: every patch at its tau
-            budget = store.n_patches * sum(params.tau)
+            budget = int(params.bits_per_texel * store.meta.height * store.meta.width / 8)
+        else:  # the preset's storage: what every patch at its tau takes
+            count = store.n_patches * sum(params.tau)
     full, rests = result.candidates
-    alloc = allocate(full, rests, channel_weights(norm), store.n_patches * elements * 3, budget, target_mse)
+    alloc = allocate(full, rests, channel_weights(norm), *_allocation_shape(store, result), budget, target_mse, count)
     result.allocation = alloc
-    result.channels = {c: truncate(full[c], alloc.counts[c]) for c in CHANNELS}
-    result.tails = {c: discarded_energy(full[c], rests[c], alloc.counts[c]) for c in CHANNELS}
+    result.channels = {c: keep_only(full[c], alloc.keep[c]) for c in CHANNELS}
+    result.tails = {c: discarded_energy(full[c], rests[c], alloc.keep[c]) for c in CHANNELS}
+
+
+def _allocation_shape(store: BTFStore, result: EncodeResult) -> tuple[int, tuple[int, ...], int]:
+    """What :func:`allocate` needs besides the candidates: RGB samples, dictionary shape and K."""
+    dims = (store.patch, store.patch, store.meta.n_light, store.meta.n_view)
+    k = 1 + max((int(ch.dictionary.max()) if ch.dictionary.size else 0) for ch in result.candidates[0].values())
+    return store.n_patches * store.patch_values * 3, dims, k
 
 
 def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, points: int = 48) -> dict:
@@ -423,6 +428,7 @@ def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
         a = result.allocation
         out["allocation"] = {
             "coefficients": a.coefficients,
+            "payload_bytes": a.payload_bytes,
             "predicted_mse": a.predicted_mse,
             "target_met": a.target_met,
         }
@@ -485,9 +491,9 @@ def compress(
     (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
 
     >>> from sparsebtf.archive import Archive
-    >>> arc = Archive(tiny_archive(tau=(20, 4, 4)))   # global allocation: 4 x (20 + 4 + 4) coefficients in all
-    >>> sum(int(arc.counts[c].sum()) for c in "YUV")
-    112
+    >>> arc = Archive(tiny_archive(tau=(20, 4, 4)))   # global allocation, in the bytes of 4 x (20 + 4 + 4) coefficients
+    >>> sum(int(arc.counts[c].sum()) for c in "YUV") >= 4 * (20 + 4 + 4)
+    True
     """
     check_ensembles(ensembles, (store.patch, store.patch, store.meta.n_light, store.meta.n_view))
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
@@ -537,8 +543,8 @@ def _search_pu2(goal: float, result: EncodeResult, store: BTFStore, params: Para
     from .metrics import evaluate
 
     full, rests = result.candidates
-    weights, samples = channel_weights(norm), store.n_patches * store.patch_values * 3
-    empty = allocate(full, rests, weights, samples, budget=0).predicted_mse
+    weights, shape = channel_weights(norm), _allocation_shape(store, result)
+    empty = allocate(full, rests, weights, *shape, budget=0).predicted_mse
 
     def measure(target: float | None) -> tuple[Path, float]:
         reallocate(result, store, params, norm, target)
@@ -548,7 +554,7 @@ def _search_pu2(goal: float, result: EncodeResult, store: BTFStore, params: Para
         return path, evaluate(Decoder(path, backend), store, pca=False)["pu2_psnr"]
 
     path, pu2 = measure(None)
-    result.allocation = allocate(full, rests, weights, samples, budget=sum(int(full[c].counts.sum()) for c in CHANNELS))
+    result.allocation = allocate(full, rests, weights, *shape, target_mse=0.0)  # every candidate
     if pu2 < goal or empty <= 0:
         result.allocation.target_met, result.allocation.measured_pu2_psnr = pu2 >= goal, pu2
         return path

@@ -71,7 +71,7 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}
     if result.allocation is not None:
         a = result.allocation
-        report["allocation"] = {"mode": "global", "coefficients": a.coefficients}
+        report["allocation"] = {"mode": "global", "coefficients": a.coefficients, "payload_bytes": a.payload_bytes}
         _targets(report, job, a.predicted_mse, a.target_met)
     if res.training is not None:
         report["training_trace"] = {c: v["trace"] for c, v in res.training.items()}

@@ -101,21 +101,22 @@ class Job:
         None,
         "choice",
         "global (default): each patch's dictionary chosen by Algorithm 2, every coefficient chosen over "
-        "the whole BTF by error reduction per byte, within a budget (default the preset's storage) or "
-        "a target; patch: each patch keeps coefficients until eps or tau (the paper)",
+        "the whole BTF by error reduction per byte (its own bytes and those of the dictionary columns it "
+        "needs), within a budget (default the preset's storage) or a target; patch: each patch keeps coefficients until eps or tau (the paper)",
         choices=("patch", "global"),
         kinds=COMPRESS,
     )
     budget_bytes: int | None = _opt(
         None,
         "int",
-        "global allocation: bytes of coefficients (5 each: location and value)",
+        "global allocation: payload bytes: coefficients (5 each: location and value) and the dictionary "
+        "columns they use (float16)",
         lo=1,
         hi=2**62,
         kinds=COMPRESS,
     )
     bits_per_texel: float | None = _opt(
-        None, "float", "global allocation: coefficient bits per texel", lo=1e-6, hi=1e9, kinds=COMPRESS
+        None, "float", "global allocation: payload bits per texel (as --budget-bytes)", lo=1e-6, hi=1e9, kinds=COMPRESS
     )
     target_mse: float | None = _opt(
         None,

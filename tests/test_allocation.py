@@ -45,21 +45,24 @@ def _job(case, tmp_path, **options) -> Job:
     return Job.from_json({**paths, "tau": [40, 8, 8], "patch": 4, "ensemble": str(tmp_path / "e.sbens"), **options})
 
 
+def _payload(path) -> int:
+    """What the allocation charges in an archive: locations, values and shipped dictionary columns."""
+    return Archive(path).storage()["allocated_bytes"]
+
+
 def test_global_allocation_lowers_error_at_equal_storage(case):
-    """Every patch at tau (eps 0) against the same number of coefficients shared out over the
-    whole BTF: the same payload, a lower linear-RGB error (here by more than 10 %)."""
+    """Every patch at tau (eps 0) against coefficients shared out over the whole BTF within the
+    same payload: a lower linear-RGB error (here by more than 10 %), the same dictionaries."""
     d, st, ens = case
     tau = (40, 8, 8)
     a, ra = compress(st, d / "patch.sbtf", ens, Params.make(tau=tau, eps=0.0, allocate="patch"), NumpyBackend())
-    b, rb = compress(st, d / "global.sbtf", ens, Params(tau, (0.0,) * 3, allocate="global"), NumpyBackend())
-    count = {name: sum(int(Archive(p).counts[c].sum()) for c in "YUV") for name, p in (("patch", a), ("global", b))}
-    assert count["patch"] == count["global"] == st.n_patches * sum(tau)
-    coded = [Archive(p).storage() for p in (a, b)]  # coefficient bytes equal; each ships the columns it uses
-    assert len({s["payload_bytes"] - s["sections"]["dictionaries"] for s in coded}) == 1
+    p = Params(tau, (0.0,) * 3, allocate="global", budget_bytes=_payload(a))
+    b, rb = compress(st, d / "global.sbtf", ens, p, NumpyBackend())
+    assert _payload(b) == rb.allocation.payload_bytes <= _payload(a)
     assert not np.array_equal(Archive(b).counts["Y"], Archive(a).counts["Y"])  # complex patches got more
     e_patch, e_global = linear_mse(Decoder(a), st), linear_mse(Decoder(b), st)
     assert e_global < 0.9 * e_patch, (e_global, e_patch)
-    assert rb.allocation.coefficients == count["global"]
+    assert rb.allocation.coefficients == sum(int(Archive(b).counts[c].sum()) for c in "YUV")
     # the same dictionaries, and the channel-weighted discarded energy no larger than the per-patch rule's
     assert all(
         np.array_equal(Archive(a).section(f"{c}.dictionary"), Archive(b).section(f"{c}.dictionary")) for c in "YUV"
@@ -69,11 +72,42 @@ def test_global_allocation_lowers_error_at_equal_storage(case):
     assert rb.allocation.predicted_mse < patch_energy
 
 
-def test_budget_bytes_bound_the_payload(case):
+def _by_magnitude(res, dims: tuple[int, ...], budget: int) -> float:
+    """The discarded weighted energy when candidates are taken by weighted square alone, each
+    paying for the columns it is the first to need, until ``budget`` payload bytes: a reference
+    written apart from the allocation."""
+    full, rests = res.candidates
+    w = channel_weights(None)
+    gain, needs = [], []
+    for i, c in enumerate("YUV"):
+        owner = np.repeat(full[c].dictionary, full[c].counts)
+        idx = np.unravel_index(full[c].locations, dims)
+        gain.append(w[i] * full[c].values.astype(np.float64) ** 2)
+        needs += [[(i, int(k), j, int(idx[j][t])) for j in range(4)] for t, k in enumerate(owner)]
+    g = np.concatenate(gain)
+    shipped, spent, kept = set(), 0, np.zeros(g.size, bool)
+    for t in np.argsort(-g, kind="stable"):
+        new = {col for col in needs[t] if col not in shipped}
+        cost = 5 + sum(2 * dims[col[2]] for col in new)
+        if spent + cost > budget:
+            break
+        spent, kept[t] = spent + cost, True
+        shipped |= new
+    return float(sum(w[i] * rests[c].sum() for i, c in enumerate("YUV")) + g[~kept].sum())
+
+
+def test_columns_are_charged(case):
+    """A column costs 2 bytes per row, a light or view column as much as many coefficients: the
+    allocation weighs it, so at the same payload it discards less than a choice by magnitude
+    alone, and the payload it reports is what the archive spends."""
     d, st, ens = case
-    p = Params((40, 8, 8), (0.0,) * 3, allocate="global", budget_bytes=5 * 200)
-    out, res = compress(st, d / "b.sbtf", ens, p, NumpyBackend())
-    assert sum(int(Archive(out).counts[c].sum()) for c in "YUV") == res.allocation.coefficients == 200
+    dims = (4, 4, st.meta.n_light, st.meta.n_view)
+    p = Params((40, 8, 8), (0.0,) * 3, allocate="global", budget_bytes=3000)
+    out, res = compress(st, d / "cols.sbtf", ens, p, NumpyBackend())
+    assert _payload(out) == res.allocation.payload_bytes <= 3000
+    assert res.allocation.payload_bytes > 3000 - 5  # the room left is filled
+    reference = _by_magnitude(res, dims, 3000) / (st.n_patches * st.patch_values * 3)
+    assert res.allocation.predicted_mse < 0.97 * reference, (res.allocation.predicted_mse, reference)
 
 
 @pytest.mark.parametrize("target", [3e-4, 1e-4])

@@ -39,9 +39,12 @@ class Shadow:
         pass
 
 
+BUDGET = 9000  # payload bytes of either archive: coefficients and the dictionary columns they use
+
+
 @pytest.fixture(scope="module")
 def encoded(tmp_path_factory):
-    """The shadowed leather encoded in both domains at the same storage (tau and allocation)."""
+    """The shadowed leather encoded in both domains at the same storage (payload bytes)."""
     d = tmp_path_factory.mktemp("domain")
     path = write(Shadow(), d / "m.npy")
     out = {}
@@ -51,6 +54,7 @@ def encoded(tmp_path_factory):
                 "inputs": [str(path)],
                 "output": str(d / f"{dom}.sbtf"),
                 "tau": [60, 10, 10],
+                "budget_bytes": BUDGET,
                 "patch": 4,
                 "dictionaries": 4,
                 "samples": 8,
@@ -85,8 +89,7 @@ def test_log_keeps_shadows_relative_at_equal_storage(encoded):
         d = Decoder(out[dom]).read_texels(0, 16, 0, 16).astype(np.float64)
         return float(np.sqrt(((d[:, cols] - ref[:, cols]) ** 2).mean() / (ref[:, cols] ** 2).mean()))
 
-    counts = {dom: sum(int(Decoder(p).archive.counts[c].sum()) for c in "YUV") for dom, p in out.items()}
-    assert counts["linear"] == counts["log"]
+    assert all(BUDGET - 5 < Decoder(p).archive.storage()["allocated_bytes"] <= BUDGET for p in out.values())
     dark, bright = slice(0, 8), slice(8, 16)
     assert rel("linear", dark) > 0.9  # the shadow is lost under the highlights' error
     assert rel("log", dark) < 0.2
