@@ -16,11 +16,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from common import image_grid, view_pair
 
 from sparsebtf.decode import Decoder
 from sparsebtf.defaults import PRESETS
 from sparsebtf.directions import builtin
-from sparsebtf.formats.images import tonemap_png
 from sparsebtf.pipeline import run
 from sparsebtf.spec import Job
 from sparsebtf.store import BTFStore, ingest
@@ -33,11 +33,6 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=40)
     ap.add_argument("--out", default="docs/allocation-fabric.png")
     a = ap.parse_args()
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     ds = builtin("ubo2014")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -67,27 +62,15 @@ def main() -> None:
             mse[alloc] = run(Job.from_json(job)).report["mse"]
             decoders[alloc] = Decoder(tmp / f"{alloc}.sbtf")
         st = BTFStore(tmp / "st")
-        picks = {
-            "frontal": (int(np.argmin(ds.theta_deg)), int(np.argmin(ds.theta_deg))),
-            "grazing": (int(np.argmax(ds.theta_deg)), int(np.argmax(ds.theta_deg))),
-        }
-        fig, ax = plt.subplots(2, 4, figsize=(10, 5.4))
-        for row, (name, (li, vi)) in enumerate(picks.items()):
+        rows = {}
+        for name, (li, vi) in view_pair(ds).items():
             orig = st.angular_image(li, vi)
-            exposure = 1.0 / max(float(np.percentile(orig, 99)), 1e-12)
             tiles = [("original", orig)] + [
                 (f"{k}, MSE {mse[k]:.2g}", d.angular_image(li, vi)) for k, d in decoders.items()
             ]
-            tiles.append(("|global - original| x 3", np.abs(tiles[2][1] - orig) * 3))
-            for col, (title, img) in enumerate(tiles):
-                ax[row, col].imshow(tonemap_png(img, exposure), interpolation="nearest")
-                ax[row, col].set_title(f"{name}: {title}", fontsize=8)
-                ax[row, col].axis("off")
-        fig.suptitle(
-            f"{a.material}, {a.size} x {a.size} texels, SparseBTF(32): per-patch rule against global allocation"
-        )
-        fig.tight_layout()
-        fig.savefig(a.out, dpi=72)
+            rows[name] = tiles + [("|global - original| x 3", np.abs(tiles[2][1] - orig) * 3)]
+        title = f"{a.material}, {a.size} x {a.size} texels, SparseBTF(32): per-patch rule against global allocation"
+        image_grid(a.out, rows, title)
         st.close()
     print(f"wrote {a.out}: MSE patch {mse['patch']:.4g}, global {mse['global']:.4g}")
 

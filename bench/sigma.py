@@ -14,6 +14,8 @@ at the preset's tau, so the material encoded was never seen in training.
                           [--domain linear,log]
 
 ``--domain linear,log`` adds log-domain rows (ensembles trained in the same domain).
+``--pictures DIR`` writes DIR/<material>-<size>.png per material and seed: the original and every
+row's decoding at the frontal and the most grazing direction (as ``bench/pictures.py``).
 ``--codec`` runs the codecs side by side: ``pca`` (the per-RGB-channel truncated SVD written as
 DFMF .btf, at the preset's storage; no ensemble, no normalisation) and ``auto`` (both, the lower
 measured error kept) beside ``sparsebtf``; the alloc column then names the codec for those rows.
@@ -27,12 +29,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import image_grid, view_pair
+
+from sparsebtf.decode import open_decoder
 from sparsebtf.defaults import PRESETS
 from sparsebtf.directions import builtin
 from sparsebtf.ensemble import import_reference_bin, save_ensembles
 from sparsebtf.pipeline import run
 from sparsebtf.spec import Job
-from sparsebtf.store import ingest
+from sparsebtf.store import BTFStore, ingest
 from sparsebtf.synth import SynthSource
 
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
@@ -81,6 +86,7 @@ def main() -> None:
     ap.add_argument("--allocate", default="patch", help="allocations side by side: patch, global, or patch,global")
     ap.add_argument("--codec", default="sparsebtf", help="codecs side by side: sparsebtf, pca, auto")
     ap.add_argument("--domain", default="linear", help="encoding domains side by side: linear, log")
+    ap.add_argument("--pictures", default=None, help="a folder for one original-against-decoded PNG per material")
     a = ap.parse_args()
     normalise = a.normalise == "on"
     ds = builtin("ubo2014")
@@ -108,7 +114,7 @@ def main() -> None:
         f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, ensemble: {where}"
     )
     print(
-        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>14}{'mse':>12}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
+        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>14}{'mse':>12}{'psnr':>7}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
         f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'s':>7}"
     )
     rows = []
@@ -122,6 +128,7 @@ def main() -> None:
             for seed in (int(s) for s in a.seeds.split(",")):
                 store = tmp / f"{m}{seed}"
                 ingest(SynthSource(m, a.size, ds, ds, seed=seed), store, 10).close()
+                shown = {name: [] for name in view_pair(ds)}
                 for n in presets:
                     for codec, alloc, dom in runs:
                         method = {}
@@ -144,13 +151,26 @@ def main() -> None:
                         alloc = alloc if codec == "sparsebtf" else f"{codec}:{r['codec']['codec']}"
                         alloc += "/log" if dom == "log" else ""
                         rows.append((m, n, alloc, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
+                        if a.pictures:
+                            dec = open_decoder(job.output)
+                            for name, (li, vi) in view_pair(ds).items():
+                                label = f"{alloc} ({n}), PSNR {r['psnr']:.1f}"
+                                shown[name].append((label, dec.angular_image(li, vi)))
+                            dec.close()
                         print(
-                            f"{m:<10}{seed:>5}{n:>7}{alloc:>14}{r['mse']:>12.3e}{r['pu2_psnr']:>9.2f}"
+                            f"{m:<10}{seed:>5}{n:>7}{alloc:>14}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
                             f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
                             f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
                             f"{time.perf_counter() - t0:>7.0f}",
                             flush=True,
                         )
+                if a.pictures:
+                    with BTFStore(store) as st:
+                        for name, (li, vi) in view_pair(ds).items():
+                            shown[name].insert(0, ("original", st.angular_image(li, vi)))
+                    out = Path(a.pictures) / f"{m}-{a.size}.png"
+                    image_grid(out, shown, f"{m}, {a.size} x {a.size} texels, seed {seed}: original and decoded")
+                    print(f"wrote {out}", flush=True)
     print("* without the ensemble's bytes (shared by many materials)")
     for m, n, alloc in dict.fromkeys(r[:3] for r in rows):
         s = [r for r in rows if r[:3] == (m, n, alloc)]
