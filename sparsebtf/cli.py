@@ -369,7 +369,8 @@ def cmd_info(a: argparse.Namespace) -> None:
     }
     text = (
         f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
-        f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, scales {s['scales_bytes']}, "
+        f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, of which coefficients and dictionary "
+        f"columns {s['allocated_bytes']}; scales {s['scales_bytes']}, "
         f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
         f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
         f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents\n"

@@ -49,6 +49,8 @@ def workdir(tmp_path_factory):
 def test_info_and_report_json(workdir):
     info = json.loads(run("info", "m.sbtf", "--json", cwd=workdir).stdout)
     assert info["storage"]["total_bytes"] == (workdir / "m.sbtf").stat().st_size
+    # the global allocation's payload (coefficients and the columns they use) is what the archive spends
+    assert info["storage"]["allocated_bytes"] == info["encode"]["allocation"]["payload_bytes"] > 0
     rainer = info["rainer_equal_storage"]
     assert rainer["presets_400x400"]["32"] == {"rainer": 10316538, "sparsebtf_payload": 10316896}
     # this tiny archive's payload does not even hold Rainer et al.'s network: 0 latents, never a negative count
