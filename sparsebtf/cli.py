@@ -17,6 +17,7 @@ import numpy as np
 
 from . import defaults, directions, spec
 from .errors import ParameterError, SparseBTFError
+from .synth import MATERIALS
 
 
 # -- helpers --------------------------------------------------------------------------------------
@@ -529,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = add("synth", cmd_synth, "write a synthetic material")
     s.add_argument("out")
-    s.add_argument("--material", default="leather", help="fabric, leather, metal, uniform")
+    s.add_argument("--material", default="leather", help=", ".join(MATERIALS))
     s.add_argument("--size", type=int, default=40)
     s.add_argument("--sampling", default="ubo2014", help="ubo2014, ubo2003, rings:T/T:N/N or a JSON file")
     s.add_argument("--view-sampling", default=None)
