@@ -11,7 +11,7 @@ at the preset's tau, so the material encoded was never seen in training.
     python bench/sigma.py [--size 30] [--seeds 1,2] [--materials fabric,leather,metal,uniform]
                           [--presets 32,256] [--ensemble released|trained|FILE] [--init random|hosvd]
                           [--normalise on|off] [--allocate patch,global] [--codec sparsebtf,pca,auto]
-                          [--domain linear,log]
+                          [--domain linear,log] [--budget-bytes N]
 
 ``--domain linear,log`` adds log-domain rows (ensembles trained in the same domain).
 ``--pictures DIR`` writes DIR/<material>-<size>.png per material and seed: the original and every
@@ -86,6 +86,9 @@ def main() -> None:
     ap.add_argument("--allocate", default="patch", help="allocations side by side: patch, global, or patch,global")
     ap.add_argument("--codec", default="sparsebtf", help="codecs side by side: sparsebtf, pca, auto")
     ap.add_argument("--domain", default="linear", help="encoding domains side by side: linear, log")
+    ap.add_argument(
+        "--budget-bytes", type=int, default=None, help="SparseBTF rows at this payload instead of the preset's storage"
+    )
     ap.add_argument("--pictures", default=None, help="a folder for one original-against-decoded PNG per material")
     a = ap.parse_args()
     normalise = a.normalise == "on"
@@ -114,7 +117,7 @@ def main() -> None:
         f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, ensemble: {where}"
     )
     print(
-        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>14}{'mse':>12}{'psnr':>7}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
+        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>20}{'mse':>12}{'psnr':>7}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
         f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'s':>7}"
     )
     rows = []
@@ -135,6 +138,8 @@ def main() -> None:
                         if codec != "pca":
                             ens = str(given or ensemble_file(tmp, other, n, a.init, normalise, dom))
                             method = {"normalise": normalise, "ensemble": ens, "allocate": alloc, "domain": dom}
+                            if a.budget_bytes is not None:
+                                method["budget_bytes"] = a.budget_bytes
                         t0 = time.perf_counter()
                         job = Job.from_json(
                             {
@@ -149,7 +154,7 @@ def main() -> None:
                         )
                         r = run(job).report
                         alloc = alloc if codec == "sparsebtf" else f"{codec}:{r['codec']['codec']}"
-                        alloc += "/log" if dom == "log" else ""
+                        alloc += f"/{dom}" if dom != "linear" else ""
                         rows.append((m, n, alloc, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
                         if a.pictures:
                             dec = open_decoder(job.output)
@@ -158,7 +163,7 @@ def main() -> None:
                                 shown[name].append((label, dec.angular_image(li, vi)))
                             dec.close()
                         print(
-                            f"{m:<10}{seed:>5}{n:>7}{alloc:>14}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
+                            f"{m:<10}{seed:>5}{n:>7}{alloc:>20}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
                             f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
                             f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
                             f"{time.perf_counter() - t0:>7.0f}",

@@ -18,7 +18,9 @@ columns until none is left). The price is bisected for a budget in bytes (then t
 filled with the best candidates on columns already shipped) or for a target MSE, predicted as the
 weighted discarded energy summed over what is discarded. The default budget is the preset's
 storage: the bytes its coefficient count (every patch at tau) takes with the columns it uses when
-chosen by magnitude alone; the column-aware choice spends them better.
+chosen by magnitude alone; the column-aware choice spends them better. A normalised archive's
+table (mean and std per angular image) is storage too: a budget holds it, and the coefficients
+get the rest.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 
 from .archive import CHANNELS, ChannelData, coefficient_cost, column_costs
 from .color import YUV_TO_RGB
+from .errors import ParameterError
 
 #: Candidates per patch kept for the global allocation, as a multiple of the channel's tau.
 CAP_FACTOR = 4
@@ -180,6 +183,7 @@ def allocate(
     budget: int | None = None,
     target_mse: float | None = None,
     count: int | None = None,
+    table_bytes: int = 0,
 ) -> Allocation:
     """Choose which of each patch's candidates to keep (see the module docstring).
 
@@ -187,7 +191,8 @@ def allocate(
     each patch left beyond its candidates, ``samples`` the number of RGB samples the MSE is over,
     ``dims`` and ``k`` the dictionaries' shape. Exactly one of ``budget`` (payload bytes),
     ``target_mse`` and ``count`` (the bytes that many best candidates take with their columns,
-    the preset's storage) is given. Ties go to the lower channel, then patch, then rank, so the
+    the preset's storage) is given; a budget also holds ``table_bytes`` (a normalised archive's
+    table), so what the archive's coefficients get is the rest. Ties go to the lower channel, then patch, then rank, so the
     result is deterministic.
 
     >>> ch = {c: ChannelData(np.zeros(2, np.int64), np.array([2, 2]), np.array([0, 1, 0, 1]),
@@ -205,6 +210,8 @@ def allocate(
     if count is not None:
         budget = cand.payload(np.arange(min(max(count, 0), cand.g.size)))
     if budget is not None:
+        check_room(budget, table_bytes)
+        budget -= table_bytes
         kept = _select(cand, _boundary(lambda p: cand.payload(_select(cand, p)) <= budget, cand.prices)[1])
         kept = _fill(cand, kept, budget - cand.payload(kept))
     else:
@@ -228,6 +235,22 @@ def allocate(
         counts[c] = np.bincount(cand.patch[kept][cand.chan[kept] == ci], minlength=channels[c].counts.size)
         start += cand.sizes[ci]
     return Allocation(keep, counts, int(kept.size), cand.payload(kept), (rest + cand.discarded(kept)) / samples, met)
+
+
+def check_room(budget: int, table_bytes: int) -> None:
+    """Refuse a budget that cannot hold a normalised archive's table.
+
+    >>> check_room(1000, 1000)
+    >>> check_room(999, 1000)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: the budget (999 bytes) is smaller than the normalisation table (1,000 bytes) it must hold: give normalise off or a larger budget
+    """
+    if budget < table_bytes:
+        raise ParameterError(
+            f"the budget ({budget:,} bytes) is smaller than the normalisation table ({table_bytes:,} bytes) "
+            "it must hold: give normalise off or a larger budget"
+        )
 
 
 def keep_only(ch: ChannelData, keep: np.ndarray) -> ChannelData:

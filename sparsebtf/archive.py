@@ -145,6 +145,16 @@ def column_costs(dims: tuple[int, ...]) -> tuple[int, ...]:
     return tuple(2 * n for n in dims)
 
 
+def normalisation_bytes(n_light: int, n_view: int) -> int:
+    """Bytes of a normalised archive's table: mean and std per channel and angular image (float32).
+    They are part of the archive's storage, so a budget holds them too.
+
+    >>> normalisation_bytes(151, 151)
+    547224
+    """
+    return 2 * 3 * n_light * n_view * 4
+
+
 def coefficient_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tuple[int, ...]) -> int:
     """Bytes an archive spends on coefficients, per-patch index and scales when every patch keeps
     ``tau`` (Y, U, V) coefficients: what a preset costs before its dictionaries' used columns,

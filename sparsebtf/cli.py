@@ -384,8 +384,11 @@ def cmd_info(a: argparse.Namespace) -> None:
 def _why(settings: dict) -> str:
     """The trial behind auto settings, as one line of ``info``."""
     key = settings["objective"]
-    rows = ", ".join(f"{r['domain']}/{r['normalise']} {r[key]:.4g}" for r in settings["trial"])
-    return f" (auto: best {key} on {settings['patches']} sampled patches: {rows})"
+    rows = ", ".join(
+        f"{r['domain']}/{r['normalise']} " + ("no room for the table" if r[key] is None else f"{r[key]:.4g}")
+        for r in settings["trial"]
+    )
+    return f" (auto: best {key} on {settings['patches']} sampled patches at equal storage: {rows})"
 
 
 def _info_factors(a: argparse.Namespace, dec) -> None:

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
-from .allocation import Allocation, allocate, candidate_cap, channel_weights, discarded_energy, keep_only
-from .archive import CHANNELS, ChannelData, write_archive
+from .allocation import Allocation, allocate, candidate_cap, channel_weights, check_room, discarded_energy, keep_only
+from .archive import CHANNELS, ChannelData, normalisation_bytes, write_archive
 from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
 from .color import RGB_TO_YUV
@@ -38,12 +38,15 @@ class Params:
     normalise: bool = False
     batch: int = defaults.BATCH
     allocate: str = defaults.ALLOCATE  # "patch": Algorithm 2 per patch; "global": see sparsebtf.allocation
-    budget_bytes: int | None = None  # global: bytes of coefficients (locations, values) and their dictionary columns
+    budget_bytes: int | None = None  # global: bytes of coefficients (locations, values), their columns, the table
     bits_per_texel: float | None = None  # global: the same budget per texel, in bits
     target_mse: float | None = None  # global: the smallest archive whose linear-RGB MSE meets it
     target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
     target_pu2_psnr: float | None = None  # global: the smallest archive whose measured PU2-PSNR meets it
     domain: str = "linear"  # what the dictionaries see: linear YUV or log (see sparsebtf.domain)
+    #: The preset's storage holds the normalisation table too (a trial chose to normalise at equal
+    #: storage); an explicit budget always does, and otherwise the table comes on top of the preset.
+    table_in_preset: bool = False
 
     @classmethod
     def make(
@@ -329,17 +332,32 @@ def reallocate(
     """
     budget = count = None
     if target_mse is None:
-        if params.budget_bytes is not None:
-            budget = params.budget_bytes
-        elif params.bits_per_texel is not None:
-            budget = int(params.bits_per_texel * store.meta.height * store.meta.width / 8)
-        else:  # the preset's storage: what every patch at its tau takes
+        budget = given_budget(params, store)
+        if budget is None:  # the preset's storage: what every patch at its tau takes
             count = store.n_patches * sum(params.tau)
     full, rests = result.candidates
-    alloc = allocate(full, rests, channel_weights(norm), *_allocation_shape(store, result), budget, target_mse, count)
+    charged = norm is not None and (budget is not None or (count is not None and params.table_in_preset))
+    table = normalisation_bytes(store.meta.n_light, store.meta.n_view) if charged else 0
+    shape = _allocation_shape(store, result)
+    alloc = allocate(full, rests, channel_weights(norm), *shape, budget, target_mse, count, table_bytes=table)
     result.allocation = alloc
     result.channels = {c: keep_only(full[c], alloc.keep[c]) for c in CHANNELS}
     result.tails = {c: discarded_energy(full[c], rests[c], alloc.keep[c]) for c in CHANNELS}
+
+
+def given_budget(params: Params, store: BTFStore) -> int | None:
+    """The byte budget ``params`` give (``budget_bytes``, or ``bits_per_texel`` over the store's
+    texels), None for the preset's storage.
+
+    >>> with tiny_store() as st:
+    ...     given_budget(Params((5, 5, 5), bits_per_texel=8.0), st) == st.meta.height * st.meta.width
+    True
+    """
+    if params.budget_bytes is not None:
+        return params.budget_bytes
+    if params.bits_per_texel is not None:
+        return int(params.bits_per_texel * store.meta.height * store.meta.width / 8)
+    return None
 
 
 def _allocation_shape(store: BTFStore, result: EncodeResult) -> tuple[int, tuple[int, ...], int]:
@@ -502,6 +520,8 @@ def compress(
     if params.normalise and norm is None:
         norm = normalisation_stats(store, params.batch, domain)
     norm = norm if params.normalise else None
+    if norm is not None and params.allocate == "global" and given_budget(params, store) is not None:
+        check_room(given_budget(params, store), normalisation_bytes(store.meta.n_light, store.meta.n_view))
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     if params.target_psnr is not None:
         params = replace(params, target_mse=target_mse_of(params, store), target_psnr=None)

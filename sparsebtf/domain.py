@@ -4,9 +4,15 @@
   highlights is lost in the highlights' error.
 * ``log``: log-luminance with luminance-relative chroma, ``(ln(Y + d), U / (Y + d), V / (Y + d))``,
   the transform of UBO2014's own colour model 11 with an offset ``d`` relative to the material's
-  white (:data:`LOG_OFFSET` x its 99th-percentile luminance, PU2's floor when white is shown at
-  100 cd/m^2). An error of e in any channel is then a relative error of about e in the
+  white (99th-percentile luminance): 1e-7 of it, PU2's floor when white is shown at
+  100 cd/m^2. An error of e in any channel is then a relative error of about e in the
   radiance, over seven decades below white: HDR fidelity, shadows as highlights.
+* ``log-display``: the same transform with ``d`` at 1e-2 of white, a display's black in a lit
+  room (1 cd/m^2 under a 100 cd/m^2 white). Errors are relative down to there and absolute
+  below, so black shadows and grooves (mortar, a fabric's gaps) are no longer 16-nat steps that
+  ring across a patch. At equal storage on brick, fabric and leather it beat ``log`` and the
+  offsets 1e-3 and 1e-7 in both MSE and PU2-PSNR, and ``linear`` in PU2-PSNR (BENCHMARKS.md);
+  it does not keep a shadow six decades down, which is what ``log`` is for.
 
 Offset and white are stored in the archive. Decoding is exact (``exp`` and a product), so random
 access is unchanged; interpolation mixes decoded samples, as the transform is not linear. (A
@@ -22,10 +28,10 @@ import numpy as np
 
 from .color import RGB_TO_YUV
 
-DOMAINS = ("linear", "log")
-#: The log domain's offset, as a fraction of the material's white luminance: radiance darker
+#: The log domains' offsets, as fractions of the material's white luminance: radiance darker
 #: than this is kept to an absolute rather than a relative error.
-LOG_OFFSET = 1e-7
+LOG_OFFSETS = {"log": 1e-7, "log-display": 1e-2}
+DOMAINS = ("linear", *LOG_OFFSETS)
 
 
 @dataclass(frozen=True)
@@ -92,10 +98,12 @@ def domain_for(name: str, store) -> Domain:
     """The domain ``name`` fitted to a store (its offset from the store's white).
 
     >>> with tiny_store() as st:
-    ...     domain_for("log", st).offset > 0, domain_for("linear", st)
-    (True, Domain(name='linear', offset=0.0, white=1.0))
+    ...     round(domain_for("log-display", st).offset / domain_for("log", st).offset), domain_for("linear", st)
+    (100000, Domain(name='linear', offset=0.0, white=1.0))
     """
     if name == "linear":
         return Domain()
+    if name not in LOG_OFFSETS:  # "auto" is resolved by a trial before anything is fitted
+        raise ValueError(f"domain {name!r}: fit one of {', '.join(DOMAINS)}")
     white = white_luminance(store)
-    return Domain(name, LOG_OFFSET * white, white)
+    return Domain(name, LOG_OFFSETS[name] * white, white)

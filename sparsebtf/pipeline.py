@@ -17,15 +17,17 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from . import defaults
+from .allocation import check_room
+from .archive import normalisation_bytes
 from .backends import Dispatch, get_backend
-from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
-from .domain import Domain, domain_for
+from .compress import EncodeResult, check_ensembles, compress, given_budget, normalisation_stats
+from .domain import DOMAINS, Domain, domain_for
 from .ensemble import Ensemble, ensemble_settings, load_ensembles, save_ensembles
 from .errors import BackendUnavailableError, ParameterError
 from .pca import PCAResult, compress_pca, smallest_budget
@@ -206,7 +208,7 @@ def train_ensembles(
     An ``executor`` computes each update's batch sums on a cluster (:mod:`sparsebtf.cluster`).
 
     >>> job = Job.from_json({"kind": "train", "inputs": ["-"], "dictionaries": 2, "samples": 2, "max_outer": 1,
-    ...                      "train_sparsity": [8]})
+    ...                      "train_sparsity": [8], "domain": "linear"})
     >>> with tiny_store() as st:
     ...     ens, info = train_ensembles(job, [st], get_backend("numpy"))
     >>> ens["Y"].k, info["Y"]["iterations"]
@@ -352,7 +354,7 @@ def run(
             stores[0],
             Path(job.output).with_name(Path(job.output).name + ".sbtf-trial") if auto else job.output,
             ens,
-            job.params(),
+            replace(job.params(), table_in_preset=settings is not None and settings.get("compared_normalise", False)),
             backend,
             (lambda a, b: tracker(0.8 * a / b, 1)) if auto else tracker,
             ws / "batches",
@@ -379,8 +381,9 @@ def choose_settings(
     """The job with ``normalise`` and ``domain`` resolved: an ``auto`` one is chosen by a trial -
     :data:`~sparsebtf.defaults.TRIAL_PATCHES` seeded patches encoded (after one training step
     of :data:`~sparsebtf.defaults.TRIAL_DICTIONARIES` dictionaries on them, or with the job's
-    ensemble) in every candidate setting at the job's storage rate,
-    the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it). The
+    ensemble) in every candidate setting at the same storage (the job's budget or the first
+    candidate's payload; a normalised candidate's share of the normalisation table included, and
+    the candidate not run when that share leaves no room), the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it). The
     measurements are returned (and kept in ``ws``, so a resumed run chooses the same). An
     ensemble trained by sparsebtf records its settings; a job using it takes those instead.
 
@@ -388,9 +391,8 @@ def choose_settings(
     >>> with tiny_store() as st:
     ...     job2, info = choose_settings(job, [st], get_backend("numpy"), tmp)
     >>> (job2.normalise, job2.domain) == (info["chosen"]["normalise"], info["chosen"]["domain"]), len(info["trial"])
-    (True, 4)
+    (True, 6)
     """
-    from dataclasses import replace
 
     from .decode import Decoder
     from .metrics import evaluate
@@ -400,9 +402,12 @@ def choose_settings(
     trained = ensemble_settings(job.ensemble) if job.ensemble is not None else None
     if trained is not None:  # dictionaries trained for given settings: encode as they were trained
         job = replace(job, **{k: v for k, v in trained.items() if getattr(job, k) == "auto"})
+    budget = given_budget(job.params(), stores[0]) if job.kind == "compress" else None
+    if job.normalise == "on" and budget is not None:  # refused before any trial or training
+        check_room(budget, normalisation_bytes(stores[0].meta.n_light, stores[0].meta.n_view))
     norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
-    doms = (("linear",) if linear_only else ("linear", "log")) if job.domain == "auto" else (job.domain,)
+    doms = (("linear",) if linear_only else DOMAINS) if job.domain == "auto" else (job.domain,)
     if len(norms) * len(doms) == 1:
         return replace(job, normalise=norms[0], domain=doms[0]), None
     saved = ws / "settings.json"
@@ -412,14 +417,32 @@ def choose_settings(
     trial = _trial_store(stores, ws / "trial", job.patch, job.seed)
     share = trial.n_patches / sum(st.n_patches for st in stores)
     objective = "pu2_psnr" if job.target_pu2_psnr is not None else "mse"
-    rows = []
+    table = normalisation_bytes(trial.meta.n_light, trial.meta.n_view)
+    tau = tuple(job.training_tau(c, trial.patch_values) for c in "YUV")
+    # Every candidate at the same storage: the job's budget scaled to the trial, or the first
+    # candidate's payload. A normalised candidate's share of its table is part of that storage
+    # wherever the real archive's is (a budget, or normalisation chosen here); the archive then
+    # charges the trial store's whole table, so that is added back.
+    given = None if job.budget_bytes is None else job.budget_bytes * share
+    if job.bits_per_texel is not None:
+        given = job.bits_per_texel * trial.meta.height * trial.meta.width / 8
+    charged = given is not None or len(norms) > 1
+    room, rows = given, []
     for n in norms:
         for d in doms:
+            budget = {}
+            if room is not None and job.params().allocate == "global":
+                charge = share * table if n == "on" and charged else 0.0
+                if room < charge:
+                    rows.append({"normalise": n, "domain": d, "mse": None, "pu2_psnr": None, "bytes": None})
+                    continue
+                payload = max(1, int(room - charge))
+                budget = {"budget_bytes": payload + (table if n == "on" else 0), "bits_per_texel": None}
             trial_job = replace(
                 job,
                 kind="compress",
                 preset=None,
-                tau=tuple(job.training_tau(c, trial.patch_values) for c in "YUV"),
+                tau=tau,
                 inputs=(str(trial.path),),
                 output=str(ws / "trial" / f"{n}-{d}.sbtf"),
                 report=None,
@@ -435,15 +458,20 @@ def choose_settings(
                 target_mse=None,
                 target_psnr=None,
                 target_pu2_psnr=None,
-                budget_bytes=None if job.budget_bytes is None else max(1, int(job.budget_bytes * share)),
+                **budget,
             )
-            out = run(trial_job, cancelled=cancelled, backend=backend).output
-            ev = evaluate(Decoder(out, backend), trial, pca=False)
-            rows.append({"normalise": n, "domain": d, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"]})
-    best = min(rows, key=lambda r: r["mse"]) if objective == "mse" else max(rows, key=lambda r: r["pu2_psnr"])
+            dec = Decoder(run(trial_job, cancelled=cancelled, backend=backend).output, backend)
+            ev = evaluate(dec, trial, pca=False)
+            payload = dec.archive.storage()["allocated_bytes"]
+            room = payload if room is None else room
+            spent = payload + (share * table if n == "on" and charged else 0)
+            rows.append({"normalise": n, "domain": d, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"], "bytes": spent})
+    rows_run = [r for r in rows if r["mse"] is not None]
+    best = min(rows_run, key=lambda r: r["mse"]) if objective == "mse" else max(rows_run, key=lambda r: r["pu2_psnr"])
     info = {
         "chosen": {"normalise": best["normalise"], "domain": best["domain"]},
         "objective": objective,
+        "compared_normalise": len(norms) > 1,  # so the preset's storage holds the table (see Params)
         "patches": trial.n_patches,
         "trial": rows,
     }

@@ -23,7 +23,7 @@ from typing import Any
 
 from . import defaults
 from .compress import Params
-from .domain import DOMAINS
+from .domain import DOMAINS, LOG_OFFSETS
 from .errors import ParameterError
 from .train import TrainConfig
 
@@ -109,8 +109,8 @@ class Job:
     budget_bytes: int | None = _opt(
         None,
         "int",
-        "global allocation: payload bytes: coefficients (5 each: location and value) and the dictionary "
-        "columns they use (float16)",
+        "global allocation: payload bytes: coefficients (5 each: location and value), the dictionary "
+        "columns they use (float16) and, when normalised, the normalisation table (24 bytes per angular image)",
         lo=1,
         hi=2**62,
         kinds=COMPRESS,
@@ -155,7 +155,8 @@ class Job:
         defaults.DOMAIN,
         "choice",
         "what the dictionaries encode: linear YUV (the paper; minimises absolute error), log: "
-        "log-luminance with luminance-relative chroma (relative error, shadows as highlights; PU2-PSNR), "
+        "log-luminance with luminance-relative chroma (relative error down to 1e-7 of white, shadows as highlights; "
+        "PU2-PSNR), log-display: the same down to 1e-2 of white (a display's black; absolute below), "
         "or auto (chosen by a trial on a few sampled patches)",
         choices=(*DOMAINS, "auto"),
     )
@@ -263,7 +264,7 @@ class Job:
         check_scheduler(job.scheduler)
         if job.codec != "sparsebtf":
             _check_codec(job)
-        if job.domain == "log" and (job.target_mse is not None or job.target_psnr is not None):
+        if job.domain in LOG_OFFSETS and (job.target_mse is not None or job.target_psnr is not None):
             name = "target_mse" if job.target_mse is not None else "target_psnr"
             raise ParameterError(
                 f"{name} = {getattr(job, name)}: with domain {job.domain} the allocation weighs relative error; "
@@ -383,7 +384,7 @@ def _check_codec(job: Job) -> None:
                 raise ParameterError(f"{name} = {getattr(job, name)}: applies to codec sparsebtf or auto, not pca")
         if job.normalise == "on":
             raise ParameterError("normalise = on: applies to codec sparsebtf or auto, not pca")
-        if job.domain == "log":
+        if job.domain in LOG_OFFSETS:
             raise ParameterError(f"domain = {job.domain}: applies to codec sparsebtf or auto, not pca")
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sparsebtf.allocation import channel_weights
-from sparsebtf.archive import Archive
+from sparsebtf.archive import Archive, normalisation_bytes
 from sparsebtf.backends import NumpyBackend, get_backend
 from sparsebtf.compress import Params, compress
 from sparsebtf.decode import Decoder
@@ -108,6 +108,32 @@ def test_columns_are_charged(case):
     assert res.allocation.payload_bytes > 3000 - 5  # the room left is filled
     reference = _by_magnitude(res, dims, 3000) / (st.n_patches * st.patch_values * 3)
     assert res.allocation.predicted_mse < 0.97 * reference, (res.allocation.predicted_mse, reference)
+
+
+def test_normalisation_table_is_charged(case):
+    """A normalised archive's table (mean and std per angular image) is storage: a budget holds
+    it and the coefficients get the rest (so does the preset's storage when a trial chose to
+    normalise at equal storage); a budget smaller than the table is refused before the encoding
+    starts."""
+    from dataclasses import replace
+
+    d, st, ens = case
+    table = normalisation_bytes(st.meta.n_light, st.meta.n_view)
+    p = Params((40, 8, 8), (0.0,) * 3, normalise=True, allocate="global", budget_bytes=3000 + table)
+    out, res = compress(st, d / "norm.sbtf", ens, p, NumpyBackend())
+    storage = Archive(out).storage()
+    assert storage["normalisation_bytes"] == table
+    assert 3000 - 5 < storage["allocated_bytes"] == res.allocation.payload_bytes <= 3000
+    preset = Params((40, 8, 8), (0.0,) * 3, normalise=True, allocate="global")  # the table on top of the preset
+    _, on_top = compress(st, d / "norm3.sbtf", ens, preset, NumpyBackend())
+    _, held = compress(st, d / "norm4.sbtf", ens, replace(preset, table_in_preset=True), NumpyBackend())
+    assert table - 10 <= on_top.allocation.payload_bytes - held.allocation.payload_bytes <= table + 10
+    with pytest.raises(ParameterError, match=f"smaller than the normalisation table \\({table:,} bytes\\)"):
+        compress(st, d / "norm2.sbtf", ens, replace(p, budget_bytes=table - 1), NumpyBackend(), progress=_never)
+
+
+def _never(done: int, total: int) -> None:
+    raise AssertionError("the refusal comes before the encoding")
 
 
 @pytest.mark.parametrize("target", [3e-4, 1e-4])

@@ -8,7 +8,7 @@ from sparsebtf.backends import get_backend
 from sparsebtf.compress import channels_of
 from sparsebtf.decode import Decoder
 from sparsebtf.directions import ring_set
-from sparsebtf.domain import Domain, domain_for
+from sparsebtf.domain import DOMAINS, Domain, domain_for
 from sparsebtf.errors import ParameterError
 from sparsebtf.formats import write
 from sparsebtf.pipeline import run
@@ -39,7 +39,7 @@ class Shadow:
         pass
 
 
-BUDGET = 9000  # payload bytes of either archive: coefficients and the dictionary columns they use
+BUDGET = 9000  # payload bytes of either archive: coefficients, the dictionary columns they use, any table
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +89,8 @@ def test_log_keeps_shadows_relative_at_equal_storage(encoded):
         d = Decoder(out[dom]).read_texels(0, 16, 0, 16).astype(np.float64)
         return float(np.sqrt(((d[:, cols] - ref[:, cols]) ** 2).mean() / (ref[:, cols] ** 2).mean()))
 
-    assert all(BUDGET - 5 < Decoder(p).archive.storage()["allocated_bytes"] <= BUDGET for p in out.values())
+    spent = [Decoder(p).archive.storage() for p in out.values()]  # a budget holds a normalisation table too
+    assert all(BUDGET - 5 < s["allocated_bytes"] + s["normalisation_bytes"] <= BUDGET for s in spent), spent
     dark, bright = slice(0, 8), slice(8, 16)
     assert rel("linear", dark) > 0.9  # the shadow is lost under the highlights' error
     assert rel("log", dark) < 0.2
@@ -139,9 +140,9 @@ def test_domain_options_refused(options, words):
 
 
 def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
-    """Default normalise and domain are auto: four candidates are measured on sampled patches,
-    the best by the job's objective is kept, recorded in the archive and the report, and a
-    resumed run reads the choice back instead of measuring again."""
+    """Default normalise and domain are auto: six candidates are measured on sampled patches at
+    equal storage (a normalised one's share of the normalisation table included), the best by the job's objective is kept, recorded in the archive and the report,
+    and a resumed run reads the choice back instead of measuring again."""
     from sparsebtf.backends import get_backend
     from sparsebtf.pipeline import choose_settings
 
@@ -151,12 +152,8 @@ def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
     assert (job.normalise, job.domain) == ("auto", "auto")
     res = run(job, checkpoint=tmp_path / "ck")
     rows = res.settings["trial"]
-    assert {(r["normalise"], r["domain"]) for r in rows} == {
-        ("off", "linear"),
-        ("on", "linear"),
-        ("off", "log"),
-        ("on", "log"),
-    }
+    assert [(r["normalise"], r["domain"]) for r in rows] == [(n, d) for n in ("off", "on") for d in DOMAINS]
+    assert all(0 < r["bytes"] <= rows[0]["bytes"] for r in rows)  # equal storage, a table's share paid
     best = min(rows, key=lambda r: r["mse"])
     assert res.settings["objective"] == "mse" and res.settings["chosen"] == {
         k: best[k] for k in ("normalise", "domain")
@@ -176,6 +173,24 @@ def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
     assert {r["domain"] for r in info["trial"]} == {"linear"}  # an absolute target keeps the linear domain
     fixed = Job.from_json({**base, "output": "-", "normalise": "on", "domain": "log"})
     assert choose_settings(fixed, [st], get_backend("numpy"), tmp_path / "ck4") == (fixed, None)
+
+
+def test_no_trial_where_the_table_leaves_no_room(encoded, tmp_path):
+    """At a tau so small that the sampled patches' share of the normalisation table is more than
+    their coefficients take, normalised candidates are not run and the choice is unnormalised;
+    with normalise on and a budget smaller than the table, the job is refused before any trial."""
+    from sparsebtf.backends import get_backend
+    from sparsebtf.pipeline import choose_settings
+
+    _, st = encoded
+    base = {"inputs": [str(st.path)], "output": "-", "tau": [1, 1, 1], "patch": 4, "dictionaries": 2}
+    _, info = choose_settings(Job.from_json(base), [st], get_backend("numpy"), tmp_path / "ck")
+    assert [r["mse"] is None for r in info["trial"]] == [n == "on" for n in ("off", "on") for _ in DOMAINS]
+    assert info["chosen"]["normalise"] == "off"
+    on = Job.from_json({**base, "normalise": "on", "budget_bytes": 1583})  # the table: 24 x 11 x 6 bytes
+    with pytest.raises(ParameterError, match=r"budget \(1,583 bytes\) is smaller than the normalisation table"):
+        choose_settings(on, [st], get_backend("numpy"), tmp_path / "ck2")
+    assert not (tmp_path / "ck2").exists()
 
 
 def test_trained_ensembles_carry_their_settings(encoded, tmp_path):
