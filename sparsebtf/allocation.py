@@ -237,6 +237,18 @@ def allocate(
     return Allocation(keep, counts, int(kept.size), cand.payload(kept), (rest + cand.discarded(kept)) / samples, met)
 
 
+def budget_of(budget_bytes: int | None, bits_per_texel: float | None, texels: int) -> int | None:
+    """The byte budget a job gives: ``budget_bytes``, or ``bits_per_texel`` over ``texels``; None
+    for the preset's storage.
+
+    >>> budget_of(None, 8.0, 100), budget_of(500, None, 100), budget_of(None, None, 100)
+    (100, 500, None)
+    """
+    if budget_bytes is not None:
+        return budget_bytes
+    return None if bits_per_texel is None else int(bits_per_texel * texels / 8)
+
+
 def check_room(budget: int, table_bytes: int) -> None:
     """Refuse a budget that cannot hold a normalised archive's table.
 

@@ -13,7 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
-from .allocation import Allocation, allocate, candidate_cap, channel_weights, check_room, discarded_energy, keep_only
+from .allocation import (
+    Allocation,
+    allocate,
+    budget_of,
+    candidate_cap,
+    channel_weights,
+    check_room,
+    discarded_energy,
+    keep_only,
+)
 from .archive import CHANNELS, ChannelData, normalisation_bytes, write_archive
 from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
@@ -346,18 +355,13 @@ def reallocate(
 
 
 def given_budget(params: Params, store: BTFStore) -> int | None:
-    """The byte budget ``params`` give (``budget_bytes``, or ``bits_per_texel`` over the store's
-    texels), None for the preset's storage.
+    """The byte budget ``params`` give for ``store`` (:func:`~sparsebtf.allocation.budget_of`).
 
     >>> with tiny_store() as st:
     ...     given_budget(Params((5, 5, 5), bits_per_texel=8.0), st) == st.meta.height * st.meta.width
     True
     """
-    if params.budget_bytes is not None:
-        return params.budget_bytes
-    if params.bits_per_texel is not None:
-        return int(params.bits_per_texel * store.meta.height * store.meta.width / 8)
-    return None
+    return budget_of(params.budget_bytes, params.bits_per_texel, store.meta.height * store.meta.width)
 
 
 def _allocation_shape(store: BTFStore, result: EncodeResult) -> tuple[int, tuple[int, ...], int]:

@@ -23,10 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
-from .allocation import check_room
 from .archive import normalisation_bytes
 from .backends import Dispatch, get_backend
-from .compress import EncodeResult, check_ensembles, compress, given_budget, normalisation_stats
+from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
 from .domain import DOMAINS, Domain, domain_for
 from .ensemble import Ensemble, ensemble_settings, load_ensembles, save_ensembles
 from .errors import BackendUnavailableError, ParameterError
@@ -139,19 +138,29 @@ def open_executor(scheduler: str | None):
     return DaskExecutor(scheduler)
 
 
+def source_meta(path: str | Path):
+    """The :class:`~sparsebtf.btf.BTFMeta` of a BTF file or working store, from its header alone.
+
+    >>> source_meta(write(tiny, tmp / "m.npy")).n_light
+    4
+    """
+    from .formats import open_source
+
+    src = open_source(path)
+    try:
+        return src.meta
+    finally:
+        src.close()
+
+
 def data_point(path: str | Path, patch: int) -> tuple[int, int, int, int]:
     """(P, P, L, V): a data point of a BTF file or working store, from its header alone.
 
     >>> data_point(write(tiny, tmp / "m.npy"), 3)
     (3, 3, 4, 4)
     """
-    from .formats import open_source
-
-    src = open_source(path)
-    try:
-        return patch, patch, src.meta.n_light, src.meta.n_view
-    finally:
-        src.close()
+    m = source_meta(path)
+    return patch, patch, m.n_light, m.n_view
 
 
 def working_store(
@@ -294,9 +303,12 @@ def run(
     ('m.sbtf', ['encode', 'ingest', 'train'])
     """
     tracker = _Tracker(job.kind, progress, cancelled)
-    dims = [data_point(p, job.patch) for p in job.inputs]
+    metas = [source_meta(p) for p in job.inputs]
+    dims = [(job.patch, job.patch, m.n_light, m.n_view) for m in metas]
     for d in dims:
         job.check_data(int(np.prod(d)))
+    if metas:  # before ingest: a budget that cannot hold a normalisation table
+        job.check_table(metas[0].n_light, metas[0].n_view, metas[0].height * metas[0].width)
     if len(set(dims)) > 1:
         raise ParameterError(f"inputs = {list(job.inputs)}: their data points differ ({', '.join(map(str, dims))})")
     given = load_ensembles(job.ensemble) if job.kind == "compress" and job.ensemble is not None else None
@@ -402,9 +414,8 @@ def choose_settings(
     trained = ensemble_settings(job.ensemble) if job.ensemble is not None else None
     if trained is not None:  # dictionaries trained for given settings: encode as they were trained
         job = replace(job, **{k: v for k, v in trained.items() if getattr(job, k) == "auto"})
-    budget = given_budget(job.params(), stores[0]) if job.kind == "compress" else None
-    if job.normalise == "on" and budget is not None:  # refused before any trial or training
-        check_room(budget, normalisation_bytes(stores[0].meta.n_light, stores[0].meta.n_view))
+    m = stores[0].meta
+    job.check_table(m.n_light, m.n_view, m.height * m.width)  # an ensemble's settings may have set normalise on
     norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
     doms = (("linear",) if linear_only else DOMAINS) if job.domain == "auto" else (job.domain,)

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from . import defaults
+from .allocation import budget_of, check_room
+from .archive import normalisation_bytes
 from .compress import Params
 from .domain import DOMAINS, LOG_OFFSETS
 from .errors import ParameterError
@@ -347,6 +349,20 @@ class Job:
                 f"train_sparsity = {list(self.train_sparsity)}: {max(self.train_sparsity)} is larger "
                 f"than the data point ({patch_values} coefficients)"
             )
+
+    def check_table(self, n_light: int, n_view: int, texels: int) -> None:
+        """With ``normalise`` on, a budget (bytes, or bits per texel over ``texels``) must hold the
+        normalisation table of ``n_light`` x ``n_view`` angular images: refused before any work.
+
+        >>> Job.from_json({"inputs": ["m"], "output": "o", "normalise": "on", "budget_bytes": 100}).check_table(2, 2, 9)
+        >>> Job.from_json({"inputs": ["m"], "output": "o", "normalise": "on", "budget_bytes": 95}).check_table(2, 2, 9)
+        Traceback (most recent call last):
+        ...
+        sparsebtf.errors.ParameterError: the budget (95 bytes) is smaller than the normalisation table (96 bytes) it must hold: give normalise off or a larger budget
+        """
+        budget = budget_of(self.budget_bytes, self.bits_per_texel, texels)
+        if self.kind == "compress" and self.normalise == "on" and budget is not None:
+            check_room(budget, normalisation_bytes(n_light, n_view))
 
 
 _LOCAL_CLUSTER = re.compile(r"local:(\d{1,3})")

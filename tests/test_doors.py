@@ -48,6 +48,16 @@ COMPRESS_CASES = [
         {"target_mse": 1e-4, "bits_per_texel": 2},
         "at most one budget",
     ),
+    (
+        ["--normalise", "on", "--budget-bytes", "800"],
+        {"normalise": "on", "budget_bytes": 800},
+        "the budget (800 bytes) is smaller than the normalisation table (864 bytes)",
+    ),
+    (
+        ["--normalise", "on", "--bits-per-texel", "8"],
+        {"normalise": "on", "bits_per_texel": 8},
+        "the budget (81 bytes) is smaller than the normalisation table (864 bytes)",
+    ),
     (["--allocate", "everywhere"], {"allocate": "everywhere"}, "allocate = 'everywhere': must be one of patch, global"),
     (["--codec", "zip"], {"codec": "zip"}, "codec = 'zip': must be one of sparsebtf, pca, auto"),
     (["--codec", "pca", "--normalise"], {"codec": "pca", "normalise": True}, "normalise = on: applies to codec"),

@@ -58,6 +58,8 @@ def create(data: JSONBody, response: Response, db: DB, settings: SettingsDep) ->
     job = Job.from_json(rest, http_kind="compress")
     u = ready_btf(db, data.get("upload_id"))
     job.check_data(data_point_values(u, job.patch))
+    meta = json.loads(u["meta"])
+    job.check_table(meta["lights"], meta["views"], meta["height"] * meta["width"])
     if job.ensemble is None and job.codec != "pca":
         limits.check_training(job, settings)  # without an ensemble the job trains one
     elif job.ensemble is not None:
@@ -67,7 +69,7 @@ def create(data: JSONBody, response: Response, db: DB, settings: SettingsDep) ->
         ens = db.ensemble(job.ensemble)
         if ens is None:
             raise Problem(404, "Unknown ensemble", f"no ensemble named {job.ensemble!r}")
-        meta = json.loads(u["meta"])  # the pipeline's own check, now rather than a minute into the job
+        # the pipeline's own check, now rather than a minute into the job
         check_ensembles(load_ensembles(ens["path"]), (job.patch, job.patch, meta["lights"], meta["views"]))
     params = {**job.options_json(), "kind": "compress", "upload_id": u["id"], "tau_resolved": list(job.tau_resolved)}
     j = db.new_job(u["id"], params)
