@@ -31,10 +31,11 @@ from pathlib import Path
 
 from common import image_grid, view_pair
 
-from sparsebtf.decode import open_decoder
+from sparsebtf.decode import Decoder, open_decoder
 from sparsebtf.defaults import PRESETS
 from sparsebtf.directions import builtin
 from sparsebtf.ensemble import import_reference_bin, save_ensembles
+from sparsebtf.metrics import evaluate
 from sparsebtf.pipeline import run
 from sparsebtf.spec import Job
 from sparsebtf.store import BTFStore, ingest
@@ -89,6 +90,12 @@ def main() -> None:
     ap.add_argument(
         "--budget-bytes", type=int, default=None, help="SparseBTF rows at this payload instead of the preset's storage"
     )
+    ap.add_argument(
+        "--deblock",
+        choices=("on", "off", "both"),
+        default="on",
+        help="the fitted border filter; both: each SparseBTF archive measured with it and without it (same archive)",
+    )
     ap.add_argument("--pictures", default=None, help="a folder for one original-against-decoded PNG per material")
     a = ap.parse_args()
     normalise = a.normalise == "on"
@@ -138,6 +145,7 @@ def main() -> None:
                         if codec != "pca":
                             ens = str(given or ensemble_file(tmp, other, n, a.init, normalise, dom))
                             method = {"normalise": normalise, "ensemble": ens, "allocate": alloc, "domain": dom}
+                            method["deblock"] = "off" if a.deblock == "off" else "on"
                             if a.budget_bytes is not None:
                                 method["budget_bytes"] = a.budget_bytes
                         t0 = time.perf_counter()
@@ -162,13 +170,27 @@ def main() -> None:
                                 label = f"{alloc} ({n}), PSNR {r['psnr']:.1f}"
                                 shown[name].append((label, dec.angular_image(li, vi)))
                             dec.close()
-                        print(
-                            f"{m:<10}{seed:>5}{n:>7}{alloc:>20}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
-                            f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
-                            f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
-                            f"{time.perf_counter() - t0:>7.0f}",
-                            flush=True,
-                        )
+                        seconds = time.perf_counter() - t0
+                        shown_rows = [(alloc, r)]
+                        if a.deblock == "both" and codec != "pca":  # the same archive, decoded without the filter
+                            with BTFStore(store) as st:
+                                raw = evaluate(Decoder(job.output, deblock=False), st, pca=False)
+                            for key in ("pca", "pca_shared_dictionaries", "storage"):
+                                raw[key] = r[key]
+                            raw["sigma_pca"] = raw["mse"] / r["pca"]["mse"]
+                            raw["sigma_pca_shared_dictionaries"] = raw["mse"] / r["pca_shared_dictionaries"]["mse"]
+                            shown_rows.insert(0, (alloc + "/nofilter", raw))
+                            rows.insert(
+                                -1, (m, n, alloc + "/nofilter", raw["sigma_pca"], raw["sigma_pca_shared_dictionaries"])
+                            )
+                        for label, r in shown_rows:
+                            print(
+                                f"{m:<10}{seed:>5}{n:>7}{label:>20}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
+                                f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
+                                f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
+                                f"{seconds:>7.0f}",
+                                flush=True,
+                            )
                 if a.pictures:
                     with BTFStore(store) as st:
                         for name, (li, vi) in view_pair(ds).items():

@@ -258,6 +258,40 @@ def write_sections(path: str | Path, header: dict, blobs: list[tuple[str, np.nda
     return path
 
 
+def header_fields(header: dict) -> dict:
+    """A header without what :func:`write_sections` writes itself (layout, format, version).
+
+    >>> header_fields({"patch": 10, "sections": {}, "version": 2})
+    {'patch': 10}
+    """
+    return {k: v for k, v in header.items() if k not in ("sections", "format", "version", "channels")}
+
+
+def rewrite_header(path: str | Path, **fields: object) -> Path:
+    """The archive with header fields set (None removes one), its sections copied: atomic, and
+    cheap (an archive is small beside its BTF).
+
+    >>> out = rewrite_header(write_sections(tmp / "h.sbtf", {"a": 1}, [("x", np.arange(3, dtype=np.uint8))]), b=2)
+    >>> n = struct.unpack("<Q", out.read_bytes()[8:16])[0]
+    >>> h = json.loads(out.read_bytes()[16 : 16 + n]); h["a"], h["b"], h["sections"]["x"][1]
+    (1, 2, 3)
+    """
+    with open(path, "rb") as f:
+        head = f.read(16)
+        header = json.loads(f.read(struct.unpack("<Q", head[8:16])[0]))
+        blobs = []
+        for name, (off, nbytes, dtype, shape) in header["sections"].items():
+            f.seek(off)
+            blobs.append((name, np.frombuffer(f.read(nbytes), np.dtype(dtype)).reshape(shape)))
+    new = header_fields(header)
+    for k, v in fields.items():
+        if v is None:
+            new.pop(k, None)
+        else:
+            new[k] = v
+    return write_sections(path, new, blobs)
+
+
 def _align(n: int) -> int:
     return -(-n // ALIGN) * ALIGN
 

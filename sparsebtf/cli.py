@@ -366,6 +366,7 @@ def cmd_info(a: argparse.Namespace) -> None:
         "domain": h.get("domain", {"name": "linear"}),
         "normalised": bool(h.get("normalised")),
         "settings": h.get("settings"),
+        "deblock": h.get("deblock"),
         "rainer_equal_storage": rainer_equal_storage(s["payload_bytes"], m.height, m.width),
     }
     text = (
@@ -377,8 +378,22 @@ def cmd_info(a: argparse.Namespace) -> None:
         f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents\n"
         f"  domain {info['domain']['name']}, {'normalised' if info['normalised'] else 'not normalised'}"
         + (_why(h["settings"]) if h.get("settings") else "")
+        + "\n  "
+        + _deblock_line(h.get("deblock"))
     )
     emit(info, a.json, text)
+
+
+def _deblock_line(entry: dict | None) -> str:
+    """The border filter, as one line of ``info``."""
+    if not entry:
+        return "no border filter (off, or it did not lower the error of the sampled blocks)"
+    w = np.asarray(entry["weights"])
+    return (
+        f"border filter: depth {entry['depth']}, weights y {np.round(w[0].mean(axis=0), 3).tolist()} "
+        f"x {np.round(w[1].mean(axis=0), 3).tolist()} (mean of the 3 coded channels); it left "
+        f"{entry['sample_error_left']:.3f} of the sampled blocks' squared error"
+    )
 
 
 def _why(settings: dict) -> str:

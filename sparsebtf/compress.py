@@ -23,10 +23,11 @@ from .allocation import (
     discarded_energy,
     keep_only,
 )
-from .archive import CHANNELS, ChannelData, normalisation_bytes, write_archive
+from .archive import CHANNELS, ChannelData, normalisation_bytes, rewrite_header, write_archive
 from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
 from .color import RGB_TO_YUV
+from .deblock import fit
 from .domain import Domain, domain_for
 from .ensemble import Ensemble
 from .errors import ParameterError
@@ -53,6 +54,7 @@ class Params:
     target_psnr: float | None = None  # global: the same as a PSNR in dB (peak: the input's largest sample)
     target_pu2_psnr: float | None = None  # global: the smallest archive whose measured PU2-PSNR meets it
     domain: str = "linear"  # what the dictionaries see: linear YUV or log (see sparsebtf.domain)
+    deblock: bool = defaults.DEBLOCK == "on"  # fit the border filter of sparsebtf.deblock to the input
     #: The preset's storage holds the normalisation table too (a trial chose to normalise at equal
     #: storage); an explicit budget always does, and otherwise the table comes on top of the preset.
     table_in_preset: bool = False
@@ -536,7 +538,8 @@ def compress(
         header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result), domain)
         if settings is not None:  # what a trial of auto settings measured (sparsebtf.pipeline.choose_settings)
             header["settings"] = settings
-        return write_archive(out, header, ens16, result.channels, norm)
+        path = write_archive(out, header, ens16, result.channels, norm)
+        return fit_deblock(path, store, backend) if params.deblock else path
 
     path = write()
     target = params.target_mse
@@ -557,6 +560,34 @@ def compress(
         path = _search_pu2(params.target_pu2_psnr, result, store, params, norm, write, backend)
     result.write_seconds = time.perf_counter() - t0
     return path, result
+
+
+def fit_deblock(path: Path, store: BTFStore, backend: Backend) -> Path:
+    """Fit the archive's border filter to the original in the archive's coded channels
+    (:func:`sparsebtf.deblock.fit`) and keep it in the header where it gains; the error figures
+    measured after this include it.
+
+    >>> from sparsebtf.archive import Archive
+    >>> sorted(Archive(tiny_archive()).header.get("deblock", {"depth": 1}))[:1]
+    ['depth']
+    """
+    from .decode import Decoder
+
+    dec = Decoder(path, backend, clamp=False, deblock=False)
+    domain = Domain.from_json(dec.archive.header.get("domain"))
+    try:
+        entry = fit(
+            lambda ids: dec.channels(ids).swapaxes(0, 1),
+            lambda ids: channels_of(
+                np.concatenate([store.read_patches(int(i), 1) for i in ids]), None, domain
+            ).swapaxes(0, 1),
+            (store.rows, store.cols),
+            store.patch,
+            (store.meta.height, store.meta.width),
+        )
+    finally:
+        dec.close()
+    return path if entry is None else rewrite_header(path, deblock=entry)
 
 
 def _search_pu2(goal: float, result: EncodeResult, store: BTFStore, params: Params, norm, write, backend) -> Path:

@@ -17,6 +17,8 @@ from .archive import CHANNELS, Archive
 from .backends import Backend, ImageRequest, Mixes, PatchCoefficients, dispatch
 from .btf import BTFMeta
 from .color import YUV_TO_RGB
+from .deblock import apply as deblocked
+from .deblock import axis_correction, borders, weights_of
 from .domain import Domain
 from .errors import ParameterError
 
@@ -141,9 +143,13 @@ class Decoder(_Images):
     ((6, 6, 3), (6, 6, 3), (4, 4, 3))
     """
 
-    def __init__(self, archive: Archive | str, backend: Backend | None = None, clamp: bool = True):
+    def __init__(
+        self, archive: Archive | str, backend: Backend | None = None, clamp: bool = True, deblock: bool = True
+    ):
         self.archive = archive if isinstance(archive, Archive) else Archive(archive)
         self.clamp = clamp
+        # The archive's fitted border filter (sparsebtf.deblock); deblock=False decodes without it.
+        self._deblock = weights_of(self.archive.header.get("deblock")) if deblock else None
         self.backend = dispatch(backend)
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)
@@ -154,22 +160,106 @@ class Decoder(_Images):
 
     # -- whole patches --------------------------------------------------------------------------
     def patches(self, patch_ids: np.ndarray) -> np.ndarray:
-        """(n, 3, P, P, L, V) RGB of the given patches (denormalised)."""
+        """(n, 3, P, P, L, V) RGB of the given patches (denormalised, deblocked, clamped)."""
+        return self._clamped(self._to_rgb(self.channels(patch_ids)))
+
+    def channels(self, patch_ids: np.ndarray, deblock: bool = True) -> np.ndarray:
+        """(3, n, P, P, L, V): the coded channels of the given patches as the archive's domain
+        holds them (YUV, or log-luminance and relative chroma), denormalised; deblocked unless
+        ``deblock`` is False (the border filter works here, where the codec made its error)."""
         a = self.archive
         patch_ids = np.asarray(patch_ids, dtype=np.int64)
-        yuv = np.empty((3, len(patch_ids)) + a.dims, np.float32)
+        ch = np.empty((3, len(patch_ids)) + a.dims, np.float32)
         for ci, c in enumerate(CHANNELS):
             d, cnt, loc, val = a.coefficients(c, patch_ids)
-            yuv[ci] = self.backend.reconstruct(d, cnt, loc, val, a.ensembles[c])
+            ch[ci] = self.backend.reconstruct(d, cnt, loc, val, a.ensembles[c])
+        ch = self._denormalised(ch)
+        return self._deblocked(patch_ids, ch) if deblock and self._deblock is not None else ch
+
+    def _denormalised(self, ch: np.ndarray) -> np.ndarray:
+        """Coded channels (3, n, a, b, L, V) times the per-angular-image std plus mean, in place."""
         if self._norm is not None:  # in place: the batch's arrays are large
-            yuv *= self._norm[1][:, None, None, None]
-            yuv += self._norm[0][:, None, None, None]
-        yuv = self._domain.inverse(yuv)
+            ch *= self._norm[1][:, None, None, None]
+            ch += self._norm[0][:, None, None, None]
+        return ch
+
+    def _to_rgb(self, ch: np.ndarray) -> np.ndarray:
+        """Denormalised coded channels (3, n, ...) to linear RGB (n, 3, ...), unclamped."""
+        yuv = self._domain.inverse(ch)
         # One (3 x 3)(3 x m) product per patch straight into (n, 3, ...): no transposed copy.
-        n = len(patch_ids)
-        rgb = np.empty((n, 3) + a.dims, np.float32)
+        n = yuv.shape[1]
+        rgb = np.empty((n, 3) + yuv.shape[2:], np.float32)
         np.matmul(YUV_TO_RGB.astype(np.float32), yuv.reshape(3, n, -1).transpose(1, 0, 2), out=rgb.reshape(n, 3, -1))
-        return self._clamped(rgb)
+        return rgb
+
+    def _texels(self, patch_ids: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(3, n, r, q, L, V) denormalised coded channels of the texels (rows x cols, patch-local)
+        of each patch, straight from its coefficients: the U1/U2 rows first, then one
+        (L x n3)(n3 x n4)(n4 x V) product per texel, so a patch's edge costs its share of a patch."""
+        a = self.archive
+        ids, rows, cols = (np.asarray(v, np.int64) for v in (patch_ids, rows, cols))
+        ch = np.empty((3, len(ids), len(rows), len(cols)) + a.dims[2:], np.float32)
+        for ci, c in enumerate(CHANNELS):
+            u1, u2, u3, u4 = a.ensembles[c].factors
+            d, cnt, loc, val = a.coefficients(c, ids)
+            l1, l2, l3, l4 = np.unravel_index(loc, a.dims)
+            kz = np.repeat(d, cnt)[:, None]
+            w = (
+                val[:, None, None]
+                * u1[kz, rows[None], l1[:, None]][:, :, None]
+                * u2[kz, cols[None], l2[:, None]][:, None]
+            )
+            core = np.zeros((len(ids),) + a.dims[2:] + (len(rows), len(cols)), np.float32)
+            np.add.at(core, (np.repeat(np.arange(len(ids)), cnt), l3, l4), w)
+            for k in np.unique(d):
+                sel = np.flatnonzero(d == k)
+                ch[ci, sel] = u3[k] @ core[sel].transpose(0, 3, 4, 1, 2) @ u4[k].T
+        return self._denormalised(ch)
+
+    def _rect(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """(h, w, 3, L, V) denormalised coded channels of a small texel rectangle, patch by patch."""
+        P, cols = self.archive.patch, self.archive.cols
+        out = np.empty((y1 - y0, x1 - x0, 3) + self.archive.dims[2:], np.float32)
+        for py in range(y0 // P, -(-y1 // P)):
+            for px in range(x0 // P, -(-x1 // P)):
+                ya, yb, xa, xb = max(y0, py * P), min(y1, py * P + P), max(x0, px * P), min(x1, px * P + P)
+                t = self._texels([py * cols + px], np.arange(ya, yb) - py * P, np.arange(xa, xb) - px * P)
+                out[ya - y0 : yb - y0, xa - x0 : xb - x0] = t[:, 0].transpose(1, 2, 0, 3, 4)
+        return out
+
+    def _area(self) -> tuple[int, int, int, int]:
+        """(y0, y1, x0, x1): the texels this archive stores (a subset's scene and its context
+        patches); the filter reads no texel outside it, so patch borders on its edge are not filtered."""
+        sub = self.archive.subset
+        x, y, w, h = self._grid_rect(sub["patch_origin"], sub["patch_grid"]) if sub else self._default_rect()
+        return y, y + h, x, x + w
+
+    def _deblocked(self, ids: np.ndarray, ch: np.ndarray) -> np.ndarray:
+        """Coded channels ``ch`` (3, n, P, P, L, V) of patches ``ids`` deblocked, with the edge rows
+        and columns of their neighbours (those inside the decoded area) decoded from coefficients."""
+        a, P = self.archive, self.archive.patch
+        n, lv = len(ids), int(np.prod(a.dims[2:]))
+        ext = np.zeros((n, P + 2, P + 2, 3, lv), np.float32)  # each patch with a one-texel frame
+        ext[:, 1:-1, 1:-1] = ch.reshape(3, n, P, P, lv).transpose(1, 2, 3, 0, 4)
+        y0, y1, x0, x1 = self._area()
+        py, px = np.divmod(ids, a.cols)
+        full, edge, have = np.arange(P), {-1: [P - 1], 1: [0]}, {}
+        sides = (((-1, 0), (0, slice(1, -1))), ((1, 0), (P + 1, slice(1, -1))))
+        sides += (((0, -1), (slice(1, -1), 0)), ((0, 1), (slice(1, -1), P + 1)))
+        for (dy, dx), at in sides:
+            qy, qx = py + dy, px + dx
+            have[dy, dx] = (qy * P >= y0) & (qy * P < y1) & (qx * P >= x0) & (qx * P < x1)
+            sel = np.flatnonzero(have[dy, dx])
+            if sel.size:
+                strip = self._texels(qy[sel] * a.cols + qx[sel], edge[dy] if dy else full, edge[dx] if dx else full)
+                ext[(sel,) + at] = strip.reshape(3, len(sel), P, lv).transpose(1, 2, 0, 3)
+        for i in range(n):
+            where = (
+                np.array([1] * bool(have[-1, 0][i]) + [P + 1] * bool(have[1, 0][i]), np.int64),
+                np.array([1] * bool(have[0, -1][i]) + [P + 1] * bool(have[0, 1][i]), np.int64),
+            )
+            ext[i] = deblocked(ext[i], self._deblock, where)
+        return ext[:, 1:-1, 1:-1].transpose(3, 0, 1, 2, 4).reshape(ch.shape)
 
     def _patch_ids(self, y0: int, y1: int, x0: int, x1: int) -> tuple[np.ndarray, int, int, int, int]:
         P, cols = self.archive.patch, self.archive.cols
@@ -186,26 +276,22 @@ class Decoder(_Images):
         return img[y0 - py0 * P : y1 - py0 * P, x0 - px0 * P : x1 - px0 * P]
 
     def texel(self, y: int, x: int) -> np.ndarray:
-        """One texel's full light x view table (L, V, 3): per channel one (L x n) (n x V) product
-        over its patch's n coefficients, sum_c v_c U1[y', l1] U2[x', l2] U3[:, l3] U4[:, l4]^T."""
+        """One texel's full light x view table (L, V, 3), from its patch's coefficients alone (per
+        channel sum_c v_c U1[y', l1] U2[x', l2] U3[:, l3] U4[:, l4]^T); deblocked, it also decodes
+        the texels of the borders within the filter's depth (at most four more per axis)."""
         self._check_rect(y, y + 1, x, x + 1)
-        a, P = self.archive, self.archive.patch
-        pid = np.array([(y // P) * a.cols + x // P])
-        yuv = []
-        for c in CHANNELS:
-            u1, u2, u3, u4 = a.ensembles[c].factors
-            pc = self._prepare(c, pid)
-            k = int(pc.dictionary[0])
-            l1, l2 = np.divmod(pc.cell, a.dims[1])
-            w = pc.values * u1[k, y % P, l1] * u2[k, x % P, l2]
-            yuv.append((u3[k][:, pc.l3] * w) @ u4[k][:, pc.l4].T)
-        t = np.stack(yuv)
-        if self._norm is not None:
-            t = t * self._norm[1] + self._norm[0]
-        t = self._domain.inverse(t)
-        return self._clamped(
-            np.ascontiguousarray(np.tensordot(t, YUV_TO_RGB.astype(np.float32).T, axes=([0], [0])), dtype=np.float32)
-        )
+        t = self._rect(y, y + 1, x, x + 1)[0, 0]  # (3, L, V) coded
+        if self._deblock is not None:
+            P, depth, (y0, y1, x0, x1) = self.archive.patch, self._deblock.shape[2], self._area()
+            for axis, at, lo, hi in ((0, y, y0, y1), (1, x, x0, x1)):
+                a0, a1 = max(lo, at - depth), min(hi, at + depth + 1)
+                where = borders(a0, a1 - a0, P, lo, hi)
+                if where.size:  # the line of texels through this one, as far as the filter reaches
+                    line = self._rect(a0, a1, x, x + 1) if axis == 0 else self._rect(y, y + 1, a0, a1)
+                    fix = axis_correction(line, axis, where, self._deblock[axis])
+                    t += fix[(at - a0, 0) if axis == 0 else (0, at - a0)]
+        rgb = self._to_rgb(t[:, None])[0]  # (3, L, V)
+        return self._clamped(np.ascontiguousarray(np.moveaxis(rgb, 0, -1), dtype=np.float32))
 
     # -- angular images -------------------------------------------------------------------------
     def mixed_images(self, mixes: Mixes, crop: tuple[int, int, int, int] | None = None) -> np.ndarray:
@@ -213,12 +299,33 @@ class Decoder(_Images):
         x, y, w, h = crop if crop is not None else self._default_rect()
         self._check_rect(y, y + h, x, x + w)
         self.archive.check_directions(np.asarray(mixes.light).reshape(-1), np.asarray(mixes.view).reshape(-1))
+        if self._deblock is None:
+            return self._mixed(mixes, (x, y, w, h), None)
+        # The filter needs the texels up to its depth beyond the crop (inside the decoded area).
+        d, (ay0, ay1, ax0, ax1), P = self._deblock.shape[2], self._area(), self.archive.patch
+        ey0, ey1, ex0, ex1 = max(ay0, y - d), min(ay1, y + h + d), max(ax0, x - d), min(ax1, x + w + d)
+        where = (borders(ey0, ey1 - ey0, P, ay0, ay1), borders(ex0, ex1 - ex0, P, ax0, ax1))
+
+        def fix(imgs: np.ndarray) -> np.ndarray:  # (N, H, W, 3) coded, the grown rectangle -> the crop, filtered
+            out = deblocked(np.moveaxis(imgs, 0, 3), self._deblock, where)[y - ey0 : y - ey0 + h, x - ex0 : x - ex0 + w]
+            return np.ascontiguousarray(np.moveaxis(out, 3, 0))
+
+        return self._mixed(mixes, (ex0, ey0, ex1 - ex0, ey1 - ey0), fix)
+
+    def _mixed(self, mixes: Mixes, rect: tuple[int, int, int, int], fix) -> np.ndarray:
+        """:meth:`mixed_images` of a checked rectangle (x, y, w, h); ``fix``, if given, filters the
+        coded images of each sample (and crops them) before they leave the archive's domain."""
+        x, y, w, h = rect
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
         P, n_mix = self.archive.patch, len(mixes.light)
         window = (y - py0 * P, x - px0 * P, h, w)
         if self._norm is None and self._domain.linear:
-            floor = 0.0 if self.clamp else None
-            return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, floor)
+            if fix is None:
+                return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, 0.0 if self.clamp else None)
+            yuv = fix(self._request(ids, px1 - px0, window, mixes, np.eye(3), None))
+            return self._clamped(
+                np.ascontiguousarray(np.tensordot(yuv, YUV_TO_RGB.astype(np.float32), axes=([3], [1])))
+            )
         # Normalised per angular image, or a non-linear domain: mix decoded samples, all pairs
         # decoded in one batch.
         lidx, vidx = np.asarray(mixes.light), np.asarray(mixes.view)
@@ -229,6 +336,9 @@ class Decoder(_Images):
         samples = self._request(ids, px1 - px0, window, Mixes(li[:, None], one, vi[:, None], one), np.eye(3), None)
         if self._norm is not None:  # (D ml mv, h, w, 3) * per (image, channel) std + mean
             samples = samples * self._norm[1][:, li, vi].T[:, None, None] + self._norm[0][:, li, vi].T[:, None, None]
+        if fix is not None:
+            samples = fix(samples)
+        h, w = samples.shape[1:3]
         samples = np.moveaxis(self._domain.inverse(np.moveaxis(samples, 3, 0)), 0, 3).reshape(n_mix, ml * mv, h, w, 3)
         wts = (np.asarray(mixes.light_w)[:, :, None] * np.asarray(mixes.view_w)[:, None, :]).reshape(n_mix, ml * mv)
         yuv = np.einsum("dshwc,ds->dhwc", samples, wts.astype(np.float32))
@@ -250,12 +360,31 @@ class Decoder(_Images):
         return self.backend.images(req)
 
     def _default_rect(self) -> tuple[int, int, int, int]:
-        """All texels, or in a subset archive the texels it holds."""
+        """All texels, or in a subset archive the texels of the scene's patches."""
         sub = self.archive.subset
-        if not sub:
-            return (0, 0, self.meta.width, self.meta.height)
-        P = self.archive.patch
-        (py0, px0), (rows, cols) = sub["patch_origin"], sub["patch_grid"]
+        return (
+            self._grid_rect(
+                sub.get("scene_patch_origin", sub["patch_origin"]), sub.get("scene_patch_grid", sub["patch_grid"])
+            )
+            if sub
+            else (0, 0, self.meta.width, self.meta.height)
+        )
+
+    def _check_rect(self, y0: int, y1: int, x0: int, x1: int) -> None:
+        """Within the texture and, in a subset archive, within its scene's patches (its context
+        patches only feed the border filter)."""
+        check_rect(self.meta, y0, y1, x0, x1)
+        if self.archive.subset:
+            x, y, w, h = self._default_rect()
+            if not (y <= y0 and y1 <= y + h and x <= x0 and x1 <= x + w):
+                raise ParameterError(
+                    f"{self.archive.path}: texels x {x0}..{x1 - 1}, y {y0}..{y1 - 1} are not in this subset archive "
+                    f"(its scene's patches hold x {x}..{x + w - 1}, y {y}..{y + h - 1})"
+                )
+
+    def _grid_rect(self, origin, grid) -> tuple[int, int, int, int]:
+        """(x, y, w, h) of the texels of a block of patches (its first patch, rows x cols)."""
+        P, (py0, px0), (rows, cols) = self.archive.patch, origin, grid
         y1, x1 = min(self.meta.height, (py0 + rows) * P), min(self.meta.width, (px0 + cols) * P)
         return (px0 * P, py0 * P, x1 - px0 * P, y1 - py0 * P)
 

@@ -22,6 +22,7 @@ DOMAIN = "auto"  # encoding domain (sparsebtf.domain): chosen by a trial (sparse
 NORMALISE = "auto"  # per-angular-image normalisation: chosen by a trial (sparsebtf.pipeline.choose_settings)
 TRIAL_PATCHES = 8  # patches the trial of auto settings encodes, per candidate
 TRIAL_DICTIONARIES = 2  # dictionaries the trial trains (at most the job's K): it ranks settings, it ships nothing
+DEBLOCK = "on"  # the fitted border filter (sparsebtf.deblock): measured in BENCHMARKS.md
 PATCH = 10  # texels per patch side
 BATCH = 4  # patches per encode batch (and checkpoint)
 DICTIONARIES = 8  # K

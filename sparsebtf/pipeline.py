@@ -459,6 +459,7 @@ def choose_settings(
                 report=None,
                 normalise=n,
                 domain=d,
+                deblock="off",  # its patches are not neighbours
                 codec="sparsebtf",
                 scheduler=None,  # a trial of a few patches: not worth a cluster
                 samples=min(job.samples, trial.n_patches),

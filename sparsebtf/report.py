@@ -66,6 +66,8 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
         return report
     result = res.encode
     report["codec"] = {"codec": "sparsebtf"}
+    # The fitted border filter (sparsebtf.deblock): every error figure above includes it.
+    report["deblock"] = {"applied": "deblock" in dec.archive.header, **dec.archive.header.get("deblock", {})}
     report["sparsity"] = sparsity_report(result, store, job.params())
     report["timings"]["write_archive"] = result.write_seconds
     report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}

@@ -162,6 +162,15 @@ class Job:
         "or auto (chosen by a trial on a few sampled patches)",
         choices=(*DOMAINS, "auto"),
     )
+    deblock: str = _opt(
+        defaults.DEBLOCK,
+        "choice",
+        "a decode-side filter of the patch borders with weights fitted to the input at encoding "
+        "(least squares on sampled blocks; kept only where it lowers their error): on or off",
+        choices=("on", "off"),
+        bools=("off", "on"),
+        kinds=COMPRESS,
+    )
     ensemble: str | None = _opt(
         None,
         "str",
@@ -325,7 +334,16 @@ class Job:
         targets = (self.budget_bytes, self.bits_per_texel, self.target_mse, self.target_psnr, self.target_pu2_psnr)
         allocate = self.allocate or defaults.ALLOCATE
         normalise, domain = self.normalise == "on", self.domain if self.domain != "auto" else "linear"
-        return Params(self.tau_resolved, (self.eps,) * 3, normalise, self.batch, allocate, *targets, domain=domain)
+        return Params(
+            self.tau_resolved,
+            (self.eps,) * 3,
+            normalise,
+            self.batch,
+            allocate,
+            *targets,
+            domain=domain,
+            deblock=self.deblock == "on",
+        )
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:
         """Algorithm 1's configuration for one channel's training points of ``elements`` values."""

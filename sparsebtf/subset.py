@@ -10,7 +10,10 @@ A scene file (JSON)::
 
 The subset keeps the patches covering ``rect`` and the U3/U4 rows (and any normalisation) of the
 listed directions and of their interpolation neighbours; everything is copied byte for byte, so decoding the scene's
-directions from the subset gives bit-identical results to the full archive.
+directions from the subset gives bit-identical results to the full archive. With a border filter
+(:mod:`sparsebtf.deblock`) it also keeps the neighbouring patches the filter reads where ``rect``
+comes within the filter's depth of its patches' outer edge; they decode as context only (the
+subset's area is the scene's patches, ``scene_patch_origin`` and ``scene_patch_grid``).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .archive import CHANNELS, Archive, write_sections
+from .archive import CHANNELS, Archive, header_fields, write_sections
 from .directions import INTERPOLATIONS, check_angles
 from .errors import ParameterError
 
@@ -121,6 +124,12 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
     if not (0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= m.width and y + h <= m.height):
         raise ParameterError(f"scene rect {[x, y, w, h]} is outside the {m.width} x {m.height} texture")
     py0, px0, py1, px1 = y // P, x // P, -(-(y + h) // P), -(-(x + w) // P)
+    scene_grid = {"scene_patch_origin": [py0, px0], "scene_patch_grid": [py1 - py0, px1 - px0]}
+    entry = arc.header.get("deblock")
+    if entry:  # the border filter reads across the scene's outer borders: keep the patches it reads
+        d = int(entry["depth"])
+        py0, px0 = py0 - (py0 > 0 and y - py0 * P < d), px0 - (px0 > 0 and x - px0 * P < d)
+        py1, px1 = py1 + (py1 < arc.rows and py1 * P - (y + h) < d), px1 + (px1 < arc.cols and px1 * P - (x + w) < d)
     ids = (np.arange(py0, py1)[:, None] * arc.cols + np.arange(px0, px1)[None, :]).reshape(-1)
     lb = int(arc.header["location_bytes"])
     blobs = []
@@ -147,10 +156,11 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
         ]
     if arc.normalisation() is not None:  # only the kept (light, view) pairs' mean and std
         blobs.append(("normalisation", np.ascontiguousarray(arc.raw("normalisation")[:, :, lights][:, :, :, views])))
-    header = {k: v for k, v in arc.header.items() if k not in ("sections", "format", "version", "channels")}
+    header = header_fields(arc.header)
     header["subset"] = {
         "patch_origin": [py0, px0],
         "patch_grid": [py1 - py0, px1 - px0],
+        **scene_grid,
         "light_rows": lights,
         "view_rows": views,
         "scene": scene,

@@ -1,5 +1,7 @@
 """Algorithm 2, the archive and decoding, checked against float64 references."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -106,7 +108,7 @@ def test_error_is_what_decodes(tmp_path, tiny_source, ens):
     # the coefficient MSE of the chosen dictionaries equals the decoded YUV error within float16 effects
     from sparsebtf.compress import to_yuv
 
-    dec = Decoder(arc, clamp=False)  # the coefficients' error, before clamping
+    dec = Decoder(arc, clamp=False, deblock=False)  # the coefficients' error, before clamping and filtering
     err_y = (
         (to_yuv(dec.patches(np.arange(st.n_patches)))[0] - to_yuv(st.read_patches(0, st.n_patches))[0]) ** 2
     ).mean()
@@ -209,8 +211,10 @@ def test_parameters_rejected():
         Params.make(preset=16, eps=float("nan"))
 
 
-@pytest.mark.parametrize("normalise", [False, True])
-def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise):
+@pytest.mark.parametrize("normalise,deblock", [(False, False), (True, False), (False, True)])
+def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise, deblock):
+    """With the border filter, the subset also keeps the neighbouring patches it reads (here a
+    column either side and a row below: the rect reaches within its depth of those borders)."""
     from sparsebtf.directions import ring_set
     from sparsebtf.subset import subset
     from sparsebtf.synth import SynthSource
@@ -219,7 +223,9 @@ def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise):
         "leather", (13, 17), ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=3
     )
     st = ingest(src, tmp_path / "st", 4)
-    compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(80, 20, 20), eps=0.0, normalise=normalise), NumpyBackend())
+    params = replace(Params.make(tau=(80, 20, 20), eps=0.0, normalise=normalise), deblock=deblock)
+    compress(st, tmp_path / "a.sbtf", ens, params, NumpyBackend())
+    assert ("deblock" in Archive(tmp_path / "a.sbtf").header) == deblock
     scene = {
         "rect": [5, 2, 7, 6],
         "interp": "gaussian",
@@ -237,7 +243,9 @@ def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise):
     vi = int(full.meta.view.weights(20, 100, "gaussian")[0][0][0])
     assert np.array_equal(full.angular_image(2, vi, box), sub.angular_image(2, vi, box))
     sizes = Archive(tmp_path / "s.sbtf").storage(), Archive(tmp_path / "a.sbtf").storage()
-    assert sizes[0]["total_bytes"] < 0.5 * sizes[1]["total_bytes"]
+    grid = sub.archive.subset["patch_grid"]
+    assert sub.archive.subset["scene_patch_grid"] == [2, 2] and grid == ([3, 4] if deblock else [2, 2])
+    assert sizes[0]["total_bytes"] < (0.8 if deblock else 0.5) * sizes[1]["total_bytes"]
     if normalise:  # the kept (light, view) pairs only
         kept = len(sub.archive.subset["light_rows"]) * len(sub.archive.subset["view_rows"])
         assert sizes[0]["normalisation_bytes"] == 2 * 3 * kept * 4 < sizes[1]["normalisation_bytes"]
