@@ -32,6 +32,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .errors import CorruptFileError
+
 DEPTH = 2  # texels each side of a border the filter moves (fewer in patches under 2 * DEPTH texels)
 BLOCKS = 16  # 2 x 2 patch blocks the fit decodes (spread over the patch grid)
 MIN_GAIN = 0.005  # a fit that lowers the sampled squared error by less than this stores nothing
@@ -152,7 +154,7 @@ def fit(
         return None
     n = 2 * depth
     gram, rhs, sq = np.zeros((2, 3, n, n)), np.zeros((2, 3, n)), np.zeros((2, 3))  # per half: every other block
-    units = np.eye(n).reshape(n, 2, 1, depth).repeat(3, axis=2)  # (j, axis, channel, k)
+    units = [(j // depth, np.eye(depth)[j % depth][None].repeat(3, axis=0)) for j in range(n)]  # (axis, (3, depth))
     for half, (py, px) in enumerate(origins[i] for i in picks):
         ids = (np.arange(py, py + br)[:, None] * cols + np.arange(px, px + bc)[None, :]).reshape(-1)
         h, w = min(br * patch, extent[0] - py * patch), min(bc * patch, extent[1] - px * patch)
@@ -160,11 +162,14 @@ def fit(
         dec, ref = (_texels(f(ids), br, bc)[:h, :w] for f in (decoded, original))
         for s in range(0, dec.shape[3], CHUNK):
             d = dec[:, :, :, s : s + CHUNK]
-            g = np.stack([apply(d, u, where) - d for u in units]).astype(np.float64)  # the unit fields
-            e = (d - ref[:, :, :, s : s + CHUNK]).astype(np.float64)
-            gram[half % 2] += np.einsum("jhwcn,khwcn->cjk", g, g)
-            rhs[half % 2] += np.einsum("jhwcn,hwcn->cj", g, e)
-            sq[half % 2] += np.einsum("hwcn,hwcn->c", e, e)
+            # The unit fields, per channel as rows of a (2 depth) x (texels x samples) matrix: the
+            # normal equations' sums are then BLAS products.
+            g = np.stack([axis_correction(d, axis, where[axis], unit) for axis, unit in units])
+            g = g.transpose(3, 0, 1, 2, 4).reshape(3, n, -1).astype(np.float64)
+            e = (d - ref[:, :, :, s : s + CHUNK]).transpose(2, 0, 1, 3).reshape(3, -1).astype(np.float64)
+            gram[half % 2] += g @ g.transpose(0, 2, 1)
+            rhs[half % 2] += (g @ e[:, :, None])[:, :, 0]
+            sq[half % 2] += np.einsum("cm,cm->c", e, e)
     held_out = sum(
         left_after(solve(gram[i], rhs[i]), gram[1 - i], rhs[1 - i], sq[1 - i]) * sq[1 - i].sum() for i in (0, 1)
     )
@@ -185,12 +190,29 @@ def _texels(p: np.ndarray, rows: int, cols: int) -> np.ndarray:
     return p.reshape(rows, cols, c, P, P, L * V).transpose(0, 3, 1, 4, 2, 5).reshape(rows * P, cols * P, c, L * V)
 
 
-def weights_of(entry: dict | None) -> np.ndarray | None:
-    """The (2, 3, depth) float32 weights of an archive's ``deblock`` header entry, or None.
+def weights_of(entry: object, where: str, patch: int) -> np.ndarray | None:
+    """The (2, 3, depth) float32 weights of an archive's ``deblock`` header entry (None: no
+    filter), checked: a malformed entry is a corrupt archive (``where`` names it).
 
-    >>> weights_of({"depth": 1, "weights": [[[0.1], [0.2], [0.3]], [[0.0], [0.0], [0.0]]]}).shape
+    >>> weights_of({"depth": 1, "weights": [[[0.1], [0.2], [0.3]], [[0.0], [0.0], [0.0]]]}, "a.sbtf", 10).shape
     (2, 3, 1)
+    >>> weights_of({"depth": 3, "weights": [1.0]}, "a.sbtf", 10)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.CorruptFileError: a.sbtf: header entry deblock is not a filter of depth 1..5 with 2 x 3 x depth finite weights
     """
-    if not entry:
+    if entry is None:
         return None
-    return np.asarray(entry["weights"], np.float32).reshape(2, 3, int(entry["depth"]))
+    try:
+        depth = entry["depth"]  # type: ignore[index]
+        w = np.asarray(entry["weights"], np.float64)  # type: ignore[index]
+        ok = type(depth) is int and 1 <= depth <= max(1, patch // 2) and w.shape == (2, 3, depth)
+        ok = ok and bool(np.isfinite(w).all()) and float(np.abs(w).max()) < 1e6
+    except (TypeError, KeyError, ValueError):
+        ok = False
+    if not ok:
+        raise CorruptFileError(
+            f"{where}: header entry deblock is not a filter of depth 1..{max(1, patch // 2)} "
+            "with 2 x 3 x depth finite weights"
+        )
+    return w.astype(np.float32)

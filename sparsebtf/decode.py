@@ -149,7 +149,11 @@ class Decoder(_Images):
         self.archive = archive if isinstance(archive, Archive) else Archive(archive)
         self.clamp = clamp
         # The archive's fitted border filter (sparsebtf.deblock); deblock=False decodes without it.
-        self._deblock = weights_of(self.archive.header.get("deblock")) if deblock else None
+        self._deblock = (
+            weights_of(self.archive.header.get("deblock"), str(self.archive.path), self.archive.patch)
+            if deblock
+            else None
+        )
         self.backend = dispatch(backend)
         self.meta: BTFMeta = self.archive.meta
         self.name = str(self.archive.path)

@@ -2,14 +2,18 @@
 path giving the same deblocked values on both backends, lower error and seams at the same
 storage, nothing stored where it does not pay, and subsets."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from sparsebtf.archive import Archive
+from sparsebtf.archive import Archive, rewrite_header
 from sparsebtf.backends import get_backend
 from sparsebtf.deblock import apply, borders, fit
 from sparsebtf.decode import Decoder
 from sparsebtf.directions import ring_set
+from sparsebtf.errors import CorruptFileError
 from sparsebtf.formats import write
 from sparsebtf.metrics import linear_mse, seam_visibility
 from sparsebtf.pipeline import run
@@ -142,3 +146,17 @@ def test_a_subset_filters_inside_itself(leather):
     np.testing.assert_allclose(
         part.angular_image(2, 1)[2:-2, 2:-2], full.angular_image(2, 1)[P + 2 : 3 * P - 2, P + 2 : 3 * P - 2], atol=1e-7
     )
+
+
+def test_a_tampered_filter_is_a_corrupt_archive(leather):
+    """A malformed ``deblock`` header entry is refused by name, by the library and the CLI alike."""
+    on, _, _, d = leather
+    bad = d / "bad.sbtf"
+    bad.write_bytes(on.read_bytes())
+    rewrite_header(bad, deblock={"depth": 2, "weights": [[[float("nan")] * 2] * 3] * 2})
+    with pytest.raises(CorruptFileError, match="bad.sbtf: header entry deblock is not a filter"):
+        Decoder(bad)
+    assert Decoder(bad, deblock=False).angular_image(0, 0).shape == (SIZE, SIZE, 3)
+    p = subprocess.run([sys.executable, "-m", "sparsebtf.cli", "info", str(bad)], capture_output=True, text=True)
+    assert p.returncode != 0 and "header entry deblock is not a filter" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
