@@ -35,7 +35,7 @@ import numpy as np
 from .errors import CorruptFileError
 
 DEPTH = 2  # texels each side of a border the filter moves (fewer in patches under 2 * DEPTH texels)
-BLOCKS = 16  # 2 x 2 patch blocks the fit decodes (spread over the patch grid)
+BLOCKS = 8  # 2 x 2 patch blocks the fit decodes (spread over the patch grid): 16 took twice as long for the same weights
 MIN_GAIN = 0.005  # a fit that lowers the sampled squared error by less than this stores nothing
 CHUNK = 4096  # angular samples per step of the fit (keeps its temporaries small)
 
@@ -71,17 +71,18 @@ def axis_correction(img: np.ndarray, axis: int, where: np.ndarray, weights: np.n
     [0.0, 0.25, 0.75, 1.0]
     """
     out = np.zeros_like(img)
-    n = img.shape[axis]
-    for b in where:
-        d = np.take(img, b, axis=axis) - np.take(img, b - 1, axis=axis)
-        for k in range(weights.shape[1]):
-            shape = (-1,) + (1,) * (d.ndim - 2)  # weights per channel: axis 1 of the (W|H, 3, ...) slice
-            step = weights[:, k].reshape(shape).astype(img.dtype) * d
-            for t, sign in ((b - 1 - k, 1), (b + k, -1)):
-                if 0 <= t < n:
-                    idx = [slice(None)] * img.ndim
-                    idx[axis] = t
-                    out[tuple(idx)] += sign * step
+    where = np.asarray(where, np.int64)
+    if where.size == 0:
+        return out
+    x, o = np.moveaxis(img, axis, 0), np.moveaxis(out, axis, 0)  # views: the axis first, channels third
+    d = x[where] - x[where - 1]  # the jumps, (borders, other axis, 3, ...)
+    shape = (1, 1, 3) + (1,) * (img.ndim - 3)
+    for k in range(weights.shape[1]):
+        step = weights[:, k].reshape(shape).astype(img.dtype) * d
+        # Texels b - 1 - k and b + k of different borders never coincide (depth <= patch / 2).
+        for t, sign in ((where - 1 - k, 1), (where + k, -1)):
+            ok = (t >= 0) & (t < x.shape[0])
+            o[t[ok]] += sign * step[ok]
     return out
 
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from . import defaults
 from .backends import Dispatch
 from .compress import sparsity_report
 from .decode import open_decoder
@@ -19,14 +20,11 @@ from .store import BTFStore
 if TYPE_CHECKING:
     from .pipeline import RunResult
 
-#: The PCA baseline rereads the BTF five times: ``pca="auto"`` skips it above this many bytes of float32 YUV.
-PCA_LIMIT_BYTES = 2**30
-
 
 def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, float], backend: Dispatch) -> dict:
     """The report of one compress job's output (see the module docstring), whichever codec
     wrote it; sigma against PCA when the BTF is small enough for the baseline
-    (:data:`PCA_LIMIT_BYTES`); with codec auto, both codecs' measured figures.
+    (:data:`sparsebtf.defaults.PCA_AUTO_SAMPLES`); with codec auto, both codecs' measured figures.
 
     >>> from sparsebtf.pipeline import run
     >>> res = run(Job.from_json({"inputs": [str(write(tiny, tmp / "m.npy"))], "output": str(tmp / "m.sbtf"),
@@ -40,7 +38,7 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     dec.angular_image(0, 0)
     one_image = time.perf_counter() - t
     m = store.meta
-    small = m.height * m.width * m.n_light * m.n_view * 12 <= PCA_LIMIT_BYTES
+    small = m.height * m.width * m.n_light * m.n_view <= defaults.PCA_AUTO_SAMPLES
     report = evaluate(dec, store, pca=job.pca == "on" or (job.pca == "auto" and small))
     report["storage"] = dec.storage()
     m = store.meta  # the sampled directions, for pickers that show them

@@ -229,7 +229,8 @@ class Job:
         "auto",
         "choice",
         "compare the report with the PCA baseline at equal storage: on, off, or auto (when the BTF "
-        "has at most 2**30 / 12 samples: it reads the input five more times)",
+        f"has at most {defaults.PCA_AUTO_SAMPLES:,} samples, e.g. 100 x 100 texels x 151 x 151: "
+        "it reads the input ten more times)",
         choices=("auto", "on", "off"),
         kinds=COMPRESS,
         http=False,
