@@ -35,7 +35,9 @@ import numpy as np
 from .errors import CorruptFileError
 
 DEPTH = 2  # texels each side of a border the filter moves (fewer in patches under 2 * DEPTH texels)
-BLOCKS = 8  # 2 x 2 patch blocks the fit decodes (spread over the patch grid): 16 took twice as long for the same weights
+BLOCKS = (
+    8  # 2 x 2 patch blocks the fit decodes (spread over the patch grid): 16 took twice as long for the same weights
+)
 MIN_GAIN = 0.005  # a fit that lowers the sampled squared error by less than this stores nothing
 CHUNK = 4096  # angular samples per step of the fit (keeps its temporaries small)
 

@@ -239,31 +239,32 @@ class Decoder(_Images):
         return y, y + h, x, x + w
 
     def _deblocked(self, ids: np.ndarray, ch: np.ndarray) -> np.ndarray:
-        """Coded channels ``ch`` (3, n, P, P, L, V) of patches ``ids`` deblocked, with the edge rows
-        and columns of their neighbours (those inside the decoded area) decoded from coefficients."""
-        a, P = self.archive, self.archive.patch
-        n, lv = len(ids), int(np.prod(a.dims[2:]))
-        ext = np.zeros((n, P + 2, P + 2, 3, lv), np.float32)  # each patch with a one-texel frame
-        ext[:, 1:-1, 1:-1] = ch.reshape(3, n, P, P, lv).transpose(1, 2, 3, 0, 4)
+        """Coded channels ``ch`` (3, n, P, P, L, V) of patches ``ids`` deblocked in place: the jump
+        at each of a patch's four borders (against its neighbour's edge texels, decoded from
+        coefficients, where the neighbour is inside the decoded area) moves the patch's texels
+        within the filter's depth of it; all jumps are taken before any texel moves."""
+        a, P, w = self.archive, self.archive.patch, self._deblock
         y0, y1, x0, x1 = self._area()
         py, px = np.divmod(ids, a.cols)
-        full, edge, have = np.arange(P), {-1: [P - 1], 1: [0]}, {}
-        sides = (((-1, 0), (0, slice(1, -1))), ((1, 0), (P + 1, slice(1, -1))))
-        sides += (((0, -1), (slice(1, -1), 0)), ((0, 1), (slice(1, -1), P + 1)))
-        for (dy, dx), at in sides:
-            qy, qx = py + dy, px + dx
-            have[dy, dx] = (qy * P >= y0) & (qy * P < y1) & (qx * P >= x0) & (qx * P < x1)
-            sel = np.flatnonzero(have[dy, dx])
+        full, jumps = np.arange(P), []
+        for axis, side in ((0, -1), (0, 1), (1, -1), (1, 1)):
+            qy, qx = (py + side, px) if axis == 0 else (py, px + side)
+            sel = np.flatnonzero((qy * P >= y0) & (qy * P < y1) & (qx * P >= x0) & (qx * P < x1))
             if sel.size:
-                strip = self._texels(qy[sel] * a.cols + qx[sel], edge[dy] if dy else full, edge[dx] if dx else full)
-                ext[(sel,) + at] = strip.reshape(3, len(sel), P, lv).transpose(1, 2, 0, 3)
-        for i in range(n):
-            where = (
-                np.array([1] * bool(have[-1, 0][i]) + [P + 1] * bool(have[1, 0][i]), np.int64),
-                np.array([1] * bool(have[0, -1][i]) + [P + 1] * bool(have[0, 1][i]), np.int64),
-            )
-            ext[i] = deblocked(ext[i], self._deblock, where)
-        return ext[:, 1:-1, 1:-1].transpose(3, 0, 1, 2, 4).reshape(ch.shape)
+                edge, m = [P - 1 if side < 0 else 0], (0 if side < 0 else P - 1)
+                nbr = self._texels(qy[sel] * a.cols + qx[sel], *((edge, full) if axis == 0 else (full, edge)))
+                sel = slice(None) if sel.size == len(ids) else sel  # a slice keeps the in-place updates views
+                own = ch[:, sel, m : m + 1] if axis == 0 else ch[:, sel, :, m : m + 1]
+                jumps.append((axis, side, sel, own - nbr if side < 0 else nbr - own))  # x[b] - x[b - 1]
+        for axis, side, sel, d in jumps:
+            for k in range(w.shape[2]):
+                t = k if side < 0 else P - 1 - k  # the patch's texel b + k (moves down) or b - 1 - k (up)
+                step = (w[axis, :, k].reshape(3, 1, 1, 1, 1, 1) * d) * (-1 if side < 0 else 1)
+                if axis == 0:
+                    ch[:, sel, t : t + 1] += step
+                else:
+                    ch[:, sel, :, t : t + 1] += step
+        return ch
 
     def _patch_ids(self, y0: int, y1: int, x0: int, x1: int) -> tuple[np.ndarray, int, int, int, int]:
         P, cols = self.archive.patch, self.archive.cols
