@@ -578,12 +578,11 @@ def fit_deblock(path: Path, store: BTFStore, backend: Backend) -> Path:
     try:
         entry = fit(
             lambda ids: dec.channels(ids).swapaxes(0, 1),
-            lambda ids: channels_of(
-                np.concatenate([store.read_patches(int(i), 1) for i in ids]), None, domain
-            ).swapaxes(0, 1),
+            lambda ids: np.concatenate([store.read_patches(int(i), 1) for i in ids]),
             (store.rows, store.cols),
             store.patch,
             (store.meta.height, store.meta.width),
+            to_channels=lambda rgb: channels_of(rgb, None, domain).swapaxes(0, 1),
         )
     finally:
         dec.close()

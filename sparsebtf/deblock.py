@@ -127,10 +127,12 @@ def fit(
     extent: tuple[int, int],
     blocks: int = BLOCKS,
     min_gain: float = MIN_GAIN,
+    to_channels: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict | None:
     """Fit the weights on up to ``blocks`` 2 x 2 blocks of patches spread over the ``grid``
-    (rows, cols); ``decoded`` / ``original`` give patches' channels (n, 3, P, P, L, V) by index
-    (the undeblocked decode; the reference in the same domain). The gain is cross-validated: the weights fitted on every
+    (rows, cols); ``decoded`` / ``original`` give patches (n, 3, P, P, L, V) by index: the
+    undeblocked decode's channels and the reference, which ``to_channels`` (if given) maps to the
+    same domain a few light rows at a time (whole patches would be 100 MB temporaries). The gain is cross-validated: the weights fitted on every
     other block are measured on the others, both ways, so a filter that only fits noise is not
     kept. None when there are fewer than two blocks or the held-out error falls by less than
     ``min_gain``; else the header entry: weights (2 axes, 3 channels, depth) fitted on all blocks
@@ -162,17 +164,27 @@ def fit(
         ids = (np.arange(py, py + br)[:, None] * cols + np.arange(px, px + bc)[None, :]).reshape(-1)
         h, w = min(br * patch, extent[0] - py * patch), min(bc * patch, extent[1] - px * patch)
         where = tuple(borders(o * patch, ln, patch, 0, e) for o, ln, e in zip((py, px), (h, w), extent))
-        dec, ref = (_texels(f(ids), br, bc)[:h, :w] for f in (decoded, original))
-        for s in range(0, dec.shape[3], CHUNK):
-            d = dec[:, :, :, s : s + CHUNK]
+        dec, ref = decoded(ids), original(ids)
+        step = max(1, CHUNK // dec.shape[5])
+        # The fields are zero but within ``depth`` of a border: their sums need only those texels.
+        near = [np.zeros(ln, bool) for ln in (h, w)]
+        for a in (0, 1):
+            for b in where[a]:
+                near[a][max(0, b - depth) : b + depth] = True
+        cross = near[0][:, None] | near[1][None, :]
+        for l0 in range(0, dec.shape[4], step):
+            part = ref[..., l0 : l0 + step, :]
+            r = _texels(part if to_channels is None else to_channels(part), br, bc)[:h, :w]
+            d = _texels(dec[..., l0 : l0 + step, :], br, bc)[:h, :w]
             # The unit fields, per channel as rows of a (2 depth) x (texels x samples) matrix: the
             # normal equations' sums are then BLAS products.
-            g = np.stack([axis_correction(d, axis, where[axis], unit) for axis, unit in units])
-            g = g.transpose(3, 0, 1, 2, 4).reshape(3, n, -1).astype(np.float64)
-            e = (d - ref[:, :, :, s : s + CHUNK]).transpose(2, 0, 1, 3).reshape(3, -1).astype(np.float64)
+            g = np.stack([axis_correction(d, axis, where[axis], unit)[cross] for axis, unit in units])
+            g = g.transpose(2, 0, 1, 3).reshape(3, n, -1).astype(np.float64)  # (3, fields, texels x samples)
+            e = d - r
+            sq[half % 2] += np.einsum("hwcn,hwcn->c", e, e, dtype=np.float64)
+            e = e[cross].transpose(1, 0, 2).reshape(3, -1).astype(np.float64)
             gram[half % 2] += g @ g.transpose(0, 2, 1)
             rhs[half % 2] += (g @ e[:, :, None])[:, :, 0]
-            sq[half % 2] += np.einsum("cm,cm->c", e, e)
     held_out = sum(
         left_after(solve(gram[i], rhs[i]), gram[1 - i], rhs[1 - i], sq[1 - i]) * sq[1 - i].sum() for i in (0, 1)
     )
@@ -188,7 +200,8 @@ def fit(
 
 
 def _texels(p: np.ndarray, rows: int, cols: int) -> np.ndarray:
-    """(rows * cols, 3, P, P, L, V) patches of a block -> (rows P, cols P, 3, L V) texels."""
+    """(rows * cols, 3, P, P, l, V) patches of a block (or some of their light rows) -> (rows P,
+    cols P, 3, l V) texels."""
     n, c, P, _, L, V = p.shape
     return p.reshape(rows, cols, c, P, P, L * V).transpose(0, 3, 1, 4, 2, 5).reshape(rows * P, cols * P, c, L * V)
 

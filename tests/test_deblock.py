@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from sparsebtf import deblock
 from sparsebtf.archive import Archive, rewrite_header
 from sparsebtf.backends import get_backend
 from sparsebtf.deblock import apply, borders, fit
@@ -55,9 +56,10 @@ def leather(tmp_path_factory):
     return on, off, BTFStore(d / "ck-on" / "store"), d
 
 
-def test_fit_equals_the_float64_least_squares_solution():
-    """The normal equations, accumulated in chunks over samples, give the weights a dense float64
+def test_fit_equals_the_float64_least_squares_solution(monkeypatch):
+    """The normal equations, accumulated a light row at a time, give the weights a dense float64
     lstsq over the filter's unit fields gives."""
+    monkeypatch.setattr(deblock, "CHUNK", 7)  # one light (5 views) per step
     rng = np.random.default_rng(3)
     orig = rng.random((9, 3, 4, 4, 3, 5)).astype(np.float32)  # 3 x 3 patches of 4 texels, 15 angular samples
     dec = (orig + 0.2 * rng.standard_normal(orig.shape) * (np.arange(9) % 2)[:, None, None, None, None, None]).astype(
