@@ -392,7 +392,7 @@ def _deblock_line(entry: dict | None) -> str:
     return (
         f"border filter: depth {entry['depth']}, weights y {np.round(w[0].mean(axis=0), 3).tolist()} "
         f"x {np.round(w[1].mean(axis=0), 3).tolist()} (mean of the 3 coded channels); it left "
-        f"{entry['sample_error_left']:.3f} of the sampled blocks' squared error"
+        f"{entry['sample_error_left']:.3f} of the squared error of held-out sampled blocks"
     )
 
 
