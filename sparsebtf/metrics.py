@@ -210,9 +210,11 @@ def seam_visibility(img: np.ndarray, patch: int) -> float:
     return float(across.mean() / inside.mean())
 
 
-def seams(decoder: Decoder, reference: BTFStore) -> dict:
+def seams(decoder: Decoder, reference: BTFStore, unfiltered: Decoder | None = None) -> dict:
     """:func:`seam_visibility` of the decoded and the original image at a frontal and a grazing
-    (light, view) pair: a decoded ratio well above the original's is visible blocking.
+    (light, view) pair: a decoded ratio well above the original's is visible blocking. With
+    ``unfiltered`` (the same archive without its border filter) also that decoder's, as
+    ``without_filter``.
 
     >>> from sparsebtf.decode import Decoder
     >>> with tiny_store() as st:
@@ -229,6 +231,8 @@ def seams(decoder: Decoder, reference: BTFStore) -> dict:
             "decoded": seam_visibility(decoder.angular_image(li, vi), P),
             "original": seam_visibility(reference.angular_image(li, vi), P),
         }
+        if unfiltered is not None:
+            out[name]["without_filter"] = seam_visibility(unfiltered.angular_image(li, vi), P)
     return out
 
 

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 from . import defaults
 from .backends import Dispatch
 from .compress import sparsity_report
-from .decode import open_decoder
+from .decode import Decoder, open_decoder
 from .metrics import evaluate, seams
 from .spec import Job
 from .store import BTFStore
@@ -46,7 +46,8 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
         k: {"theta_deg": d.theta_deg.tolist(), "phi_deg": d.phi_deg.tolist()}
         for k, d in (("light", m.light), ("view", m.view))
     }
-    report["seams"] = seams(dec, store)
+    filtered = isinstance(dec, Decoder) and "deblock" in dec.archive.header
+    report["seams"] = seams(dec, store, Decoder(res.output, backend, deblock=False) if filtered else None)
     report["timings"] = {**timings, "decode_one_image": one_image}
     hidden = ("inputs", "output", "report", "workdir", "scheduler")  # paths, and a service's own address
     report["job"] = {k: v for k, v in job.to_json().items() if k not in hidden}

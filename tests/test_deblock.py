@@ -2,6 +2,7 @@
 path giving the same deblocked values on both backends, lower error and seams at the same
 storage, nothing stored where it does not pay, and subsets."""
 
+import json
 import subprocess
 import sys
 
@@ -51,8 +52,8 @@ def leather(tmp_path_factory):
     """Leather encoded with the filter and without it (same coefficients: the filter is decode-side)."""
     d = tmp_path_factory.mktemp("deblock")
     path = write(SynthSource("leather", SIZE, LIGHT, VIEW, seed=2), d / "m.npy")
-    on = run(_job(d, path, "on"), checkpoint=d / "ck-on").output
-    off = run(_job(d, path, "off", deblock="off"), checkpoint=d / "ck-off").output
+    on = run(_job(d, path, "on", report=str(d / "on.json")), checkpoint=d / "ck-on").output
+    off = run(_job(d, path, "off", deblock="off", report=str(d / "off.json")), checkpoint=d / "ck-off").output
     return on, off, BTFStore(d / "ck-on" / "store"), d
 
 
@@ -115,6 +116,14 @@ def test_filter_lowers_error_and_seams_at_the_same_storage(leather):
     seams_on = np.median([seam_visibility(Decoder(on).angular_image(li, 0), P) for li in range(len(LIGHT))])
     seams_off = np.median([seam_visibility(Decoder(off).angular_image(li, 0), P) for li in range(len(LIGHT))])
     assert seams_on < 0.8 * seams_off
+    # The reports say so: the filter's entry, and the seams both ways in the filtered one.
+    _, _, _, d = leather
+    rep_on, rep_off = (json.loads((d / f"{k}.json").read_text()) for k in ("on", "off"))
+    assert rep_on["deblock"]["applied"] and rep_on["deblock"]["weights"] == a.header["deblock"]["weights"]
+    assert rep_off["deblock"] == {"applied": False} and "without_filter" not in rep_off["seams"]["frontal"]
+    assert rep_on["mse"] == pytest.approx(on_mse, rel=1e-9) and rep_off["mse"] == pytest.approx(off_mse, rel=1e-9)
+    front = rep_on["seams"]["frontal"]
+    assert front["without_filter"] == pytest.approx(rep_off["seams"]["frontal"]["decoded"], rel=1e-6)
 
 
 @pytest.mark.parametrize("backend", ["numpy", "opencl"])
