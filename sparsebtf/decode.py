@@ -285,17 +285,27 @@ class Decoder(_Images):
         channel sum_c v_c U1[y', l1] U2[x', l2] U3[:, l3] U4[:, l4]^T); deblocked, it also decodes
         the texels of the borders within the filter's depth (at most four more per axis)."""
         self._check_rect(y, y + 1, x, x + 1)
-        t = self._rect(y, y + 1, x, x + 1)[0, 0]  # (3, L, V) coded
+        t, fixes = None, []  # t: this texel's (3, L, V) coded channels
         if self._deblock is not None:
             P, depth, (y0, y1, x0, x1) = self.archive.patch, self._deblock.shape[2], self._area()
             for axis, at, lo, hi in ((0, y, y0, y1), (1, x, x0, x1)):
                 a0, a1 = max(lo, at - depth), min(hi, at + depth + 1)
                 where = borders(a0, a1 - a0, P, lo, hi)
-                if where.size:  # the line of texels through this one, as far as the filter reaches
-                    line = self._rect(a0, a1, x, x + 1) if axis == 0 else self._rect(y, y + 1, a0, a1)
-                    fix = axis_correction(line, axis, where, self._deblock[axis])
-                    t += fix[(at - a0, 0) if axis == 0 else (0, at - a0)]
-        rgb = self._to_rgb(t[:, None])[0]  # (3, L, V)
+                if where.size:  # the line through this texel, decoded at the borders' two sides only
+                    shape = (a1 - a0, 1) if axis == 0 else (1, a1 - a0)
+                    line = np.zeros(shape + (3,) + self.archive.dims[2:], np.float32)
+                    for i in sorted({at - a0, *where.tolist(), *(where - 1).tolist()}):
+                        pos = (i, 0) if axis == 0 else (0, i)
+                        if t is not None and i == at - a0:
+                            line[pos] = t
+                        else:
+                            ty, tx = (a0 + i, x) if axis == 0 else (y, a0 + i)
+                            line[pos] = self._rect(ty, ty + 1, tx, tx + 1)[0, 0]
+                    at_line = (at - a0, 0) if axis == 0 else (0, at - a0)
+                    t = line[at_line].copy() if t is None else t
+                    fixes.append(axis_correction(line, axis, where, self._deblock[axis])[at_line])
+        t = self._rect(y, y + 1, x, x + 1)[0, 0] if t is None else t
+        rgb = self._to_rgb(sum(fixes, t)[:, None])[0]  # (3, L, V)
         return self._clamped(np.ascontiguousarray(np.moveaxis(rgb, 0, -1), dtype=np.float32))
 
     # -- angular images -------------------------------------------------------------------------
