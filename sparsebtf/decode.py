@@ -136,7 +136,8 @@ class Decoder(_Images):
     """Random-access decoding of one archive; also a :class:`~sparsebtf.btf.Source`.
 
     Radiance is non-negative: decoded RGB is clamped at zero (``clamp=False`` gives the raw sum,
-    e.g. to look at one signed YUV channel).
+    e.g. to look at one signed YUV channel). An archive's fitted border filter
+    (:mod:`sparsebtf.deblock`) is applied on every path; ``deblock=False`` decodes without it.
 
     >>> dec = Decoder(tiny_archive())
     >>> dec.angular_image(1, 2).shape, dec.interpolated_image(30, 10, 0, 0, "bilinear").shape, dec.texel(2, 3).shape
