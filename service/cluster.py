@@ -9,6 +9,7 @@ here watches the cluster for ``/healthz``. Job state stays in SQLite: the schedu
 
 from __future__ import annotations
 
+import asyncio
 import logging
 
 from sparsebtf.spec import check_scheduler
@@ -26,6 +27,8 @@ class ClusterLink:
     async def start(self) -> str:
         from distributed import Client, LocalCluster
 
+        from sparsebtf.cluster import HANDSHAKE_PAUSES
+
         local = check_scheduler(self.scheduler)
         if local is not None:
             self._cluster = await LocalCluster(
@@ -33,10 +36,21 @@ class ClusterLink:
             )
             self.address = self._cluster.scheduler_address
         log.info("jobs run on the Dask scheduler at %s", self.address)
-        try:
-            self.client = await Client(self.address, asynchronous=True, timeout=10)
-        except (OSError, TimeoutError) as err:  # jobs will fail by name until it is back
-            log.warning("Dask scheduler %s unreachable at start-up: %s", self.address, err)
+        pauses = iter(HANDSHAKE_PAUSES)
+        while self.client is None:
+            client = Client(self.address, asynchronous=True, timeout=10)
+            try:
+                self.client = await client
+            except AssertionError:  # another client's message crossed the handshake
+                await client.close()
+                pause = next(pauses, None)
+                if pause is None:
+                    log.warning("Dask scheduler %s: handshake crossed by other messages", self.address)
+                    break
+                await asyncio.sleep(pause)
+            except (OSError, TimeoutError) as err:  # jobs will fail by name until it is back
+                log.warning("Dask scheduler %s unreachable at start-up: %s", self.address, err)
+                break
         return self.address
 
     def info(self) -> dict:

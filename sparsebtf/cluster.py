@@ -32,12 +32,38 @@ from .spec import check_scheduler
 
 PLUGIN = "sparsebtf-backends"
 CONNECT_SECONDS = 20.0  # how long connecting to a scheduler may take before the job fails
+#: Pauses (s) between tries of a client's handshake. distributed's Client asserts that the
+#: scheduler's first message batch holds only its stream-start; a broadcast sent in the same 2 ms
+#: (another client's cancelled keys, say) breaks that assertion, so a crossed handshake is retried.
+HANDSHAKE_PAUSES = (0.05, 0.1, 0.2, 0.4, 0.8)
 
 
 class ClusterError(SparseBTFError, ConnectionError):
     """The Dask scheduler cannot be reached, or was lost while a job ran on it."""
 
     title = "Cluster unavailable"
+
+
+def connect(scheduler: str) -> Client:
+    """A client of the scheduler at ``scheduler``, its handshake retried when another client's
+    message crossed it (see :data:`HANDSHAKE_PAUSES`).
+
+    >>> with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as lc:
+    ...     with connect(lc.scheduler_address) as client:
+    ...         len(client.scheduler_info()["workers"])
+    1
+    """
+    pauses = iter(HANDSHAKE_PAUSES)
+    while True:
+        try:
+            return Client(scheduler, timeout=CONNECT_SECONDS)
+        except AssertionError:
+            pause = next(pauses, None)
+            if pause is None:
+                raise ConnectionError(
+                    f"its handshake was crossed by other messages {len(HANDSHAKE_PAUSES) + 1} times"
+                ) from None
+            time.sleep(pause)
 
 
 class BackendPlugin(WorkerPlugin):
@@ -152,7 +178,7 @@ class DaskExecutor:
                 )
                 self.client = Client(self._cluster)
             else:
-                self.client = Client(scheduler, timeout=CONNECT_SECONDS)
+                self.client = connect(scheduler)
         except (OSError, TimeoutError) as err:
             self.close()
             raise ClusterError(f"scheduler {scheduler}: cannot connect ({err})") from None

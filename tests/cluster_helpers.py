@@ -9,7 +9,10 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+
+from sparsebtf.cluster import connect
 
 
 class Cluster:
@@ -64,10 +67,35 @@ class Cluster:
         return json.loads(self.file.read_text())["address"]
 
     def wait_for_workers(self, n: int) -> None:
-        from distributed import Client
-
-        with Client(self.address, timeout=30) as c:
+        with connect(self.address) as c:
             c.wait_for_workers(n, timeout=60)
+
+    def on_scheduler(self, fn: Callable):
+        """``fn(dask_scheduler)``, run in the scheduler's process."""
+        with connect(self.address) as c:
+            return c.run_on_scheduler(fn)
+
+    def cross_handshakes(self, n: int) -> None:
+        """Cross the next ``n`` clients' handshakes with a broadcast, as another client's keys
+        cancelled at that moment do; :meth:`crossings_left` says how many are still to come."""
+
+        def install(dask_scheduler) -> None:
+            from distributed.diagnostics.plugin import SchedulerPlugin
+
+            class Crossing(SchedulerPlugin):
+                name, left = "crossing", n
+
+                def add_client(self, scheduler, client: str) -> None:
+                    if self.left > 0:  # sent after the new client's stream-start, in its batch
+                        self.left -= 1
+                        scheduler.loop.add_callback(scheduler.report, {"op": "cancelled-keys", "keys": []})
+
+            dask_scheduler.add_plugin(Crossing(), name="crossing")
+
+        self.on_scheduler(install)
+
+    def crossings_left(self) -> int:
+        return self.on_scheduler(lambda dask_scheduler: dask_scheduler.plugins["crossing"].left)
 
     def kill_scheduler(self) -> None:
         assert self.scheduler is not None

@@ -17,7 +17,7 @@ import httpx
 import numpy as np
 import pytest
 
-from sparsebtf.cluster import DaskExecutor
+from sparsebtf.cluster import HANDSHAKE_PAUSES, ClusterError, DaskExecutor
 from sparsebtf.compress import Params, encode_store
 from sparsebtf.ensemble import random_orthonormal
 from sparsebtf.store import BTFStore
@@ -64,6 +64,19 @@ def test_compress_on_the_cluster_is_byte_identical(material, cluster, tmp_path):
     assert f"on Dask {cluster.address} (2 workers" in res.stdout
     assert "read by the workers from a shared filesystem" in res.stdout
     assert out.read_bytes() == material["archive"].read_bytes()
+
+
+def test_a_crossed_handshake_is_tried_again(cluster):
+    """distributed's client fails its handshake when another client's message (a cancel, say) is
+    batched with the scheduler's stream-start: the executor tries again, and gives up by name."""
+    cluster.cross_handshakes(2)
+    with DaskExecutor(cluster.address) as ex:
+        assert ex.info()["workers"] == 2
+    assert cluster.crossings_left() == 0
+    cluster.cross_handshakes(len(HANDSHAKE_PAUSES) + 1)
+    with pytest.raises(ClusterError, match=f"scheduler {cluster.address}: cannot connect .its handshake was crossed"):
+        DaskExecutor(cluster.address)
+    assert cluster.crossings_left() == 0
 
 
 def test_local_cluster_is_byte_identical(material, tmp_path):
@@ -182,11 +195,8 @@ def test_a_lost_scheduler_fails_by_name_and_a_rerun_resumes(material, tmp_path):
     assert out.read_bytes() == material["archive"].read_bytes()
 
 
-def _scheduler_tasks(address: str) -> int:
-    from distributed import Client
-
-    with Client(address, timeout=30) as c:
-        return c.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
+def _scheduler_tasks(cl: Cluster) -> int:
+    return cl.on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks))
 
 
 def test_the_service_on_the_cluster(material, tmp_path):
@@ -195,11 +205,13 @@ def test_the_service_on_the_cluster(material, tmp_path):
     a restart on a new scheduler a retry resumes it from its checkpoint."""
     body = {"preset": 16, "dictionaries": 4, "samples": 6, "max_outer": 1, "backend": "numpy"}
     cl = Cluster(tmp_path / "c1", workers=2).start()
+    cl.cross_handshakes(2)  # the service's own client tries again
     svc = Service(tmp_path / "data", SPARSEBTF_DASK_SCHEDULER=cl.address).start()
     try:
         with httpx.Client(base_url=svc.url, timeout=60) as c:
             health = c.get("/healthz").json()
             assert health["executor"] == "dask" and health["dask_workers"] == 2
+            assert cl.crossings_left() == 0
             uid = upload(c, material["input"].read_bytes())["id"]
             jid = c.post("/v1/jobs", json={"upload_id": uid, **body}).json()["id"]
             assert wait_job(c, jid)["state"] == "succeeded"
@@ -220,9 +232,9 @@ def test_the_service_on_the_cluster(material, tmp_path):
             assert c.delete(f"/v1/jobs/{jid}").status_code == 204
             assert wait_job(c, jid, until=("cancelled",))["state"] == "cancelled"
             deadline = time.time() + 20
-            while _scheduler_tasks(cl.address) and time.time() < deadline:
+            while _scheduler_tasks(cl) and time.time() < deadline:
                 time.sleep(0.2)
-            assert _scheduler_tasks(cl.address) == 0
+            assert _scheduler_tasks(cl) == 0
 
             jid, ck = mid_encode()
             cl.kill_scheduler()
