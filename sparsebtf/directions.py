@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from .errors import ParameterError
+from .errors import FormatError, ParameterError
 
 Interp = Literal["nearest", "bilinear", "gaussian"]
 INTERPOLATIONS: tuple[str, ...] = ("nearest", "bilinear", "gaussian")
@@ -58,6 +58,24 @@ def angular_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
 
 
+def coincident(vectors: np.ndarray, chunk: int = 512) -> tuple[int, int] | None:
+    """The first pair i < j of unit vectors within :data:`SNAP_RAD` of each other (two samples of
+    one direction: interpolation between them divides by zero, and images named by angle collide),
+    else None.
+
+    >>> coincident(unit_vectors(np.array([0.0, 40.0, 0.0]), np.array([0.0, 0.0, 90.0])))
+    (0, 2)
+    """
+    limit = (2.0 * np.sin(SNAP_RAD / 2.0)) ** 2  # the chord's square at SNAP_RAD
+    for a in range(0, len(vectors), chunk):
+        d = np.sum((vectors[a : a + chunk, None, :] - vectors[None, :, :]) ** 2, axis=-1)
+        later = np.arange(len(vectors))[None, :] > np.arange(a, a + len(d))[:, None]
+        hit = np.argwhere((d < limit) & later)
+        if len(hit):
+            return a + int(hit[0][0]), int(hit[0][1])
+    return None
+
+
 @dataclass(frozen=True, eq=False)
 class DirectionSet:
     """An ordered list of sampled directions; the index of a direction is its position here.
@@ -87,9 +105,17 @@ class DirectionSet:
             raise ParameterError(
                 f"direction set {self.name!r}: direction {bad} has theta {theta[bad]} degrees, outside [0, 90]"
             )
+        vectors = unit_vectors(theta, phi)
+        same = coincident(vectors)
+        if same is not None:
+            i, j = same
+            raise ParameterError(
+                f"direction set {self.name!r}: directions {i} (theta {theta[i]:g}, phi {phi[i]:g}) and {j} "
+                f"(theta {theta[j]:g}, phi {phi[j]:g}) are the same direction"
+            )
         object.__setattr__(self, "theta_deg", theta)
         object.__setattr__(self, "phi_deg", phi)
-        object.__setattr__(self, "_vectors", unit_vectors(theta, phi))
+        object.__setattr__(self, "_vectors", vectors)
 
     def __len__(self) -> int:
         return int(self.theta_deg.size)
@@ -198,6 +224,11 @@ def check_angles(theta_deg: np.ndarray | float, phi_deg: np.ndarray | float) -> 
 
 
 def _rings(name: str, thetas: list[float], counts: list[int]) -> DirectionSet:
+    if len(thetas) != len(counts) or min(counts, default=0) < 1:
+        raise ParameterError(
+            f"direction set {name!r}: {len(thetas)} ring angles and {len(counts)} counts "
+            f"{list(counts)}; each ring needs one angle and a count of 1 or more"
+        )
     theta: list[float] = []
     phi: list[float] = []
     for t, c in zip(thetas, counts):
@@ -238,6 +269,21 @@ def ring_set(name: str, thetas: list[float], counts: list[int]) -> DirectionSet:
     [0.0, 0.0, 120.0, 240.0]
     """
     return _rings(name, thetas, counts)
+
+
+def from_file(name: str, theta_deg: np.ndarray, phi_deg: np.ndarray, where: str) -> DirectionSet:
+    """A reader's direction set: the built-in set it equals (:func:`match_builtin`), else its own;
+    a bad one is a :class:`FormatError` naming the file ``where``.
+
+    >>> from_file("file-light", np.array([0.0, 0.0]), np.array([0.0, 90.0]), "m.btf")
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.FormatError: m.btf: direction set 'file-light': directions 0 (theta 0, phi 0) and 1 (theta 0, phi 90) are the same direction
+    """
+    try:
+        return match_builtin(DirectionSet(name, theta_deg, phi_deg))
+    except ParameterError as err:
+        raise FormatError(f"{where}: {err}") from None
 
 
 def match_builtin(ds: DirectionSet) -> DirectionSet:

@@ -42,7 +42,7 @@ def cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 def material(tmp_path_factory) -> dict[str, Path]:
     """A 60 x 60 fabric and its archive from a local run (the reference every cluster run matches)."""
     d = tmp_path_factory.mktemp("material")
-    cli("synth", str(d / "m.npy"), "--material", "fabric", "--size", "60", "--sampling", "rings:3/3:16/16")
+    cli("synth", str(d / "m.npy"), "--material", "fabric", "--size", "60", "--sampling", "rings:20/60:8/8")
     cli("convert", str(d / "m.npy"), str(d / "m.btf"))  # one file, as the service takes it
     cli("compress", str(d / "m.btf"), "-o", str(d / "local.sbtf"), *OPTIONS)
     return {"input": d / "m.btf", "archive": d / "local.sbtf", "dir": d}

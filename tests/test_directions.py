@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from sparsebtf.directions import DirectionSet, builtin
+from sparsebtf.directions import DirectionSet, builtin, coincident, ring_set, unit_vectors
 from sparsebtf.errors import ParameterError
 
 
@@ -54,7 +54,30 @@ def test_weights_sum_to_one_and_extremes(method):
 def test_bad_sets():
     with pytest.raises(ParameterError, match="theta"):
         DirectionSet("x", np.array([0, 95.0]), np.array([0, 0.0]))
+    with pytest.raises(ParameterError, match=r"2 ring angles and 3 counts \[1, 5, 7\]"):
+        ring_set("r", [0, 40], [1, 5, 7])
+    with pytest.raises(ParameterError, match="a count of 1 or more"):
+        ring_set("r", [0, 40], [1, 0])
     with pytest.raises(ParameterError, match="unknown direction set"):
         builtin("nope")
     with pytest.raises(ParameterError, match="interp = .cubic.: must be one of"):
         builtin("ubo2003").weights(0, 0, "cubic")
+
+
+def test_two_samples_of_one_direction_are_refused():
+    """Gaussian weights would divide by the set's spacing, zero, and images named by angle would
+    overwrite each other."""
+    with pytest.raises(
+        ParameterError, match=r"directions 0 \(theta 30, phi 0\) and 3 \(theta 30, phi 0\) are the same"
+    ):
+        ring_set("twice", [30, 30], [3, 3])
+    with pytest.raises(ParameterError, match=r"directions 1 .* and 2 \(theta 40, phi 360\)"):
+        DirectionSet("wrap", np.array([0.0, 40.0, 40.0]), np.array([0.0, 0.0, 360.0]))
+    # Found across the chunks the check is made in, and not among distinct directions.
+    rng = np.random.default_rng(0)
+    theta, phi = rng.uniform(0, 90, 1500), rng.uniform(-180, 180, 1500)
+    assert coincident(unit_vectors(theta, phi), chunk=256) is None
+    v = unit_vectors(np.append(theta, [theta[700], theta[3]]), np.append(phi, [phi[700], phi[3] + 360]))
+    assert coincident(v, chunk=256) == (3, 1501)
+    assert coincident(v[4:], chunk=256) == (696, 1496)
+    assert len(DirectionSet("dense", theta, phi)) == 1500

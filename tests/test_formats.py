@@ -103,6 +103,10 @@ def test_npy_truncated_and_wrong_shape(tmp_path):
     (tmp_path / "n.json").write_text("[1, 2]")
     with pytest.raises(CorruptFileError, match="must be a JSON object"):
         open_source(tmp_path / "n.npy")
+    pole = {"theta_deg": [0, 0, 40, 40, 40], "phi_deg": [0, 45, 0, 120, 240]}  # the pole twice
+    (tmp_path / "n.json").write_text(json.dumps({"light": pole, "view": pole}))
+    with pytest.raises(FormatError, match=r"n\.json: direction set 'light': directions 0 .* and 1 .* are the same"):
+        open_source(tmp_path / "n.npy")
 
 
 def test_unknown_signature(tmp_path):
@@ -124,6 +128,13 @@ def test_images_missing_duplicated_and_mismatched(tmp_path, tiny_source):
     with pytest.raises(FormatError, match="duplicated angular image"):
         open_source(d)
     (sub / files[1].name).unlink()
+    pole = d / "tl0_pl90_tv0_pv0.exr"  # the pole again, named by another azimuth
+    pole.write_bytes((d / "tl0_pl0_tv0_pv0.exr").read_bytes())
+    with pytest.raises(
+        FormatError, match=rf"^{d}: direction set 'images-light': directions 0 .* and 1 .* are the same"
+    ):
+        open_source(d)
+    pole.unlink()
     from sparsebtf.formats.images import write_exr
 
     write_exr(files[2], np.ones((5, 5, 3), np.float32))

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..btf import BTFMeta, Source
-from ..directions import DirectionSet, match_builtin
+from ..directions import from_file
 from ..errors import CorruptFileError, FormatError
 
 SIGNATURES = (b"!DFMF08FCR", b"!DFMF08FC")
@@ -197,8 +197,8 @@ class DFMFSource:
             raise CorruptFileError(f"{self.path}: {size - r.pos} unexpected trailing bytes after byte offset {r.pos}")
         lt, lp = _angles(lights)
         vt, vp = _angles(views)
-        light_set = match_builtin(DirectionSet("file-light", lt, lp))
-        view_set = match_builtin(DirectionSet("file-view", vt, vp))
+        light_set = from_file("file-light", lt, lp, str(self.path))
+        view_set = from_file("file-view", vt, vp, str(self.path))
         extra["clamped_negative"] = 0
         self.meta = BTFMeta(int(height), int(width), light_set, view_set, extra)
 

@@ -24,7 +24,7 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from ..btf import BTFMeta, Source, check_samples
-from ..directions import DirectionSet, match_builtin
+from ..directions import DirectionSet, from_file
 from ..errors import CorruptFileError, FormatError, InvalidDataError
 
 NAME_RE = re.compile(
@@ -338,8 +338,8 @@ class ImageSetSource:
             raise FormatError(
                 f"{self.path}: no member is named like tl{{theta}}_pl{{phi}}_tv{{theta}}_pv{{phi}}.exr|png|jpg"
             )
-        light = self._directions({(k[0], k[1]) for k in entries}, "light")
-        view = self._directions({(k[2], k[3]) for k in entries}, "view")
+        light = self._directions({(k[0], k[1]) for k in entries}, "light", str(self.path))
+        view = self._directions({(k[2], k[3]) for k in entries}, "view", str(self.path))
         cells = {(light.index_of(tl, pl), view.index_of(tv, pv)): n for (tl, pl, tv, pv), n in entries.items()}
         L, V = len(light), len(view)
         if L * V != len(cells):  # checked before any L x V structure exists: names cannot size one
@@ -358,10 +358,9 @@ class ImageSetSource:
         self._scratch: tempfile.TemporaryDirectory | None = None
 
     @staticmethod
-    def _directions(pairs: set, what: str) -> DirectionSet:
+    def _directions(pairs: set, what: str, where: str) -> DirectionSet:
         ordered = sorted(pairs, key=lambda tp: (tp[0], tp[1] % 360.0))
-        ds = DirectionSet(f"images-{what}", np.array([p[0] for p in ordered]), np.array([p[1] for p in ordered]))
-        return match_builtin(ds)
+        return from_file(f"images-{what}", np.array([p[0] for p in ordered]), np.array([p[1] for p in ordered]), where)
 
     def verify(self) -> None:
         """Read every member once (CRC, stream and truncation errors now, not during a job)."""

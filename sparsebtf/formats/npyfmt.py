@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..btf import BTFMeta, Source
-from ..directions import DirectionSet, builtin
+from ..directions import DirectionSet, builtin, from_file
 from ..errors import CorruptFileError, FormatError
 
 SIGNATURE = b"\x93NUMPY"
@@ -25,7 +25,8 @@ def _direction_set(spec: object, what: str, path: Path) -> DirectionSet:
     if isinstance(spec, str):
         return builtin(spec)
     if isinstance(spec, dict) and "theta_deg" in spec and "phi_deg" in spec:
-        return DirectionSet.from_dict({"name": spec.get("name", what), **spec})
+        name, theta, phi = str(spec.get("name", what)), np.asarray(spec["theta_deg"]), np.asarray(spec["phi_deg"])
+        return from_file(name, theta, phi, str(sidecar_path(path)))
     raise FormatError(f"{path}: sidecar entry {what!r} must be a set name or theta_deg/phi_deg lists")
 
 
