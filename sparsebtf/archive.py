@@ -320,6 +320,17 @@ class Archive:
                 self.header = json.loads(f.read(n))
             except ValueError as err:
                 raise CorruptFileError(f"{self.path}: header is not valid JSON ({err})") from err
+        try:
+            self._parse(size)
+        except CorruptFileError:
+            raise
+        except KeyError as err:
+            raise CorruptFileError(f"{self.path}: header lacks the entry {err.args[0]!r}") from None
+        except (IndexError, TypeError, ValueError) as err:  # ParameterError too: a bad direction set
+            raise CorruptFileError(f"{self.path}: malformed header: {err}") from None
+
+    def _parse(self, size: int) -> None:
+        """The header's fields, checked against the file's ``size`` and each other."""
         for name, (off, nbytes, _, _) in self.header["sections"].items():
             if off + nbytes > size:
                 raise CorruptFileError(

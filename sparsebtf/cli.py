@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import re
 import shutil
 import sys
@@ -61,9 +62,10 @@ def parse_sampling(spec: str) -> directions.DirectionSet:
     if spec.startswith("rings:"):
         try:
             _, th, ns = spec.split(":")
-            return directions.ring_set("rings", [float(t) for t in th.split("/")], [int(n) for n in ns.split("/")])
+            thetas, counts = [float(t) for t in th.split("/")], [int(n) for n in ns.split("/")]
         except ValueError as err:
             raise ParameterError(f"bad --sampling {spec!r}: expected rings:THETA/THETA/..:COUNT/COUNT/..") from err
+        return directions.ring_set("rings", thetas, counts)
     if spec.endswith(".json"):
         return directions.DirectionSet.from_dict(json.loads(Path(spec).read_text()))
     return directions.builtin(spec)
@@ -650,7 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run one command; exit status 0, or 2 for bad input (one line on stderr), 1 for other I/O
-    errors, 3 for a bug (``--debug`` shows the traceback).
+    errors, 3 for a bug (``--debug`` shows the traceback), 141 (a shell's SIGPIPE status) when
+    the reader of the output has gone.
 
     >>> main(["info", str(tmp / "missing.sbtf")])
     2
@@ -664,6 +667,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"sparsebtf: error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (``| head``): stop quietly, as a shell tool would
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # the exit's own flush has nowhere to fail
+        return 141
     except FileNotFoundError as err:  # a missing input is bad input, as in every command
         if args.debug:
             raise

@@ -165,8 +165,52 @@ def test_errors_are_one_line(workdir):
         (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "preset = 17: must be one of"),
         (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
         (("info", "m.npy"), "not a .sbtf archive"),
+        (("synth", "d.npy", "--sampling", "rings:0/40:3/5"), "directions 0 (theta 0, phi 0) and 1 (theta 0, phi 120)"),
     ]:
         p = run(*args, cwd=workdir, ok=False)
         assert p.returncode == 2
         lines = [ln for ln in p.stderr.splitlines() if ln.startswith("sparsebtf: error:")]
         assert len(lines) == 1 and pattern in lines[0] and "Traceback" not in p.stderr
+
+
+def test_a_tampered_archive_header_is_refused_by_name(workdir, tmp_path):
+    """A corrupt archive for the library and one line naming the file for the CLI, never an
+    internal error."""
+    import copy
+    import shutil
+
+    from sparsebtf.archive import rewrite_header
+    from sparsebtf.errors import CorruptFileError
+
+    meta = Archive(workdir / "m.sbtf").header["meta"]
+    same, steep, viewless = (copy.deepcopy(meta) for _ in range(3))
+    same["light"]["phi_deg"][2] = same["light"]["phi_deg"][1]
+    steep["light"]["theta_deg"][2] = 120.0
+    del viewless["view"]
+    for name, m, pattern in [
+        ("same", same, "malformed header: direction set .* directions 1 .* and 2 .* are the same direction"),
+        ("steep", steep, "malformed header: direction set .* direction 2 has theta 120.0 degrees"),
+        ("viewless", viewless, "header lacks the entry 'view'"),
+    ]:
+        bad = tmp_path / f"{name}.sbtf"
+        shutil.copy(workdir / "m.sbtf", bad)
+        rewrite_header(bad, meta=m)
+        with pytest.raises(CorruptFileError, match=f"^{bad}: {pattern}"):
+            Archive(bad)
+        p = run("info", str(bad), cwd=workdir, ok=False)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "internal error" not in p.stderr, p.stderr
+        assert p.stderr.startswith(f"sparsebtf: error: {bad}: ")
+
+
+def test_a_closed_pipe_ends_quietly(workdir):
+    """``sparsebtf info m.sbtf | head -1``: the reader is gone before the output is written."""
+    p = subprocess.Popen(
+        [sys.executable, "-m", "sparsebtf.cli", "info", "m.sbtf"],
+        cwd=workdir,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    p.stdout.close()
+    with p.stderr:
+        err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 141 and err == ""
