@@ -195,6 +195,7 @@ def cmd_synth(a: argparse.Namespace) -> None:
 def cmd_convert(a: argparse.Namespace) -> None:
     from .formats import open_source, write
 
+    spec.check_outputs([a.input], [(f"output {a.output}", a.output)])
     src = open_source(a.input)
     bar = Bar("convert", not a.json)
     out = write(src, a.output, progress=bar)
@@ -206,6 +207,8 @@ def cmd_train(a: argparse.Namespace) -> None:
     from .spec import from_arguments
 
     job = from_arguments(a, "train", inputs=a.inputs, output=a.output)
+    if a.report:
+        spec.check_outputs(a.inputs, spec.report_files(a.report))
     res = run_job(job, not a.json, a.checkpoint)
     info = {c: {k: v for k, v in d.items() if k != "trace"} for c, d in (res.training or {}).items()}
     if a.report:
@@ -477,6 +480,7 @@ def cmd_subset(a: argparse.Namespace) -> None:
     from .archive import Archive
     from .subset import load_scene, subset
 
+    spec.check_outputs([a.archive, a.scene], [(f"output {a.output}", a.output)])
     out = subset(a.archive, load_scene(a.scene), a.output)
     full, sub = Archive(a.archive).storage()["total_bytes"], Archive(out).storage()["total_bytes"]
     emit(

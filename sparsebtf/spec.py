@@ -17,7 +17,9 @@ sparsebtf.errors.ParameterError: eps = abc: expected a number
 from __future__ import annotations
 
 import math
+import os
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -286,7 +288,29 @@ class Job:
             raise ParameterError(f"preset = {job.preset} and tau = {list(job.tau)}: give one of them, not both")
         if not http and (not job.inputs or (kind == "compress" and len(job.inputs) != 1)):
             raise ParameterError(f"a {kind} job takes {'one input' if kind == 'compress' else 'one or more inputs'}")
+        if not http:
+            check_outputs([*job.inputs, *([job.ensemble] if job.ensemble else [])], job.written())
         return job
+
+    def written(self) -> list[tuple[str, str]]:
+        """(what, path) of every file the job writes: its output (a compress output named .sbtf or
+        .btf is renamed to its codec's suffix: ``auto`` may take either), and its report's JSON
+        and PNG (:func:`report_files`).
+
+        >>> Job.from_json({"inputs": ["m.btf"], "output": "c.sbtf", "codec": "auto"}).written()
+        [('output c.sbtf', 'c.sbtf'), ('output c.sbtf (as c.btf if the PCA archive is kept)', 'c.btf')]
+        """
+        out = [(f"output {self.output}", self.output)] if self.output else []
+        stem, suffix = os.path.splitext(self.output)
+        if self.kind == "compress" and suffix in (".sbtf", ".btf"):
+            names = {"sparsebtf": (".sbtf",), "pca": (".btf",)}.get(self.codec, (".sbtf", ".btf"))
+            kept = {".sbtf": "SparseBTF", ".btf": "PCA"}
+            out += [
+                (f"output {self.output} (as {stem + s} if the {kept[s]} archive is kept)", stem + s)
+                for s in names
+                if s != suffix
+            ]
+        return out + (report_files(self.report) if self.report else [])
 
     def to_json(self) -> dict:
         """The job as JSON (what :meth:`from_json` reads back).
@@ -563,6 +587,40 @@ def add_arguments(parser: Any, kind: str) -> None:
             )
         else:
             parser.add_argument(*o.flags, flag, dest=name, default=None, metavar=name.upper(), help=o.help + shown)
+
+
+def report_files(report: str) -> list[tuple[str, str]]:
+    """(what, path) of the files a report writes: its JSON at ``report``, its picture beside it
+    as .png (so a report named .png would be overwritten by its own picture).
+
+    >>> report_files("r.json")
+    [('report r.json', 'r.json'), ('report r.json (its picture)', 'r.png')]
+    """
+    png = os.path.splitext(report)[0] + ".png"
+    if png == report:
+        raise ParameterError(f"report {report}: the report is JSON, its picture goes beside it as .png; name it .json")
+    return [(f"report {report}", report), (f"report {report} (its picture)", png)]
+
+
+def check_outputs(inputs: Iterable[str], outputs: Iterable[tuple[str, str]]) -> None:
+    """Refuse an output that would overwrite a file an input is read from: paths come from the
+    user, and an archive written over its BTF, or a report over a .npy's sidecar, loses their data.
+
+    >>> check_outputs(["m.npy"], report_files("m.json"))
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: report m.json would overwrite m.json, which the input m.npy is read from; choose another name
+    """
+    from .formats import files_of
+
+    taken = {os.path.realpath(f): (f, i) for i in inputs for f in files_of(i)}
+    for what, out in outputs:
+        for f in files_of(out):
+            hit = taken.get(os.path.realpath(f))
+            if hit is not None:
+                raise ParameterError(
+                    f"{what} would overwrite {hit[0]}, which the input {hit[1]} is read from; choose another name"
+                )
 
 
 def from_arguments(ns: Any, kind: str, **paths: Any) -> Job:

@@ -1,6 +1,7 @@
 """The command line as a user runs it: real processes, one-line errors, non-zero exits."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -214,3 +215,34 @@ def test_a_closed_pipe_ends_quietly(workdir):
     with p.stderr:
         err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 141 and err == ""
+
+
+def test_no_command_writes_over_a_file_it_reads(workdir):
+    """Refused before any work, with the input named, and every input left as it was: the
+    archive over its BTF, a report over the .npy's sidecar, the PCA archive of ``--codec auto``
+    renamed over the input, a report named like its own picture."""
+    inputs = ["m.npy", "m.json", "m.btf", "m.sbtf", "e.sbens"]
+    before = {n: (workdir / n).read_bytes() for n in inputs}
+    for args, pattern in [
+        (("compress", "m.btf", "-o", "m.btf"), "output m.btf would overwrite m.btf, which the input m.btf"),
+        (
+            ("compress", "m.btf", "-o", "m.sbtf", "--codec", "auto"),
+            r"output m.sbtf \(as m.btf if the PCA archive is kept\) would overwrite m.btf",
+        ),
+        (
+            ("compress", "m.npy", "-o", "x.sbtf", "--report", "m.json"),
+            "report m.json would overwrite m.json, which the input m.npy",
+        ),
+        (("compress", "m.btf", "-o", "x.sbtf", "--report", "r.png"), "report r.png: the report is JSON"),
+        (("compress", "m.btf", "-o", "e.sbens", "--ensemble", "e.sbens"), "which the input e.sbens is read from"),
+        (("convert", "m.npy", "m.npy"), "output m.npy would overwrite m.npy"),
+        (("subset", "m.sbtf", "--scene", "none.json", "-o", "m.sbtf"), "output m.sbtf would overwrite m.sbtf"),
+        (("train", "m.btf", "-o", "m.btf"), "output m.btf would overwrite m.btf"),
+        (("train", "m.btf", "-o", "x.sbens", "--report", "m.btf"), "report m.btf would overwrite m.btf"),
+    ]:
+        p = run(*args, cwd=workdir, ok=False)
+        lines = p.stderr.splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and re.search(pattern, lines[0]), (args, p.stderr)
+        assert lines[0].endswith("choose another name") or "name it .json" in lines[0]
+    assert {n: (workdir / n).read_bytes() for n in inputs} == before
+    assert not any((workdir / n).exists() for n in ("x.sbtf", "x.sbens", "r.json", "r.png"))

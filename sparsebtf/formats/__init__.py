@@ -27,6 +27,16 @@ FORMATS: tuple[Format, ...] = (
 )
 
 
+def files_of(path: str | Path) -> list[Path]:
+    """The files that reading or writing ``path`` touches: itself and, for a .npy, its sidecar.
+
+    >>> [p.name for p in files_of("m.npy")], [p.name for p in files_of("m.btf")]
+    (['m.npy', 'm.json'], ['m.btf'])
+    """
+    path = Path(path)
+    return [path, npyfmt.sidecar_path(path)] if path.suffix.lower() == ".npy" else [path]
+
+
 def detect(path: str | Path) -> Format:
     """The format of an existing file or directory: by signature bytes, else by name.
 
