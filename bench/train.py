@@ -6,10 +6,12 @@ working stores, then trains (all three channels, ``--dictionaries`` K, random st
 each of ``--samples`` patches drawn over all materials, each run in a fresh process so its peak RSS
 (``ru_maxrss``) is its own; the training sets stream from disk (``sparsebtf.trainset``). The
 ``in memory`` row holds the smallest sample in memory instead, as training did before. The last
-row trains the largest sample for up to ``--budget`` seconds and reports the time it took. A last
-table times an update's projection and selection on one warm batch, numpy and OpenCL.
+row trains the largest sample for up to ``--budget`` seconds and reports the time it took. Two last
+tables time an update's projection and selection on one warm batch, numpy and OpenCL, of random
+points and of real patches (``--no-runs``: only these).
 
     python bench/train.py --size 160 --materials fabric,leather,metal,uniform --samples 64,1024
+    python bench/train.py --size 20 --materials fabric,leather --sampling ubo2014 --dictionaries 8 --no-runs
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import median_time, round_robin  # noqa: E402
+from sparsebtf import defaults  # noqa: E402
 from sparsebtf.backends import get_backend  # noqa: E402
+from sparsebtf.compress import channels_of  # noqa: E402
 from sparsebtf.directions import builtin  # noqa: E402
 from sparsebtf.pipeline import train_ensembles  # noqa: E402
 from sparsebtf.spec import Job  # noqa: E402
@@ -44,20 +48,37 @@ def sgemm_gflops(n: int = 2048) -> float:
     return 2 * n**3 / median_time(lambda: a @ a, 3) / 1e9
 
 
-def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[str], repeats: int = 5) -> None:
-    """An update's device work on one batch of random points, per backend: the projection, the
-    selection (timed after a projection, less the projection's median), and ``train_sums`` (projection, selection and the fibre sums: what one
-    batch of an update costs), each rate against an sgemm timed round robin with them."""
+def parts(
+    dims: tuple[int, ...],
+    k: int,
+    batch: int,
+    tau: int,
+    backends: list[str],
+    repeats: int = 5,
+    x: np.ndarray | None = None,
+    what: str = "random points",
+) -> None:
+    """An update's device work on one batch of points (random unless ``x``), per backend: the
+    projection, the selection (timed after a projection, less the projection's median), and
+    ``train_sums`` (projection, selection and the fibre sums: what one batch of an update costs),
+    each rate against an sgemm timed round robin with them. On OpenCL, ``train_sums`` also runs
+    with the selection's second compaction bounded at 4 allowances (``RECOMPACT_LIMIT`` before the
+    fifteenth session), where a badly estimated tensor sends the batch to the exact cuts."""
+    from sparsebtf.backends import opencl
     from sparsebtf.ensemble import random_orthonormal
     from sparsebtf.train import memberships
 
     rng = np.random.default_rng(0)
-    x = rng.standard_normal((batch, *dims)).astype(np.float32)
+    x = rng.standard_normal((batch, *dims)).astype(np.float32) if x is None else x
     ens = random_orthonormal(rng, k, dims)
     m = rng.random((2048, 2048), dtype=np.float32)
     flops = 2 * int(np.prod(dims)) * sum(dims) * k * batch
     n = int(np.prod(dims))
-    stages, names = {"sgemm": lambda: m @ m}, []
+
+    def weights(tails: np.ndarray) -> np.ndarray:
+        return memberships(tails / n, 1.0)
+
+    stages, names, fell = {"sgemm": lambda: m @ m}, [], {}
     for name in backends:
         try:
             be = get_backend(name)
@@ -67,19 +88,42 @@ def parts(dims: tuple[int, ...], k: int, batch: int, tau: int, backends: list[st
         names.append(name)
         stages[f"{name} project"] = lambda be=be: be.project(x, ens)
         stages[f"{name} select"] = lambda be=be: be.select(be.project(x, ens), tau, 0.0)  # less project
-        stages[f"{name} train_sums"] = lambda be=be: be.train_sums(x, ens, tau, lambda t: memberships(t / n, 1.0))
+        stages[f"{name} train_sums"] = lambda be=be: be.train_sums(x, ens, tau, weights)
+        if name == "opencl":
+            names.append("opencl limit 4")
+            stages["opencl limit 4 project"] = stages["opencl project"]
+            stages["opencl limit 4 train_sums"] = lambda be=be: _limited(4, be.train_sums, x, ens, tau, weights)
+            for label, limit in (("opencl", opencl.RECOMPACT_LIMIT), ("opencl limit 4", 4)):
+                before = be.selection_fallbacks
+                _limited(limit, be.train_sums, x, ens, tau, weights)
+                fell[label] = be.selection_fallbacks - before
     t = round_robin(stages, repeats)
     rate = 2 * 2048**3 / t["sgemm"] / 1e9
     print(
-        f"\none batch of {batch} points {dims}, K = {k}, tau {tau} (medians of {repeats} rounds; sgemm {rate:.0f} GFLOP/s)"
+        f"\none batch of {batch} {what} {dims}, K = {k}, tau {tau} (medians of {repeats} rounds; sgemm {rate:.0f} GFLOP/s)"
     )
-    print(f"{'backend':<10}{'project s':>10}{'of sgemm':>9}{'select s':>9}{'train_sums s':>13}{'of sgemm':>9}")
+    print(
+        f"{'backend':<16}{'project s':>10}{'of sgemm':>9}{'select s':>9}{'train_sums s':>13}{'of sgemm':>9}"
+        f"{'exact cuts':>11}"
+    )
     for name in names:
-        tp, ts, tt = (t[f"{name} {op}"] for op in ("project", "select", "train_sums"))
-        ts -= tp
+        tp, tt = t[f"{name} project"], t[f"{name} train_sums"]
+        ts = t[f"{name} select"] - tp if f"{name} select" in t else float("nan")
         print(
-            f"{name:<10}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}{tt:>13.3f}{flops / tt / 1e9 / rate:>9.2f}"
+            f"{name:<16}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}{tt:>13.3f}{flops / tt / 1e9 / rate:>9.2f}"
+            f"{fell.get(name, ''):>11}"
         )
+
+
+def _limited(limit: int, fn, *args):
+    """``fn(*args)`` with the OpenCL selection's second compaction bounded at ``limit`` allowances."""
+    from sparsebtf.backends import opencl
+
+    before, opencl.RECOMPACT_LIMIT = opencl.RECOMPACT_LIMIT, limit
+    try:
+        return fn(*args)
+    finally:
+        opencl.RECOMPACT_LIMIT = before
 
 
 def child(a: argparse.Namespace) -> None:
@@ -134,6 +178,8 @@ def main() -> None:
     ap.add_argument("--dictionaries", type=int, default=4)
     ap.add_argument("--backend", default="numpy")
     ap.add_argument("--budget", type=float, default=60.0, help="time budget of the last row (0: no budget row)")
+    ap.add_argument("--no-runs", dest="runs", action="store_false", help="only the one-batch tables")
+    ap.add_argument("--repeats", type=int, default=5, help="rounds of the one-batch tables")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--stores", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, help=argparse.SUPPRESS)
@@ -156,11 +202,12 @@ def main() -> None:
         runs += [(f"{n} streamed", n, str(tmp / f"w{n}"), 1, 1, 0.0) for n in sizes]
         if a.budget:
             runs.append((f"{max(sizes)} budget {a.budget:g} s", max(sizes), str(tmp / "wb"), 6, 2, a.budget))
-        print(
-            f"{'run':<22}{'points':>7}{'updates':>8}{'peak RSS MiB':>13}{'update s':>9}"
-            f"{'GFLOP/s':>8}{'sgemm':>7}{'ratio':>6}{'train s':>8}{'wall s':>7}"
-        )
-        for name, n, wd, outer, inner, budget in runs:
+        if a.runs:
+            print(
+                f"{'run':<22}{'points':>7}{'updates':>8}{'peak RSS MiB':>13}{'update s':>9}"
+                f"{'GFLOP/s':>8}{'sgemm':>7}{'ratio':>6}{'train s':>8}{'wall s':>7}"
+            )
+        for name, n, wd, outer, inner, budget in runs if a.runs else []:
             cmd = [sys.executable, __file__, "--child", "--stores", ",".join(paths), "--n", str(n)]
             cmd += ["--dictionaries", str(a.dictionaries), "--backend", a.backend]
             cmd += ["--max-outer", str(outer), "--max-inner", str(inner), "--budget", str(budget)]
@@ -176,11 +223,19 @@ def main() -> None:
                 f"{name:<22}{r['points']:>7}{r['updates']:>8}{r['rss_mib']:>13.0f}{r['update_s'] or 0:>9.1f}"
                 f"{r['update_gflops'] or 0:>8.1f}{r['sgemm_gflops']:>7.1f}{ratio:>6.2f}{r['train_s']:>8.1f}{r['wall']:>7.1f}"
             )
-        st = BTFStore(paths[0])
-        dims = (st.patch, st.patch, st.meta.n_light, st.meta.n_view)
-        st.close()
-    batch = max(1, TRAIN_MEMORY // (a.dictionaries * int(np.prod(dims)) * 4))
-    parts(dims, a.dictionaries, batch, 885, ["numpy", "opencl"])
+        stores = [BTFStore(p) for p in paths]
+        dims = (stores[0].patch, stores[0].patch, stores[0].meta.n_light, stores[0].meta.n_view)
+        batch = max(1, TRAIN_MEMORY // (a.dictionaries * int(np.prod(dims)) * 4))
+        # Real patches, as training reads them: one patch of each material in turn, per channel.
+        real = np.stack(
+            [channels_of(stores[i % len(stores)].read_patches(i // len(stores), 1))[:, 0] for i in range(batch)]
+        )
+        for st in stores:
+            st.close()
+    parts(dims, a.dictionaries, batch, 885, ["numpy", "opencl"], a.repeats)
+    for c, tau in zip("YU", defaults.PRESETS[defaults.PRESET]):
+        x = real[:, "YUV".index(c)]
+        parts(dims, a.dictionaries, batch, tau, ["numpy", "opencl"], a.repeats, x=x, what=f"real {c} patches")
 
 
 if __name__ == "__main__":

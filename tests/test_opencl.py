@@ -95,15 +95,17 @@ def test_selection_estimate_miss_is_recut_exactly(rng):
     be.close()
 
 
-def test_selection_underestimate_is_caught_by_a_second_compaction(rng):
-    """The sample (every 16th device row: texel 0 only) sees values 3x smaller than the other
-    texels', so its cut lets through far more candidates than the room it sized. The compaction
-    counted them all, so a second one with that room must finish the job (no full histograms)
-    and give numpy's result exactly."""
+@pytest.mark.parametrize("scale", [3.0, 30.0])
+def test_selection_underestimate_is_caught_by_a_second_compaction(rng, scale):
+    """The sample (every 16th device row: texel 0 only) sees values ``scale`` times smaller than
+    the other texels', so its cut lets through far more candidates than the room it sized (at 30,
+    nearly all 25600 coefficients: more than 4 times the allowance of 4296, as real training
+    patches do). The compaction counted them all, so a second one with that room must finish
+    the job (no full histograms) and give numpy's result exactly."""
     be = OpenCLBackend()
     dims = (4, 4, 40, 40)
-    x = rng.standard_normal((2,) + dims).astype(np.float32) * 3.0
-    x[:, 0, 0] /= 3.0  # texel 0, the only one the sample reads
+    x = rng.standard_normal((2,) + dims).astype(np.float32) * scale
+    x[:, 0, 0] /= scale  # texel 0, the only one the sample reads
     be.sample_stride = 16
     _agree(be, x, _identity(dims), 100, 0.0)
     assert (be.selection_recompactions, be.selection_fallbacks) == (1, 0)

@@ -63,6 +63,13 @@ from .base import MEMBERSHIP_RTOL, Declined, Encoded, ImageRequest, Mixes, Patch
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
+#: A tensor whose cut, estimated from sampled rows, caught more candidates than its room gets a
+#: second compaction with the room it turned out to need, up to this many times its allowance;
+#: beyond that the exact cuts take over for the whole batch. On real training patches (fabric and
+#: leather, 151 x 151) one tensor in most batches caught 5-10x its allowance: at a bound of 4,
+#: every batch fell back, and an update took 15-20 % longer than at 64 (the merge sort of the
+#: finish is m log m in its candidates).
+RECOMPACT_LIMIT = 64
 FEW_MIXES = 2  # below this many mixes decode puts patches in the vector lanes (measured: bench/decode.py)
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "train.cl", "decode.cl")
@@ -720,7 +727,7 @@ class OpenCLBackend:
         if ok:
             got, base = self._compact(s, nt, rows, vp, n4, p, cut, cap)
             low = np.flatnonzero((got < need) & (cut > 1))
-            over = (got > cap) & (got <= 4 * allowance)
+            over = (got > cap) & (got <= RECOMPACT_LIMIT * allowance)
             if low.size:  # the sample overestimated these tensors: lower their cuts
                 self.selection_recuts += 1
                 for t in low:
