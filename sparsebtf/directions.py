@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import resources
 from typing import Literal
@@ -58,17 +59,29 @@ def angular_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arcsin(np.clip(chord / 2.0, 0.0, 1.0))
 
 
-def coincident(vectors: np.ndarray, chunk: int = 512) -> tuple[int, int] | None:
+#: The most directions a set may hold. The checks below compare every pair; a set this large
+#: with a second of its size already means 2.7e8 angular images, more than any format here holds.
+MAX_DIRECTIONS = 16384
+
+
+def _chords(vectors: np.ndarray, rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """(first row a, squared chords from vectors a .. a + rows - 1 to every vector), a block at a
+    time: about 2^21 distances (50 MB) each, whatever the set's size."""
+    rows = rows or max(1, 2**21 // len(vectors))
+    for a in range(0, len(vectors), rows):
+        yield a, np.sum((vectors[a : a + rows, None, :] - vectors[None, :, :]) ** 2, axis=-1)
+
+
+def coincident(vectors: np.ndarray, rows: int | None = None) -> tuple[int, int] | None:
     """The first pair i < j of unit vectors within :data:`SNAP_RAD` of each other (two samples of
     one direction: interpolation between them divides by zero, and images named by angle collide),
-    else None.
+    else None; ``rows`` at a time.
 
     >>> coincident(unit_vectors(np.array([0.0, 40.0, 0.0]), np.array([0.0, 0.0, 90.0])))
     (0, 2)
     """
     limit = (2.0 * np.sin(SNAP_RAD / 2.0)) ** 2  # the chord's square at SNAP_RAD
-    for a in range(0, len(vectors), chunk):
-        d = np.sum((vectors[a : a + chunk, None, :] - vectors[None, :, :]) ** 2, axis=-1)
+    for a, d in _chords(vectors, rows):
         later = np.arange(len(vectors))[None, :] > np.arange(a, a + len(d))[:, None]
         hit = np.argwhere((d < limit) & later)
         if len(hit):
@@ -97,6 +110,10 @@ class DirectionSet:
             raise ParameterError(
                 f"direction set {self.name!r}: theta ({theta.size}) and phi ({phi.size}) "
                 "must be equally long and non-empty"
+            )
+        if theta.size > MAX_DIRECTIONS:
+            raise ParameterError(
+                f"direction set {self.name!r}: {theta.size} directions, more than the {MAX_DIRECTIONS} a set may hold"
             )
         if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(phi))):
             raise ParameterError(f"direction set {self.name!r}: non-finite angle")
@@ -162,9 +179,11 @@ class DirectionSet:
     def _spacing(self) -> float:
         if len(self) < 2:
             return float(np.pi / 2)
-        d = angular_distance(self._vectors[:, None, :], self._vectors[None, :, :])
-        np.fill_diagonal(d, np.inf)
-        return float(np.mean(d.min(axis=1)))
+        nearest = np.empty(len(self))
+        for a, d in _chords(self._vectors):
+            d[np.arange(len(d)), np.arange(a, a + len(d))] = np.inf
+            nearest[a : a + len(d)] = d.min(axis=1)
+        return float(np.mean(2.0 * np.arcsin(np.clip(np.sqrt(nearest) / 2.0, 0.0, 1.0))))
 
     def spacing_rad(self) -> float:
         """Mean distance from each sample to its nearest other sample (the set's angular resolution),

@@ -76,8 +76,14 @@ def test_two_samples_of_one_direction_are_refused():
     # Found across the chunks the check is made in, and not among distinct directions.
     rng = np.random.default_rng(0)
     theta, phi = rng.uniform(0, 90, 1500), rng.uniform(-180, 180, 1500)
-    assert coincident(unit_vectors(theta, phi), chunk=256) is None
+    assert coincident(unit_vectors(theta, phi), rows=256) is None
     v = unit_vectors(np.append(theta, [theta[700], theta[3]]), np.append(phi, [phi[700], phi[3] + 360]))
-    assert coincident(v, chunk=256) == (3, 1501)
-    assert coincident(v[4:], chunk=256) == (696, 1496)
-    assert len(DirectionSet("dense", theta, phi)) == 1500
+    assert coincident(v, rows=256) == (3, 1501)
+    assert coincident(v[4:], rows=256) == (696, 1496)
+    dense = DirectionSet("dense", theta, phi)
+    # The spacing, a block of rows at a time, is the mean great-circle distance to the nearest other.
+    d = np.arccos(np.clip(dense.vectors @ dense.vectors.T, -1, 1))
+    np.fill_diagonal(d, np.inf)
+    assert np.isclose(dense.spacing_rad(), d.min(axis=1).mean(), rtol=1e-6)
+    with pytest.raises(ParameterError, match="16385 directions, more than the 16384 a set may hold"):
+        DirectionSet("huge", np.zeros(16385), np.zeros(16385))
