@@ -45,6 +45,23 @@ def test_exr_written_opens_in_openexr(tmp_path, tiny_source):
     assert f.channels()["R"].pixels.shape == (7, 9)
 
 
+def test_image_names_read_back_as_the_directions_written(tmp_path):
+    """Two azimuths 3e-4 degrees apart (a distinct direction, 5e-6 rad) and a polar angle of 1e-5
+    degrees: six significant digits would give one name to both, and an exponent the reader
+    does not parse."""
+    from sparsebtf.directions import DirectionSet
+    from sparsebtf.synth import SynthSource
+
+    light = DirectionSet("l", np.array([0.0, 45.0, 45.0]), np.array([0.0, 123.4561, 123.4564]))
+    view = DirectionSet("v", np.array([0.00001, 60.0]), np.array([0.0, 51.42857142857143]))
+    d = write(SynthSource("leather", 3, light, view, seed=1), tmp_path / "imgs")
+    assert len(list(d.glob("*.exr"))) == 6
+    meta = open_source(d).meta
+    for got, want in ((meta.light, light), (meta.view, view)):
+        order = np.lexsort((want.phi_deg, want.theta_deg))  # the reader orders by theta, then phi
+        assert np.array_equal(got.theta_deg, want.theta_deg[order]) and np.array_equal(got.phi_deg, want.phi_deg[order])
+
+
 def test_png_set_is_linearised(tmp_path, small_light, small_view):
     from PIL import Image
 

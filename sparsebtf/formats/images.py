@@ -114,6 +114,9 @@ def linear_to_srgb(v: np.ndarray) -> np.ndarray:
 
 
 def _norm_phi(p: float) -> float:
+    """phi in (-180, 180], bit for bit when it already is (the modulo would round it)."""
+    if -180.0 < p <= 180.0:
+        return p
     p = (p + 180.0) % 360.0 - 180.0
     return 180.0 if p == -180.0 else p
 
@@ -417,14 +420,15 @@ class ImageSetSource:
 
 
 def image_name(meta: BTFMeta, light: int, view: int, ext: str) -> str:
-    """The member name of one angular image in an image set: its directions in degrees.
+    """The member name of one angular image in an image set: its directions in degrees, as many
+    digits as read back exactly (so 123.4561 and 123.4564 are two names, and 1e-05 is 0.00001).
 
     >>> image_name(tiny.meta, 1, 0, "exr")
     'tl40_pl0_tv0_pv0.exr'
     """
 
-    def f(x: float) -> str:
-        return f"{x:g}"
+    def f(x: float) -> str:  # the shortest digits that read back as x: names never collide, no exponent
+        return np.format_float_positional(x, trim="-")
 
     return (
         f"tl{f(meta.light.theta_deg[light])}_pl{f(meta.light.phi_deg[light])}_"
