@@ -67,7 +67,7 @@ def parse_sampling(spec: str) -> directions.DirectionSet:
             raise ParameterError(f"bad --sampling {spec!r}: expected rings:THETA/THETA/..:COUNT/COUNT/..") from err
         return directions.ring_set("rings", thetas, counts)
     if spec.endswith(".json"):
-        return directions.DirectionSet.from_dict(json.loads(Path(spec).read_text()))
+        return directions.DirectionSet.read_json(spec)
     return directions.builtin(spec)
 
 

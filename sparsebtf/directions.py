@@ -12,6 +12,7 @@ import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from importlib import resources
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -104,8 +105,13 @@ class DirectionSet:
     _vectors: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        theta = np.asarray(self.theta_deg, dtype=np.float64).reshape(-1)
-        phi = np.asarray(self.phi_deg, dtype=np.float64).reshape(-1)
+        try:
+            theta = np.asarray(self.theta_deg, dtype=np.float64).reshape(-1)
+            phi = np.asarray(self.phi_deg, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ParameterError(
+                f"direction set {self.name!r}: theta_deg and phi_deg must be lists of numbers"
+            ) from None
         if theta.shape != phi.shape or theta.size == 0:
             raise ParameterError(
                 f"direction set {self.name!r}: theta ({theta.size}) and phi ({phi.size}) "
@@ -155,7 +161,26 @@ class DirectionSet:
 
     @classmethod
     def from_dict(cls, d: dict) -> DirectionSet:
-        return cls(str(d.get("name", "custom")), np.asarray(d["theta_deg"]), np.asarray(d["phi_deg"]))
+        if not isinstance(d, dict) or "theta_deg" not in d or "phi_deg" not in d:
+            raise ParameterError("a direction set is a JSON object with theta_deg and phi_deg lists (degrees)")
+        return cls(str(d.get("name", "custom")), d["theta_deg"], d["phi_deg"])
+
+    @classmethod
+    def read_json(cls, path: str | Path) -> DirectionSet:
+        """The direction set in a JSON file (``{"theta_deg": [...], "phi_deg": [...]}``); a bad
+        one is a :class:`FormatError` naming the file.
+
+        >>> _ = (tmp / "d.json").write_text('{"theta_deg": [0, 40], "phi_deg": [0, 0]}')
+        >>> len(DirectionSet.read_json(tmp / "d.json"))
+        2
+        """
+        try:
+            obj = json.loads(Path(path).read_text())
+            return cls.from_dict(obj)
+        except ParameterError as err:
+            raise FormatError(f"{path}: {err}") from None
+        except ValueError as err:  # not JSON, or not text
+            raise FormatError(f"{path}: not a readable direction set JSON ({err})") from None
 
     def index_of(self, theta_deg: float, phi_deg: float, tol_deg: float = 0.05) -> int | None:
         """Index of the sample at (theta, phi), or None if no sample is within ``tol_deg``."""

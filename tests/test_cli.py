@@ -157,6 +157,8 @@ def test_decompress_outputs(workdir):
 
 
 def test_errors_are_one_line(workdir):
+    (workdir / "words.json").write_text('{"theta_deg": ["a", 3], "phi_deg": [0, 0]}')
+    (workdir / "list.json").write_text("[1, 2]")
     for args, pattern in [
         (("compress", "missing.btf", "-o", "x.sbtf"), "no such file"),
         (
@@ -167,6 +169,11 @@ def test_errors_are_one_line(workdir):
         (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
         (("info", "m.npy"), "not a .sbtf archive"),
         (("synth", "d.npy", "--sampling", "rings:0/40:3/5"), "directions 0 (theta 0, phi 0) and 1 (theta 0, phi 120)"),
+        (
+            ("synth", "d.npy", "--sampling", "words.json"),
+            "words.json: direction set 'custom': theta_deg and phi_deg must",
+        ),
+        (("synth", "d.npy", "--sampling", "list.json"), "list.json: a direction set is a JSON object with theta_deg"),
     ]:
         p = run(*args, cwd=workdir, ok=False)
         assert p.returncode == 2

@@ -120,6 +120,13 @@ def test_npy_truncated_and_wrong_shape(tmp_path):
     (tmp_path / "n.json").write_text("[1, 2]")
     with pytest.raises(CorruptFileError, match="must be a JSON object"):
         open_source(tmp_path / "n.npy")
+    (tmp_path / "n.json").write_text(
+        json.dumps({"light": {"theta_deg": ["x"] * 5, "phi_deg": [0] * 5}, "view": "ubo2003"})
+    )
+    with pytest.raises(
+        FormatError, match=r"n\.json: direction set 'light': theta_deg and phi_deg must be lists of numbers"
+    ):
+        open_source(tmp_path / "n.npy")
     pole = {"theta_deg": [0, 0, 40, 40, 40], "phi_deg": [0, 45, 0, 120, 240]}  # the pole twice
     (tmp_path / "n.json").write_text(json.dumps({"light": pole, "view": pole}))
     with pytest.raises(FormatError, match=r"n\.json: direction set 'light': directions 0 .* and 1 .* are the same"):
