@@ -20,7 +20,7 @@ from .color import YUV_TO_RGB
 from .deblock import apply as deblocked
 from .deblock import axis_correction, borders, weights_of
 from .domain import Domain
-from .errors import ParameterError
+from .errors import FormatError, ParameterError
 
 
 def parse_crop(value: str | list | tuple | None) -> tuple[int, int, int, int] | None:
@@ -507,6 +507,8 @@ def output_suffix(path: str | Path) -> str:
     """
     from .formats.dfmf import SIGNATURES
 
+    if Path(path).is_dir():
+        raise FormatError(f"{path}: a folder, not a .sbtf archive or a .btf")
     with open(path, "rb") as f:
         return ".btf" if f.read(10).startswith(SIGNATURES[1]) else ".sbtf"
 

@@ -603,8 +603,9 @@ def report_files(report: str) -> list[tuple[str, str]]:
 
 
 def check_outputs(inputs: Iterable[str], outputs: Iterable[tuple[str, str]]) -> None:
-    """Refuse an output that would overwrite a file an input is read from: paths come from the
-    user, and an archive written over its BTF, or a report over a .npy's sidecar, loses their data.
+    """Refuse an output that would overwrite a file an input is read from (paths come from the
+    user, and an archive written over its BTF, or a report over a .npy's sidecar, loses their
+    data), or whose folder does not exist.
 
     >>> check_outputs(["m.npy"], report_files("m.json"))
     Traceback (most recent call last):
@@ -615,6 +616,9 @@ def check_outputs(inputs: Iterable[str], outputs: Iterable[tuple[str, str]]) -> 
 
     taken = {os.path.realpath(f): (f, i) for i in inputs for f in files_of(i)}
     for what, out in outputs:
+        folder = os.path.dirname(os.path.abspath(out))
+        if not os.path.isdir(folder):  # found now, not after the hours of work that come first
+            raise ParameterError(f"{what}: the folder {folder} does not exist")
         for f in files_of(out):
             hit = taken.get(os.path.realpath(f))
             if hit is not None:

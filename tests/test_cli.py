@@ -168,6 +168,8 @@ def test_errors_are_one_line(workdir):
         (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "preset = 17: must be one of"),
         (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
         (("info", "m.npy"), "not a .sbtf archive"),
+        (("info", "."), ".: a folder, not a .sbtf archive or a .btf"),
+        (("compress", "m.btf", "-o", "no/such/m.sbtf"), "output no/such/m.sbtf: the folder"),
         (("synth", "d.npy", "--sampling", "rings:0/40:3/5"), "directions 0 (theta 0, phi 0) and 1 (theta 0, phi 120)"),
         (
             ("synth", "d.npy", "--sampling", "words.json"),
