@@ -20,6 +20,18 @@ def median_time(fn: Callable[[], object], repeats: int) -> float:
     return statistics.median(times)
 
 
+def recompact_limited(limit: int, fn: Callable[..., object], *args: object) -> object:
+    """``fn(*args)`` with the OpenCL selection's second compaction bounded at ``limit`` allowances
+    (``RECOMPACT_LIMIT``; 4 before the fifteenth session), to time the old bound beside the new."""
+    from sparsebtf.backends import opencl
+
+    before, opencl.RECOMPACT_LIMIT = opencl.RECOMPACT_LIMIT, limit
+    try:
+        return fn(*args)
+    finally:
+        opencl.RECOMPACT_LIMIT = before
+
+
 def round_robin(fns: dict[str, Callable[[], object]], repeats: int, pause: float = 0.5) -> dict[str, float]:
     """Median wall time of each function, run once per round in turn with a pause before each
     (PoCL's and BLAS's worker threads spin for a while after their work; this lets them settle),

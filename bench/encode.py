@@ -3,9 +3,11 @@ the projection plus 4 tau selection that the global allocation runs per batch.
 
 Run side by side in one process; medians of repeated runs; ratios reported. Full-size data points
 (10 x 10 x 151 x 151) with the original implementation's K = 8 Y dictionaries when
-../shared/reference-data is present, else random orthonormal ones.
+../shared/reference-data is present, else random orthonormal ones. Uniform random points, and
+(``--real``) as many Y patches of a synthetic leather; on those the OpenCL encode also runs with
+the selection's old second-compaction bound ("limit 4"), beside the current one.
 
-    python bench/encode.py [--batch 4] [--repeats 3]
+    python bench/encode.py [--batch 4] [--repeats 3] [--real]
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import round_robin  # noqa: E402
+from common import recompact_limited, round_robin  # noqa: E402
 
 from sparsebtf.backends import NumpyBackend
 from sparsebtf.ensemble import import_reference_bin, random_orthonormal
@@ -26,10 +28,28 @@ from sparsebtf.ensemble import import_reference_bin, random_orthonormal
 FLOP_PER_POINT_K = 2 * (2 * 151**3 * 100 + 2 * 10**3 * 22801)  # useful arithmetic of the four mode products
 
 
+def leather_points(n: int) -> np.ndarray:
+    """(n, 10, 10, 151, 151) Y patches of a synthetic leather (seed 1), as an encode reads them."""
+    import tempfile
+
+    from sparsebtf.compress import channels_of
+    from sparsebtf.directions import builtin
+    from sparsebtf.store import ingest
+    from sparsebtf.synth import SynthSource
+
+    side = 10 * int(np.ceil(np.sqrt(n)))
+    with tempfile.TemporaryDirectory() as tmp:
+        st = ingest(SynthSource("leather", side, builtin("ubo2014"), seed=1), Path(tmp) / "st", 10)
+        points = channels_of(st.read_patches(0, n))[0]
+        st.close()
+    return np.ascontiguousarray(points)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--real", action="store_true", help="also encode real (synthetic leather) Y patches")
     a = ap.parse_args()
     ref = Path(__file__).resolve().parents[2] / "shared" / "reference-data" / "DictEnsOrth4DY.bin"
     ens = (
@@ -69,6 +89,17 @@ def main() -> None:
             split.append(dict(ocl.last_timings))
 
         stages["opencl encode tau=885"] = encode_split
+        if a.real:
+            real = leather_points(a.batch)
+            stages["opencl encode, leather Y"] = lambda: ocl.encode(real, ens, 885, 1e-5)
+            stages["opencl encode, leather Y, limit 4"] = lambda: recompact_limited(4, ocl.encode, real, ens, 885, 1e-5)
+            limited = stages["opencl encode, leather Y, limit 4"]
+            for label, run in (("now", stages["opencl encode, leather Y"]), ("4", limited)):
+                before = ocl.selection_fallbacks
+                run()
+                print(
+                    f"leather Y, limit {label}: {ocl.selection_fallbacks - before} batch(es) fell back to the exact cuts"
+                )
     med = round_robin(stages, a.repeats)
     gemm = 2 * 4096**3 / med["numpy sgemm 4096^2"] / 1e9
     print(
@@ -106,10 +137,12 @@ def main() -> None:
         print(
             "(opencl 'projection' above includes reading all K coefficient tensors back and reordering them on the host)"
         )
-    for be in backends:
+    runs = [(be.name, f"{be.name} encode tau=885") for be in backends]
+    runs += [("opencl, at leather Y's rate", "opencl encode, leather Y")] if "opencl encode, leather Y" in med else []
+    for name, key in runs:
         print(
-            f"projected full UBO2014 material (1600 patches x 3 channels), {be.name} encode: "
-            f"{med[f'{be.name} encode tau=885'] / a.batch * 4800 / 60:.1f} min"
+            f"projected full UBO2014 material (1600 patches x 3 channels), {name} encode: "
+            f"{med[key] / a.batch * 4800 / 60:.1f} min"
         )
 
 

@@ -31,7 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import median_time, round_robin  # noqa: E402
+from bench.common import median_time, recompact_limited, round_robin  # noqa: E402
 from sparsebtf import defaults  # noqa: E402
 from sparsebtf.backends import get_backend  # noqa: E402
 from sparsebtf.compress import channels_of  # noqa: E402
@@ -92,10 +92,12 @@ def parts(
         if name == "opencl":
             names.append("opencl limit 4")
             stages["opencl limit 4 project"] = stages["opencl project"]
-            stages["opencl limit 4 train_sums"] = lambda be=be: _limited(4, be.train_sums, x, ens, tau, weights)
+            stages["opencl limit 4 train_sums"] = lambda be=be: recompact_limited(
+                4, be.train_sums, x, ens, tau, weights
+            )
             for label, limit in (("opencl", opencl.RECOMPACT_LIMIT), ("opencl limit 4", 4)):
                 before = be.selection_fallbacks
-                _limited(limit, be.train_sums, x, ens, tau, weights)
+                recompact_limited(limit, be.train_sums, x, ens, tau, weights)
                 fell[label] = be.selection_fallbacks - before
     t = round_robin(stages, repeats)
     rate = 2 * 2048**3 / t["sgemm"] / 1e9
@@ -113,17 +115,6 @@ def parts(
             f"{name:<16}{tp:>10.3f}{flops / tp / 1e9 / rate:>9.2f}{ts:>9.3f}{tt:>13.3f}{flops / tt / 1e9 / rate:>9.2f}"
             f"{fell.get(name, ''):>11}"
         )
-
-
-def _limited(limit: int, fn, *args):
-    """``fn(*args)`` with the OpenCL selection's second compaction bounded at ``limit`` allowances."""
-    from sparsebtf.backends import opencl
-
-    before, opencl.RECOMPACT_LIMIT = opencl.RECOMPACT_LIMIT, limit
-    try:
-        return fn(*args)
-    finally:
-        opencl.RECOMPACT_LIMIT = before
 
 
 def child(a: argparse.Namespace) -> None:
