@@ -236,7 +236,8 @@ def _ran_on(ex: dict | None) -> str:
         return ""
     how = {True: "read by the workers from a shared filesystem", False: "sent to the workers with each task"}
     where = f", the store {how[ex['shared']]}" if ex["shared"] is not None else ""
-    return f"; on Dask {ex['scheduler']} ({ex['workers']} workers, {ex['tasks']} tasks{where})"
+    workers = f"{ex['workers']} worker{'s' if ex['workers'] != 1 else ''}"
+    return f"; on Dask {ex['scheduler']} ({workers}, {ex['tasks']} tasks{where})"
 
 
 def _trained(v: dict) -> str:

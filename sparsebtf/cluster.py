@@ -166,8 +166,10 @@ class DaskExecutor:
     """
 
     def __init__(self, scheduler: str):
-        for name in ("distributed.client", "distributed.core", "distributed.utils"):
-            # A lost scheduler is reported once, as a ClusterError; not as their tracebacks.
+        # A lost scheduler is reported once, as a ClusterError, not as distributed's tracebacks:
+        # its whole logger tree is quiet (distributed.batched, say, logs the closed comm it was
+        # writing to), and those of its loggers that its configuration gives a level of their own.
+        for name in ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]:
             logging.getLogger(name).setLevel(logging.CRITICAL + 1)
         local = check_scheduler(scheduler)
         self.scheduler, self._cluster = scheduler, None
