@@ -27,18 +27,23 @@ class ClusterLink:
     async def start(self) -> str:
         from distributed import Client, LocalCluster
 
-        from sparsebtf.cluster import HANDSHAKE_PAUSES
+        from sparsebtf.cluster import HANDSHAKE_PAUSES, LOCAL_HTTP
 
         local = check_scheduler(self.scheduler)
         if local is not None:
             self._cluster = await LocalCluster(
-                n_workers=local, threads_per_worker=1, processes=True, dashboard_address=None, asynchronous=True
+                n_workers=local,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=LOCAL_HTTP,
+                worker_dashboard_address=LOCAL_HTTP,
+                asynchronous=True,
             )
             self.address = self._cluster.scheduler_address
         log.info("jobs run on the Dask scheduler at %s", self.address)
         pauses = iter(HANDSHAKE_PAUSES)
         while self.client is None:
-            client = Client(self.address, asynchronous=True, timeout=10)
+            client = Client(self.address, asynchronous=True, timeout=10, set_as_default=False)
             try:
                 self.client = await client
             except AssertionError:  # another client's message crossed the handshake

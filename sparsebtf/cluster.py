@@ -36,6 +36,10 @@ CONNECT_SECONDS = 20.0  # how long connecting to a scheduler may take before the
 #: scheduler's first message batch holds only its stream-start; a broadcast sent in the same 2 ms
 #: (another client's cancelled keys, say) breaks that assertion, so a crossed handshake is retried.
 HANDSHAKE_PAUSES = (0.05, 0.1, 0.2, 0.4, 0.8)
+#: Where a cluster this process starts serves its scheduler's HTTP routes. Dask always starts that
+#: server, on every interface at port 8787 by default: a free port on the loopback neither shows
+#: the scheduler to the network nor warns when another Dask already holds 8787.
+LOCAL_HTTP = "127.0.0.1:0"
 
 
 class ClusterError(SparseBTFError, ConnectionError):
@@ -48,7 +52,7 @@ def connect(scheduler: str) -> Client:
     """A client of the scheduler at ``scheduler``, its handshake retried when another client's
     message crossed it (see :data:`HANDSHAKE_PAUSES`).
 
-    >>> with LocalCluster(n_workers=1, processes=False, dashboard_address=None) as lc:
+    >>> with LocalCluster(n_workers=1, processes=False, dashboard_address=LOCAL_HTTP) as lc:
     ...     with connect(lc.scheduler_address) as client:
     ...         len(client.scheduler_info()["workers"])
     1
@@ -56,7 +60,7 @@ def connect(scheduler: str) -> Client:
     pauses = iter(HANDSHAKE_PAUSES)
     while True:
         try:
-            return Client(scheduler, timeout=CONNECT_SECONDS)
+            return _Client(scheduler, timeout=CONNECT_SECONDS, set_as_default=False)
         except AssertionError:
             pause = next(pauses, None)
             if pause is None:
@@ -64,6 +68,18 @@ def connect(scheduler: str) -> Client:
                     f"its handshake was crossed by other messages {len(HANDSHAKE_PAUSES) + 1} times"
                 ) from None
             time.sleep(pause)
+
+
+class _Client(Client):
+    """distributed's Client, closed when its handshake fails: its constructor would leave it half
+    open (its loop thread running, its comm to the scheduler held) with nothing to close it by."""
+
+    def start(self, **kwargs) -> None:
+        try:
+            super().start(**kwargs)
+        except AssertionError:
+            self.close(timeout=CONNECT_SECONDS)
+            raise
 
 
 class BackendPlugin(WorkerPlugin):
@@ -176,9 +192,13 @@ class DaskExecutor:
         try:
             if local is not None:
                 self._cluster = LocalCluster(
-                    n_workers=local, threads_per_worker=1, processes=True, dashboard_address=None
+                    n_workers=local,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=LOCAL_HTTP,
+                    worker_dashboard_address=LOCAL_HTTP,
                 )
-                self.client = Client(self._cluster)
+                self.client = Client(self._cluster, set_as_default=False)
             else:
                 self.client = connect(scheduler)
         except (OSError, TimeoutError) as err:

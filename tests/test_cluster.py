@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -73,10 +74,14 @@ def test_a_crossed_handshake_is_tried_again(cluster):
     with DaskExecutor(cluster.address) as ex:
         assert ex.info()["workers"] == 2
     assert cluster.crossings_left() == 0
+    threads = threading.active_count()
     cluster.cross_handshakes(len(HANDSHAKE_PAUSES) + 1)
     with pytest.raises(ClusterError, match=f"scheduler {cluster.address}: cannot connect .its handshake was crossed"):
         DaskExecutor(cluster.address)
     assert cluster.crossings_left() == 0
+    # Each half-open client was closed: no loop thread of theirs is left (each would stall 40 s
+    # in its finaliser, and hold a comm to the scheduler).
+    assert threading.active_count() <= threads
 
 
 def test_local_cluster_is_byte_identical(material, tmp_path):
