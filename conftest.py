@@ -4,8 +4,39 @@ lights and views) with helpers that turn it into a working store or an archive (
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
+import faulthandler
+import os
+import sys
+import threading
+
+from tests.blas import ONE_BLAS_THREAD
+
+# The suite and every process it starts run BLAS on one thread, as Dask's workers do (tests/blas.py).
+assert "numpy" not in sys.modules, "numpy was imported before the suite could set its BLAS threads"
+os.environ.update(ONE_BLAS_THREAD)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+#: A test still running after this long is stuck, not slow (the longest takes under a minute).
+HANG_SECONDS = float(os.environ.get("SPARSEBTF_TEST_HANG_SECONDS", 600))
+
+
+@pytest.fixture(autouse=True)
+def _hang_guard(request):
+    """Ends the run with every thread's stack when a test hangs, instead of a silent CI timeout."""
+
+    def fire() -> None:
+        request.config.pluginmanager.getplugin("capturemanager").suspend_global_capture(in_=True)
+        print(f"\n{request.node.nodeid}: still running after {HANG_SECONDS:g} s", file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(sys.stderr)
+        os._exit(70)
+
+    timer = threading.Timer(HANG_SECONDS, fire)
+    timer.daemon = True
+    timer.start()
+    yield
+    timer.cancel()
 
 
 @pytest.fixture(autouse=True)

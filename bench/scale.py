@@ -24,9 +24,15 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tests.blas import ONE_BLAS_THREAD  # noqa: E402
+
+# This process encodes with one BLAS thread, as the workers do, so that every configuration's
+# coefficients can be compared bit for bit (tests/blas.py).
+os.environ.update(ONE_BLAS_THREAD)
+
+import numpy as np  # noqa: E402
 
 from sparsebtf.backends import get_backend  # noqa: E402
 from sparsebtf.cluster import DaskExecutor  # noqa: E402

@@ -12,7 +12,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from sparsebtf.cluster import connect
+from sparsebtf.cluster import LOCAL_HTTP, connect
+
+from .blas import ONE_BLAS_THREAD
 
 
 class Cluster:
@@ -27,7 +29,7 @@ class Cluster:
 
     def _spawn(self, *args: str) -> subprocess.Popen:
         # What a nanny would set (one BLAS thread per single-threaded worker), since these run without one.
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        env = {**os.environ, **ONE_BLAS_THREAD}
         log = open(self.folder / f"{args[0]}-{len(self.workers)}.log", "ab")
         return subprocess.Popen(
             [sys.executable, "-m", "dask", *args], cwd=self.cwd, env=env, stdout=log, stderr=log, start_new_session=True
@@ -37,7 +39,16 @@ class Cluster:
         self.folder.mkdir(parents=True, exist_ok=True)
         self.file.unlink(missing_ok=True)
         self.scheduler = self._spawn(
-            "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file", str(self.file)
+            "scheduler",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--no-dashboard",
+            "--dashboard-address",
+            LOCAL_HTTP,
+            "--scheduler-file",
+            str(self.file),
         )
         deadline = time.time() + 60
         while not self.file.exists() and time.time() < deadline:
@@ -58,6 +69,8 @@ class Cluster:
             "1",
             "--no-nanny",
             "--no-dashboard",
+            "--dashboard-address",
+            LOCAL_HTTP,
         )
         self.workers.append(w)
         return w
