@@ -53,7 +53,8 @@ def unit_vectors(theta_deg: np.ndarray, phi_deg: np.ndarray) -> np.ndarray:
 def angular_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Great-circle distance in radians between unit vectors; chord-based, exact near zero.
 
-    >>> float(angular_distance(unit_vectors(0.0, 0.0), unit_vectors(90.0, 0.0))) == np.pi / 2
+    >>> d = angular_distance(unit_vectors(0.0, 0.0), unit_vectors([90.0, 1e-6], 0.0))
+    >>> bool(np.allclose(d, np.radians([90.0, 1e-6]), rtol=1e-9, atol=0))
     True
     """
     chord = np.linalg.norm(np.asarray(a) - np.asarray(b), axis=-1)
