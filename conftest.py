@@ -12,7 +12,11 @@ import threading
 from tests.blas import ONE_BLAS_THREAD
 
 # The suite and every process it starts run BLAS on one thread, as Dask's workers do (tests/blas.py).
-assert "numpy" not in sys.modules, "numpy was imported before the suite could set its BLAS threads"
+if "numpy" in sys.modules and any(os.environ.get(k) != v for k, v in ONE_BLAS_THREAD.items()):
+    settings = " ".join(f"{k}={v}" for k, v in ONE_BLAS_THREAD.items())
+    raise RuntimeError(
+        f"a pytest plugin imported numpy before the suite could set its BLAS threads: run {settings} pytest"
+    )
 os.environ.update(ONE_BLAS_THREAD)
 
 import numpy as np  # noqa: E402
