@@ -1,84 +1,151 @@
-/* Angular images from sparse coefficients: the seed's equation (1) per patch, in coefficient space.
+/* Angular images from sparse coefficients: the seed's equation (1) per patch, in coefficient space,
+ * all three channels in one launch and straight to the caller's RGB (nothing between the channels
+ * and the colour conversion goes through memory).
  *
- * Work-item (p, g): patch p of the selection, for the 8 mixes 8g .. 8g + 7 at once (one float8
- * lane per mix). The host gives the mixed angular rows A[k, l3, d] = sum_i light_w[d, i]
+ * The host gives, per channel, the mixed angular rows A[k, l3, d] = sum_i light_w[d, i]
  * U3[k, light[d, i], l3] and B[k, l4, d] likewise from U4, (K, n, Dp) with Dp = 8 * groups (zero
- * lanes pad). Each coefficient (value, spatial cell l1 * P2 + l2, angular indices l3, l4) of the
- * patch's dictionary k adds value * A[k, l3] * B[k, l4] to its cell of a P1 x P2 core; the image
- * is then U1[k] core U2[k]^T (2 P^3 multiply-adds instead of P^2 per coefficient). Successive
- * coefficients alternate between two partial cores, so two that hit the same cell do not wait on
- * each other's add. U1, U2 are (K, P, P) row-major; out is (D, n, P1, P2).
+ * lanes pad). Each coefficient (value, and packed in `at` its spatial cell l1 * P2 + l2 in bits 0-7,
+ * angular indices l3 in bits 8-19 and l4 in 20-31) of the patch's dictionary k adds value *
+ * A[k, l3] * B[k, l4] to its cell of a P1 x P2 core; the image is then U1[k] core U2[k]^T (2 P^3
+ * multiply-adds instead of P^2 per coefficient). The host orders each patch's coefficients by l4,
+ * so successive adds mostly hit different cells and do not wait on each other. U1, U2 are
+ * (K, P, P) row-major. Texel q of patch p, in a block `cols` patches wide, lands at row
+ * p / cols * P1 + q / P2 - y0, column p % cols * P2 + q % P2 - x0 of dst (D, h, w, 3) where that
+ * is inside the window: there M (Y, U, V), at least `floor`.
  */
-/* Both decode kernels' arguments but the count (mixes or patches) before `base`. */
-#define ANGULAR_PARAMS(COUNT) \
-    __global const float *U1, __global const float *U2, \
-    __global const float *A, const int n3, __global const float *B, const int n4, const int dp, \
-    __global const int *dic, __global const int *start, \
-    __global const int *cell, __global const int *l3, __global const int *l4, __global const float *val, \
-    const int COUNT, const long base, const int cols, const int W, const long plane, __global float *out
+#define CELL(t) ((t) & 0xff)
+#define L3(t) ((t) >> 8 & 0xfff)
+#define L4(t) ((t) >> 20)
 
-/* res[x P2 + y] = sum_l1 v1[x P1 + l1] sum_l2 (c0 + c1)[l1 P2 + l2] v2[y P2 + l2], per lane: U1 core
- * U2^T (2 P^3 multiply-adds) for 8 cores at once, in lanes of mixes or of patches. */
-static void core_product(const float8 *c0, const float8 *c1, const float8 *v1, const float8 *v2, float8 *res)
+/* One channel's arguments, then both decode kernels' (the count, of mixes or patches, named). */
+#define CHANNEL(c) \
+    __global const float *U1_##c, __global const float *U2_##c, __global const float *A_##c, \
+    __global const float *B_##c, __global const int *dic_##c, __global const int *start_##c, \
+    __global const uint *at_##c, __global const float *val_##c
+#define DECODE_PARAMS(COUNT) \
+    CHANNEL(0), CHANNEL(1), CHANNEL(2), const int n3, const int n4, const int dp, const int COUNT, \
+    const int cols, const int y0, const int x0, const int h, const int w, __constant float *M, \
+    const float floor, __global float *dst
+#define CHANNEL_ARGS(c) U1_##c, U2_##c, A_##c, B_##c, dic_##c, start_##c, at_##c, val_##c
+#define CHANNEL_PARAMS \
+    __global const float *U1, __global const float *U2, __global const float *A, __global const float *B, \
+    __global const int *dic, __global const int *start, __global const uint *at, __global const float *val
+
+/* out[i P2 + y] = sum_l a[i ai + l] b[y by + l bl] (i < P1, y < P2, l < L), per lane: each output
+ * row summed in a fully unrolled row of registers (a loop over a private array's elements would
+ * load and store every partial sum). */
+static void rows_product(const float8 *a, const int ai, const int L, const float8 *b, const int by, const int bl,
+                         float8 *out)
 {
-    float8 part[P1 * P2];  /* part[l1, y] = sum_l2 core[l1, l2] U2[y, l2] */
-    for (int l1 = 0; l1 < P1; ++l1) {
-        for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = (float8)(0.0f);
-        for (int l2 = 0; l2 < P2; ++l2) {
-            const float8 s = c0[l1 * P2 + l2] + c1[l1 * P2 + l2];
-            for (int y = 0; y < P2; ++y) part[l1 * P2 + y] = s * v2[y * P2 + l2] + part[l1 * P2 + y];
+    for (int i = 0; i < P1; ++i) {
+        float8 row[P2];
+#pragma unroll
+        for (int y = 0; y < P2; ++y) row[y] = (float8)(0.0f);
+        for (int l = 0; l < L; ++l) {
+            const float8 s = a[i * ai + l];
+#pragma unroll
+            for (int y = 0; y < P2; ++y) row[y] = s * b[y * by + l * bl] + row[y];
         }
+#pragma unroll
+        for (int y = 0; y < P2; ++y) out[i * P2 + y] = row[y];
     }
-    for (int x = 0; x < P1; ++x)
-        for (int y = 0; y < P2; ++y) {
-            float8 s = (float8)(0.0f);
-            for (int l1 = 0; l1 < P1; ++l1) s = v1[x * P1 + l1] * part[l1 * P2 + y] + s;
-            res[x * P2 + y] = s;
-        }
 }
 
-__kernel void angular(ANGULAR_PARAMS(nd))
+/* res = U1 core U2^T (2 P^3 multiply-adds) for 8 cores at once, in lanes of mixes or of patches:
+ * v1 (P1 x P1), core (P1 x P2), v2 (P2 x P2), all row-major. */
+static void core_product(const float8 *core, const float8 *v1, const float8 *v2, float8 *res)
 {
-    const int p = get_global_id(0), g = get_global_id(1), n = get_global_size(0);
+    float8 part[P1 * P2];
+    rows_product(core, P2, P2, v2, P2, 1, part); /* part[l1, y] = sum_l2 core[l1, l2] U2[y, l2] */
+    rows_product(v1, P1, P1, part, 1, P2, res);  /* res[x, y] = sum_l1 U1[x, l1] part[l1, y] */
+}
+
+/* Where each of 8 lanes writes: lane j is patch p0 + j pp in image d0 + j dd, whose first texel
+ * is at row y[j], column x[j] of the window (perhaps outside it) and would be at o[j] in dst
+ * (D, h, w, 3): texel q at o[j] + (q / P2 * w + q % P2) * 3 where that is inside. Worked out once
+ * per work-item, not per texel (a division each). */
+typedef struct {
+    long o[8];
+    int y[8], x[8];
+} Lanes;
+
+static void lanes_at(Lanes *L, const int lanes, const int d0, const int dd, const int p0, const int pp,
+                     const int cols, const int y0, const int x0, const int h, const int w)
+{
+    for (int j = 0; j < lanes; ++j) {
+        const int p = p0 + j * pp;
+        L->y[j] = p / cols * P1 - y0;  /* the patch's first texel in window coordinates */
+        L->x[j] = p % cols * P2 - x0;
+        L->o[j] = (((long)(d0 + j * dd) * h + L->y[j]) * w + L->x[j]) * 3;
+    }
+}
+
+/* Texel q of the 8 lanes, channels c0, c1, c2: in RGB (M times the channels, at least floor) to
+ * dst where it falls in the window (h x w). */
+static void put(const float8 c0, const float8 c1, const float8 c2, const int q, const int lanes, const Lanes *L,
+                const int h, const int w, __constant float *M, const float floor, __global float *dst)
+{
+    float rgb[3][8];
+    vstore8(fmax(M[0] * c0 + M[1] * c1 + M[2] * c2, (float8)(floor)), 0, rgb[0]);
+    vstore8(fmax(M[3] * c0 + M[4] * c1 + M[5] * c2, (float8)(floor)), 0, rgb[1]);
+    vstore8(fmax(M[6] * c0 + M[7] * c1 + M[8] * c2, (float8)(floor)), 0, rgb[2]);
+    const int qy = q / P2, qx = q % P2;
+    for (int j = 0; j < lanes; ++j) {
+        const int y = L->y[j] + qy, x = L->x[j] + qx;
+        if (y < 0 || y >= h || x < 0 || x >= w) continue;
+        __global float *o = dst + L->o[j] + (qy * w + qx) * 3;
+        o[0] = rgb[0][j];
+        o[1] = rgb[1][j];
+        o[2] = rgb[2][j];
+    }
+}
+
+/* One channel of patch p for the 8 mixes 8g .. 8g + 7 (one float8 lane per mix) into res. */
+static void mixes_channel(CHANNEL_PARAMS, const int n3, const int n4, const int dp, const int p, const int g,
+                          float8 *res)
+{
     const int k = dic[p];
     const int rg = dp / 8;  /* a row of A or B in float8s: mixes 8g .. 8g + 7 are its g-th */
     __global const float8 *a = (__global const float8 *)A + (long)k * n3 * rg + g;
     __global const float8 *b = (__global const float8 *)B + (long)k * n4 * rg + g;
-    float8 core0[P1 * P2], core1[P1 * P2];
-    for (int q = 0; q < P1 * P2; ++q) core0[q] = core1[q] = (float8)(0.0f);
-    int c = start[p];
-    const int end = start[p + 1];
-    for (; c + 1 < end; c += 2) {
-        core0[cell[c]] = val[c] * a[l3[c] * rg] * b[l4[c] * rg] + core0[cell[c]];
-        core1[cell[c + 1]] =
-            val[c + 1] * a[l3[c + 1] * rg] * b[l4[c + 1] * rg] + core1[cell[c + 1]];
+    float8 core[P1 * P2];
+    for (int q = 0; q < P1 * P2; ++q) core[q] = (float8)(0.0f);
+    for (int c = start[p]; c < start[p + 1]; ++c) {
+        const uint t = at[c];
+        core[CELL(t)] = val[c] * a[L3(t) * rg] * b[L4(t) * rg] + core[CELL(t)];
     }
-    if (c < end) core0[cell[c]] = val[c] * a[l3[c] * rg] * b[l4[c] * rg] + core0[cell[c]];
-    float8 v1[P1 * P1], v2[P2 * P2], res[P1 * P2];  /* this patch's U1 and U2 in every lane */
+    float8 v1[P1 * P1], v2[P2 * P2];  /* this patch's U1 and U2 in every lane */
     for (int q = 0; q < P1 * P1; ++q) v1[q] = (float8)(U1[(long)k * P1 * P1 + q]);
     for (int q = 0; q < P2 * P2; ++q) v2[q] = (float8)(U2[(long)k * P2 * P2 + q]);
-    core_product(core0, core1, v1, v2, res);
-    const int lanes = min(8, nd - 8 * g);
-    __global float *o = out + base + 8 * g * plane + (long)(p / cols) * P1 * W + p % cols * P2;
-    for (int q = 0; q < P1 * P2; ++q) {
-        float lane[8];
-        vstore8(res[q], 0, lane);
-        for (int d = 0; d < lanes; ++d) o[d * plane + q / P2 * W + q % P2] = lane[d];
-    }
+    core_product(core, v1, v2, res);
 }
 
-/* The same images for few mixes: work-item (g, d) decodes patches 8g .. 8g + 7 (one float8 lane
- * per patch) under mix d. The coefficient sums are scalar here, but the final U1 core U2^T runs
- * on all 8 patches' cores at once, each lane with its own dictionary's U1 and U2 (gathered into
- * lanes first), where `angular` would use one lane of eight for a single mix. */
-__kernel void angular_patches(ANGULAR_PARAMS(n))
+/* Work-item (p, g): patch p of the selection under mixes 8g .. 8g + 7. */
+__kernel void angular(DECODE_PARAMS(nd))
 {
-    const int g = get_global_id(0), d = get_global_id(1);
+    const int p = get_global_id(0), g = get_global_id(1);
+    float8 r0[P1 * P2], r1[P1 * P2], r2[P1 * P2];
+    mixes_channel(CHANNEL_ARGS(0), n3, n4, dp, p, g, r0);
+    mixes_channel(CHANNEL_ARGS(1), n3, n4, dp, p, g, r1);
+    mixes_channel(CHANNEL_ARGS(2), n3, n4, dp, p, g, r2);
+    const int lanes = min(8, nd - 8 * g);
+    Lanes L;
+    lanes_at(&L, lanes, 8 * g, 1, p, 0, cols, y0, x0, h, w);
+    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, M, floor, dst);
+}
+
+/* One channel of patches 8g .. 8g + 7 (one float8 lane per patch) under mix d into res. The
+ * coefficient sums are scalar here, but the final U1 core U2^T runs on all 8 patches' cores at
+ * once, each lane with its own dictionary's U1 and U2 (gathered into lanes first), where
+ * `mixes_channel` would use one lane of eight for a single mix. */
+static void patches_channel(CHANNEL_PARAMS, const int n3, const int n4, const int dp, const int n, const int g,
+                            const int d, float8 *res)
+{
     const int lanes = min(8, n - 8 * g);
     /* lane j of element q at [8 q + j], read back as float8 rows */
-    float core0[8 * P1 * P2] __attribute__((aligned(32))), core1[8 * P1 * P2] __attribute__((aligned(32)));
+    float core[8 * P1 * P2] __attribute__((aligned(32)));
     float u1[8 * P1 * P1] __attribute__((aligned(32))), u2[8 * P2 * P2] __attribute__((aligned(32)));
-    for (int q = 0; q < 8 * P1 * P2; ++q) core0[q] = core1[q] = 0.0f;
+    for (int q = 0; q < 8 * P1 * P2; ++q) core[q] = 0.0f;
     for (int j = 0; j < 8; ++j) {
         const int p = 8 * g + min(j, lanes - 1), k = dic[p];  /* idle lanes repeat the last patch */
         for (int q = 0; q < P1 * P1; ++q) u1[8 * q + j] = U1[(long)k * P1 * P1 + q];
@@ -86,41 +153,24 @@ __kernel void angular_patches(ANGULAR_PARAMS(n))
         if (j >= lanes) continue;
         __global const float *a = A + (long)k * n3 * dp + d;
         __global const float *b = B + (long)k * n4 * dp + d;
-        int c = start[p];
-        const int end = start[p + 1];
-        for (; c + 1 < end; c += 2) {
-            core0[8 * cell[c] + j] += val[c] * a[l3[c] * dp] * b[l4[c] * dp];
-            core1[8 * cell[c + 1] + j] += val[c + 1] * a[l3[c + 1] * dp] * b[l4[c + 1] * dp];
+        for (int c = start[p]; c < start[p + 1]; ++c) {
+            const uint t = at[c];
+            core[8 * CELL(t) + j] += val[c] * a[L3(t) * dp] * b[L4(t) * dp];
         }
-        if (c < end) core0[8 * cell[c] + j] += val[c] * a[l3[c] * dp] * b[l4[c] * dp];
     }
-    float8 res[P1 * P2];
-    core_product((const float8 *)core0, (const float8 *)core1, (const float8 *)u1, (const float8 *)u2, res);
-    __global float *o[8];
-    for (int j = 0; j < lanes; ++j)
-        o[j] = out + base + d * plane + (long)((8 * g + j) / cols) * P1 * W + (8 * g + j) % cols * P2;
-    for (int q = 0; q < P1 * P2; ++q) {
-        float lane[8];
-        vstore8(res[q], 0, lane);
-        for (int j = 0; j < lanes; ++j) o[j][q / P2 * W + q % P2] = lane[j];
-    }
+    core_product((const float8 *)core, (const float8 *)u1, (const float8 *)u2, res);
 }
 
-/* Work-item (y, d): row y0 + y of image d, texels x0 .. x0 + w - 1, from the 3 channel planes
- * (each D x H x W) to dst (D, h, w, 3): each channel vector times the 3 x 3 matrix M, at least
- * `floor`. */
-__kernel void mix_channels(
-    __global const float *src, const long plane, const int W, const int y0, const int x0, const int w,
-    __constant float *M, const float floor, __global float *dst)
+/* The same images for few mixes: work-item (g, d) decodes patches 8g .. 8g + 7 under mix d. */
+__kernel void angular_patches(DECODE_PARAMS(n))
 {
-    const int y = get_global_id(0), d = get_global_id(1), h = get_global_size(0), nd = get_global_size(1);
-    __global const float *c0 = src + (long)d * plane + (long)(y0 + y) * W + x0;
-    __global const float *c1 = c0 + nd * plane, *c2 = c1 + nd * plane;
-    __global float *o = dst + ((long)d * h + y) * w * 3;
-    for (int x = 0; x < w; ++x) {
-        const float a = c0[x], b = c1[x], c = c2[x];
-        o[3 * x] = fmax(M[0] * a + M[1] * b + M[2] * c, floor);
-        o[3 * x + 1] = fmax(M[3] * a + M[4] * b + M[5] * c, floor);
-        o[3 * x + 2] = fmax(M[6] * a + M[7] * b + M[8] * c, floor);
-    }
+    const int g = get_global_id(0), d = get_global_id(1);
+    float8 r0[P1 * P2], r1[P1 * P2], r2[P1 * P2];
+    patches_channel(CHANNEL_ARGS(0), n3, n4, dp, n, g, d, r0);
+    patches_channel(CHANNEL_ARGS(1), n3, n4, dp, n, g, d, r1);
+    patches_channel(CHANNEL_ARGS(2), n3, n4, dp, n, g, d, r2);
+    const int lanes = min(8, n - 8 * g);
+    Lanes L;
+    lanes_at(&L, lanes, d, 0, 8 * g, 1, cols, y0, x0, h, w);
+    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, M, floor, dst);
 }

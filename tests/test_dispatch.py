@@ -82,17 +82,23 @@ def test_every_operation_falls_back_visibly(rng, tmp_path):
     fast.close()
 
 
-def test_decoder_angular_falls_back_visibly(tmp_path, rng):
+@pytest.mark.parametrize(
+    "size, patch, max_alloc, why",
+    [((5, 6), 4, 64, "more than the device's largest buffer"), ((17, 18), 17, None, "packed indices")],
+)
+def test_decoder_angular_falls_back_visibly(tmp_path, rng, size, patch, max_alloc, why):
+    """Images the decode kernels cannot take (larger than the device's largest buffer, or patches
+    of more than 256 texels, beyond their packed cell index) decode in numpy, with a warning."""
     from sparsebtf.compress import Params, compress
     from sparsebtf.directions import ring_set
     from sparsebtf.store import ingest
     from sparsebtf.synth import SynthSource
 
-    st = ingest(SynthSource("leather", (5, 6), ring_set("l", [0, 40], [1, 5]), seed=1), tmp_path / "st", 4)
-    ens = {c: random_orthonormal(rng, 2, (4, 4, 6, 6)) for c in "YUV"}
+    st = ingest(SynthSource("leather", size, ring_set("l", [0, 40], [1, 5]), seed=1), tmp_path / "st", patch)
+    ens = {c: random_orthonormal(rng, 2, (patch, patch, 6, 6)) for c in "YUV"}
     arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(30, 6, 6)), NumpyBackend())
-    be = Dispatch(OpenCLBackend(config=OpenCLConfig(max_alloc=64)))
-    with pytest.warns(BackendFallbackWarning, match="declined images"):
+    be = Dispatch(OpenCLBackend(config=OpenCLConfig(max_alloc=max_alloc)))
+    with pytest.warns(BackendFallbackWarning, match=f"declined images.*{why}"):
         img = Decoder(arc, be).angular_image(2, 3)
     np.testing.assert_array_equal(img, Decoder(arc).angular_image(2, 3))
     assert be.fallbacks["images"] == 1  # one request for all three channels

@@ -25,10 +25,10 @@ candidates - merge sort by magnitude then index, tails summed from the discarded
 count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
 counts, locations and membership follow numpy's definition; only energy summation order differs.
 The host reads back the counts, tails, curves and the chosen patches' coefficients. Decoding
-(:meth:`OpenCLBackend.images`) runs ``kernels/decode.cl``: one kernel per channel writes its
-images where they belong in the block of patches (patches in the vector lanes for a single mix,
-else 8 mixes per lane group), then ``mix_channels`` converts YUV to RGB, clamps and crops
-straight into the caller's array (shared with the CPU device, so nothing is copied back). Encoding runs in passes whose input
+(:meth:`OpenCLBackend.images`) runs ``kernels/decode.cl``: one launch decodes all three channels
+(patches in the vector lanes for a single mix, else 8 mixes per lane group), converts YUV to RGB,
+clamps and crops straight into the caller's array (shared with the CPU device, so nothing is
+copied back). Encoding runs in passes whose input
 is double-buffered and uploaded on a second queue, so a pass's upload overlaps the previous
 pass's kernels. Training (:meth:`OpenCLBackend.train_sums`) keeps the projection on the device
 too: ``gram`` (``kernels/train.cl``) sums each tensor's kept coefficients times their fibres, and
@@ -823,85 +823,81 @@ class OpenCLBackend:
     @device_errors
     def images(self, req: ImageRequest) -> np.ndarray:
         nd, nc, (y, x, h, w), mo = len(req.mixes.light), len(req.channels), req.window, len(req.matrix)
-        n, (p1, p2) = len(req.channels[0].dictionary), req.ensembles[0].dims[:2]
-        H, W = n // req.cols * p1, req.cols * p2
+        n, (p1, p2, n3, n4) = len(req.channels[0].dictionary), req.ensembles[0].dims
         res = np.empty((nd, h, w, mo), np.float32)
         if not res.size:
             return res
-        if (nc, mo) != (3, 3) or nc * nd * H * W >= 2**31:
-            raise Declined(f"{nc} -> {mo} channels of {nd} images of {H} x {W} texels: not the decode kernels' shape")
-        planes = self._buf("planes", 4 * nc * nd * H * W)
-        for c, (pc, ens) in enumerate(zip(req.channels, req.ensembles)):
-            self._angular(pc, ens, req.mixes, planes, c * nd * H * W, req.cols)
+        if (nc, mo) != (3, 3):
+            raise Declined(f"{nc} -> {mo} channels: not the decode kernels' shape")
+        if res.nbytes > self.max_alloc:
+            raise Declined(f"{res.nbytes} bytes of images: more than the device's largest buffer ({self.max_alloc})")
+        if p1 * p2 > 256 or max(n3, n4) > 4096:
+            raise Declined(f"{p1} x {p2} x {n3} x {n4} data points: beyond the decode kernels' packed indices")
+        groups = -(-nd // 8)
+        channels = [
+            a for pc, ens in zip(req.channels, req.ensembles) for a in self._channel(pc, ens, req.mixes, groups)
+        ]
         # Written in place into ``res`` where the device shares host memory (the CPU device): no copy.
         out = cl.Buffer(self.ctx, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=res)
-        floor = -np.inf if req.floor is None else req.floor
-        self._kernel("mix_channels", p1, p2)(
+        few = nd < FEW_MIXES  # lanes = patches, else lanes = mixes
+        self._kernel("angular_patches" if few else "angular", p1, p2)(
             self.queue,
-            (h, nd),
-            None,
-            planes,
-            i64(H * W),
-            i32(W),
-            i32(y),
-            i32(x),
-            i32(w),
+            (-(-n // 8), nd) if few else (n, groups),
+            (1, 1) if self.cpu else None,
+            *channels,
+            i32(n3),
+            i32(n4),
+            i32(8 * groups),
+            i32(n if few else nd),
+            *(i32(v) for v in (req.cols, y, x, h, w)),
             self._const(req.matrix, np.float32),
-            np.float32(floor),
+            np.float32(-np.inf if req.floor is None else req.floor),
             out,
         )
         mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0, res.shape, res.dtype)
         mapped.base.release()  # mapping makes ``res`` current (a copy only where memory is not shared)
         return res
 
-    def _angular(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes, out: cl.Buffer, base: int, cols: int):
-        """One channel's images of the block into ``out`` from ``base`` (kernels/decode.cl)."""
-        n, (p1, p2, n3, n4) = len(pc.dictionary), ens.dims
+    def _channel(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes, groups: int) -> tuple[cl.Buffer, ...]:
+        """One channel's arguments of the decode kernels (kernels/decode.cl): U1, U2, the mixed
+        rows of U3 and U4, then its coefficients (laid out once per patch set)."""
         if len(pc.values) >= 2**31:
             raise Declined("too many coefficients for 32-bit device indices")
         coeffs = self._coeff_bufs.get(pc)
         if coeffs is None:
+            order = spread(pc, ens.dims[3])
+            at = pc.cell[order] | pc.l3[order] << 8 | pc.l4[order] << 20
             coeffs = tuple(
                 self._const(a, t)
                 for a, t in (
                     (pc.dictionary, np.int32),
                     (pc.starts, np.int32),
-                    (pc.cell, np.int32),
-                    (pc.l3, np.int32),
-                    (pc.l4, np.int32),
-                    (pc.values, np.float32),
+                    (at, np.uint32),
+                    (pc.values[order], np.float32),
                 )
             )
             self._coeff_bufs[pc] = coeffs
-        u1, u2 = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors[:2]))
-        nd, groups = len(mixes.light), -(-len(mixes.light) // 8)
-        rows = [
+        u12 = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors[:2]))
+        rows = tuple(
             self._const(mixed_rows(u, idx, wt, 8 * groups), np.float32)
             for u, idx, wt in zip(ens.factors[2:], (mixes.light, mixes.view), (mixes.light_w, mixes.view_w))
-        ]
-        few = nd < FEW_MIXES  # lanes = patches, else lanes = mixes
-        W = cols * p2
-        self._kernel("angular_patches" if few else "angular", p1, p2)(
-            self.queue,
-            (-(-n // 8), nd) if few else (n, groups),
-            (1, 1) if self.cpu else None,
-            u1,
-            u2,
-            rows[0],
-            i32(n3),
-            rows[1],
-            i32(n4),
-            i32(8 * groups),
-            *coeffs,
-            i32(n if few else nd),
-            i64(base),
-            i32(cols),
-            i32(W),
-            i64(n // cols * p1 * W),
-            out,
         )
+        return u12 + rows + coeffs
 
     def close(self) -> None:
         self.transfer_queue.finish()
         self.queue.finish()
         self._bufs.clear()
+
+
+def spread(pc: PatchCoefficients, n4: int) -> np.ndarray:
+    """The order in which the decode kernels read a channel's coefficients: per patch, by view
+    index l4 (stable), so that successive adds into the patch's core mostly hit different cells
+    and need not wait on each other (the coefficients of one l4 lie in different cells, or rows l3).
+
+    >>> pc = PatchCoefficients(np.zeros(2), np.array([0, 4, 5]), np.zeros(5), np.zeros(5), np.array([2, 0, 1, 0, 0]), np.zeros(5))
+    >>> spread(pc, 3).tolist()
+    [1, 3, 2, 0, 4]
+    """
+    patch = np.repeat(np.arange(len(pc.starts) - 1, dtype=np.int64), np.diff(pc.starts))
+    return np.argsort(patch * n4 + pc.l4, kind="stable")
