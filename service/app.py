@@ -15,7 +15,7 @@ from . import problems
 from .config import Settings
 from .deps import auth
 from .paths import Layout
-from .routes import console, ensembles, jobs, system, uploads
+from .routes import console, ensembles, jobs, problem_pages, system, uploads
 from .store import JobStore
 from .supervisor import Workers
 
@@ -65,5 +65,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (uploads.router, jobs.router, ensembles.router, system.router):
         app.include_router(r, dependencies=guarded)
     app.include_router(system.public)
+    app.include_router(problem_pages.router)
     console.install(app)
     return app

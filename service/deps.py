@@ -13,7 +13,7 @@ from fastapi import Depends, Request
 
 from .config import Settings
 from .paths import Layout
-from .problems import Problem
+from .problems import INVALID_JSON, JSON_TOO_LARGE, UNAUTHORIZED, UNKNOWN, Problem
 from .store import TenantStore
 
 
@@ -37,7 +37,7 @@ async def auth(request: Request, settings: SettingsDep) -> str:
     got = request.headers.get("authorization", "").encode()
     matches = [hmac.compare_digest(got, f"Bearer {t}".encode()) for t in settings.tokens]
     if not any(matches):
-        raise Problem(401, "Unauthorized", "a valid bearer token is required")
+        raise Problem(UNAUTHORIZED, "a valid bearer token is required")
     return owner_of(settings.tokens[matches.index(True)])
 
 
@@ -58,17 +58,17 @@ async def json_body(request: Request, settings: SettingsDep) -> Any:
     cap = settings.max_json_bytes
     declared = request.headers.get("content-length", "")
     if declared.isdigit() and len(declared) < 20 and int(declared) > cap:
-        raise Problem(413, "Request too large", f"JSON bodies are limited to {cap} bytes (Content-Length {declared})")
+        raise Problem(JSON_TOO_LARGE, f"JSON bodies are limited to {cap} bytes (Content-Length {declared})")
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > cap:
-            raise Problem(413, "Request too large", f"JSON bodies are limited to {cap} bytes")
+            raise Problem(JSON_TOO_LARGE, f"JSON bodies are limited to {cap} bytes")
         chunks.append(chunk)
     try:
         return json.loads(b"".join(chunks) or b"null")
     except (ValueError, RecursionError) as err:
-        raise Problem(400, "Invalid JSON", f"the request body is not JSON ({str(err)[:200]})") from None
+        raise Problem(INVALID_JSON, f"the request body is not JSON ({str(err)[:200]})") from None
 
 
 JSONBody = Annotated[Any, Depends(json_body)]
@@ -78,5 +78,5 @@ def row(getter, what: str, key: str) -> dict:
     """The stored row, or a 404 problem naming the id."""
     found = getter(key)
     if found is None:
-        raise Problem(404, f"Unknown {what}", f"no {what} with id {key!r}")
+        raise Problem(UNKNOWN[what], f"no {what} with id {key!r}")
     return found

@@ -7,7 +7,7 @@ from sparsebtf.errors import ParameterError
 from sparsebtf.spec import Job
 
 from .config import Settings
-from .problems import Problem
+from .problems import QUOTA_EXCEEDED, Problem
 from .store import TenantStore
 
 
@@ -48,7 +48,6 @@ def room(settings: Settings, db: TenantStore, upload: dict | None = None) -> int
 
 def quota_problem(settings: Settings, wanted: int) -> Problem:
     return Problem(
-        413,
-        "Quota exceeded",
+        QUOTA_EXCEEDED,
         f"{wanted} more bytes would pass this token's quota of {settings.quota_bytes} bytes; delete uploads first",
     )

@@ -19,7 +19,11 @@ NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$"
 class ProblemOut(BaseModel):
     """RFC 9457 problem details."""
 
-    type: str = "about:blank"
+    type: str = Field(
+        "about:blank",
+        description="the kind of problem: <service>/problems/<slug>, a page saying what it means "
+        "(GET /problems/ lists them), or about:blank (an unknown route, a wrong method)",
+    )
     title: str
     status: int
     detail: str

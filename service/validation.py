@@ -11,7 +11,7 @@ from sparsebtf.errors import SparseBTFError
 
 from .config import Settings
 from .paths import Layout
-from .problems import Problem
+from .problems import CHECKSUM_MISMATCH, SIZE_MISMATCH, UNREADABLE_FILE, Problem, library_type
 from .schemas import UploadOut, upload_out
 from .store import TenantStore
 
@@ -58,10 +58,10 @@ def finalize(settings: Settings, layout: Layout, db: TenantStore, u: dict) -> Up
     size = path.stat().st_size
     if u["size"] is not None and size != u["size"]:
         db.update_upload(uid, state="invalid", error=f"received {size} bytes, declared {u['size']}")
-        raise Problem(422, "Size mismatch", f"received {size} bytes, declared {u['size']}")
+        raise Problem(SIZE_MISMATCH, f"received {size} bytes, declared {u['size']}")
     if u["sha256"] and (digest := _sha256(path)) != u["sha256"]:
         db.update_upload(uid, state="invalid", error="SHA-256 mismatch")
-        raise Problem(422, "Checksum mismatch", f"SHA-256 of the received bytes is {digest}, declared {u['sha256']}")
+        raise Problem(CHECKSUM_MISMATCH, f"SHA-256 of the received bytes is {digest}, declared {u['sha256']}")
     try:
         if layout.upload_kind(uid).read_text() == "ensemble":
             from sparsebtf.ensemble import load_ensembles
@@ -73,13 +73,13 @@ def finalize(settings: Settings, layout: Layout, db: TenantStore, u: dict) -> Up
     except SparseBTFError as err:
         detail = str(err).replace(str(path), u["filename"] or "upload")
         db.update_upload(uid, state="invalid", error=detail)
-        raise Problem(422, err.title, detail) from err
+        raise Problem(library_type(err), detail) from err
     except Exception as err:  # a parser fault on untrusted bytes: the file is refused, the fault logged
         log.error("upload %s: the format check failed", uid, exc_info=err)
         detail = (
             f"the file could not be read ({type(err).__name__} in its format check; the service log has the details)"
         )
         db.update_upload(uid, state="invalid", error=detail)
-        raise Problem(422, "Unreadable file", detail) from err
+        raise Problem(UNREADABLE_FILE, detail) from err
     db.update_upload(uid, state="ready", format=fmt, meta=json.dumps(meta))
     return upload_out(db.upload(uid))

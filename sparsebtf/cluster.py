@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 from distributed import Client, LocalCluster, WorkerPlugin, as_completed, get_worker
 
-from .errors import SparseBTFError
+from .errors import ClusterError
 from .spec import check_scheduler
 
 PLUGIN = "sparsebtf-backends"
@@ -40,12 +40,6 @@ HANDSHAKE_PAUSES = (0.05, 0.1, 0.2, 0.4, 0.8)
 #: server, on every interface at port 8787 by default: a free port on the loopback neither shows
 #: the scheduler to the network nor warns when another Dask already holds 8787.
 LOCAL_HTTP = "127.0.0.1:0"
-
-
-class ClusterError(SparseBTFError, ConnectionError):
-    """The Dask scheduler cannot be reached, or was lost while a job ran on it."""
-
-    title = "Cluster unavailable"
 
 
 def connect(scheduler: str) -> Client:

@@ -43,6 +43,12 @@ class BackendUnavailableError(SparseBTFError, ImportError):
     title = "Backend unavailable"
 
 
+class ClusterError(SparseBTFError, ConnectionError):
+    """The Dask scheduler cannot be reached, or was lost while a job ran on it."""
+
+    title = "Cluster unavailable"
+
+
 class DeviceMemoryError(SparseBTFError, MemoryError):
     """A batch does not fit the compute device's memory."""
 

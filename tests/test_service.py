@@ -1,8 +1,11 @@
 """The service through real HTTP against a real uvicorn on 127.0.0.1, with real SQLite and processes."""
 
 import hashlib
+import html
+import http
 import json
 import os
+import re
 import signal
 import time
 from pathlib import Path
@@ -216,6 +219,35 @@ def test_bad_input_gives_problems_and_harms_nothing(client, material):
     assert r.status_code == 204 and client.get(f"/v1/jobs/{j2['id']}").status_code == 404
     assert client.delete(f"/v1/uploads/{good['id']}").status_code == 204
     assert client.get(f"/v1/uploads/{good['id']}").status_code == 404
+
+
+def test_problem_types_resolve_to_their_pages(client):
+    """A problem of a listed kind has that kind's type URI on this service and its fixed title;
+    the URI serves a page saying what it means, and /problems/ lists every kind. A problem of no
+    listed kind (an unknown route, a wrong method) is about:blank with the status phrase (RFC
+    9457 section 4.2.1)."""
+    r = client.get("/v1/uploads/0123")
+    body = r.json()
+    assert r.status_code == 404 and body["title"] == "Unknown upload" and body["status"] == 404
+    assert body["type"] == f"{str(client.base_url).rstrip('/')}/problems/unknown-upload"
+    page = httpx.get(body["type"])
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    assert "<h1>Unknown upload</h1>" in page.text and "HTTP status 404" in page.text
+    bad = client.post("/v1/jobs", json={"upload_id": "0" * 32, "preset": 17}).json()  # the library's own kind
+    assert (bad["status"], bad["title"]) == (422, "Invalid parameter") and bad["type"].endswith("/invalid-parameter")
+    assert "Invalid parameter" in httpx.get(bad["type"]).text
+    index = client.get("/problems/")
+    links = re.findall(r"<a href='([a-z0-9-]+)'>([^<]+)</a> \((\d{3})\)", index.text)
+    assert len(links) >= 30 and len({t for _, t, _ in links}) == len(links)  # one title per kind
+    for slug, title, status in links:
+        text = client.get(f"/problems/{slug}").text
+        assert f"<h1>{html.escape(title, quote=False)}</h1>" in text and f"HTTP status {status}." in text
+    for r, status in ((client.get("/v1/nothing-here"), 404), (client.put("/healthz"), 405)):
+        p = r.json()
+        assert r.status_code == status and p["type"] == "about:blank"
+        assert p["title"] == http.HTTPStatus(status).phrase
+    missing = client.get("/problems/no-such-kind")
+    assert missing.status_code == 404 and missing.json()["type"] == "about:blank"
 
 
 def test_train_ensemble_as_a_job_then_use_it(client, material, tmp_path):

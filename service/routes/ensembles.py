@@ -15,7 +15,7 @@ from sparsebtf.spec import Job
 from .. import limits
 from ..config import Settings
 from ..deps import DB, JSONBody, Paths, SettingsDep, row
-from ..problems import Problem
+from ..problems import MISMATCHED_UPLOADS, UPLOAD_NOT_AN_ENSEMBLE, Problem
 from ..schemas import ENSEMBLE_BODY, PROBLEMS, EnsembleImport, EnsembleOut, JobOut, body, job_out
 from .jobs import data_point_values, ready_btf
 
@@ -63,8 +63,7 @@ def create(data: JSONBody, response: Response, db: DB, layout: Paths, settings: 
     u = row(db.upload, "upload", str(data["upload_id"]))
     if u["state"] != "ready" or u["format"] != "ensemble":
         raise Problem(
-            409,
-            "Upload not an ensemble",
+            UPLOAD_NOT_AN_ENSEMBLE,
             f"upload {u['id']} is {u['state']} ({u['format']}); upload a .sbens with kind 'ensemble'",
         )
     shutil.copyfile(layout.upload_data(u["id"]), layout.ensemble(name))
@@ -84,7 +83,7 @@ def _train(name: str, train: object, response: Response, db: DB, settings: Setti
     uploads = [ready_btf(db, uid) for uid in ids]
     sizes = {data_point_values(u, job.patch) for u in uploads}
     if len(sizes) > 1:
-        raise Problem(422, "Mismatched uploads", "training uploads must share the light and view sampling")
+        raise Problem(MISMATCHED_UPLOADS, "training uploads must share the light and view sampling")
     job.check_data(sizes.pop())
     j = db.new_job(uploads[0]["id"], {**job.options_json(), "kind": "train", "name": name, "upload_ids": ids})
     response.status_code = 202

@@ -23,7 +23,17 @@ from sparsebtf.spec import Job
 from .. import limits
 from ..deps import DB, JSONBody, Paths, SettingsDep, row
 from ..paths import Layout
-from ..problems import Problem
+from ..problems import (
+    BAD_RANGE,
+    JOB_NOT_FINISHED,
+    JOB_NOT_RETRYABLE,
+    MISSING_DIRECTION,
+    NO_SUCH_RESULT,
+    RANGE_NOT_SATISFIABLE,
+    UNKNOWN,
+    UPLOAD_NOT_USABLE,
+    Problem,
+)
 from ..schemas import JOB_BODY, PROBLEMS, SCENE_BODY, JobOut, body, job_out
 from ..store import TERMINAL, TenantStore
 
@@ -37,8 +47,7 @@ def ready_btf(db: TenantStore, uid: object) -> dict:
     u = row(db.upload, "upload", uid)
     if u["state"] != "ready" or u["format"] == "ensemble":
         raise Problem(
-            409,
-            "Upload not usable",
+            UPLOAD_NOT_USABLE,
             f"upload {uid} is {u['state']} ({u['format'] or 'no format'}); a job needs a complete, valid BTF",
         )
     return u
@@ -68,7 +77,7 @@ def create(data: JSONBody, response: Response, db: DB, settings: SettingsDep) ->
 
         ens = db.ensemble(job.ensemble)
         if ens is None:
-            raise Problem(404, "Unknown ensemble", f"no ensemble named {job.ensemble!r}")
+            raise Problem(UNKNOWN["ensemble"], f"no ensemble named {job.ensemble!r}")
         # the pipeline's own check, now rather than a minute into the job
         check_ensembles(load_ensembles(ens["path"]), (job.patch, job.patch, meta["lights"], meta["views"]))
     params = {**job.options_json(), "kind": "compress", "upload_id": u["id"], "tau_resolved": list(job.tau_resolved)}
@@ -108,11 +117,11 @@ def retry(jid: str, db: DB) -> JobOut:
     j = row(db.job, "job", jid)
     if j["state"] not in ("failed", "cancelled") or j["finished"] is None:
         state = j["state"] if j["finished"] is not None or j["state"] != "cancelled" else "cancelled but still stopping"
-        raise Problem(409, "Job not retryable", f"job {jid} is {state}; only a failed or cancelled job is retried")
+        raise Problem(JOB_NOT_RETRYABLE, f"job {jid} is {state}; only a failed or cancelled job is retried")
     p = json.loads(j["params"])
     for uid in {j["upload_id"], *p.get("upload_ids", [])}:
         if db.upload(uid) is None:
-            raise Problem(409, "Job not retryable", f"job {jid} reads upload {uid}, which is gone")
+            raise Problem(JOB_NOT_RETRYABLE, f"job {jid} reads upload {uid}, which is gone")
     db.retry(jid)
     return job_out(row(db.job, "job", jid))
 
@@ -142,12 +151,10 @@ async def events(jid: str, request: Request, db: DB) -> StreamingResponse:
 def result(db: TenantStore, layout: Layout, jid: str, name: str) -> Path:
     j = row(db.job, "job", jid)
     if j["state"] != "succeeded":
-        raise Problem(409, "Job not finished", f"job {jid} is {j['state']}; results exist once it has succeeded")
+        raise Problem(JOB_NOT_FINISHED, f"job {jid} is {j['state']}; results exist once it has succeeded")
     path = layout.result(jid, name)
     if not path.exists():
-        raise Problem(
-            404, "No such result", f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}"
-        )
+        raise Problem(NO_SUCH_RESULT, f"job {jid} ({json.loads(j['params']).get('kind', 'compress')}) has no {name}")
     return path
 
 
@@ -175,15 +182,15 @@ def _check_range(header: str | None, size: int) -> None:
 
     if header is None or len(header) > 1024:
         if header is not None:
-            raise Problem(400, "Bad request", f"Range header of {len(header)} characters (at most 1024)")
+            raise Problem(BAD_RANGE, f"Range header of {len(header)} characters (at most 1024)")
         return
     try:
         FileResponse._parse_range_header(header, size)
     except MalformedRangeHeader as err:
-        raise Problem(400, "Bad request", f"Range header {header[:64]!r}: {err.content}") from None
+        raise Problem(BAD_RANGE, f"Range header {header[:64]!r}: {err.content}") from None
     except RangeNotSatisfiable:
         raise Problem(
-            416, "Range not satisfiable", f"Range {header[:64]!r} is outside the {size} bytes of the archive"
+            RANGE_NOT_SATISFIABLE, f"Range {header[:64]!r} is outside the {size} bytes of the archive"
         ) from None
 
 
@@ -240,9 +247,7 @@ async def images(
     elif None not in (theta_l, phi_l, theta_v, phi_v):
         args = ("dirs", theta_l, phi_l, theta_v, phi_v)
     else:
-        raise Problem(
-            400, "Missing direction", "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees"
-        )
+        raise Problem(MISSING_DIRECTION, "give light and view indices, or theta_l, phi_l, theta_v, phi_v in degrees")
     img = await run_in_threadpool(_render, path, args, interp, box, settings.backend)
     return await run_in_threadpool(image_response, img, format)
 

@@ -10,7 +10,7 @@ from fastapi.responses import PlainTextResponse
 from sparsebtf.backends import OPERATIONS
 
 from ..deps import Paths
-from ..problems import Problem
+from ..problems import WORKERS_DOWN, Problem
 from ..schemas import PROBLEMS
 
 
@@ -45,7 +45,7 @@ def healthz(request: Request) -> dict:
     workers = request.app.state.workers
     alive, wanted = workers.alive, workers.settings.workers
     if alive < wanted:
-        raise Problem(503, "Workers down", f"{alive} of {wanted} workers alive; a dead worker is being replaced")
+        raise Problem(WORKERS_DOWN, f"{alive} of {wanted} workers alive; a dead worker is being replaced")
     out = {"status": "ok", "workers_alive": alive, "worker_restarts": workers.restarts, "executor": "local"}
     out["token_required"] = bool(workers.settings.tokens)  # what the console asks for before calling /v1
     link = request.app.state.cluster

@@ -24,7 +24,19 @@ from .. import limits
 from ..config import Settings
 from ..deps import DB, JSONBody, Paths, SettingsDep, row
 from ..paths import Layout
-from ..problems import Problem
+from ..problems import (
+    BAD_CONTENT_RANGE,
+    BODY_STALLED,
+    CHUNK_TOO_LONG,
+    CONTENT_RANGE_MISMATCH,
+    INCOMPLETE_CHUNK,
+    INVALID_PARAMETER,
+    UPLOAD_BUSY,
+    UPLOAD_COMPLETE,
+    UPLOAD_IN_USE,
+    UPLOAD_TOO_LARGE,
+    Problem,
+)
 from ..schemas import PROBLEMS, UploadIn, UploadOut, body, upload_out
 from ..store import JobStore, TenantStore
 from ..validation import finalize
@@ -40,13 +52,11 @@ def create(response: Response, data: JSONBody, settings: SettingsDep, db: DB, la
         spec = UploadIn.model_validate(data or {})
     except ValidationError as err:
         raise Problem(
-            422,
-            "Invalid parameter",
-            "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}" for e in err.errors()),
+            INVALID_PARAMETER, "; ".join(f"{'.'.join(map(str, e['loc'])) or 'body'}: {e['msg']}" for e in err.errors())
         ) from None
     if spec.size is not None and spec.size > settings.max_upload_bytes:
         raise Problem(
-            413, "Upload too large", f"declared size {spec.size} exceeds the limit of {settings.max_upload_bytes} bytes"
+            UPLOAD_TOO_LARGE, f"declared size {spec.size} exceeds the limit of {settings.max_upload_bytes} bytes"
         )
     free = limits.room(settings, db)
     if free is not None and (spec.size or 0) > free:
@@ -76,20 +86,15 @@ async def receive(
                     break
                 except TimeoutError:
                     raise Problem(
-                        408,
-                        "Request body stalled",
+                        BODY_STALLED,
                         f"no bytes for {settings.body_timeout:g} s; {got} bytes are kept, HEAD gives the offset",
                     ) from None
                 if got + len(chunk) > settings.max_upload_bytes:
-                    raise Problem(
-                        413, "Upload too large", f"upload exceeds the limit of {settings.max_upload_bytes} bytes"
-                    )
+                    raise Problem(UPLOAD_TOO_LARGE, f"upload exceeds the limit of {settings.max_upload_bytes} bytes")
                 if free is not None and max(got + len(chunk), u["size"] or 0) > free:
                     raise limits.quota_problem(settings, got + len(chunk))
                 if limit is not None and got + len(chunk) > limit:
-                    raise Problem(
-                        400, "Chunk larger than its range", f"more bytes than Content-Range announced (ends at {limit})"
-                    )
+                    raise Problem(CHUNK_TOO_LONG, f"more bytes than Content-Range announced (ends at {limit})")
                 f.write(chunk)
                 got += len(chunk)
         finally:
@@ -107,7 +112,7 @@ WRITING: set[str] = set()
 def _writer(uid: str) -> Iterator[None]:
     """Claim the right to write upload ``uid`` for one request."""
     if uid in WRITING:
-        raise Problem(409, "Upload busy", f"upload {uid} is being written by another request; HEAD gives the offset")
+        raise Problem(UPLOAD_BUSY, f"upload {uid} is being written by another request; HEAD gives the offset")
     WRITING.add(uid)
     try:
         yield
@@ -118,7 +123,7 @@ def _writer(uid: str) -> Iterator[None]:
 def _receiving(db: TenantStore, uid: str) -> dict:
     u = row(db.upload, "upload", uid)
     if u["state"] != "receiving":
-        raise Problem(409, "Upload complete", f"upload {uid} is {u['state']}; create a new upload")
+        raise Problem(UPLOAD_COMPLETE, f"upload {uid} is {u['state']}; create a new upload")
     return u
 
 
@@ -133,22 +138,21 @@ async def put(uid: str, request: Request, settings: SettingsDep, db: DB, layout:
 def _parse_range(header: str, u: dict, settings: Settings) -> tuple[int, int, int | None]:
     m = CONTENT_RANGE.match(header)
     if not m:
-        raise Problem(400, "Bad Content-Range", "PATCH needs 'Content-Range: bytes START-END/TOTAL'")
+        raise Problem(BAD_CONTENT_RANGE, "PATCH needs 'Content-Range: bytes START-END/TOTAL'")
     start, end = int(m[1]), int(m[2])
     total = None if m[3] == "*" else int(m[3])
     if end < start or (total is not None and end >= total):
-        raise Problem(400, "Bad Content-Range", f"range {start}-{end} is empty or past the total {total}")
+        raise Problem(BAD_CONTENT_RANGE, f"range {start}-{end} is empty or past the total {total}")
     if start != u["received"]:
         kind = "a gap" if start > u["received"] else "an overlap"
         raise Problem(
-            409,
-            "Content-Range mismatch",
+            CONTENT_RANGE_MISMATCH,
             f"chunk starts at {start} but the upload holds {u['received']} bytes ({kind}); HEAD gives the offset",
         )
     if total is not None and u["size"] is not None and total != u["size"]:
-        raise Problem(400, "Size mismatch", f"Content-Range total {total} differs from the declared size {u['size']}")
+        raise Problem(BAD_CONTENT_RANGE, f"Content-Range total {total} differs from the declared size {u['size']}")
     if total is not None and total > settings.max_upload_bytes:
-        raise Problem(413, "Upload too large", f"total {total} exceeds the limit of {settings.max_upload_bytes} bytes")
+        raise Problem(UPLOAD_TOO_LARGE, f"total {total} exceeds the limit of {settings.max_upload_bytes} bytes")
     return start, end, total
 
 
@@ -162,9 +166,7 @@ async def patch(uid: str, request: Request, settings: SettingsDep, db: DB, layou
         got = await receive(request, settings, layout, db, u, start, end + 1)
         u = db.upload(uid)
         if got != end + 1:
-            raise Problem(
-                400, "Incomplete chunk", f"chunk {start}-{end} arrived with {got - start} bytes; resume at {got}"
-            )
+            raise Problem(INCOMPLETE_CHUNK, f"chunk {start}-{end} arrived with {got - start} bytes; resume at {got}")
         if u["size"] is not None and got == u["size"]:
             return await run_in_threadpool(finalize, settings, layout, db, u)
         return upload_out(u)
@@ -228,7 +230,7 @@ async def delete(uid: str, db: DB, layout: Paths) -> Response:
     with _writer(uid):
         row(db.upload, "upload", uid)
         if uid in db.active_uploads():
-            raise Problem(409, "Upload in use", f"upload {uid} has an active job; cancel it first")
+            raise Problem(UPLOAD_IN_USE, f"upload {uid} has an active job; cancel it first")
         await run_in_threadpool(shutil.rmtree, layout.upload_dir(uid), True)
         db.delete_upload(uid)
         return Response(status_code=204)
