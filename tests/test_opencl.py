@@ -265,6 +265,27 @@ def test_angular_kernels_match_numpy_on_a_wider_block(ocl, tmp_path, small_light
     st.close()
 
 
+def test_decode_kernels_take_the_largest_packed_patch(ocl, tmp_path, small_light, small_view, rng):
+    """16 x 16 patches (256 cells: the packed cell index's full 8 bits), a texture that is not a
+    multiple of the patch, one mix and three: the device images equal numpy's within 1e-5."""
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.store import ingest
+    from sparsebtf.synth import SynthSource
+
+    st = ingest(SynthSource("brick", (20, 35), small_light, small_view, seed=3), tmp_path / "st", 16)
+    ens = {c: random_orthonormal(rng, 2, (16, 16, st.meta.n_light, st.meta.n_view)) for c in "YUV"}
+    arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(300, 40, 40), normalise=False), NumpyBackend())
+    ref, dev = Decoder(arc, clamp=False), Decoder(arc, backend=ocl, clamp=False)
+    for n_mix in (1, 3):
+        li, vi = rng.integers(0, st.meta.n_light, (n_mix, 2)), rng.integers(0, st.meta.n_view, (n_mix, 2))
+        mixes = Mixes(li, np.full((n_mix, 2), 0.5), vi, np.full((n_mix, 2), 0.5))
+        b = ref.mixed_images(mixes)
+        a = dev.mixed_images(mixes)
+        assert a.shape == b.shape == (n_mix, 20, 35, 3) and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+    st.close()
+
+
 def test_candidates_match_numpy_and_select(ocl, rng):
     """The global allocation's candidates (projection and selection on the device, nothing read
     back but the candidates) equal numpy's and the device's own select(project(x))."""
