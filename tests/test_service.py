@@ -246,6 +246,7 @@ def test_problem_types_resolve_to_their_pages(client):
         p = r.json()
         assert r.status_code == status and p["type"] == "about:blank"
         assert p["title"] == http.HTTPStatus(status).phrase
+    assert "<code>Authorization: Bearer &lt;token&gt;</code>" in client.get("/problems/unauthorized").text
     missing = client.get("/problems/no-such-kind")
     assert missing.status_code == 404 and missing.json()["type"] == "about:blank"
 

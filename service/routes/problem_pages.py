@@ -5,6 +5,7 @@ API's own description."""
 from __future__ import annotations
 
 import html
+import re
 
 from fastapi import APIRouter
 from fastapi.responses import HTMLResponse
@@ -23,8 +24,13 @@ def _page(title: str, body: str) -> HTMLResponse:
     )
 
 
+def _about(kind: ProblemType) -> str:
+    """What the kind means, as HTML: escaped, `code` spans as code."""
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(kind.about, quote=False))
+
+
 def _item(kind: ProblemType) -> str:
-    return f"<dt><a href='{kind.slug}'>{html.escape(kind.title)}</a> ({kind.status})</dt><dd>{html.escape(kind.about)}</dd>"
+    return f"<dt><a href='{kind.slug}'>{html.escape(kind.title)}</a> ({kind.status})</dt><dd>{_about(kind)}</dd>"
 
 
 @router.get("/", response_class=HTMLResponse)
@@ -46,6 +52,5 @@ def page(slug: str) -> HTMLResponse:
     if kind is None:
         raise HTTPException(404, f"no problem type {slug!r}; /problems/ lists them")
     return _page(
-        kind.title,
-        f"<p>HTTP status {kind.status}.</p><p>{html.escape(kind.about)}</p><p><a href='./'>All problem types</a></p>",
+        kind.title, f"<p>HTTP status {kind.status}.</p><p>{_about(kind)}</p><p><a href='./'>All problem types</a></p>"
     )
