@@ -498,8 +498,8 @@ class OpenCLBackend:
         gb = self._buf("gram", 4 * b * ens.k * gsize)
         self._kernel("gram", n1, n2)(
             self.queue,
-            (sum(dims), b * ens.k),
-            None,
+            (b * ens.k,),
+            (1,) if self.cpu else None,
             s,
             i64(tsize),
             self._const(cols, np.int32),
@@ -517,7 +517,7 @@ class OpenCLBackend:
         for k in range(ens.k):
             for i in np.flatnonzero(w[:, k] > 1e-12):
                 for j, n in enumerate(dims):
-                    g[k][j] += w[i, k] * per[i, k, bounds[j] : bounds[j + 1]].reshape(n, n).astype(np.float64)
+                    g[k][j] += w[i, k] * per[i, k, bounds[j] : bounds[j + 1]].reshape(n, n).T.astype(np.float64)
         return sel.tails, g
 
     def _selection(self, shape: tuple[int, ...], buf, tsize: int, k: int, tau: int, eps: float) -> Selection:
