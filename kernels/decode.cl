@@ -137,7 +137,7 @@ __kernel void angular(DECODE_PARAMS(nd))
 /* One channel of patches 8g .. 8g + 7 (one float8 lane per patch) under mix d into res. The
  * coefficient sums are scalar here, but the final U1 core U2^T runs on all 8 patches' cores at
  * once, each lane with its own dictionary's U1 and U2 (gathered into lanes first), where
- * `mixes_channel` would use one lane of eight for a single mix. */
+ * `mixes_channel` would use one or two lanes of eight for one or two mixes. */
 static void patches_channel(CHANNEL_PARAMS, const int n3, const int n4, const int dp, const int n, const int g,
                             const int d, float8 *res)
 {

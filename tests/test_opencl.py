@@ -240,7 +240,7 @@ def test_angular_decode_matches_numpy(ocl, tmp_path, tiny_source, rng, normalise
 
 @pytest.mark.parametrize("n_mix", [1, 2, 9, 17])
 def test_angular_kernels_match_numpy_on_a_wider_block(ocl, tmp_path, small_light, small_view, rng, n_mix):
-    """Both decode kernels (patches in the vector lanes for one mix, mixes in the lanes for
+    """Both decode kernels (patches in the vector lanes for one or two mixes, mixes in the lanes for
     more), on 5 x 4 = 20 patches (two full lane groups and a partial one) and 9 or 17 mixes (a
     partial group of mixes), for the whole texture and an offset crop, clamped and not: within
     1e-5 of the numpy decode."""

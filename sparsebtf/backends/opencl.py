@@ -26,7 +26,7 @@ count within eps - and ``choose`` the membership rule (:func:`.base.choose_dicti
 counts, locations and membership follow numpy's definition; only energy summation order differs.
 The host reads back the counts, tails, curves and the chosen patches' coefficients. Decoding
 (:meth:`OpenCLBackend.images`) runs ``kernels/decode.cl``: one launch decodes all three channels
-(patches in the vector lanes for a single mix, else 8 mixes per lane group), converts YUV to RGB,
+(patches in the vector lanes for one or two mixes, else 8 mixes per lane group), converts YUV to RGB,
 clamps and crops straight into the caller's array (shared with the CPU device, so nothing is
 copied back). Encoding runs in passes whose input
 is double-buffered and uploaded on a second queue, so a pass's upload overlaps the previous
@@ -70,7 +70,8 @@ LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields
 #: every batch fell back, and an update took 15-20 % longer than at 64 (the merge sort of the
 #: finish is m log m in its candidates).
 RECOMPACT_LIMIT = 64
-FEW_MIXES = 2  # below this many mixes decode puts patches in the vector lanes (measured: bench/decode.py)
+FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side: at 2
+# mixes 3.1-4.1 ms per image against 4.5-5.3 with mixes in the lanes; even at 3; slower from 4)
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "train.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
