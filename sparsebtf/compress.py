@@ -31,6 +31,7 @@ from .deblock import fit
 from .domain import Domain, domain_for
 from .ensemble import Ensemble
 from .errors import ParameterError
+from .screen import screened_selection
 from .store import BTFStore
 
 PRESETS = defaults.PRESETS
@@ -55,6 +56,7 @@ class Params:
     target_pu2_psnr: float | None = None  # global: the smallest archive whose measured PU2-PSNR meets it
     domain: str = "linear"  # what the dictionaries see: linear YUV or log (see sparsebtf.domain)
     deblock: bool = defaults.DEBLOCK == "on"  # fit the border filter of sparsebtf.deblock to the input
+    screen: int = defaults.SCREEN  # project each patch exactly on its best-ranked few dictionaries (sparsebtf.screen)
     #: The preset's storage holds the normalisation table too (a trial chose to normalise at equal
     #: storage); an explicit budget always does, and otherwise the table comes on top of the preset.
     table_in_preset: bool = False
@@ -295,15 +297,24 @@ def _local_parts(store: BTFStore, pending: list[int], ensembles, params: Params,
 def _encode_batch(x: np.ndarray, ens: Ensemble, params: Params, ci: int, backend) -> tuple:
     """One channel of one batch: (dictionary, counts, locations, values, tails, summed curve).
     Global allocation keeps every candidate of the chosen dictionary (up to its cap) and, as the
-    tail, the energy beyond them; the counts are then chosen over the whole BTF."""
+    tail, the energy beyond them; the counts are then chosen over the whole BTF. With
+    ``params.screen`` each point is projected on its best-ranked dictionaries only."""
+    tau, eps = params.tau[ci], params.eps[ci]
+    screening = 0 < params.screen < ens.k
     if params.allocate != "global":
-        enc = backend.encode(x, ens, params.tau[ci], params.eps[ci])
+        if screening:
+            enc = screened_selection(backend, x, ens, tau, eps, params.screen, defaults.SCREEN_RANK).encoded()
+        else:
+            enc = backend.encode(x, ens, tau, eps)
         curve = enc.curve
     else:
         n = int(np.prod(x.shape[1:]))
-        cap = candidate_cap(params.tau[ci], n)
-        sel = backend.candidates(x, ens, cap)
-        choice = sel.choice_at(params.tau[ci], params.eps[ci] * n)
+        cap = candidate_cap(tau, n)
+        if screening:
+            sel = screened_selection(backend, x, ens, tau, eps, params.screen, defaults.SCREEN_RANK, cap)
+        else:
+            sel = backend.candidates(x, ens, cap)
+        choice = sel.choice_at(tau, eps * n)
         rows = np.arange(len(x))
         curve = sel.curves[rows, choice]
         enc = Encoded(

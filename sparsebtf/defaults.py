@@ -29,6 +29,11 @@ PCA_AUTO_SAMPLES = 2**32 // 12
 DEBLOCK = "on"  # the fitted border filter (sparsebtf.deblock): measured in BENCHMARKS.md
 PATCH = 10  # texels per patch side
 BATCH = 4  # patches per encode batch (and checkpoint)
+#: Dictionaries each patch is projected on exactly, the best ranked by a rank-SCREEN_RANK estimate
+#: (sparsebtf.screen); 0: all K, Algorithm 2 as written. Off by default: screening trades a small,
+#: measured risk of a worse dictionary for 1.3-2x faster encoding (BENCHMARKS.md).
+SCREEN = 0
+SCREEN_RANK = 6  # spatial rank of the screening's estimate: the exact choice on 100 % of Y patches (BENCHMARKS.md)
 DICTIONARIES = 8  # K
 SAMPLES = 32  # training patches drawn
 MAX_OUTER = 6  # annealing steps (beta doublings)

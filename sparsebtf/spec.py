@@ -173,6 +173,17 @@ class Job:
         bools=("off", "on"),
         kinds=COMPRESS,
     )
+    screen: int = _opt(
+        defaults.SCREEN,
+        "int",
+        "faster encoding: rank each patch's dictionaries by a cheap rank-"
+        f"{defaults.SCREEN_RANK} estimate and project it exactly on the best N only; 0 (the default): "
+        "on all of them, Algorithm 2 as written. 1 or 2 encode about 2x or 1.4x faster and may pick "
+        "a slightly worse dictionary for a few patches (measured in BENCHMARKS.md)",
+        lo=0,
+        hi=256,
+        kinds=COMPRESS,
+    )
     ensemble: str | None = _opt(
         None,
         "str",
@@ -368,6 +379,7 @@ class Job:
             *targets,
             domain=domain,
             deblock=self.deblock == "on",
+            screen=self.screen,
         )
 
     def train_config(self, channel: str, elements: int) -> TrainConfig:

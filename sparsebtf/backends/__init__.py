@@ -41,7 +41,7 @@ __all__ = [
 ]
 NAMES = ("numpy", "opencl", "auto")
 #: The contract's operations (:class:`.base.Backend`): what a fallback is counted by.
-OPERATIONS = ("project", "select", "candidates", "train_sums", "encode", "reconstruct", "images")
+OPERATIONS = ("project", "select", "select_mixed", "candidates", "train_sums", "encode", "reconstruct", "images")
 
 
 class BackendFallbackWarning(RuntimeWarning):
@@ -82,6 +82,11 @@ class Dispatch:
 
     def select(self, s: np.ndarray, tau: int, eps: float) -> Selection:
         return self._call("select", s, tau, eps)
+
+    def select_mixed(
+        self, s: np.ndarray, ens: Ensemble, mix: np.ndarray, spatial: tuple[int, int], tau: int, eps: float
+    ) -> Selection:
+        return self._call("select_mixed", s, ens, mix, spatial, tau, eps)
 
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         return self._call("candidates", x, ens, cap)

@@ -173,6 +173,14 @@ class Backend(Protocol):
         """Threshold every (b, k) tensor of a projection ``s`` (B, K, n1..n4) at tau and eps."""
         ...
 
+    def select_mixed(
+        self, s: np.ndarray, ens: Ensemble, mix: np.ndarray, spatial: tuple[int, int], tau: int, eps: float
+    ) -> Selection:
+        """The screening's estimate (:mod:`sparsebtf.screen`): ``select`` of the tensors
+        ``mixed_tensors(project(s, ens), mix, spatial)``, r angular slices s (B, 1, r, n3, n4)
+        projected and then mixed into P = n1 n2 spatial rows by mix (B, K, P, r)."""
+        ...
+
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         """``select(project(x, ens), cap, 0.0)``, the projections kept where they were computed:
         up to ``cap`` candidates per (point, dictionary) for the global allocation."""
@@ -225,6 +233,18 @@ def choose_dictionary(counts: np.ndarray, tails: np.ndarray, tau: int, rtol: flo
     tmin = t.min(axis=1, keepdims=True)
     near = cand & (t <= tmin + rtol * np.abs(tmin))
     return np.argmax(near, axis=1).astype(np.int64)
+
+
+def mixed_tensors(t: np.ndarray, mix: np.ndarray, spatial: tuple[int, int]) -> np.ndarray:
+    """(B, K, n1, n2, n3, n4): tensor [b, k] as mix[b, k] (P x r, P = n1 n2) times its r angular
+    slices t[b, k, 0] (r x n3 x n4), a projection of (B, 1, r, n3, n4) slices.
+
+    >>> t = np.ones((1, 1, 1, 2, 1, 3), np.float32)
+    >>> mixed_tensors(t, np.array([[[[1.0, 2.0]] * 4]]), (2, 2))[0, 0, 1, 1].tolist()
+    [[3.0, 3.0, 3.0]]
+    """
+    b, k, _, r, n3, n4 = t.shape
+    return np.matmul(mix.astype(np.float32), t.reshape(b, k, r, n3 * n4)).reshape(b, k, *spatial, n3, n4)
 
 
 def mixed_rows(u: np.ndarray, idx: np.ndarray, w: np.ndarray, width: int) -> np.ndarray:

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..ensemble import Ensemble
-from .base import Encoded, ImageRequest, Mixes, PatchCoefficients, Selection
+from .base import Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, mixed_tensors
 
 
 def mode_products(
@@ -228,6 +228,11 @@ class NumpyBackend:
                 out.locations[i, j, : loc.size], out.values[i, j, : val.size] = loc, val
                 out.curves[i, j] = sparsity_curves([curve], tau)[0]
         return out
+
+    def select_mixed(
+        self, s: np.ndarray, ens: Ensemble, mix: np.ndarray, spatial: tuple[int, int], tau: int, eps: float
+    ) -> Selection:
+        return self.select(mixed_tensors(self.project(s, ens), mix, spatial), tau, eps)
 
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         return self.select(self.project(x, ens), cap, 0.0)

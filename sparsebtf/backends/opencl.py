@@ -470,6 +470,23 @@ class OpenCLBackend:
         return self._selection((b, n1, n2, n3, n4), buf, tsize, k, tau, eps)
 
     @device_errors
+    def select_mixed(
+        self, s: np.ndarray, ens: Ensemble, mix: np.ndarray, spatial: tuple[int, int], tau: int, eps: float
+    ) -> Selection:
+        """The projection, the mixing (``expand`` in kernels/projection.cl) and the thresholding
+        on the device; only the selection comes back."""
+        s = np.ascontiguousarray(s, dtype=np.float32)
+        b, _, r, n3, n4 = s.shape
+        t, rsize = self._project_device(s, ens)
+        self._projected = None
+        p, vp, k = spatial[0] * spatial[1], rsize // (n3 * r), ens.k
+        m = self._buf("mix", 4 * b * k * p * r)
+        cl.enqueue_copy(self.queue, m, np.ascontiguousarray(mix, dtype=np.float32))
+        e = self._buf("expanded", 4 * b * k * n3 * p * vp)
+        self._kernel("expand", *spatial)(self.queue, (vp // 16, n3, b * k), None, t, e, m, i32(r), i32(p), i32(vp))
+        return self._selection((b, *spatial, n3, n4), e, n3 * p * vp, k, tau, eps)
+
+    @device_errors
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
         x = np.ascontiguousarray(x, dtype=np.float32)
         s, tsize = self._project_device(x, ens)
