@@ -359,6 +359,7 @@ def cmd_info(a: argparse.Namespace) -> None:
     s = arc.storage()
     raw = m.n_samples * 2  # half floats, as UBO2014 ships
     counts = {c: {"mean": float(arc.counts[c].mean()), "max": int(arc.counts[c].max())} for c in ("Y", "U", "V")}
+    screen = h["params"].get("screen", 0)
     info = {
         "storage": s,
         "shape": {"height": m.height, "width": m.width, "lights": m.n_light, "views": m.n_view, "patch": arc.patch},
@@ -384,6 +385,11 @@ def cmd_info(a: argparse.Namespace) -> None:
         f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents\n"
         f"  domain {info['domain']['name']}, {'normalised' if info['normalised'] else 'not normalised'}"
         + (_why(h["settings"]) if h.get("settings") else "")
+        + (
+            f"; each patch projected on its {screen} best-ranked dictionar{'y' if screen == 1 else 'ies'} (--screen)"
+            if screen
+            else ""
+        )
         + "\n  "
         + _deblock_line(h.get("deblock"))
     )

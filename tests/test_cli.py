@@ -65,6 +65,17 @@ def test_info_and_report_json(workdir):
     assert rep["mse"] > 0 and rep["per_image"]["psnr"]["min"] <= rep["per_image"]["psnr"]["max"]
 
 
+def test_screened_compress_says_so(workdir):
+    """``--screen 1`` through the CLI: the archive records it and ``info`` says it; a negative
+    value is refused in one line, as every option is."""
+    common = ("m.btf", "--tau", "120,30,30", "--patch", "4", "--ensemble", "e.sbens", "--backend", "numpy")
+    run("compress", *common, "-o", "s.sbtf", "--screen", "1", cwd=workdir)
+    assert Archive(workdir / "s.sbtf").header["params"]["screen"] == 1
+    assert "its 1 best-ranked dictionary (--screen)" in run("info", "s.sbtf", cwd=workdir).stdout
+    bad = run("compress", *common, "-o", "t.sbtf", "--screen", "-2", cwd=workdir, ok=False)
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines() == ["sparsebtf: error: screen = -2: must be at least 0"]
+
+
 def test_train_start_options(workdir):
     """--init hosvd starts from the data's principal axes: after the same 2 annealing steps its
     representation error is below the seed's random start's."""

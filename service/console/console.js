@@ -106,7 +106,7 @@ const submit = guard(async (ev) => {
   ev.preventDefault();
   const f = new FormData($("job-form")), body = {};
   for (const [k, v] of f.entries()) if (v !== "") body[k] = v;
-  for (const k of ["preset", "dictionaries", "samples", "max_outer", "patch"]) if (k in body) body[k] = Number(body[k]);
+  for (const k of ["preset", "dictionaries", "samples", "max_outer", "patch", "screen"]) if (k in body) body[k] = Number(body[k]);
   if ("eps" in body) body.eps = Number(body.eps);
   if ("tau" in body) { body.tau = body.tau.split(",").map(Number); delete body.preset; }
   const j = await json("/v1/jobs", { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
