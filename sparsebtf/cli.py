@@ -469,10 +469,11 @@ def cmd_sweep(a: argparse.Namespace) -> None:
         a.samples,
         keep_store=a.keep_store,
         scheduler=a.scheduler,
+        screens=a.screens,
         progress=None
         if a.json
         else lambda r: print(
-            f"  {r['backend']:>6} preset {r['preset']:>3} after {r['train_iterations']} steps: "
+            f"  {r['backend']:>6} preset {r['preset']:>3} screen {r['screen']} after {r['train_iterations']} steps: "
             f"encode {r['encode_s']:.2f} s, MSE {r['mse']:.3g}, sigma {r['sigma_pca']:.3f}",
             file=sys.stderr,
         ),
@@ -637,6 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--train-iterations", default="1,3", help="training lengths (annealing steps) to compare, e.g. 1,2,4"
     )
     s.add_argument("--samples", default="8", help="training patches")
+    s.add_argument("--screens", default="0", help="screening levels to compare (--screen of compress), e.g. 0,2,1")
     s.add_argument("--keep-store", action="store_true", help="keep the working store under OUTPUT/store")
     s.add_argument("--scheduler", default=None, help=spec.OPTIONS["scheduler"].help)
 

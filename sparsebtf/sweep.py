@@ -1,7 +1,7 @@
 """Error against run time: the real pipeline for each setting, measured stage by stage.
 
-One ingest and one training per input (timed, with the training trace); then, for every backend
-and preset, encoding, archive writing, decoding one angular image and a full decode, each timed,
+One ingest and one training per input (timed, with the training trace); then, for every backend,
+preset and screening level (``--screen``), encoding, archive writing, decoding one angular image and a full decode, each timed,
 with the archive's storage and the error figures of :func:`sparsebtf.metrics.evaluate`.
 """
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import itertools
 import json
 import shutil
 import time
@@ -25,6 +26,7 @@ from .spec import Job, check_scheduler, parse
 FIELDS = (
     "backend",
     "preset",
+    "screen",
     "train_iterations",
     "total_s",
     "tau_y",
@@ -66,8 +68,9 @@ def sweep(
     progress=None,
     keep_store: bool = False,
     scheduler: str | None = None,
+    screens: str | list[int] = "0",
 ) -> dict:
-    """Every (training length, backend, preset) through :func:`sparsebtf.pipeline.run`: one
+    """Every (training length, backend, preset, screen) through :func:`sparsebtf.pipeline.run`: one
     ingest, one training job per length (train_s is what that training took), then one compress
     job per backend and preset with its report, plus decoding one image and the whole BTF. Every
     argument is checked before any work starts; the working store is removed at the end unless
@@ -81,6 +84,7 @@ def sweep(
     """
     presets = _listed("preset", presets)
     backends = _listed("backend", backends)
+    screens = _listed("screen", screens)
     iters = sorted(
         set(_listed("max_outer", [train_iterations] if isinstance(train_iterations, int) else train_iterations))
     )
@@ -123,6 +127,7 @@ def sweep(
                 res.output,
                 backends,
                 presets,
+                screens,
                 eps,
                 it_count,
                 t_ingest,
@@ -147,6 +152,7 @@ def _encode_rows(
     ensemble: Path,
     backends: list[str],
     presets: list[int],
+    screens: list[int],
     eps: float,
     it_count: int,
     t_ingest: float,
@@ -156,55 +162,57 @@ def _encode_rows(
     executor=None,
 ) -> list[dict]:
     rows = []
-    for name in backends:
-        for preset in presets:
-            arc = out / f"{name}-{preset}-it{it_count}.sbtf"
-            job = Job.from_json(
-                {
-                    "inputs": [str(store.path)],
-                    "output": str(arc),
-                    "report": str(arc.with_suffix(".json")),
-                    "preset": preset,
-                    "eps": eps,
-                    "ensemble": str(ensemble),
-                    "backend": name,
-                }
-            )
-            res = run(job, executor=executor)
-            rep, params = res.report, job.params()
-            dec = Decoder(arc)
-            t = time.perf_counter()
-            dec.patches(np.arange(dec.archive.n_patches))
-            t_full = time.perf_counter() - t
-            dec.close()
-            t_enc, t_arc = res.encode.seconds, res.encode.write_seconds
-            rows.append(
-                {
-                    "backend": name,
-                    "preset": preset,
-                    "train_iterations": it_count,
-                    "total_s": t_ingest + t_train + t_enc + t_arc,
-                    "tau_y": params.tau[0],
-                    "tau_u": params.tau[1],
-                    "tau_v": params.tau[2],
-                    "eps": eps,
-                    "storage_bytes": rep["storage"]["total_bytes"],
-                    "ingest_s": t_ingest,
-                    "train_s": t_train,
-                    "encode_s": t_enc,
-                    "archive_s": t_arc,
-                    "decode_image_s": rep["timings"]["decode_one_image"],
-                    "decode_full_s": t_full,
-                    "mse": rep["mse"],
-                    "psnr": rep["psnr"],
-                    "pu2_psnr": rep["pu2_psnr"],
-                    "sigma_pca": rep["sigma_pca"],
-                    "sigma_pca_shared_dictionaries": rep["sigma_pca_shared_dictionaries"],
-                }
-            )
-            curves[f"{name}-{preset}-it{it_count}"] = rep["sparsity"]
-            if progress:
-                progress(rows[-1])
+    for name, preset, screen in itertools.product(backends, presets, screens):
+        tag = f"{name}-{preset}-it{it_count}" + (f"-screen{screen}" if screen else "")
+        arc = out / f"{tag}.sbtf"
+        job = Job.from_json(
+            {
+                "inputs": [str(store.path)],
+                "output": str(arc),
+                "report": str(arc.with_suffix(".json")),
+                "preset": preset,
+                "eps": eps,
+                "ensemble": str(ensemble),
+                "backend": name,
+                "screen": screen,
+            }
+        )
+        res = run(job, executor=executor)
+        rep, params = res.report, job.params()
+        dec = Decoder(arc)
+        t = time.perf_counter()
+        dec.patches(np.arange(dec.archive.n_patches))
+        t_full = time.perf_counter() - t
+        dec.close()
+        t_enc, t_arc = res.encode.seconds, res.encode.write_seconds
+        rows.append(
+            {
+                "backend": name,
+                "preset": preset,
+                "screen": screen,
+                "train_iterations": it_count,
+                "total_s": t_ingest + t_train + t_enc + t_arc,
+                "tau_y": params.tau[0],
+                "tau_u": params.tau[1],
+                "tau_v": params.tau[2],
+                "eps": eps,
+                "storage_bytes": rep["storage"]["total_bytes"],
+                "ingest_s": t_ingest,
+                "train_s": t_train,
+                "encode_s": t_enc,
+                "archive_s": t_arc,
+                "decode_image_s": rep["timings"]["decode_one_image"],
+                "decode_full_s": t_full,
+                "mse": rep["mse"],
+                "psnr": rep["psnr"],
+                "pu2_psnr": rep["pu2_psnr"],
+                "sigma_pca": rep["sigma_pca"],
+                "sigma_pca_shared_dictionaries": rep["sigma_pca_shared_dictionaries"],
+            }
+        )
+        curves[tag] = rep["sparsity"]
+        if progress:
+            progress(rows[-1])
     return rows
 
 
@@ -237,13 +245,18 @@ def plot(result: dict, path: Path) -> None:
 
     rows = result["rows"]
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    last = max(r["train_iterations"] for r in rows)
     for name in sorted({r["backend"] for r in rows}):
-        for preset in sorted({r["preset"] for r in rows}):
-            rs = sorted((r for r in rows if r["backend"] == name and r["preset"] == preset), key=lambda r: r["total_s"])
-            ax[0].plot([r["total_s"] for r in rs], [r["mse"] for r in rs], "o-", label=f"{name} SparseBTF({preset})")
-        last = max(r["train_iterations"] for r in rows)
+        for preset, screen in sorted({(r["preset"], r.get("screen", 0)) for r in rows}):
+            rs = sorted(
+                (r for r in rows if (r["backend"], r["preset"], r.get("screen", 0)) == (name, preset, screen)),
+                key=lambda r: r["total_s"],
+            )
+            label = f"{name} SparseBTF({preset})" + (f", screen {screen}" if screen else "")
+            ax[0].plot([r["total_s"] for r in rs], [r["mse"] for r in rs], "o-", label=label)
         rs = sorted(
-            (r for r in rows if r["backend"] == name and r["train_iterations"] == last), key=lambda r: r["preset"]
+            (r for r in rows if r["backend"] == name and r["train_iterations"] == last and not r.get("screen", 0)),
+            key=lambda r: r["preset"],
         )
         ax[1].plot(
             [r["storage_bytes"] / 1e6 for r in rs], [r["mse"] for r in rs], "o-", label=f"{name}, {last} training steps"

@@ -73,7 +73,9 @@ def test_screened_compress_says_so(workdir):
     assert Archive(workdir / "s.sbtf").header["params"]["screen"] == 1
     assert "its 1 best-ranked dictionary (--screen)" in run("info", "s.sbtf", cwd=workdir).stdout
     bad = run("compress", *common, "-o", "t.sbtf", "--screen", "-2", cwd=workdir, ok=False)
-    assert bad.returncode != 0 and bad.stderr.strip().splitlines() == ["sparsebtf: error: screen = -2: must be at least 0"]
+    assert bad.returncode != 0 and bad.stderr.strip().splitlines() == [
+        "sparsebtf: error: screen = -2: must be at least 0"
+    ]
 
 
 def test_train_start_options(workdir):

@@ -51,6 +51,7 @@ def test_sweep_checks_everything_first(tmp_path):
         ({"train_iterations": "1,0"}, "max_outer = 0"),
         ({"samples": "x"}, "samples = x"),
         ({"eps": -1.0}, "eps = -1.0"),
+        ({"screens": "0,-1"}, "screen = -1"),
     ]:
         args = {"presets": "16", "backends": "numpy", "train_iterations": "1", "samples": 1, **kw}
         with pytest.raises(ParameterError, match=words):
@@ -62,3 +63,16 @@ def test_sweep_checks_everything_first(tmp_path):
 
 def test_pareto_front():
     assert pareto([(1, 5), (2, 3), (3, 4), (0.5, 9), (2, 3)]) == [0, 1, 3, 4]
+
+
+def test_sweep_compares_screening_levels(tmp_path):
+    """``screens``: each level is its own compress job on the same ensemble, in the rows and the
+    tables; with K = 2 and the best 1 kept the encode is Algorithm 2's on this small texture."""
+    src = SynthSource("brick", 10, ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=2)
+    path = write(src, tmp_path / "b.npy")
+    res = sweep(path, tmp_path / "out", [16], ["numpy"], train_iterations=[1], samples=2, k=2, screens="0,1")
+    rows = res["rows"]
+    assert [r["screen"] for r in rows] == [0, 1] and sorted(res["sparsity"]) == ["numpy-16-it1", "numpy-16-it1-screen1"]
+    assert (tmp_path / "out" / "numpy-16-it1-screen1.sbtf").exists()
+    assert abs(rows[0]["mse"] - rows[1]["mse"]) <= 1e-6 * rows[0]["mse"]
+    assert [r["screen"] for r in csv.DictReader(open(tmp_path / "out" / "sweep.csv"))] == ["0", "1"]
