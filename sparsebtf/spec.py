@@ -197,7 +197,7 @@ class Job:
         None,
         "str",
         "where the batches run: tcp://HOST:PORT (a Dask scheduler), local:N (N local Dask worker processes "
-        "for this run), or none: this process (the default); Dask needs the extra sparsebtf[dask]",
+        "for this run); without it, this process (the default). Dask needs the extra sparsebtf[dask]",
         http=False,
     )
     patch: int = _opt(defaults.PATCH, "int", "texels per patch side", lo=1, hi=64)
