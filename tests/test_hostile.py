@@ -7,6 +7,7 @@ import struct
 import tarfile
 import tracemalloc
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 from service.config import Settings
 from service.validation import validate_btf
 from sparsebtf.directions import ring_set
-from sparsebtf.errors import SparseBTFError
+from sparsebtf.errors import FormatError, SparseBTFError
 from sparsebtf.formats import open_source, write
 from sparsebtf.formats.images import write_exr
 from sparsebtf.synth import SynthSource
@@ -109,12 +110,11 @@ def valid_files(tmp_path_factory, exr):
     regular = [tarfile.TarInfo(n) for n in NAMES]
     for ti in regular:
         ti.size = len(exr)
-    return {
-        "btf": write(src, d / "m.btf").read_bytes(),
-        "npy": write(src, d / "m.npy").read_bytes(),
-        "zip": bytes(_zip(dict.fromkeys(NAMES, exr))),
-        "tar": _tar(regular, exr),
-    }
+    (d / "m.zip").write_bytes(bytes(_zip(dict.fromkeys(NAMES, exr))))
+    (d / "m.tar").write_bytes(_tar(regular, exr))
+    # paths, not bytes: Hypothesis prints its arguments when a case fails, and 70 kB of bytes
+    # hid the failure behind a warning about the size of that text
+    return {"btf": write(src, d / "m.btf"), "npy": write(src, d / "m.npy"), "zip": d / "m.zip", "tar": d / "m.tar"}
 
 
 @settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -126,7 +126,7 @@ def valid_files(tmp_path_factory, exr):
 def test_fuzzed_uploads_are_accepted_or_refused_never_crash(tmp_path, valid_files, fmt, edits, cut):
     """Random byte edits and truncations of valid files: validation and a full read either work or
     raise a SparseBTFError (a 4xx), nothing else."""
-    data = bytearray(valid_files[fmt])
+    data = bytearray(Path(valid_files[fmt]).read_bytes())
     for where, value in edits:
         data[int(where * len(data))] = value
     if cut is not None:
@@ -147,6 +147,26 @@ def test_fuzzed_uploads_are_accepted_or_refused_never_crash(tmp_path, valid_file
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
     assert peak < 16 << 20, f"{peak / 2**20:.1f} MiB to check a {len(data)}-byte file"
+
+
+def test_a_npy_header_length_is_checked_before_it_is_read(tmp_path, valid_files):
+    """Version 2 of .npy declares its header's length in 4 bytes: numpy reads that many bytes
+    before it checks anything, so a 3 kB file with its version byte set to 2 (found by the fuzz
+    test above) made the check allocate 632 MB. The length is now checked against the file."""
+    data = bytearray(Path(valid_files["npy"]).read_bytes())
+    data[6] = 2
+    p = tmp_path / "v2.npy"
+    p.write_bytes(bytes(data))
+    tracemalloc.start()
+    try:
+        with pytest.raises(
+            FormatError, match=r"v2.npy: not a readable .npy file \(its header claims \d+ bytes, \d+ follow\)"
+        ):
+            validate_btf(Settings(data_dir=str(tmp_path / "data")), p)
+    finally:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert peak < 1 << 20, f"{peak / 2**20:.1f} MiB"
 
 
 def test_a_large_member_is_checked_in_bounded_memory(tmp_path, exr):

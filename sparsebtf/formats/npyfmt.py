@@ -30,6 +30,9 @@ def _direction_set(spec: object, what: str, path: Path) -> DirectionSet:
     raise FormatError(f"{path}: sidecar entry {what!r} must be a set name or theta_deg/phi_deg lists")
 
 
+HEADER_LIMIT = 2**20  # bytes of .npy header (numpy's own writer uses under 1 kB for any BTF)
+
+
 def npy_header(path: str | Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
     """(shape, fortran_order, dtype, data offset) of a .npy file, reading only its header.
 
@@ -39,8 +42,17 @@ def npy_header(path: str | Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
     """
     with open(path, "rb") as f:
         version = np.lib.format.read_magic(f)
+        # numpy reads the header's declared length before checking it: a 4-byte length in a
+        # 3 kB file made it allocate 632 MB, so the length is checked against the file first
+        width = 2 if version == (1, 0) else 4
+        raw = f.read(width)
+        declared = int.from_bytes(raw, "little") if len(raw) == width else -1
+        room = os.fstat(f.fileno()).st_size - f.tell()
+        if not 0 <= declared <= min(room, HEADER_LIMIT):
+            raise FormatError(f"{path}: not a readable .npy file (its header claims {declared} bytes, {room} follow)")
+        f.seek(-width, os.SEEK_CUR)
         read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        shape, fortran, dtype = read(f, max_header_size=2**20)
+        shape, fortran, dtype = read(f, max_header_size=HEADER_LIMIT)
         return tuple(shape), bool(fortran), np.dtype(dtype), f.tell()
 
 
@@ -82,6 +94,8 @@ class NpySource:
         self.name = str(self.path)
         try:
             shape, fortran, dtype, self._offset = npy_header(self.path)
+        except FormatError:  # already says what is wrong
+            raise
         except (ValueError, OSError, SyntaxError, TypeError, MemoryError, RecursionError, tokenize.TokenError) as err:
             # numpy parses the header with the tokenizer: a malformed one raises any of these
             raise FormatError(
