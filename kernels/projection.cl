@@ -161,21 +161,3 @@ __kernel void spatial(
             for (int q = 0; q < AB; ++q) ((__global float16 *)(y + (long)(a * P2 + b0 + q) * ldy))[0] = acc[q];
         }
 }
-
-/* The screening's estimate (sparsebtf.screen): tensor t's P spatial rows at light row l3 as
- * M_t (P x r) times its r angular rows, E[t][l3][i][v] = sum_q M_t[i][q] T[t][l3][q][v], for a
- * 16-wide block of v (T and E in the device layout, r and P rows of VP floats per light row;
- * T's padding is zero, so E's is). Launch (VP / 16, n3, tensors). */
-__kernel void expand(__global const float *T, __global float *E, __global const float *M, const int r, const int p,
-                     const int vp)
-{
-    const int v0 = get_global_id(0) * 16, l = get_global_id(1), t = get_global_id(2), n3 = get_global_size(1);
-    __global const float *tin = T + ((long)t * n3 + l) * r * vp + v0;
-    __global float *out = E + ((long)t * n3 + l) * p * vp + v0;
-    __global const float *m = M + (long)t * p * r;
-    for (int i = 0; i < p; ++i) {
-        float16 acc = 0;
-        for (int q = 0; q < r; ++q) acc = m[i * r + q] * *(__global const float16 *)(tin + (long)q * vp) + acc;
-        *(__global float16 *)(out + (long)i * vp) = acc;
-    }
-}

@@ -112,6 +112,19 @@ def test_selection_underestimate_is_caught_by_a_second_compaction(rng, scale):
     be.close()
 
 
+def test_selection_sample_sees_every_texel(rng):
+    """The same data with the default stride: device rows are (light, texel), so a stride sharing
+    a factor with the 16 texels (32 did: texel 0 only) sees one texel; the default is coprime with
+    P, its estimate holds and one compaction does (numpy's result exactly)."""
+    be = OpenCLBackend()
+    dims = (4, 4, 40, 40)
+    x = rng.standard_normal((2,) + dims).astype(np.float32) * 30.0
+    x[:, 0, 0] /= 30.0
+    _agree(be, x, _identity(dims), 100, 0.0)
+    assert (be.selection_recompactions, be.selection_recuts, be.selection_fallbacks) == (0, 0, 0)
+    be.close()
+
+
 def _identity(dims, k=1):
     """K identity dictionaries: the projection is exact in both backends, so selection sees
     bit-identical coefficients."""

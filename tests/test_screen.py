@@ -6,7 +6,7 @@ import pytest
 from sparsebtf.backends import NumpyBackend, get_backend
 from sparsebtf.backends.base import mixed_tensors
 from sparsebtf.compress import Params, encode_store
-from sparsebtf.ensemble import random_orthonormal
+from sparsebtf.ensemble import Ensemble, random_orthonormal
 from sparsebtf.errors import ParameterError
 from sparsebtf.screen import estimate, ranking, screened_selection, spatial_basis
 from sparsebtf.spec import Job
@@ -62,12 +62,22 @@ def test_estimate_of_a_low_rank_point_is_the_exact_selection(rng, ocl, name):
 
 
 def test_device_estimate_matches_numpy(rng, ocl):
-    """``select_mixed`` on the device (expand kernel, thresholding in place) against numpy's
-    mixed tensors, including a spatial grid and a view axis that are not multiples of anything."""
-    for dims, r in (((10, 10, 13, 17), 6), ((3, 5, 19, 37), 4)):
+    """``select_mixed`` on the device (tensors mixed where the selection reads them) against
+    numpy's mixed tensors, including a spatial grid and a view axis that are not multiples of
+    anything, and a case where four loud light rows hold every candidate: the compaction then
+    takes the quiet rows' energy from the quadratic form a^T G a without mixing them (2 % of the
+    tail; zeroing it fails every tensor here), which must agree with numpy's sum over the mixed
+    values."""
+    for dims, r, loud in (((10, 10, 13, 17), 6, 1.0), ((3, 5, 19, 37), 4, 1.0), ((5, 4, 12, 60), 5, 10.0)):
         ens = random_orthonormal(rng, 3, (1, r, *dims[2:]))
+        if loud > 1:
+            ens = Ensemble((*ens.factors[:2], np.repeat(np.eye(dims[2])[None], 3, axis=0), ens.factors[3]))
         s = rng.standard_normal((2, 1, r, *dims[2:])).astype(np.float32)
-        mix = rng.standard_normal((2, 3, dims[0] * dims[1], r)).astype(np.float32)
+        s[:, :, :, :4] *= loud  # U3 is the identity: light rows 0-3 of every projection are loud
+        mix = rng.standard_normal((2, 3, dims[0] * dims[1], r))
+        if loud > 1:  # orthonormal columns (as the screening's mixes have) times a non-diagonal r x r
+            mix = np.linalg.qr(mix)[0] @ (np.eye(r) + 0.3 * np.triu(rng.standard_normal((r, r)), 1))
+        mix = mix.astype(np.float32)
         a = ocl.select_mixed(s, ens, mix, dims[:2], 40, 1e-3)
         ref = NumpyBackend().select(mixed_tensors(NumpyBackend().project(s, ens), mix, dims[:2]), 40, 1e-3)
         assert np.array_equal(a.counts, ref.counts) and np.array_equal(a.locations, ref.locations)

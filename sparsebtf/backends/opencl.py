@@ -13,17 +13,18 @@ from V to a multiple of 32 so every row is 64-byte aligned. The four mode produc
 
 all written in the layout (b, l, p, v).
 
-Selection stays on the device: a histogram of the top 11 bits of the
-magnitudes of every 32nd row of each tensor gives a cut aimed at about 2 tau candidates, and one
+Selection stays on the device: a histogram of the top 11 bits of the magnitudes of every 31st
+row of each tensor (:func:`sample_stride`) gives a cut aimed at about 2 tau candidates, and one
 compaction pass gathers the candidates at or above it and sums the squares of all the others
 directly (double where the device has fp64). Too few candidates (checked), or a sampled cut
 bucket far fuller than 2 tau + 4096, fall back to exact cuts from full histograms, where a cut
 bucket holding too many is split by a second level (the next 11 bits) and a third (the last 9:
-exact). The
-``finish`` kernel then applies the reference rule (:func:`.numpy_backend.threshold`) to those few
-candidates - merge sort by magnitude then index, tails summed from the discarded end, smallest
-count within eps - and ``choose`` the membership rule (:func:`.base.choose_dictionary`), so
-counts, locations and membership follow numpy's definition; only energy summation order differs.
+exact). The ``finish`` kernel then applies the reference rule (:func:`.numpy_backend.threshold`)
+to those few candidates - merge sort by magnitude then index, tails summed from the discarded
+end, smallest count within eps - and ``choose`` the membership rule
+(:func:`.base.choose_dictionary`), so counts, locations and membership follow numpy's
+definition; only energy summation order differs. The screening's estimates (:meth:`select_mixed`)
+go through the same selection on tensors that are never written out (:class:`_Tensors`).
 The host reads back the counts, tails, curves and the chosen patches' coefficients. Decoding
 (:meth:`OpenCLBackend.images`) runs ``kernels/decode.cl``: one launch decodes all three channels
 (patches in the vector lanes for one or two mixes, else 8 mixes per lane group), converts YUV to RGB,
@@ -43,6 +44,7 @@ Compiled programs are cached on disk by pyopencl (and PoCL), keyed by source and
 from __future__ import annotations
 
 import functools
+import math
 import os
 import time
 import weakref
@@ -73,6 +75,7 @@ RECOMPACT_LIMIT = 64
 FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side: at 2
 # mixes 3.1-4.1 ms per image against 4.5-5.3 with mixes in the lanes; even at 3; slower from 4)
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
+RMAX = 16  # the largest rank compact_mixed takes (RMAX in kernels/selection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "train.cl", "decode.cl")
 i32, i64 = np.int32, np.int64
 MEMORY_CODES = (
@@ -80,6 +83,38 @@ MEMORY_CODES = (
     cl.status_code.OUT_OF_RESOURCES,
     cl.status_code.OUT_OF_HOST_MEMORY,
 )
+
+
+def sample_stride(p: int, target: int = 32) -> int:
+    """The row stride of the selection's sampled histogram for P texel rows per light row: the
+    largest at most ``target`` that is coprime with P. Device rows are (light, texel), so a stride
+    sharing a factor with P samples some texels only: at 32 and P = 100 the texels of one parity
+    of column, which on the screening's estimates of leather undercounted the large coefficients
+    up to 25 times (stride 31: within 25 %).
+
+    >>> sample_stride(100), sample_stride(31 * 4), sample_stride(81)
+    (31, 29, 32)
+    """
+    return next(s for s in range(target, 0, -1) if math.gcd(s, p) == 1)
+
+
+@dataclass(frozen=True)
+class _Tensors:
+    """The coefficient tensors a selection reads (``kernels/selection.cl``): ``buf`` in the device
+    layout, or with ``rank`` > 0 tensors never written out, mixed where they are read from
+    ``rank`` angular rows of ``buf`` per light row by ``mix`` (P x rank per tensor; the
+    screening's estimate), with per tensor ``gram`` (rank x rank, mix^T mix) and ``bound`` (the
+    largest row norm of mix), with which ``compact_mixed`` skips blocks that hold no candidate."""
+
+    buf: cl.Buffer
+    rank: int = 0
+    mix: cl.Buffer | None = None
+    gram: cl.Buffer | None = None
+    bound: cl.Buffer | None = None
+
+    def chunks(self, rows: int, p: int) -> int:
+        """Energy parts per tensor the compaction writes: one per chunk of rows, or per light row."""
+        return rows // p if self.rank else -(-rows // CHUNK_ROWS)
 
 
 def pick_device(spec: str = "") -> cl.Device:
@@ -225,9 +260,10 @@ class OpenCLBackend:
         if self.gemm_variant not in ("register", "local"):
             raise BackendUnavailableError(f"SPARSEBTF_OPENCL_GEMM={self.gemm_variant!r}: expected register or local")
         self.pass_points = config.pass_points if config.pass_points is not None else (0 if self.cpu else 2)
-        # Selection estimates its cut from every sample_stride-th row; a miss falls back to the full
-        # histogram (counted in selection_fallbacks).
-        self.sample_stride, self.selection_fallbacks = 32, 0
+        # Selection estimates its cut from every sample_stride-th row (None: sample_stride(P)); a
+        # miss falls back to the full histogram (counted in selection_fallbacks).
+        self.sample_stride: int | None = None
+        self.selection_fallbacks = 0
         # Candidates per tensor the exact finish should sort: about 2 tau + candidate_slack; a cut
         # bucket holding more is split by the next histogram level (selection_levels counts the
         # full-histogram passes per level).
@@ -255,6 +291,7 @@ class OpenCLBackend:
                         f"-DP2={p2}",
                         f"-DAB={ab}",
                         f"-DNB={NB}",
+                        f"-DRMAX={RMAX}",
                         f"-DTM={self.tile_rows}",
                         f"-DTN={self.tile_vecs}",
                         f"-DTS={LOCAL_TILE}",
@@ -361,6 +398,11 @@ class OpenCLBackend:
         tsize = n3 * p * vp
         per_k, (a3s, b4s) = self._factors(ens, transpose)
         register = self.gemm_variant == "register"
+        # identity spatial factors (the screening's angular ensembles) leave modes43's output as is
+        spatial = not (
+            register
+            and all(np.array_equal(f[k], np.eye(len(f[k]))) for f in ens.factors[:2] for k in range(k0, k0 + nk))
+        )
         if register:
             local = 4 * n3 * 16 * self.tile_vecs
             if local > self.device.local_mem_size:
@@ -396,7 +438,7 @@ class OpenCLBackend:
                     i64(tsize),
                     cl.LocalMemory(local),
                 )
-            for j in range(nk):
+            for j in range(nk if spatial else 0):
                 a1b, a2b, a3b, a4b = per_k[k0 + j]
                 if register:  # modes 1 and 2 in place
                     src, src_off, src_pitch, src_stride = out, o + j * tsize, p * vp, out_stride
@@ -473,18 +515,23 @@ class OpenCLBackend:
     def select_mixed(
         self, s: np.ndarray, ens: Ensemble, mix: np.ndarray, spatial: tuple[int, int], tau: int, eps: float
     ) -> Selection:
-        """The projection, the mixing (``expand`` in kernels/projection.cl) and the thresholding
-        on the device; only the selection comes back."""
+        """The projection on the device, then the thresholding of the mixed tensors, each computed
+        where the selection reads it (kernels/selection.cl) and never written out; only the
+        selection comes back."""
         s = np.ascontiguousarray(s, dtype=np.float32)
         b, _, r, n3, n4 = s.shape
+        if r > RMAX:
+            raise Declined(f"rank {r} above the device's {RMAX}")
         t, rsize = self._project_device(s, ens)
         self._projected = None
         p, vp, k = spatial[0] * spatial[1], rsize // (n3 * r), ens.k
-        m = self._buf("mix", 4 * b * k * p * r)
-        cl.enqueue_copy(self.queue, m, np.ascontiguousarray(mix, dtype=np.float32))
-        e = self._buf("expanded", 4 * b * k * n3 * p * vp)
-        self._kernel("expand", *spatial)(self.queue, (vp // 16, n3, b * k), None, t, e, m, i32(r), i32(p), i32(vp))
-        return self._selection((b, *spatial, n3, n4), e, n3 * p * vp, k, tau, eps)
+        m64 = np.asarray(mix, np.float64).reshape(b * k, p, r)
+        gram = np.matmul(m64.transpose(0, 2, 1), m64)
+        bound = np.sqrt((m64**2).sum(axis=2).max(axis=1))
+        src = _Tensors(
+            t, r, self._const(m64, np.float32), self._const(gram, np.float32), self._const(bound, np.float32)
+        )
+        return self._selection((b, *spatial, n3, n4), src, n3 * p * vp, k, tau, eps)
 
     @device_errors
     def candidates(self, x: np.ndarray, ens: Ensemble, cap: int) -> Selection:
@@ -539,7 +586,8 @@ class OpenCLBackend:
         return sel.tails, g
 
     def _selection(self, shape: tuple[int, ...], buf, tsize: int, k: int, tau: int, eps: float) -> Selection:
-        """:class:`Selection` of the device projections ``buf`` of points of ``shape``."""
+        """:class:`Selection` of the device projections ``buf`` (or :class:`_Tensors`) of points
+        of ``shape``."""
         b = shape[0]
         counts, tails, curves, _, cvals, cidx, base, got = self._threshold(shape, buf, tsize, k, tau, eps, False)
         out = Selection(
@@ -569,7 +617,8 @@ class OpenCLBackend:
         sshift: int,
     ) -> np.ndarray:
         """(nt, NB) counts, per tensor, of the keys with ``key >> pshift == prefix[t]`` by the
-        11-bit field at ``sshift``, over every ``stride``-th row (see ``kernels/selection.cl``)."""
+        11-bit field at ``sshift``, over every ``stride``-th row of the :class:`_Tensors` ``s``
+        (see ``kernels/selection.cl``)."""
         chunk = CHUNK_ROWS if stride == 1 else rows  # an estimate: one work-item per tensor
         nchunks = -(-rows // chunk)
         hn = self._buf("hn", 4 * nt * nchunks * NB)
@@ -577,7 +626,9 @@ class OpenCLBackend:
             self.queue,
             (nchunks, nt),
             (1, 1) if self.cpu else None,
-            s,
+            s.buf,
+            s.mix or s.buf,
+            i32(s.rank),
             i32(rows),
             i32(chunk),
             i32(stride),
@@ -626,20 +677,22 @@ class OpenCLBackend:
         """Candidates at or above each tensor's cut key into the device buffers ``cv`` (values)
         and ``ci`` (device indices) from each tensor's slot base, and the direct energy of all the
         others, per chunk, into ``rest``. Returns how many candidates each tensor had, and the bases."""
-        nchunks = -(-rows // CHUNK_ROWS)
+        nchunks = s.chunks(rows, p[0] * p[1])
         base = np.concatenate([[0], np.cumsum(cap)[:-1]]).astype(np.int64)
         room = int(cap.sum())
         if room > 2**31 - 1:
             raise Declined("too many selection candidates")
         acc = np.float64 if self.fp64 else np.float32
         fill = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.zeros(nt, np.int32))
-        self._kernel("compact", *p)(
+        if s.rank:
+            name, head = "compact_mixed", (s.buf, s.mix, s.gram, s.bound, i32(s.rank))
+        else:
+            name, head = "compact", (s.buf, i32(rows), i32(CHUNK_ROWS))
+        self._kernel(name, *p)(
             self.queue,
             (nchunks, nt),
             (1, 1) if self.cpu else None,
-            s,
-            i32(rows),
-            i32(CHUNK_ROWS),
+            *head,
             i32(vp),
             i32(n4),
             self._const(cut, np.uint32),
@@ -708,11 +761,12 @@ class OpenCLBackend:
             )
         return out[0] if len(out) == 1 else Encoded.concat(out)
 
-    def _threshold(self, shape: tuple[int, ...], s, tsize: int, k: int, tau: int, eps: float, choose: bool) -> tuple:
+    def _threshold(self, shape: tuple[int, ...], buf, tsize: int, k: int, tau: int, eps: float, choose: bool) -> tuple:
         """Algorithm 2's thresholding and finish (and with ``choose`` the membership) of the
-        projections ``s`` on the device. Returns counts and tails (b, k), curves (b k, tau + 1),
-        the choice (b,) or None, and the sorted candidates (values, canonical indices, each
-        tensor's base and count)."""
+        device projections ``buf`` (or :class:`_Tensors`), ``tsize`` floats per tensor. Returns
+        counts and tails (b, k), curves (b k, tau + 1), the choice (b,) or None, and the sorted
+        candidates (values, canonical indices, each tensor's base and count)."""
+        s = buf if isinstance(buf, _Tensors) else _Tensors(buf)
         b, (n1, n2, n3, n4) = shape[0], shape[1:]
         n = n1 * n2 * n3 * n4
         vp = tsize // (n3 * n1 * n2)
@@ -725,7 +779,7 @@ class OpenCLBackend:
         # one with too many given the room it turned out to need, in one second compaction. Else,
         # or when the sample shows the cut bucket far fuller than the allowance, exact cuts from
         # full histograms, refined by levels.
-        st, ts = self.sample_stride, np.arange(nt)
+        st, ts = self.sample_stride or sample_stride(n1 * n2), np.arange(nt)
         want = 2 * need + 32 * st  # >= 32 sampled coefficients above the cut: a miss is rare
         sampled = self._histogram(s, nt, rows, vp, n4, p, st, np.zeros(nt, np.int64), 31, SHIFT)
         est = np.cumsum(sampled[:, ::-1], axis=1)[:, ::-1] * st
@@ -780,7 +834,7 @@ class OpenCLBackend:
             self._const(base, np.int64),
             self._const(got, np.int32),
             self._bufs["rest"][1],
-            i32(-(-rows // CHUNK_ROWS)),
+            i32(s.chunks(rows, n1 * n2)),
             self._buf("sv", 4 * max(room, 1)),
             self._buf("si", 4 * max(room, 1)),
             i32(tau),
