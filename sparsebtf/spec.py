@@ -178,7 +178,7 @@ class Job:
         "int",
         "faster encoding: rank each patch's dictionaries by a cheap rank-"
         f"{defaults.SCREEN_RANK} estimate and project it exactly on the best N only; 0 (the default): "
-        "on all of them, Algorithm 2 as written. 1 or 2 encode about 2x or 1.4x faster and may pick "
+        "on all of them, Algorithm 2 as written. 1 or 2 encode about 2.3x or 1.6x faster and may pick "
         "a slightly worse dictionary for a few patches (measured in BENCHMARKS.md)",
         lo=0,
         hi=256,

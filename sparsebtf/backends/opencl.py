@@ -88,9 +88,9 @@ MEMORY_CODES = (
 def sample_stride(p: int, target: int = 32) -> int:
     """The row stride of the selection's sampled histogram for P texel rows per light row: the
     largest at most ``target`` that is coprime with P. Device rows are (light, texel), so a stride
-    sharing a factor with P samples some texels only: at 32 and P = 100 the texels of one parity
-    of column, which on the screening's estimates of leather undercounted the large coefficients
-    up to 25 times (stride 31: within 25 %).
+    sharing a factor with P samples some texels only: at 32 and P = 100 a quarter of them, all in
+    even columns, which on the screening's estimates of leather counted 0 to 2.2 times the true
+    number of large coefficients (stride 31: 0.58 to 1.05 times).
 
     >>> sample_stride(100), sample_stride(31 * 4), sample_stride(81)
     (31, 29, 32)
