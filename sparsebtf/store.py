@@ -10,6 +10,7 @@ long-lived memory map: resident memory stays bounded by the batch, not by the BT
 from __future__ import annotations
 
 import json
+import mmap
 import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -131,11 +132,23 @@ class BTFStore:
         return out
 
     def angular_image(self, light: int, view: int) -> np.ndarray:
-        mm = np.load(self.path / "data.npy", mmap_mode="r")
-        try:
-            img = np.array(mm[..., light, view])  # (rows, cols, 3, P, P)
-        finally:
-            del mm
+        """One (light, view) image, gathered through maps of at most :data:`CHUNK_BYTES` of
+        patches at a time, each closed before the next. One map of the whole file (as before)
+        let the kernel's fault-around keep tens of kB resident per value read, each on its own
+        page: a 400 x 400 x 151 x 151 store (44 GB) held 22 GB resident for one image."""
+        *grid, n3, n4 = self.shape
+        per = 12 * self.patch_values  # bytes per patch
+        group, total = max(1, CHUNK_BYTES // per), grid[0] * grid[1]
+        img = np.empty((total, *grid[2:]), np.float32)
+        for first in range(0, total, group):
+            count = min(group, total - first)
+            start = self._offset + first * per
+            base = start - start % mmap.ALLOCATIONGRANULARITY
+            with mmap.mmap(self._file.fileno(), start + count * per - base, access=mmap.ACCESS_READ, offset=base) as mm:
+                arr = np.ndarray((count, *grid[2:], n3, n4), np.float32, buffer=mm, offset=start - base)
+                img[first : first + count] = arr[..., light, view]
+                del arr  # a map closes only without views of it
+        img = img.reshape(grid)  # (rows, cols, 3, P, P)
         P = self.patch
         img = img.transpose(0, 3, 1, 4, 2).reshape(self.rows * P, self.cols * P, 3)
         return img[: self.meta.height, : self.meta.width]

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from sparsebtf import store
 from sparsebtf.errors import CorruptFileError, FormatError, InvalidDataError
 from sparsebtf.formats import open_source, write
 from sparsebtf.formats.dfmf import DFMFSource
@@ -86,6 +87,18 @@ def test_store_pads_by_edge_replication(tmp_path, tiny_source):
     last = st_.read_patches(st_.n_patches - 1, 1)[0]  # covers texels y 4..7, x 8..11
     np.testing.assert_array_equal(last[0, 3, 3], ref[6, 8, :, :, 0])  # padded corner = edge texel
     np.testing.assert_array_equal(st_.angular_image(3, 1), ref[:, :, 3, 1])
+
+
+def test_store_angular_images_read_window_by_window(tmp_path, tiny_source, monkeypatch):
+    """Windows of one patch (12,672 bytes: every window but the first starts off a page
+    boundary) give every angular image exactly; so do windows of two and of all six patches."""
+    st_ = ingest(tiny_source, tmp_path / "st", patch=4)
+    ref = _array(tiny_source)
+    for window in (1, 2 * 12672, 2**30):
+        monkeypatch.setattr(store, "CHUNK_BYTES", window)
+        for li, vi in ((0, 0), (3, 1), (10, 5)):
+            np.testing.assert_array_equal(st_.angular_image(li, vi), ref[:, :, li, vi])
+    st_.close()
 
 
 # -- bad input ----------------------------------------------------------------------------------
