@@ -126,8 +126,11 @@ def normalisation_stats(store: BTFStore, batch: int = 4, domain: Domain | None =
     """(2, 3, L, V): per-channel, per-angular-image mean and std of the channels (YUV, in
     ``domain``) over all texels.
 
-    Two float64 passes (mean, then squared deviations) so the variance does not cancel.
-    Padded texels are excluded. A zero std is stored as 1 (that image is constant).
+    One float64 pass: each batch's mean and sum of squared deviations from it, merged into the
+    running ones by the pairwise update of Chan, Golub and LeVeque (1979), so nothing subtracts
+    E[x]^2 from E[x^2] and the variance does not cancel; a 44 GB store is read once, where a
+    mean pass and a deviation pass read it twice. Padded texels are excluded. A zero std is
+    stored as 1 (that image is constant).
 
     >>> with tiny_store() as st:
     ...     normalisation_stats(st).shape
@@ -135,18 +138,18 @@ def normalisation_stats(store: BTFStore, batch: int = 4, domain: Domain | None =
     """
     meta = store.meta
     valid = _valid_mask(store)
-    total = valid.sum()
-    mean = np.zeros((3, meta.n_light, meta.n_view))
+    count, mean, m2 = 0.0, np.zeros((3, meta.n_light, meta.n_view)), np.zeros((3, meta.n_light, meta.n_view))
     for first, blk in store.iter_batches(batch):
         w = valid[first : first + len(blk)]
-        mean += np.einsum("cnijlv,nij->clv", channels_of(blk, None, domain).astype(np.float64), w)
-    mean /= total
-    var = np.zeros_like(mean)
-    for first, blk in store.iter_batches(batch):
-        w = valid[first : first + len(blk)]
-        d = channels_of(blk, None, domain).astype(np.float64) - mean[:, None, None, None]
-        var += np.einsum("cnijlv,nij->clv", d * d, w)
-    std = np.sqrt(var / total)
+        nb = float(w.sum())  # every patch holds a real texel
+        x = channels_of(blk, None, domain).astype(np.float64)
+        mb = np.einsum("cnijlv,nij->clv", x, w) / nb
+        x -= mb[:, None, None, None]
+        delta, total = mb - mean, count + nb
+        mean += delta * (nb / total)
+        m2 += np.einsum("cnijlv,nij->clv", x * x, w) + delta * delta * (count * nb / total)
+        count = total
+    std = np.sqrt(m2 / count)
     std[std == 0] = 1.0
     return np.stack([mean, std]).astype(np.float32)
 

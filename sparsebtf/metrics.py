@@ -111,13 +111,12 @@ def evaluate(decoder: Decoder | FactorDecoder, reference: BTFStore, batch: int |
         storage = decoder.storage()
         # Equal storage: everything the archive stores but its header (payload, scales, normalisation).
         spent = storage["payload_bytes"] + storage["scales_bytes"] + storage["normalisation_bytes"]
-        base = pca_baseline(reference, spent)
+        # With an ensemble shared by many materials (as the released one, trained on 18), its bytes
+        # are not this material's cost: the same comparison without them, from the same passes.
+        coded = spent - storage["sections"]["dictionaries"]
+        base, shared = pca_baselines(reference, [spent, coded])
         out["pca"] = base
         out["sigma_pca"] = mse / base["mse"] if base["mse"] > 0 else float("inf")
-        # With an ensemble shared by many materials (as the released one, trained on 18), its bytes
-        # are not this material's cost: the same comparison without them.
-        coded = spent - storage["sections"]["dictionaries"]
-        shared = base if coded == spent else pca_baseline(reference, coded)
         out["pca_shared_dictionaries"] = shared
         out["sigma_pca_shared_dictionaries"] = mse / shared["mse"] if shared["mse"] > 0 else float("inf")
     return out
@@ -250,18 +249,31 @@ def pca_baseline(store: BTFStore, budget_bytes: int, power_iterations: int = 3, 
     >>> base["mse"] > 0 and base["components"] >= 1
     True
     """
+    return pca_baselines(store, [budget_bytes], power_iterations, seed)[0]
+
+
+def pca_baselines(store: BTFStore, budgets: list[int], power_iterations: int = 3, seed: int = 0) -> list[dict]:
+    """:func:`pca_baseline` for each of ``budgets``, all from the subspace of the largest one
+    and one final pass: the store is read ``power_iterations + 2`` times in all, not that many
+    times per budget (at 400 x 400 texels each read is 44 GB). A smaller budget's components are
+    the leading Ritz vectors of the wider subspace, nearer the singular vectors than a subspace
+    of its own width would give.
+
+    >>> with tiny_store() as st:
+    ...     [b["components"] for b in pca_baselines(st, [400, 800])]
+    [1, 2]
+    """
     m = store.meta
     valid = _valid_mask(store)
     T, A = int(valid.sum()), m.n_light * m.n_view
-    n = min(max(1, int(budget_bytes // (3 * 2 * (T + A)))), T, A)
-    sub = subspace(store, n, power_iterations, seed, transform=RGB_TO_YUV)
-    basis = [b[:, :n].astype(np.float16).astype(np.float64) for b in sub.basis]
-    sq = 0.0
+    ns = [min(max(1, int(b // (3 * 2 * (T + A)))), T, A) for b in budgets]
+    sub = subspace(store, max(ns), power_iterations, seed, transform=RGB_TO_YUV)
+    basis = [b[:, : max(ns)].astype(np.float16).astype(np.float64) for b in sub.basis]
+    sq = np.zeros(len(ns))
     for _, rows in texel_rows(store, valid):
         yuv = np.tensordot(RGB_TO_YUV, rows, axes=([1], [0]))
-        rec = np.empty_like(yuv)
-        for c in range(3):
-            coef = (yuv[c] @ basis[c]).astype(np.float16).astype(np.float64)
-            rec[c] = coef @ basis[c].T
-        sq += float(((np.tensordot(YUV_TO_RGB, rec, axes=([1], [0])) - rows) ** 2).sum())
-    return {"components": n, "bytes": int(3 * 2 * n * (T + A)), "mse": sq / (T * A * 3)}
+        coef = [(yuv[c] @ basis[c]).astype(np.float16).astype(np.float64) for c in range(3)]
+        for i, n in enumerate(ns):  # column j of coef depends on basis column j only
+            rec = np.stack([coef[c][:, :n] @ basis[c][:, :n].T for c in range(3)])
+            sq[i] += float(((np.tensordot(YUV_TO_RGB, rec, axes=([1], [0])) - rows) ** 2).sum())
+    return [{"components": n, "bytes": int(3 * 2 * n * (T + A)), "mse": e / (T * A * 3)} for n, e in zip(ns, sq)]

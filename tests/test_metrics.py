@@ -8,7 +8,7 @@ from sparsebtf.color import RGB_TO_YUV, YUV_TO_RGB
 from sparsebtf.compress import Params, compress
 from sparsebtf.decode import Decoder
 from sparsebtf.ensemble import random_orthonormal
-from sparsebtf.metrics import evaluate, pca_baseline
+from sparsebtf.metrics import evaluate, pca_baseline, pca_baselines
 from sparsebtf.store import ingest
 
 
@@ -34,6 +34,23 @@ def test_pca_baseline_matches_dense_svd(tmp_path, tiny_source, n):
     assert got["components"] == n and got["bytes"] == 3 * 2 * n * (T + A)
     want = dense_pca_mse(full, n)
     assert got["mse"] == pytest.approx(want, rel=1e-6)
+
+
+def test_pca_baselines_share_their_passes(tmp_path, tiny_source):
+    """Two budgets (the report's: with and without the dictionaries' bytes) cost the passes of
+    one: the subspace at the larger budget's rank and one final pass, counted through the store's
+    own per-batch hook; each still matches its dense SVD."""
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    m = st.meta
+    T, A = m.height * m.width, m.n_light * m.n_view
+    full = st.read_texels(0, m.height, 0, m.width).reshape(T, A, 3).astype(np.float64)
+    reads = []
+    st.before_batch = lambda: reads.append(1)
+    got = pca_baselines(st, [3 * 2 * 3 * (T + A), 3 * 2 * 1 * (T + A)], power_iterations=3)
+    assert len(reads) == (3 + 2) * st.n_patches
+    assert [g["components"] for g in got] == [3, 1]
+    for g, n in zip(got, (3, 1)):
+        assert g["mse"] == pytest.approx(dense_pca_mse(full, n), rel=1e-6)
 
 
 def test_evaluate_matches_direct_error(tmp_path, tiny_source, rng):

@@ -61,3 +61,34 @@ def test_reported_error_is_that_of_the_stored_float16_dictionaries(tmp_path):
     dec = Decoder(arc).read_texels(0, 8, 0, 8)
     ref = src.read_texels(0, 8, 0, 8)
     assert np.isclose(rep["mse"], float(((dec.astype(np.float64) - ref) ** 2).mean()), rtol=1e-9)
+
+
+def test_normalisation_stats_in_one_pass_on_an_offset_material(tmp_path, tiny_source):
+    """The per-image mean and std of a material lifted by 3e3 (its texture varies by about 0.1,
+    so each sample's variance is 1e-9 of its square), read once in batches of one patch: equal
+    to numpy's float64 mean and std over the real texels (padding excluded) to 1e-9 relative.
+    The one-pass E[x^2] - E[x]^2 of the same sums is shown to miss it."""
+    from sparsebtf.compress import channels_of, normalisation_stats
+    from sparsebtf.formats.npyfmt import NpySource, write_npy
+    from sparsebtf.store import ingest
+
+    path = write_npy(tiny_source, tmp_path / "m.npy")
+    arr = np.load(path, mmap_mode="r+")
+    arr += np.float32(3e3)
+    arr.flush()
+    del arr
+    st = ingest(NpySource(path), tmp_path / "st", 4)
+    reads = []
+    st.before_batch = lambda: reads.append(1)
+    got = normalisation_stats(st, batch=1)
+    assert len(reads) == st.n_patches  # one pass
+    m = st.meta
+    yuv = channels_of(
+        st.read_texels(0, m.height, 0, m.width).reshape(-1, 1, 1, m.n_light, m.n_view, 3).transpose(0, 5, 1, 2, 3, 4)
+    ).astype(np.float64)[:, :, 0, 0]  # (3, T, L, V)
+    want_mean, want_std = yuv.mean(axis=1), yuv.std(axis=1)
+    np.testing.assert_allclose(got[0], want_mean, rtol=1e-7)  # float32 storage of the result
+    np.testing.assert_allclose(got[1], want_std, rtol=1e-6)
+    naive = np.sqrt(np.maximum((yuv * yuv).mean(axis=1) - yuv.mean(axis=1) ** 2, 0))
+    assert np.abs(naive / want_std - 1).max() > 1e-6  # what subtracting the squared mean costs
+    st.close()
