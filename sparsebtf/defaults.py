@@ -24,7 +24,8 @@ TRIAL_PATCHES = 8  # patches the trial of auto settings encodes, per candidate
 TRIAL_DICTIONARIES = 2  # dictionaries the trial trains (at most the job's K): it ranks settings, it ships nothing
 #: ``pca = auto`` computes the PCA baseline (sigma) for a BTF of at most this many samples (its
 #: float32 YUV at most 4 GiB): 100 x 100 texels at 151 x 151 directions took 33 s a baseline
-#: there, two per report, beside a 7-minute compress (BENCHMARKS.md).
+#: there, beside a 7-minute compress (BENCHMARKS.md), when each of the report's two read the input
+#: five times; they now share those five reads (sparsebtf.metrics.pca_baselines).
 PCA_AUTO_SAMPLES = 2**32 // 12
 DEBLOCK = "on"  # the fitted border filter (sparsebtf.deblock): measured in BENCHMARKS.md
 PATCH = 10  # texels per patch side

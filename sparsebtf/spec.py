@@ -243,7 +243,7 @@ class Job:
         "choice",
         "compare the report with the PCA baseline at equal storage: on, off, or auto (when the BTF "
         f"has at most {defaults.PCA_AUTO_SAMPLES:,} samples, e.g. 100 x 100 texels x 151 x 151: "
-        "it reads the input ten more times)",
+        "it reads the input five more times)",
         choices=("auto", "on", "off"),
         kinds=COMPRESS,
         http=False,
