@@ -83,8 +83,12 @@ class _Tracker:
         self.stage, self.t0 = stage, time.perf_counter()
         self(0, 1)
 
+    def spent(self) -> float:
+        """Seconds in the current stage so far."""
+        return time.perf_counter() - self.t0
+
     def end(self) -> None:
-        self.timings[self.stage] = self.timings.get(self.stage, 0.0) + time.perf_counter() - self.t0
+        self.timings[self.stage] = self.timings.get(self.stage, 0.0) + self.spent()
         self(1, 1)
 
     def check(self) -> None:
@@ -582,6 +586,9 @@ def _finish(job: Job, store: BTFStore, res: RunResult, tracker: _Tracker, backen
 
         tracker.begin("report")
         res.report = build_report(job, res, store, tracker.timings, backend)
+        # The measurement's own time (its passes over the input), which a large BTF with the PCA
+        # baseline spends more on than on its encode, in the report it measured.
+        res.report["timings"]["report"] = tracker.spent()
         write_report(res.report, job.report)
         tracker.end()
     return res

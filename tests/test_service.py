@@ -150,6 +150,8 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     # global allocation (the default): the curve runs to the 4 tau candidates each patch kept
     assert sp["chosen_tau"] == 60 and sp["tau"][-1] == 240 and np.all(np.diff(sp["mse"]) <= 0)
     assert rep["mse"] > 0 and rep["storage"]["total_bytes"] == len(arc.content)
+    # the report's own passes are timed in it, within the job's report stage
+    assert 0 < rep["timings"]["report"] <= job["timings"]["report"]
     assert client.get(f"/v1/jobs/{jid}/report.png").content[:4] == b"\x89PNG"
     events = client.get(f"/v1/jobs/{jid}/events").text
     assert '"state":"succeeded"' in events
