@@ -135,7 +135,10 @@ class BTFStore:
         """One (light, view) image, gathered through maps of at most :data:`CHUNK_BYTES` of
         patches at a time, each closed before the next. One map of the whole file (as before)
         let the kernel's fault-around keep tens of kB resident per value read, each on its own
-        page: a 400 x 400 x 151 x 151 store (44 GB) held 22 GB resident for one image."""
+        page: a 400 x 400 x 151 x 151 store (44 GB) held 22 GB resident for one image. The maps
+        are read at random: the kernel's read-around (128 kB per page fault, where the values
+        an image needs lie 91 kB apart at 151 x 151) read the whole file from disk for one image,
+        and evicted everything else from the page cache."""
         *grid, n3, n4 = self.shape
         per = 12 * self.patch_values  # bytes per patch
         group, total = max(1, CHUNK_BYTES // per), grid[0] * grid[1]
@@ -145,6 +148,8 @@ class BTFStore:
             start = self._offset + first * per
             base = start - start % mmap.ALLOCATIONGRANULARITY
             with mmap.mmap(self._file.fileno(), start + count * per - base, access=mmap.ACCESS_READ, offset=base) as mm:
+                if hasattr(mmap, "MADV_RANDOM"):  # no read-around: one page from disk per value, not 128 kB
+                    mm.madvise(mmap.MADV_RANDOM)
                 arr = np.ndarray((count, *grid[2:], n3, n4), np.float32, buffer=mm, offset=start - base)
                 img[first : first + count] = arr[..., light, view]
                 del arr  # a map closes only without views of it

@@ -101,6 +101,46 @@ def test_store_angular_images_read_window_by_window(tmp_path, tiny_source, monke
     st_.close()
 
 
+def _disk_reads() -> int:
+    with open("/proc/self/io") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("read_bytes"))
+
+
+def test_an_angular_image_reads_a_page_per_value_from_disk(tmp_path):
+    """One angular image of a store whose texels' tables are 40 kB apart (100 x 100 directions)
+    reads about one 4 kB page per value from disk, not the whole file: the kernel's read-around
+    (128 kB per page fault) made one image of a 400 x 400 store read all 44 GB. The store's pages
+    are dropped from the page cache first (fsync and POSIX_FADV_DONTNEED); reading every patch
+    back calibrates that this filesystem reads from a disk at all."""
+    import os
+
+    from sparsebtf.directions import ring_set
+    from sparsebtf.synth import SynthSource
+
+    if not os.path.exists("/proc/self/io") or not hasattr(os, "posix_fadvise"):
+        pytest.skip("needs Linux's per-process I/O counters")
+    d = ring_set("hundred", [0, 20, 40, 60, 80], [1, 19, 25, 27, 28])
+    st_ = ingest(SynthSource("leather", (8, 8), d, d, seed=1), tmp_path / "st", 4)
+
+    def cold() -> None:
+        os.fsync(st_._file.fileno())
+        os.posix_fadvise(st_._file.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+
+    size = os.path.getsize(st_.path / "data.npy")
+    cold()
+    before = _disk_reads()
+    st_.read_patches(0, st_.n_patches)
+    if _disk_reads() - before < size // 2:
+        pytest.skip("this filesystem does not read the store from a disk (tmpfs?)")
+    cold()
+    before = _disk_reads()
+    st_.angular_image(40, 60)
+    got = _disk_reads() - before
+    st_.close()
+    values = 8 * 8 * 3
+    assert got <= 2 * values * 4096 and got < size // 4, (got, size)
+
+
 # -- bad input ----------------------------------------------------------------------------------
 def test_npy_nan_and_negative_are_located(tmp_path, small_light, small_view):
     a = np.ones((3, 4, 11, 6, 3), np.float32)
