@@ -5,9 +5,11 @@ reaches tau. With ``allocate="global"`` each patch's dictionary is still chosen 
 the encoder keeps a longer list of candidates (:func:`candidate_cap`) and then every stored
 coefficient is chosen over the whole BTF by the error it removes per stored byte. A candidate's
 error reduction is its weighted square w_c v^2 (w_c turns a channel's, possibly normalised, YUV
-error into linear-RGB error). Its bytes are its own (location and value) plus those of the
-dictionary columns it needs that nothing else ships: the archive stores only the columns in use,
-and a light or view column costs as much as about 60 coefficients. Flat patches give their
+error into linear-RGB error). Its bytes are its own (``per``: the mean a coefficient takes in the
+archive's entropy-coded layout, about 1.7, measured by :func:`sparsebtf.compress.reallocate` on
+the archive it is about to write) plus those of the dictionary columns it needs that nothing else
+ships: the archive stores only the columns in use, and a light or view column costs as much as
+about 180 coefficients. Flat patches give their
 coefficients to complex ones, and a column that only a few weak coefficients would use is not
 shipped at all.
 
@@ -17,8 +19,9 @@ coefficients that need it remove more than lambda x its bytes (:func:`_select`, 
 columns until none is left). The price is bisected for a budget in bytes (then the room left is
 filled with the best candidates on columns already shipped) or for a target MSE, predicted as the
 weighted discarded energy summed over what is discarded. The default budget is the preset's
-storage: the bytes its coefficient count (every patch at tau) takes with the columns it uses when
-chosen by magnitude alone; the column-aware choice spends them better. A normalised archive's
+storage: the bytes its coefficient count (every patch at tau) takes in the seed's layout with the
+columns it uses when chosen by magnitude alone (:func:`preset_bytes`); the coded layout and the
+column-aware choice spend them better. A normalised archive's
 table (mean and std per angular image) is storage too: a budget holds it, and the coefficients
 get the rest.
 """
@@ -73,6 +76,7 @@ class Allocation:
     counts: dict[str, np.ndarray]
     coefficients: int
     payload_bytes: int
+    column_bytes: int
     predicted_mse: float
     target_met: bool | None = None
     measured_mse: float | None = None  # target mode: the archive's linear-RGB MSE, measured
@@ -85,8 +89,11 @@ class _Candidates:
     end to end) and, mode by mode, the ids of the four dictionary columns it needs. Selections
     are positions in this order."""
 
-    def __init__(self, channels: dict[str, ChannelData], weights: np.ndarray, dims: tuple[int, ...], k: int):
-        self.per = coefficient_cost(int(np.prod(dims)))
+    def __init__(
+        self, channels: dict[str, ChannelData], weights: np.ndarray, dims: tuple[int, ...], k: int, per: float | None
+    ):
+        self.paper = coefficient_cost(int(np.prod(dims)))
+        self.per = float(self.paper if per is None else per)
         base = np.concatenate([[0], np.cumsum(dims)])[:-1]  # a dictionary's columns: mode after mode
         span = int(sum(dims))
         self.cost = np.tile(np.repeat(np.array(column_costs(dims)), dims), len(CHANNELS) * k).astype(np.float64)
@@ -112,11 +119,15 @@ class _Candidates:
         # for its bytes and for every column it needs
         self.prices = (self.g[0] / self.per, self.g[-1] / (self.per + self.cost.max())) if self.g.size else (1.0, 1.0)
 
-    def payload(self, kept: np.ndarray) -> int:
-        """Bytes of the kept candidates (positions): their own and their columns'."""
+    def columns(self, kept: np.ndarray) -> int:
+        """Bytes of the dictionary columns the kept candidates (positions) need."""
         used = np.zeros(self.cost.size, bool)
         used[self.cols[:, kept].reshape(-1)] = True
-        return int(self.per * kept.size + self.cost[used].sum())
+        return int(self.cost[used].sum())
+
+    def payload(self, kept: np.ndarray, per: float | None = None) -> int:
+        """Bytes of the kept candidates (positions), at ``per`` bytes each, and of their columns."""
+        return int(np.ceil((self.per if per is None else per) * kept.size)) + self.columns(kept)
 
     def discarded(self, kept: np.ndarray) -> float:
         """The weighted energy of every candidate not kept, summed over those (no cancellation)."""
@@ -148,7 +159,7 @@ def _fill(cand: _Candidates, kept: np.ndarray, room: int) -> np.ndarray:
     free = np.ones(cand.g.size, bool)
     free[kept] = False
     more = np.flatnonzero(free & used[cand.cols].all(axis=0))
-    return np.sort(np.concatenate([kept, more[: max(room, 0) // cand.per]]))
+    return np.sort(np.concatenate([kept, more[: int(max(room, 0) // cand.per)]]))
 
 
 def _trim(cand: _Candidates, kept: np.ndarray, allowed: float) -> np.ndarray:
@@ -182,17 +193,18 @@ def allocate(
     k: int,
     budget: int | None = None,
     target_mse: float | None = None,
-    count: int | None = None,
     table_bytes: int = 0,
+    per: float | None = None,
 ) -> Allocation:
     """Choose which of each patch's candidates to keep (see the module docstring).
 
     ``channels`` hold every candidate (``counts`` = candidates per patch), ``rests`` the energy
     each patch left beyond its candidates, ``samples`` the number of RGB samples the MSE is over,
-    ``dims`` and ``k`` the dictionaries' shape. Exactly one of ``budget`` (payload bytes),
-    ``target_mse`` and ``count`` (the bytes that many best candidates take with their columns,
-    the preset's storage) is given; a budget also holds ``table_bytes`` (a normalised archive's
-    table), so what the archive's coefficients get is the rest. Ties go to the lower channel, then patch, then rank, so the
+    ``dims`` and ``k`` the dictionaries' shape. Exactly one of ``budget`` (payload bytes; a
+    preset's: :func:`preset_bytes`) and ``target_mse`` is given; a budget also holds ``table_bytes``
+    (a normalised archive's table), so what the archive's coefficients get is the rest. ``per``:
+    bytes a kept coefficient is charged (the seed's layout's when None; the coded archive's mean,
+    calibrated by :func:`sparsebtf.compress.reallocate`). Ties go to the lower channel, then patch, then rank, so the
     result is deterministic.
 
     >>> ch = {c: ChannelData(np.zeros(2, np.int64), np.array([2, 2]), np.array([0, 1, 0, 1]),
@@ -202,18 +214,16 @@ def allocate(
     >>> a.counts["Y"].tolist(), a.payload_bytes   # both patches' first candidate, on shared columns
     ([1, 1], 20)
     """
-    if sum(x is not None for x in (budget, target_mse, count)) != 1:
-        raise ValueError("give one of a budget, a target MSE and a count")
-    cand = _Candidates(channels, weights, dims, k)
+    if (budget is None) == (target_mse is None):
+        raise ValueError("give a budget or a target MSE")
+    cand = _Candidates(channels, weights, dims, k, per)
     rest = sum(weights[ci] * float(rests[c].sum()) for ci, c in enumerate(CHANNELS))
     met = None
-    if count is not None:
-        budget = cand.payload(np.arange(min(max(count, 0), cand.g.size)))
     if budget is not None:
         check_room(budget, table_bytes)
-        budget -= table_bytes
-        kept = _select(cand, _boundary(lambda p: cand.payload(_select(cand, p)) <= budget, cand.prices)[1])
-        kept = _fill(cand, kept, budget - cand.payload(kept))
+        room = budget - table_bytes
+        kept = _select(cand, _boundary(lambda p: cand.payload(_select(cand, p)) <= room, cand.prices)[1])
+        kept = _fill(cand, kept, room - cand.payload(kept))
     else:
 
         def misses(kept: np.ndarray) -> bool:
@@ -234,7 +244,23 @@ def allocate(
         keep[c] = mask[start : start + cand.sizes[ci]]
         counts[c] = np.bincount(cand.patch[kept][cand.chan[kept] == ci], minlength=channels[c].counts.size)
         start += cand.sizes[ci]
-    return Allocation(keep, counts, int(kept.size), cand.payload(kept), (rest + cand.discarded(kept)) / samples, met)
+    predicted = (rest + cand.discarded(kept)) / samples
+    return Allocation(keep, counts, int(kept.size), cand.payload(kept), cand.columns(kept), predicted, met)
+
+
+def preset_bytes(
+    channels: dict[str, ChannelData], weights: np.ndarray, dims: tuple[int, ...], k: int, count: int
+) -> int:
+    """A preset's storage, in the seed's layout: the bytes the ``count`` best candidates take (5
+    each for a UBO2014-sized point) with the dictionary columns they use.
+
+    >>> ch = {c: ChannelData(np.zeros(1, np.int64), np.array([2]), np.array([0, 1]),
+    ...                      np.array([4.0, 1.0], np.float32)) for c in CHANNELS}
+    >>> preset_bytes(ch, np.array([1.0, 0.0, 0.0]), (1, 1, 1, 2), 1, 2)   # 2 x 5 bytes, 5 columns
+    24
+    """
+    cand = _Candidates(channels, weights, dims, k, None)
+    return cand.payload(np.arange(min(max(count, 0), cand.g.size)))
 
 
 def budget_of(budget_bytes: int | None, bits_per_texel: float | None, texels: int) -> int | None:

@@ -16,12 +16,14 @@ offsets from the file start, each 64-byte aligned. Per channel C the sections ar
   and 8 to 46 of their 151 light and view columns, so this cuts the archive about 15-fold there.
   On reading, the unused columns are zero (version 1 archives stored all of them, (K, n, n));
 * ``C.dictionary``: u8 per patch; ``C.count``: u16 per patch (u32 when tau > 65535);
-* ``C.locations``: 3 bytes per coefficient, the little-endian flat C-order index into the
-  (P, P, L, V) data point (4 bytes when the data point has more than 2^24 elements);
-* ``C.values``: float16 per coefficient, patch after patch, each patch in descending magnitude;
-* ``C.scale``: i8 per patch, a power-of-two exponent e with value = stored * 2^e, chosen so the
-  patch's largest coefficient lands in [2^14, 2^15): float16 never overflows and small kept
-  coefficients stay normal. It costs one byte per patch and channel, reported apart.
+* ``C.step``: f32 per patch, the quantisation step of its values; ``C.order``: u8 (patch, 2), the
+  exponential-Golomb orders of its gaps and magnitudes; ``C.length``: u32 (patch, 2), the bit
+  lengths of its segments of ``C.prefix`` and ``C.suffix``, the entropy-coded coefficients (each
+  patch sorted by location; :mod:`sparsebtf.coding`). About 14 bits a coefficient, where the
+  seed's layout (kept by archives of version 2 and earlier, which still read) spends 40:
+  ``C.locations``, 3 bytes per coefficient, the little-endian flat C-order index into the (P, P,
+  L, V) data point, ``C.values`` float16 in descending magnitude and ``C.scale`` an i8 power of
+  two per patch. ``storage()["paper_bytes"]`` is what the seed's layout would take.
 
 Patches are in row-major order over the patch grid; the patch index (where each patch's
 coefficients start) is the prefix sum of the counts, built on open, so any patch decodes without
@@ -39,11 +41,14 @@ from pathlib import Path
 import numpy as np
 
 from .btf import BTFMeta
+from .coding import Coded, coded_bytes, decode, encode, quantisation_steps
 from .ensemble import Ensemble
 from .errors import CorruptFileError, FormatError
 
 MAGIC = b"SBTF"
-VERSION = 2  # 2: dictionaries pruned to their used columns (version 1, all columns, still reads)
+VERSION = (
+    3  # 3: entropy-coded coefficients; 2: the seed's layout, dictionaries pruned to their used columns; 1: all columns
+)
 ALIGN = 64
 CHANNELS = ("Y", "U", "V")
 
@@ -58,37 +63,8 @@ class ChannelData:
     values: np.ndarray
 
 
-def scale_exponents(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Per-patch power-of-two exponents putting each patch's max |value| in [2^14, 2^15).
-
-    >>> scale_exponents(np.array([1.0, 3.0, 70000.0], np.float32), np.array([2, 1]))
-    array([-13,   2], dtype=int8)
-    """
-    n = len(counts)
-    peak = np.zeros(n, np.float64)
-    if values.size:
-        owner = np.repeat(np.arange(n), counts)
-        np.maximum.at(peak, owner, np.abs(values.astype(np.float64)))
-    exp = np.zeros(n, np.int64)
-    pos = peak > 0
-    exp[pos] = np.floor(np.log2(peak[pos])).astype(np.int64) - 14
-    return np.clip(exp, -128, 127).astype(np.int8)
-
-
-def quantise(values: np.ndarray, counts: np.ndarray, exps: np.ndarray) -> np.ndarray:
-    """float16 values scaled by 2^-e (exact scaling: only the float16 rounding is lossy).
-
-    >>> v, c = np.array([1.0, 3.0], np.float32), np.array([2])
-    >>> e = scale_exponents(v, c)
-    >>> dequantise(quantise(v, c, e), np.repeat(e, c))
-    array([1., 3.], dtype=float32)
-    """
-    e = np.repeat(exps.astype(np.int64), counts)
-    return np.ldexp(values.astype(np.float64), -e).astype(np.float16)
-
-
 def dequantise(stored: np.ndarray, exps_per_value: np.ndarray) -> np.ndarray:
-    """Stored float16 values back to float32, scaled by 2^e each (the inverse of :func:`quantise`).
+    """A version 2 archive's float16 values back to float32, scaled by 2^e each.
 
     >>> dequantise(np.array([16384.0], np.float16), np.array([-14]))
     array([1.], dtype=float32)
@@ -96,21 +72,10 @@ def dequantise(stored: np.ndarray, exps_per_value: np.ndarray) -> np.ndarray:
     return np.ldexp(stored.astype(np.float32), exps_per_value.astype(np.int32)).astype(np.float32)
 
 
-def pack_locations(loc: np.ndarray, nbytes: int) -> np.ndarray:
-    """Flat coefficient locations as ``nbytes`` little-endian bytes each (3 for a 10 x 10 x 151 x
-    151 point).
-
-    >>> pack_locations(np.array([1, 256]), 3)
-    array([1, 0, 0, 0, 1, 0], dtype=uint8)
-    """
-    loc = np.asarray(loc, dtype="<u4")
-    return loc.view(np.uint8).reshape(-1, 4)[:, :nbytes].reshape(-1).copy()
-
-
 def unpack_locations(raw: np.ndarray, nbytes: int) -> np.ndarray:
-    """The inverse of :func:`pack_locations`.
+    """A version 2 archive's locations (``nbytes`` little-endian bytes each) as integers.
 
-    >>> unpack_locations(pack_locations(np.array([7, 2280099]), 3), 3)
+    >>> unpack_locations(np.array([7, 0, 0, 0xA3, 0xCA, 0x22], np.uint8), 3)
     array([      7, 2280099])
     """
     b = np.zeros((raw.size // nbytes, 4), np.uint8)
@@ -128,7 +93,8 @@ def location_bytes(elements: int) -> int:
 
 
 def coefficient_cost(elements: int) -> int:
-    """Bytes per stored coefficient: its location and its float16 value.
+    """Bytes per stored coefficient in the seed's layout (what presets are counted in): its
+    location and its float16 value.
 
     >>> coefficient_cost(10 * 10 * 151 * 151)
     5
@@ -191,15 +157,18 @@ def write_archive(
     ensembles: dict[str, Ensemble],
     channels: dict[str, ChannelData],
     normalisation: np.ndarray | None = None,
+    tails: dict[str, np.ndarray] | None = None,
+    steps: dict[str, np.ndarray] | None = None,
 ) -> Path:
     """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added.
+    ``tails`` (per channel, the energy each patch discards) bound the quantisation steps
+    (:func:`~sparsebtf.coding.quantisation_steps`); ``steps`` gives them outright.
 
     >>> arc = Archive(tiny_archive())   # written by compress() through write_archive
     >>> sorted(arc.header["sections"])[:3]
     ['U.U1', 'U.U1.used', 'U.U2']
     """
     path = Path(path)
-    loc_bytes = location_bytes(int(np.prod(header["data_point"])))
     max_count = max((int(ch.counts.max()) if ch.counts.size else 0) for ch in channels.values())
     count_dtype = "<u2" if max_count <= 0xFFFF else "<u4"
     blobs: list[tuple[str, np.ndarray]] = []
@@ -208,19 +177,48 @@ def write_archive(
         for j, (f, used) in enumerate(zip(ens.factors, used_columns(ch, ens.dims, ens.k))):
             blobs.append((f"{c}.U{j + 1}", np.ascontiguousarray(f.transpose(0, 2, 1)[used]).astype("<f2")))
             blobs.append((f"{c}.U{j + 1}.used", np.packbits(used.reshape(-1))))
-        exps = scale_exponents(ch.values, ch.counts)
+        step = steps[c] if steps is not None else channel_steps(ch, None if tails is None else tails[c])
+        coded = encode(ch.locations, ch.values, ch.counts, step)
         blobs += [
             (f"{c}.dictionary", ch.dictionary.astype(np.uint8)),
             (f"{c}.count", ch.counts.astype(count_dtype)),
-            (f"{c}.locations", pack_locations(ch.locations, loc_bytes)),
-            (f"{c}.values", quantise(ch.values, ch.counts, exps).astype("<f2")),
-            (f"{c}.scale", exps),
+            (f"{c}.step", step.astype("<f4")),
+            (f"{c}.order", coded.orders),
+            (f"{c}.length", coded.lengths.astype("<u4")),
+            (f"{c}.prefix", coded.prefix),
+            (f"{c}.suffix", coded.suffix),
         ]
     if normalisation is not None:
         blobs.append(("normalisation", normalisation.astype("<f4")))
     dictionaries = {c: ensembles[c].k for c in CHANNELS}  # the reader rebuilds the used columns from it
-    header = dict(header, location_bytes=loc_bytes, count_dtype=count_dtype, dictionaries=dictionaries)
+    header = dict(header, count_dtype=count_dtype, dictionaries=dictionaries)
+    header.pop("location_bytes", None)
     return write_sections(path, header, blobs)
+
+
+def channel_steps(ch: ChannelData, tails: np.ndarray | None) -> np.ndarray:
+    """The quantisation steps the archive gives a channel's patches (see :mod:`sparsebtf.coding`).
+
+    >>> ch = ChannelData(np.zeros(1, np.int64), np.array([2]), np.array([0, 1]), np.array([3.0, 1.0], np.float32))
+    >>> channel_steps(ch, None).tolist()
+    [0.5]
+    """
+    return quantisation_steps(ch.values, ch.counts, tails)
+
+
+def coded_size(ch: ChannelData, tails: np.ndarray | None) -> int:
+    """Bytes of a channel's coded coefficients (``C.prefix`` and ``C.suffix``), without writing.
+
+    >>> ch = ChannelData(np.zeros(1, np.int64), np.array([2]), np.array([0, 1]), np.array([3.0, 1.0], np.float32))
+    >>> coded_size(ch, None)
+    2
+    """
+    return coded_bytes(ch.locations, ch.values, ch.counts, channel_steps(ch, tails))
+
+
+#: Bytes per patch and channel besides its coefficients: dictionary index, count, step, the two
+#: orders and the two segment lengths.
+PATCH_TABLE_BYTES = 1 + 2 + 4 + 2 + 8
 
 
 def write_sections(path: str | Path, header: dict, blobs: list[tuple[str, np.ndarray]]) -> Path:
@@ -312,6 +310,7 @@ class Archive:
             if len(head) < 16 or head[:4] != MAGIC:
                 raise FormatError(f"{self.path}: not a .sbtf archive (first bytes {head[:4]!r})")
             version, _, n = struct.unpack("<HHQ", head[4:])
+            self.version = version
             if version > VERSION:
                 raise FormatError(f"{self.path}: archive version {version} is newer than this sparsebtf ({VERSION})")
             if 16 + n > size:
@@ -349,7 +348,9 @@ class Archive:
         self.starts = {c: np.concatenate([[0], np.cumsum(self.counts[c])]) for c in CHANNELS}
         for c in CHANNELS:
             nnz = int(self.starts[c][-1])
-            if self.section(f"{c}.values").size != nnz:
+            if self.version >= 3:
+                self._check_coded(c)
+            elif self.section(f"{c}.values").size != nnz:
                 raise CorruptFileError(
                     f"{self.path}: channel {c} counts sum to {nnz} but {self.section(f'{c}.values').size} values are stored"
                 )
@@ -358,6 +359,25 @@ class Archive:
                 bad = int(np.argmax(d >= self.ensembles[c].k))
                 raise CorruptFileError(
                     f"{self.path}: channel {c} patch {bad} names dictionary {int(d[bad])} of {self.ensembles[c].k}"
+                )
+
+    def _check_coded(self, c: str) -> None:
+        """The per-patch tables of a coded channel agree with each other and with its streams."""
+        n = self.counts[c].size
+        for name, shape in (("step", (n,)), ("order", (n, 2)), ("length", (n, 2))):
+            if self.section(f"{c}.{name}").shape != shape:
+                raise CorruptFileError(f"{self.path}: channel {c} {name} table is not one entry per patch")
+        steps = self.section(f"{c}.step")
+        if not np.all(np.isfinite(steps) & (steps >= 0)):
+            bad = int(np.argmin(np.isfinite(steps) & (steps >= 0)))
+            raise CorruptFileError(f"{self.path}: channel {c} patch {bad} has quantisation step {steps[bad]}")
+        lengths = self.section(f"{c}.length").astype(np.int64)
+        for j, stream in enumerate(("prefix", "suffix")):
+            need = int((-(-lengths[:, j] // 8)).sum())
+            if need != self.section(f"{c}.{stream}").size:
+                raise CorruptFileError(
+                    f"{self.path}: channel {c} {stream} stream holds {self.section(f'{c}.{stream}').size} bytes "
+                    f"where its patches' lengths say {need}"
                 )
 
     def _ensemble(self, c: str) -> Ensemble:
@@ -443,47 +463,64 @@ class Archive:
         return full
 
     def coefficients(self, c: str, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(dictionary, counts, flat locations, float32 values) of the given patches of channel c."""
+        """(dictionary, counts, flat locations, float32 values) of the given patches of channel c (each
+        patch sorted by location; by descending magnitude in version 2 archives)."""
         patches = self.stored_patches(patches)
         starts, counts = self.starts[c], self.counts[c]
         cnt = counts[patches]
-        # positions of the patches' coefficients: a run of cnt[i] indices from starts[p_i], vectorised
+        # positions of the patches' coefficients in a version 2 archive: a run of cnt[i] indices
+        # from starts[p_i], vectorised
         before = np.concatenate([[0], np.cumsum(cnt)[:-1]]) if cnt.size else np.empty(0, np.int64)
         idx = np.arange(int(cnt.sum()), dtype=np.int64) + np.repeat(starts[patches] - before, cnt)
-        lb = int(self.header["location_bytes"])
-        raw = self.section(f"{c}.locations").reshape(-1, lb)[idx].reshape(-1)
-        locs = unpack_locations(raw, lb)
-        exps = np.repeat(self.section(f"{c}.scale")[patches].astype(np.int64), cnt)
-        vals = dequantise(self.section(f"{c}.values")[idx], exps)
+        if self.version >= 3:
+            coded = Coded(*(self.section(f"{c}.{name}") for name in ("order", "length", "prefix", "suffix")))
+            locs, vals = decode(coded, counts, self.section(f"{c}.step"), patches, f"{self.path} channel {c}")
+        else:
+            lb = int(self.header["location_bytes"])
+            raw = self.section(f"{c}.locations").reshape(-1, lb)[idx].reshape(-1)
+            locs = unpack_locations(raw, lb)
+            exps = np.repeat(self.section(f"{c}.scale")[patches].astype(np.int64), cnt)
+            vals = dequantise(self.section(f"{c}.values")[idx], exps)
         if locs.size and int(locs.max()) >= int(np.prod(self.dims)):
             raise CorruptFileError(f"{self.path}: channel {c} holds a coefficient location outside the data point")
         return self.section(f"{c}.dictionary")[patches].astype(np.int64), cnt, locs, vals
 
     def storage(self) -> dict:
-        """Bytes by section group: the paper's payload (dictionary index, count, locations,
-        values, float16 dictionaries) apart from the scales, the normalisation and the header."""
+        """Bytes by section group: the payload (dictionary index; the per-patch count, orders and
+        segment lengths; the coded coefficients; the float16 dictionaries) apart from the
+        quantisation steps (``scales``), the normalisation and the header. ``paper_bytes``: what
+        the seed's layout (5 bytes a coefficient, 3 a patch and channel) would spend on the same
+        coefficients and columns."""
         secs = self.header["sections"]
 
-        def total(suffix: str) -> int:
-            return sum(v[1] for k, v in secs.items() if k.endswith(suffix))
+        def total(*suffixes: str) -> int:
+            return sum(v[1] for k, v in secs.items() if k.endswith(suffixes))
 
         groups = {
             "dictionary_index": total(".dictionary"),
-            "counts": total(".count"),
-            "locations": total(".locations"),
-            "values": total(".values"),
+            "counts": total(".count", ".order", ".length"),
+            "coefficients": total(".locations", ".values", ".prefix", ".suffix"),
             "dictionaries": sum(v[1] for k, v in secs.items() if ".U" in k),
         }
         payload = sum(groups.values())
-        # what the global allocation charges: locations, values and the shipped column rows
+        # what a budget holds besides a normalisation table: the coefficients, the shipped column
+        # rows and the per-patch tables
         rows = sum(v[1] for k, v in secs.items() if ".U" in k and not k.endswith(".used"))
-        allocated = groups["locations"] + groups["values"] + rows
-        extra = {"scales": total(".scale"), "normalisation": secs.get("normalisation", [0, 0])[1]}
+        extra = {"scales": total(".scale", ".step"), "normalisation": secs.get("normalisation", [0, 0])[1]}
         size = self.path.stat().st_size
+        nnz = sum(int(self.starts[c][-1]) for c in CHANNELS)
         return {
             "total_bytes": size,
             "payload_bytes": payload,
-            "allocated_bytes": allocated,
+            "allocated_bytes": groups["coefficients"]
+            + rows
+            + groups["dictionary_index"]
+            + groups["counts"]
+            + extra["scales"],
+            "paper_bytes": coefficient_cost(int(np.prod(self.dims))) * nnz
+            + 3 * len(CHANNELS) * self.n_patches
+            + groups["dictionaries"],
+            "coefficients": nnz,
             "sections": groups,
             "scales_bytes": extra["scales"],
             "normalisation_bytes": extra["normalisation"],

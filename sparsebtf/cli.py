@@ -378,9 +378,10 @@ def cmd_info(a: argparse.Namespace) -> None:
     }
     text = (
         f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
-        f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}, of which coefficients and dictionary "
-        f"columns {s['allocated_bytes']}; scales {s['scales_bytes']}, "
-        f"normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']})\n"
+        f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}: {s['coefficients']} coefficients in "
+        f"{s['sections']['coefficients']}, {_bits_each(s)}, dictionaries {s['sections']['dictionaries']}; steps "
+        f"{s['scales_bytes']}, normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']}); "
+        f"the seed's layout would take {s['paper_bytes']} for the same\n"
         f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
         f"equal storage to Rainer et al. with {info['rainer_equal_storage']['latents_at_this_payload']:.1f} latents\n"
         f"  domain {info['domain']['name']}, {'normalised' if info['normalised'] else 'not normalised'}"
@@ -394,6 +395,11 @@ def cmd_info(a: argparse.Namespace) -> None:
         + _deblock_line(h.get("deblock"))
     )
     emit(info, a.json, text)
+
+
+def _bits_each(s: dict) -> str:
+    """'13.9 bits each': the coded bytes a coefficient takes, as ``info`` prints it."""
+    return f"{8 * s['sections']['coefficients'] / max(s['coefficients'], 1):.1f} bits each"
 
 
 def _deblock_line(entry: dict | None) -> str:

@@ -22,8 +22,18 @@ from .allocation import (
     check_room,
     discarded_energy,
     keep_only,
+    preset_bytes,
 )
-from .archive import CHANNELS, ChannelData, normalisation_bytes, rewrite_header, write_archive
+from .archive import (
+    CHANNELS,
+    PATCH_TABLE_BYTES,
+    ChannelData,
+    coded_size,
+    coefficient_cost,
+    normalisation_bytes,
+    rewrite_header,
+    write_archive,
+)
 from .backends import Backend, Encoded, dispatch
 from .btf import BTFMeta
 from .color import RGB_TO_YUV
@@ -36,6 +46,8 @@ from .store import BTFStore
 
 PRESETS = defaults.PRESETS
 CALIBRATION_STEPS = 3  # target-MSE mode: measure the archive and re-allocate at most this often
+CODING_STEPS = 8  # allocations per budget, each charging a coefficient the coded bytes the last took
+CODING_SLACK = 0.002  # a budget is filled when at most this share of it is left
 CALIBRATION_TOLERANCE = 0.01  # ... until the measured MSE is within 1 % of the target
 PU2_STEPS = 8  # target-PU2-PSNR mode: bisections of the MSE target, each measured
 
@@ -363,11 +375,48 @@ def reallocate(
     full, rests = result.candidates
     charged = norm is not None and (budget is not None or (count is not None and params.table_in_preset))
     table = normalisation_bytes(store.meta.n_light, store.meta.n_view) if charged else 0
-    shape = _allocation_shape(store, result)
-    alloc = allocate(full, rests, channel_weights(norm), *shape, budget, target_mse, count, table_bytes=table)
-    result.allocation = alloc
-    result.channels = {c: keep_only(full[c], alloc.keep[c]) for c in CHANNELS}
-    result.tails = {c: discarded_energy(full[c], rests[c], alloc.keep[c]) for c in CHANNELS}
+    shape, weights = _allocation_shape(store, result), channel_weights(norm)
+    tables = PATCH_TABLE_BYTES * len(CHANNELS) * store.n_patches
+    if count is not None:  # the preset's bytes in the seed's layout, 3 a patch and channel with them
+        budget = preset_bytes(full, weights, *shape[1:], count) + 3 * len(CHANNELS) * store.n_patches
+    if budget is not None and budget < tables + table:
+        raise ParameterError(
+            f"the budget ({budget:,} bytes) cannot hold the archive's per-patch tables ({tables:,} bytes, "
+            f"{PATCH_TABLE_BYTES} a patch and channel)"
+            + (f" and normalisation table ({table:,} bytes)" if table else "")
+        )
+    best, per, room, kept = None, None, None if budget is None else budget - tables, -1
+    for _ in range(CODING_STEPS):
+        alloc = allocate(full, rests, weights, *shape, room, target_mse, table_bytes=table, per=per)
+        chans, tails = _kept(full, rests, alloc, tables)
+        coded = alloc.payload_bytes - alloc.column_bytes - tables
+        fits = budget is None or alloc.payload_bytes + table <= budget
+        if fits and (budget is None or best is None or alloc.coefficients >= best[0].coefficients):
+            best = (alloc, chans, tails)
+        if budget is None and per is not None:  # a target: the second pass charges the measured mean
+            break
+        filled = alloc.payload_bytes + table >= budget * (1 - CODING_SLACK) if budget is not None else False
+        if fits and (filled or alloc.coefficients == kept):
+            break  # the budget is filled, or no more is kept than last time (every candidate, say)
+        kept = alloc.coefficients
+        per = max(coded, 1) / max(alloc.coefficients, 1)  # the coded bytes a coefficient took here
+        if not fits:  # the mean moved the wrong way: give the coefficients only what the excess leaves
+            room -= alloc.payload_bytes + table - budget
+    if best is None:  # no allocation fitted: keep none (which fits, or the budget was refused above)
+        alloc = allocate(full, rests, weights, *shape, table, table_bytes=table)
+        best = (alloc, *_kept(full, rests, alloc, tables))
+    result.allocation, result.channels, result.tails = best
+
+
+def _kept(
+    full: dict[str, ChannelData], rests: dict[str, np.ndarray], alloc: Allocation, tables: int
+) -> tuple[dict, dict]:
+    """The channels and per-patch tails of what ``alloc`` keeps; its payload set to what the
+    archive will store for them: their coded bytes, their columns and the per-patch ``tables``."""
+    chans = {c: keep_only(full[c], alloc.keep[c]) for c in CHANNELS}
+    tails = {c: discarded_energy(full[c], rests[c], alloc.keep[c]) for c in CHANNELS}
+    alloc.payload_bytes = sum(coded_size(chans[c], tails[c]) for c in CHANNELS) + alloc.column_bytes + tables
+    return chans, tails
 
 
 def given_budget(params: Params, store: BTFStore) -> int | None:
@@ -388,8 +437,9 @@ def _allocation_shape(store: BTFStore, result: EncodeResult) -> tuple[int, tuple
 
 
 def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, points: int = 48) -> dict:
-    """What every tau would have given (MSE per element, each channel) and cost (payload bytes),
-    on log-spaced counts up to the chosen tau, from the sorted coefficients of this run.
+    """What every tau would have given (MSE per element, each channel) and cost (in the seed's
+    layout, what presets are counted in), on log-spaced counts up to the chosen tau, from the
+    sorted coefficients of this run.
 
     >>> from sparsebtf.ensemble import random_orthonormal
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
@@ -407,7 +457,7 @@ def sparsity_report(result: EncodeResult, store: BTFStore, params: Params, point
         out[c] = {
             "tau": z.tolist(),
             "mse": (curve[z] / n).tolist(),
-            "payload_bytes": (5 * z * store.n_patches + 3 * store.n_patches).tolist(),
+            "paper_bytes": (coefficient_cost(store.patch_values) * z * store.n_patches + 3 * store.n_patches).tolist(),
             "chosen_tau": params.tau[ci],
         }
     return out
@@ -552,7 +602,7 @@ def compress(
         header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result), domain)
         if settings is not None:  # what a trial of auto settings measured (sparsebtf.pipeline.choose_settings)
             header["settings"] = settings
-        path = write_archive(out, header, ens16, result.channels, norm)
+        path = write_archive(out, header, ens16, result.channels, norm, tails=result.tails)
         return fit_deblock(path, store, backend) if params.deblock else path
 
     path = write()

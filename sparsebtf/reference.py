@@ -29,6 +29,7 @@ import numpy as np
 
 from .archive import CHANNELS, ChannelData, write_archive
 from .btf import BTFMeta
+from .coding import FINE_FRACTION, quantisation_steps
 from .ensemble import Ensemble
 from .errors import CorruptFileError, ParameterError
 
@@ -177,4 +178,6 @@ def import_encoded(
     ens16 = {c: ensembles[c].rounded_float16() for c in CHANNELS}
     params = Params(tuple(int(channels[c].counts.max(initial=0)) for c in CHANNELS), (eps,) * 3, True)  # type: ignore[arg-type]
     header = archive_header(meta, dims[0], params, ens16, {"backend": "original SparseBTF release"})
-    return write_archive(out, header, ens16, channels, norm)
+    # the release's values at float16's precision: its discarded energy is not known here
+    steps = {c: quantisation_steps(ch.values, ch.counts, fraction=FINE_FRACTION) for c, ch in channels.items()}
+    return write_archive(out, header, ens16, channels, norm, steps=steps)

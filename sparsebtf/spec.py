@@ -113,8 +113,9 @@ class Job:
     budget_bytes: int | None = _opt(
         None,
         "int",
-        "global allocation: payload bytes: coefficients (5 each: location and value), the dictionary "
-        "columns they use (float16) and, when normalised, the normalisation table (24 bytes per angular image)",
+        "global allocation: the archive's bytes but its JSON header: the entropy-coded coefficients (about "
+        "1.7 bytes each), the dictionary columns they use (float16), 17 bytes a patch and channel and, when "
+        "normalised, the normalisation table (24 bytes per angular image)",
         lo=1,
         hi=2**62,
         kinds=COMPRESS,

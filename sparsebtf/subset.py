@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .archive import CHANNELS, Archive, header_fields, write_sections
+from .coding import Coded, take
 from .directions import INTERPOLATIONS, check_angles
 from .errors import ParameterError
 
@@ -131,7 +132,11 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
         py0, px0 = py0 - (py0 > 0 and y - py0 * P < d), px0 - (px0 > 0 and x - px0 * P < d)
         py1, px1 = py1 + (py1 < arc.rows and py1 * P - (y + h) < d), px1 + (px1 < arc.cols and px1 * P - (x + w) < d)
     ids = (np.arange(py0, py1)[:, None] * arc.cols + np.arange(px0, px1)[None, :]).reshape(-1)
-    lb = int(arc.header["location_bytes"])
+    if arc.version < 3:
+        raise ParameterError(
+            f"{Path(archive).name} is a version {arc.version} archive (the seed's layout): compress it again "
+            "with this sparsebtf to subset it"
+        )
     blobs = []
     for c in CHANNELS:
         blobs += [
@@ -145,14 +150,15 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
             for j in range(1, 5)
             if f"{c}.U{j}.used" in arc.header["sections"]
         ]
-        st, cnt = arc.starts[c], arc.counts[c]
-        take = np.concatenate([np.arange(st[p], st[p] + cnt[p]) for p in ids]).astype(np.int64)
+        part = take(Coded(*(arc.section(f"{c}.{name}") for name in ("order", "length", "prefix", "suffix"))), ids)
         blobs += [
             (f"{c}.dictionary", arc.raw(f"{c}.dictionary")[ids]),
             (f"{c}.count", arc.raw(f"{c}.count")[ids]),
-            (f"{c}.locations", arc.raw(f"{c}.locations").reshape(-1, lb)[take].reshape(-1)),
-            (f"{c}.values", arc.raw(f"{c}.values")[take]),
-            (f"{c}.scale", arc.raw(f"{c}.scale")[ids]),
+            (f"{c}.step", arc.raw(f"{c}.step")[ids]),
+            (f"{c}.order", part.orders),
+            (f"{c}.length", part.lengths),
+            (f"{c}.prefix", part.prefix),
+            (f"{c}.suffix", part.suffix),
         ]
     if arc.normalisation() is not None:  # only the kept (light, view) pairs' mean and std
         blobs.append(("normalisation", np.ascontiguousarray(arc.raw("normalisation")[:, :, lights][:, :, :, views])))

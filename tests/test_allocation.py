@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sparsebtf.allocation import channel_weights
-from sparsebtf.archive import Archive, normalisation_bytes
+from sparsebtf.archive import PATCH_TABLE_BYTES, Archive, normalisation_bytes
 from sparsebtf.backends import NumpyBackend, get_backend
 from sparsebtf.compress import Params, compress
 from sparsebtf.decode import Decoder
@@ -46,7 +46,7 @@ def _job(case, tmp_path, **options) -> Job:
 
 
 def _payload(path) -> int:
-    """What the allocation charges in an archive: locations, values and shipped dictionary columns."""
+    """What a budget holds in an archive: coefficients, shipped dictionary columns, per-patch tables."""
     return Archive(path).storage()["allocated_bytes"]
 
 
@@ -72,10 +72,10 @@ def test_global_allocation_lowers_error_at_equal_storage(case):
     assert rb.allocation.predicted_mse < patch_energy
 
 
-def _by_magnitude(res, dims: tuple[int, ...], budget: int) -> float:
+def _by_magnitude(res, dims: tuple[int, ...], budget: int, per: float) -> float:
     """The discarded weighted energy when candidates are taken by weighted square alone, each
-    paying for the columns it is the first to need, until ``budget`` payload bytes: a reference
-    written apart from the allocation."""
+    paying ``per`` bytes and for the columns it is the first to need, until ``budget`` bytes: a
+    reference written apart from the allocation."""
     full, rests = res.candidates
     w = channel_weights(None)
     gain, needs = [], []
@@ -88,7 +88,7 @@ def _by_magnitude(res, dims: tuple[int, ...], budget: int) -> float:
     shipped, spent, kept = set(), 0, np.zeros(g.size, bool)
     for t in np.argsort(-g, kind="stable"):
         new = {col for col in needs[t] if col not in shipped}
-        cost = 5 + sum(2 * dims[col[2]] for col in new)
+        cost = per + sum(2 * dims[col[2]] for col in new)
         if spent + cost > budget:
             break
         spent, kept[t] = spent + cost, True
@@ -105,8 +105,13 @@ def test_columns_are_charged(case):
     p = Params((40, 8, 8), (0.0,) * 3, allocate="global", budget_bytes=3000)
     out, res = compress(st, d / "cols.sbtf", ens, p, NumpyBackend())
     assert _payload(out) == res.allocation.payload_bytes <= 3000
-    assert res.allocation.payload_bytes > 3000 - 5  # the room left is filled
-    reference = _by_magnitude(res, dims, 3000) / (st.n_patches * st.patch_values * 3)
+    assert res.allocation.payload_bytes > 0.99 * 3000  # the room left is filled
+    # the reference at the same price a coefficient (the archive's mean coded bytes), within
+    # what the budget leaves once the per-patch tables are paid
+    tables = PATCH_TABLE_BYTES * 3 * st.n_patches
+    a = res.allocation
+    per = (a.payload_bytes - a.column_bytes - tables) / a.coefficients
+    reference = _by_magnitude(res, dims, 3000 - tables, per) / (st.n_patches * st.patch_values * 3)
     assert res.allocation.predicted_mse < 0.97 * reference, (res.allocation.predicted_mse, reference)
 
 
@@ -123,7 +128,7 @@ def test_normalisation_table_is_charged(case):
     out, res = compress(st, d / "norm.sbtf", ens, p, NumpyBackend())
     storage = Archive(out).storage()
     assert storage["normalisation_bytes"] == table
-    assert 3000 - 5 < storage["allocated_bytes"] == res.allocation.payload_bytes <= 3000
+    assert 0.99 * 3000 < storage["allocated_bytes"] == res.allocation.payload_bytes <= 3000
     preset = Params((40, 8, 8), (0.0,) * 3, normalise=True, allocate="global")  # the table on top of the preset
     _, on_top = compress(st, d / "norm3.sbtf", ens, preset, NumpyBackend())
     _, held = compress(st, d / "norm4.sbtf", ens, replace(preset, table_in_preset=True), NumpyBackend())
@@ -179,7 +184,8 @@ def test_global_allocation_alike_on_opencl(case):
     assert rb.fallbacks == 0
     for c in "YUV":
         assert np.array_equal(Archive(a).counts[c], Archive(b).counts[c])
-        assert np.array_equal(Archive(a).section(f"{c}.locations"), Archive(b).section(f"{c}.locations"))
+        every = np.arange(Archive(a).n_patches)
+        assert np.array_equal(Archive(a).coefficients(c, every)[2], Archive(b).coefficients(c, every)[2])
 
 
 def test_decoding_is_clamped_at_zero(case):

@@ -106,6 +106,8 @@ def test_compress_trains_on_normalised_patches(workdir):
         "-o",
         "norm.sbtf",
         "--normalise",
+        "--domain",
+        "linear",  # what this test compares with (a trial may prefer another domain)
         "--tau",
         "120,30,30",
         "--patch",

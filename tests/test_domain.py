@@ -39,7 +39,7 @@ class Shadow:
         pass
 
 
-BUDGET = 9000  # payload bytes of either archive: coefficients, the dictionary columns they use, any table
+BUDGET = 6000  # payload bytes of either archive: coefficients, the dictionary columns they use, any table
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,7 @@ def test_log_keeps_shadows_relative_at_equal_storage(encoded):
         return float(np.sqrt(((d[:, cols] - ref[:, cols]) ** 2).mean() / (ref[:, cols] ** 2).mean()))
 
     spent = [Decoder(p).archive.storage() for p in out.values()]  # a budget holds a normalisation table too
-    assert all(BUDGET - 5 < s["allocated_bytes"] + s["normalisation_bytes"] <= BUDGET for s in spent), spent
+    assert all(0.99 * BUDGET < s["allocated_bytes"] + s["normalisation_bytes"] <= BUDGET for s in spent), spent
     dark, bright = slice(0, 8), slice(8, 16)
     assert rel("linear", dark) > 0.9  # the shadow is lost under the highlights' error
     assert rel("log", dark) < 0.2

@@ -153,53 +153,42 @@ def test_texel_table_equals_patch_decode(tmp_path, tiny_source, ens, normalise):
 
 
 def test_paper_storage_formula_to_the_byte(tmp_path):
-    """400 x 400 texels, 10 x 10 patches, K = 8, every patch at its tau: 8000 sum(tau) + 2212896."""
+    """400 x 400 texels, 10 x 10 patches, K = 8, every patch at its tau: the seed's layout takes
+    8000 sum(tau) + 2212896 bytes (``paper_bytes``); the coded archive stores the same
+    coefficients in less."""
+    from sparsebtf.btf import BTFMeta
+    from sparsebtf.directions import builtin
+
     rng = np.random.default_rng(0)
     dims = (10, 10, 151, 151)
     e = Ensemble(tuple(np.zeros((8, n, n), np.float32) for n in dims))
+    ds = builtin("ubo2014")
     for preset, tau in PRESETS.items():
         if preset > 32:
             break
         chans = {}
         for c, t in zip("YUV", tau):
             counts = np.full(1600, t)
+            # distinct locations spread over every column of the data point
+            spread = np.arange(t) * (2280100 // t) + rng.integers(0, 2280100 // t, (1600, t))
             chans[c] = ChannelData(
-                rng.integers(0, 8, 1600),
-                counts,
-                rng.integers(0, 2280100, 1600 * t),
-                rng.standard_normal(1600 * t).astype(np.float32),
+                rng.integers(0, 8, 1600), counts, spread.reshape(-1), rng.standard_normal(1600 * t).astype(np.float32)
             )
         header = {
-            "meta": {},
+            "meta": BTFMeta(400, 400, ds, ds).to_dict(),
             "patch": 10,
             "rows": 40,
             "cols": 40,
             "data_point": list(dims),
             "params": {"tau": list(tau)},
         }
-        write_archive(tmp_path / "p.sbtf", header, {c: e for c in "YUV"}, chans)
-        s = Archive.__new__(Archive)
-        s.path = tmp_path / "p.sbtf"
-        import json
-        import struct
-
-        raw = (tmp_path / "p.sbtf").read_bytes()
-        s.header = json.loads(raw[16 : 16 + struct.unpack("<Q", raw[8:16])[0]])
-        st = Archive.storage(s)
-        # random locations use every dictionary column, so all are shipped, plus one bit per column
+        st = Archive(write_archive(tmp_path / "p.sbtf", header, {c: e for c in "YUV"}, chans)).storage()
+        # the locations use every dictionary column, so all are shipped, plus one bit per column
         # saying so: 3 channels x (8 x 10 + 8 x 10 + 8 x 151 + 8 x 151) / 8 bytes
-        assert st["payload_bytes"] == 8000 * sum(tau) + 2212896 + 3 * (10 + 10 + 151 + 151)
-        assert st["scales_bytes"] == 3 * 1600
-
-
-def test_quantisation_keeps_extremes():
-    from sparsebtf.archive import dequantise, quantise, scale_exponents
-
-    vals = np.array([1e5, -3e4, 7.0, 1e-3, 5e-7, 2e-30, -1e-30], np.float32)
-    counts = np.array([3, 2, 2])
-    e = scale_exponents(vals, counts)
-    back = dequantise(quantise(vals, counts, e), np.repeat(e, counts))
-    np.testing.assert_allclose(back, vals, rtol=2**-11)
+        assert st["paper_bytes"] == 8000 * sum(tau) + 2212896 + 3 * (10 + 10 + 151 + 151)
+        assert st["coefficients"] == 1600 * sum(tau)
+        assert st["payload_bytes"] < st["paper_bytes"] - 1600 * sum(tau)  # at least a byte a coefficient less
+        assert st["scales_bytes"] == 3 * 4 * 1600  # a float32 step per patch and channel
 
 
 def test_parameters_rejected():

@@ -155,7 +155,8 @@ def test_import_reference_cli_writes_decodable_archive(reference_dir, tmp_path):
     # 3 bytes per patch and channel index them; of the 2198496 bytes of dictionaries only the columns
     # some coefficient uses are shipped (none of Y's)
     s = info["storage"]
-    assert s["payload_bytes"] == 8000 * 128 + 3 * 3 * 1600 + s["sections"]["dictionaries"]
+    assert s["paper_bytes"] == 8000 * 128 + 3 * 3 * 1600 + s["sections"]["dictionaries"]
+    assert s["payload_bytes"] < s["paper_bytes"]  # the coded layout, at float16's precision still
     assert s["sections"]["dictionaries"] < 2198496 * 2 / 3
     png = tmp_path / "v.png"
     subprocess.run(

@@ -27,8 +27,9 @@ def test_sweep_writes_tables_and_picture(tmp_path):
         assert all(
             r16[k] > 0 for k in ("encode_s", "archive_s", "decode_image_s", "decode_full_s", "train_s", "ingest_s")
         )
-    # both backends encode the same coefficients, hence the same error
-    assert abs(rows[0]["mse"] - rows[2]["mse"]) <= 1e-6 * rows[0]["mse"]
+    # both backends encode the same coefficients up to float32 rounding, hence the same error up to
+    # the few that round to the other side of a quantisation step
+    assert abs(rows[0]["mse"] - rows[2]["mse"]) <= 1e-4 * rows[0]["mse"]
     assert len(list(csv.DictReader(open(tmp_path / "out" / "sweep.csv")))) == 8
     assert json.loads((tmp_path / "out" / "sweep.json").read_text())["training_trace"]["Y"]
     assert (tmp_path / "out" / "sweep.png").read_bytes()[:4] == b"\x89PNG"

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sparsebtf.archive import dequantise, quantise, scale_exponents
+from sparsebtf.coding import decode, encode, quantisation_steps
 from sparsebtf.ensemble import random_orthonormal
 
 from .conftest import project64
@@ -28,22 +28,31 @@ def test_projection_relative_error_over_eleven_decades(backend):
     assert np.abs(rec - x).max() <= 1e-6 * 1e5
 
 
-def test_float16_scaling_bounds_relative_error_per_patch():
-    """Each patch's values keep 2^-11 relative precision whatever their range (1e-30 .. 1e30)."""
+def test_quantisation_bounds_the_error_per_patch_over_sixty_decades():
+    """Each patch's values come back within half its step, the step at most half its smallest
+    magnitude, whatever their range (1e-30 .. 1e30), with nothing overflowing."""
     rng = np.random.default_rng(1)
-    counts = np.array([50, 50, 50, 50])
+    counts = np.array([50, 50, 50, 50, 2])
     scales = np.array([1e-30, 1e-6, 1e5, 1e30])
-    vals = np.concatenate([rng.standard_normal(50) * s for s in scales]).astype(np.float32)
-    e = scale_exponents(vals, counts)
-    stored = quantise(vals, counts, e)
-    assert np.all(np.isfinite(stored)) and np.abs(stored).max() < 65504
-    back = dequantise(stored, np.repeat(e, counts))
+    vals = np.concatenate([rng.standard_normal(50) * s for s in scales] + [np.array([3e30, -1e-30])])
+    vals = vals.astype(np.float32)
+    steps = quantisation_steps(vals, counts)
+    assert np.all(np.isfinite(steps)) and np.all(steps > 0)
+    loc, back = decode(encode(np.arange(vals.size) % 60, vals, counts, steps), counts, steps, np.arange(5))
+    assert np.all(np.isfinite(back))
+    order = np.concatenate(
+        [np.arange(50 * i, 50 * i + 50)[np.argsort(np.arange(50 * i, 50 * i + 50) % 60)] for i in range(4)]
+        + [np.array([200, 201])]
+    )
+    orig = vals[order].astype(np.float64)
+    err = np.abs(back - orig)
     for i in range(4):
         sl = slice(50 * i, 50 * i + 50)
-        peak = np.abs(vals[sl]).max()
-        # relative to the value for normal float16 results, to the patch peak for subnormal ones
-        err = np.abs(back[sl] - vals[sl])
-        assert np.all(err <= np.maximum(2**-11 * np.abs(vals[sl]), 2**-24 * peak * 2**15 / 2**14))
+        assert steps[i] <= 0.5 * np.abs(orig[sl]).min() * (1 + 2**-20)
+        assert np.all(err[sl] <= 0.5 * steps[i] + 2**-23 * np.abs(orig[sl]))
+    # sixty decades in one patch: the smallest rounds to zero, 2^-40 of the largest at most
+    assert steps[4] == np.float32(3e30 * 2.0**-40)
+    assert abs(float(back[-2]) - 3e30) <= 0.5 * steps[4] + 2**-23 * 3e30 and abs(float(back[-1])) <= 0.5 * steps[4]
 
 
 def test_decoded_output_near_float16_limits(tmp_path):

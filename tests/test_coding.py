@@ -1,0 +1,127 @@
+"""The coefficient streams of archive layout 3, checked against float64 quantisation."""
+
+import numpy as np
+import pytest
+
+from sparsebtf.coding import coded_bytes, decode, encode, quantisation_steps
+from sparsebtf.errors import CorruptFileError
+
+ELEMENTS = 10 * 10 * 151 * 151
+
+
+def _channel(rng, counts, spread):
+    locs = np.concatenate([rng.choice(ELEMENTS, c, replace=False) for c in counts]).astype(np.int64)
+    scale = np.repeat(10.0 ** rng.uniform(-spread, spread, counts.size), counts)
+    vals = (rng.standard_normal(locs.size) * scale * 10.0 ** rng.uniform(-3, 0, locs.size)).astype(np.float32)
+    return locs, vals
+
+
+@pytest.mark.parametrize("spread", [0, 30])
+def test_streams_round_trip_any_patches(spread):
+    rng = np.random.default_rng(spread)
+    counts = rng.integers(0, 400, 40)
+    counts[[3, 17]] = 0
+    counts[5] = 1
+    locs, vals = _channel(rng, counts, spread)
+    steps = quantisation_steps(vals, counts)
+    coded = encode(locs, vals, counts, steps)
+    assert coded.prefix.size + coded.suffix.size == coded_bytes(locs, vals, counts, steps)
+    owner = np.repeat(np.arange(counts.size), counts)
+    for sel in (np.arange(counts.size), np.array([39, 5, 3, 0, 5]), np.array([17])):
+        loc, val = decode(coded, counts, steps, sel)
+        ref_loc, ref_val = [], []
+        for p in sel:
+            mine = owner == p
+            by = np.argsort(locs[mine])
+            ref_loc.append(locs[mine][by])
+            v = vals[mine][by].astype(np.float64)
+            ref_val.append(np.sign(v) * np.rint(np.abs(v) / float(steps[p])) * float(steps[p]))
+        np.testing.assert_array_equal(loc, np.concatenate(ref_loc))
+        np.testing.assert_allclose(val, np.concatenate(ref_val), rtol=2**-23, atol=0)
+        # the rounding error is at most half a step, each patch's step a fraction of its smallest
+        # (and the float32 rounding of the result)
+        orig = np.concatenate([vals[owner == p][np.argsort(locs[owner == p])] for p in sel]).astype(np.float64)
+        err = np.abs(val - orig)
+        assert np.all(err <= 0.5 * np.repeat(steps[sel], counts[sel]) + 2**-23 * np.abs(orig))
+
+
+def test_fewer_bits_than_the_seed_layout_on_clustered_coefficients():
+    """Locations near the start of the dictionary (where HOSVD-ordered energy sits) and
+    power-law magnitudes: well under the seed's 40 bits a coefficient."""
+    rng = np.random.default_rng(3)
+    counts = np.full(50, 800)
+    locs = np.concatenate([np.sort(rng.choice(ELEMENTS // 20, 800, replace=False)) for _ in counts])
+    vals = (rng.pareto(1.5, locs.size) + 1) * rng.choice([-1, 1], locs.size)
+    steps = quantisation_steps(vals.astype(np.float32), counts)
+    assert 8 * coded_bytes(locs, vals, counts, steps) / locs.size < 20
+
+
+def test_tail_bounds_the_quantisation_error():
+    vals = np.array([8.0, 4.0, 2.0, 1.0], np.float32)
+    counts = np.array([4])
+    for tail in (1e-6, 1.0, 1e6):
+        steps = quantisation_steps(vals, counts, np.array([tail]))
+        loc, back = decode(encode(np.arange(4), vals, counts, steps), counts, steps, np.array([0]))
+        assert ((back - vals) ** 2).sum() <= max(4 * steps[0] ** 2 / 4, 0) and steps[
+            0
+        ] ** 2 * 4 / 12 <= 0.01 * tail * 1.0001
+
+
+def test_a_corrupt_stream_is_refused():
+    counts = np.array([3, 2])
+    locs, vals = np.array([5, 9, 2, 7, 1]), np.array([1.0, 2.0, 3.0, -1.0, 5.0], np.float32)
+    steps = quantisation_steps(vals, counts)
+    coded = encode(locs, vals, counts, steps)
+    coded.prefix[:] = 0
+    with pytest.raises(CorruptFileError, match="prefix stream holds 0 codes"):
+        decode(coded, counts, steps, np.arange(2), where="x.sbtf channel Y")
+
+
+def test_a_version_2_archive_still_decodes(tmp_path, tiny_source):
+    """The seed's layout (3-byte locations, float16 values scaled by a power of two per patch), as
+    sparsebtf wrote it before layout 3, decodes to the same images as the coded archive holding
+    the same values."""
+    import json
+    import struct
+
+    from sparsebtf.archive import CHANNELS, Archive, header_fields, write_sections
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.ensemble import random_orthonormal
+    from sparsebtf.store import ingest
+
+    ens = {c: random_orthonormal(np.random.default_rng(0), 2, (4, 4, 11, 6)) for c in "YUV"}
+    st = ingest(tiny_source, tmp_path / "st", 4)
+    new = compress(st, tmp_path / "new.sbtf", ens, Params.make(tau=(40, 8, 8)), None)[0]
+    arc = Archive(new)
+    header = header_fields(arc.header)
+    header["location_bytes"] = 3
+    blobs, expect = [], {}
+    for c in CHANNELS:
+        blobs += [(name, arc.raw(name)) for name in arc.header["sections"] if name.startswith(f"{c}.U")]
+        d, cnt, loc, val = arc.coefficients(c, np.arange(arc.n_patches))
+        owner = np.repeat(np.arange(cnt.size), cnt)
+        peak = np.zeros(cnt.size)
+        np.maximum.at(peak, owner, np.abs(val.astype(np.float64)))
+        exp = np.where(peak > 0, np.floor(np.log2(np.where(peak > 0, peak, 1))) - 14, 0).astype(np.int8)
+        stored = np.ldexp(val.astype(np.float64), -exp[owner].astype(np.int64)).astype("<f2")
+        expect[c] = (loc, np.ldexp(stored.astype(np.float64), exp[owner].astype(np.int64)))
+        blobs += [
+            (f"{c}.dictionary", arc.raw(f"{c}.dictionary")),
+            (f"{c}.count", arc.raw(f"{c}.count")),
+            (f"{c}.locations", loc.astype("<u4").view(np.uint8).reshape(-1, 4)[:, :3].reshape(-1).copy()),
+            (f"{c}.values", stored),
+            (f"{c}.scale", exp),
+        ]
+    old = write_sections(tmp_path / "old.sbtf", header, blobs)
+    raw = bytearray(old.read_bytes())
+    raw[4:6] = struct.pack("<H", 2)
+    old.write_bytes(bytes(raw))
+    back = Archive(old)
+    assert back.version == 2 and json.loads(raw[16 : 16 + struct.unpack("<Q", raw[8:16])[0]])["location_bytes"] == 3
+    for c in CHANNELS:
+        _, _, loc, val = back.coefficients(c, np.arange(back.n_patches))
+        np.testing.assert_array_equal(loc, expect[c][0])
+        np.testing.assert_array_equal(val, expect[c][1].astype(np.float32))
+    a, b = Decoder(old).angular_image(3, 2), Decoder(new).angular_image(3, 2)
+    np.testing.assert_allclose(a, b, rtol=0, atol=2**-10 * np.abs(b).max())
