@@ -36,8 +36,10 @@ from .archive import CHANNELS, ChannelData, coefficient_cost, column_costs
 from .color import YUV_TO_RGB
 from .errors import ParameterError
 
-#: Candidates per patch kept for the global allocation, as a multiple of the channel's tau.
-CAP_FACTOR = 4
+#: Candidates per patch kept for the global allocation, as a multiple of the channel's tau: the
+#: coded layout keeps about 2.7 times tau's coefficients in a preset's bytes, and 4 held back the
+#: complex patches (leather at 100 x 100: 11 % lower MSE at 8, BENCHMARKS.md).
+CAP_FACTOR = 8
 MAX_COUNT = 0xFFFF  # the archive's 2-byte count
 PRICE_STEPS = 24  # bisections of the price per byte, in log scale over the gains' range
 
@@ -46,7 +48,7 @@ def candidate_cap(tau: int, elements: int) -> int:
     """How many candidates per patch a channel with cap ``tau`` keeps for the allocation.
 
     >>> candidate_cap(885, 10 * 10 * 151 * 151), candidate_cap(64, 100)
-    (3540, 100)
+    (7080, 100)
     """
     return int(min(CAP_FACTOR * tau, elements, MAX_COUNT))
 

@@ -14,6 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
+from sparsebtf.allocation import CAP_FACTOR
 from sparsebtf.archive import Archive
 from sparsebtf.directions import ring_set
 from sparsebtf.formats import write
@@ -147,8 +148,8 @@ def test_end_to_end_with_resumed_upload(client, material, tmp_path):
     ):
         assert key in rep
     sp = rep["sparsity"]["Y"]
-    # global allocation (the default): the curve runs to the 4 tau candidates each patch kept
-    assert sp["chosen_tau"] == 60 and sp["tau"][-1] == 240 and np.all(np.diff(sp["mse"]) <= 0)
+    # global allocation (the default): the curve runs to the CAP_FACTOR tau candidates each patch kept
+    assert sp["chosen_tau"] == 60 and sp["tau"][-1] == CAP_FACTOR * 60 and np.all(np.diff(sp["mse"]) <= 0)
     assert rep["mse"] > 0 and rep["storage"]["total_bytes"] == len(arc.content)
     # the report's own passes are timed in it, within the job's report stage
     assert 0 < rep["timings"]["report"] <= job["timings"]["report"]
