@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from .btf import BTFMeta
-from .coding import Coded, coded_bytes, decode, encode, quantisation_steps
+from .coding import Coded, coded_bytes, decode, encode, quantisation_steps, rounding_error
 from .ensemble import Ensemble
 from .errors import CorruptFileError, FormatError
 
@@ -204,6 +204,16 @@ def channel_steps(ch: ChannelData, tails: np.ndarray | None) -> np.ndarray:
     [0.5]
     """
     return quantisation_steps(ch.values, ch.counts, tails)
+
+
+def rounding(ch: ChannelData, tails: np.ndarray | None) -> np.ndarray:
+    """Per patch the squared error the archive's quantisation adds to a channel's coefficients.
+
+    >>> ch = ChannelData(np.zeros(1, np.int64), np.array([2]), np.array([0, 1]), np.array([3.2, 1.0], np.float32))
+    >>> rounding(ch, None).round(4).tolist()   # step 0.5: 3.2 stored as 3.0
+    [0.04]
+    """
+    return rounding_error(ch.values, ch.counts, channel_steps(ch, tails))
 
 
 def coded_size(ch: ChannelData, tails: np.ndarray | None) -> int:

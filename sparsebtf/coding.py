@@ -11,11 +11,12 @@ the rest to the ``suffix`` stream, so decoding is array arithmetic (find the one
 fixed-length fields), with no bit-serial loop. Each patch's segment of either stream starts on a
 byte; their bit lengths are stored per patch, so any patch decodes without touching the others.
 
-The step is the smaller of :data:`STEP_FRACTION` of the patch's smallest kept magnitude and what
-keeps the quantisation error (at most step^2 / 12 a coefficient) within :data:`TAIL_FRACTION` of
-the energy the patch discards anyway, and at least 2^-RANGE_BITS of its largest magnitude: the
-rounding adds under 1 % to the error, where spending its bits on more coefficients removes far
-more (BENCHMARKS.md).
+The step is the smaller of half the patch's smallest kept magnitude (:data:`STEP_FRACTION`) and
+what keeps the quantisation error (about step^2 / 12 a coefficient) within :data:`TAIL_FRACTION`
+of the energy the patch discards anyway, and at least 2^-RANGE_BITS of its largest magnitude. A
+coarser step (the smallest magnitude, 10 % of the tail) gave 0.9 % lower MSE on leather, but it
+turns the float32 differences between the numpy and OpenCL encodes into 30 times larger
+differences of the decoded error, and it weakens the border filter (BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -70,6 +71,19 @@ def quantisation_steps(
             step = np.minimum(step, np.sqrt(12 * TAIL_FRACTION * np.maximum(tails, 0) / np.maximum(counts, 1)))
     step = np.maximum(step, peak * 2.0**-RANGE_BITS)
     return step.astype(np.float32)
+
+
+def rounding_error(values: np.ndarray, counts: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Per patch the squared error that quantising its values to its step adds (float64).
+
+    >>> rounding_error(np.array([1.2, -0.9, 3.0], np.float32), np.array([2, 1]), np.array([0.5, 1.0])).round(4).tolist()
+    [0.05, 0.0]
+    """
+    owner = np.repeat(np.arange(counts.size), counts)
+    v, step = np.abs(values.astype(np.float64)), steps.astype(np.float64)[owner]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        back = np.where(step > 0, np.rint(v / step) * step, 0.0)
+    return np.bincount(owner, weights=(v - back) ** 2, minlength=counts.size)
 
 
 def _bit_length(x: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ from .archive import (
     coefficient_cost,
     normalisation_bytes,
     rewrite_header,
+    rounding,
     write_archive,
 )
 from .backends import Backend, Encoded, dispatch
@@ -497,7 +498,7 @@ def archive_header(
 
 def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
     """The encode figures an archive's header keeps: backend, fallback batches and the per-element
-    coefficient MSE of each channel.
+    coefficient MSE of each channel (the energy discarded plus the rounding of what is stored).
 
     >>> from sparsebtf.ensemble import random_orthonormal
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
@@ -510,7 +511,10 @@ def encode_summary(store: BTFStore, result: EncodeResult) -> dict:
     out = {
         "backend": result.backend,
         "fallback_batches": result.fallbacks,
-        "coefficient_mse": {c: float(result.tails[c].sum() / n) for c in CHANNELS},
+        "coefficient_mse": {
+            c: float((result.tails[c].sum() + rounding(result.channels[c], result.tails[c]).sum()) / n)
+            for c in CHANNELS
+        },
     }
     if result.allocation is not None:
         a = result.allocation

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sparsebtf.coding import coded_bytes, decode, encode, quantisation_steps
+from sparsebtf.coding import STEP_FRACTION, TAIL_FRACTION, coded_bytes, decode, encode, quantisation_steps
 from sparsebtf.errors import CorruptFileError
 
 ELEMENTS = 10 * 10 * 151 * 151
@@ -57,14 +57,16 @@ def test_fewer_bits_than_the_seed_layout_on_clustered_coefficients():
 
 
 def test_tail_bounds_the_quantisation_error():
-    vals = np.array([8.0, 4.0, 2.0, 1.0], np.float32)
-    counts = np.array([4])
+    """The step keeps the rounding's error (step^2 / 12 a value) within TAIL_FRACTION of what the
+    patch discards, is at most its smallest kept magnitude, and every value comes back within half
+    a step."""
+    vals, counts = np.array([8.0, 4.0, 2.0, 1.0], np.float32), np.array([4])
     for tail in (1e-6, 1.0, 1e6):
         steps = quantisation_steps(vals, counts, np.array([tail]))
-        loc, back = decode(encode(np.arange(4), vals, counts, steps), counts, steps, np.array([0]))
-        assert ((back - vals) ** 2).sum() <= max(4 * steps[0] ** 2 / 4, 0) and steps[
-            0
-        ] ** 2 * 4 / 12 <= 0.01 * tail * 1.0001
+        step = float(steps[0])
+        assert 4 * step**2 / 12 <= TAIL_FRACTION * tail * (1 + 1e-6) and step <= STEP_FRACTION * 1.0
+        _, back = decode(encode(np.arange(4), vals, counts, steps), counts, steps, np.array([0]))
+        assert np.all(np.abs(back - vals) <= step / 2)
 
 
 def test_a_corrupt_stream_is_refused():

@@ -1,6 +1,7 @@
 import csv
 import json
 
+from sparsebtf.allocation import candidate_cap
 from sparsebtf.directions import ring_set
 from sparsebtf.formats import write
 from sparsebtf.sweep import pareto, sweep
@@ -34,7 +35,11 @@ def test_sweep_writes_tables_and_picture(tmp_path):
     assert json.loads((tmp_path / "out" / "sweep.json").read_text())["training_trace"]["Y"]
     assert (tmp_path / "out" / "sweep.png").read_bytes()[:4] == b"\x89PNG"
     curve = res["sparsity"]["numpy-32-it2"]["Y"]
-    assert curve["tau"][0] == 0 and curve["tau"][-1] == 4 * 885 and curve["mse"][0] >= curve["mse"][-1]
+    assert (
+        curve["tau"][0] == 0
+        and curve["tau"][-1] == candidate_cap(885, 10 * 10 * 11 * 6)
+        and curve["mse"][0] >= curve["mse"][-1]
+    )
 
 
 def test_sweep_checks_everything_first(tmp_path):

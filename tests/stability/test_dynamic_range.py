@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from sparsebtf.coding import decode, encode, quantisation_steps
+from sparsebtf.coding import STEP_FRACTION, decode, encode, quantisation_steps
 from sparsebtf.ensemble import random_orthonormal
 
 from .conftest import project64
@@ -48,7 +48,7 @@ def test_quantisation_bounds_the_error_per_patch_over_sixty_decades():
     err = np.abs(back - orig)
     for i in range(4):
         sl = slice(50 * i, 50 * i + 50)
-        assert steps[i] <= 0.5 * np.abs(orig[sl]).min() * (1 + 2**-20)
+        assert steps[i] <= STEP_FRACTION * np.abs(orig[sl]).min() * (1 + 2**-20)
         assert np.all(err[sl] <= 0.5 * steps[i] + 2**-23 * np.abs(orig[sl]))
     # sixty decades in one patch: the smallest rounds to zero, 2^-40 of the largest at most
     assert steps[4] == np.float32(3e30 * 2.0**-40)
