@@ -312,7 +312,7 @@ def run(
     for d in dims:
         job.check_data(int(np.prod(d)))
     if metas:  # before ingest: a budget that cannot hold a normalisation table
-        job.check_table(metas[0].n_light, metas[0].n_view, metas[0].height * metas[0].width)
+        job.check_table(metas[0].n_light, metas[0].n_view, metas[0].height, metas[0].width)
     if len(set(dims)) > 1:
         raise ParameterError(f"inputs = {list(job.inputs)}: their data points differ ({', '.join(map(str, dims))})")
     given = load_ensembles(job.ensemble) if job.kind == "compress" and job.ensemble is not None else None
@@ -419,7 +419,7 @@ def choose_settings(
     if trained is not None:  # dictionaries trained for given settings: encode as they were trained
         job = replace(job, **{k: v for k, v in trained.items() if getattr(job, k) == "auto"})
     m = stores[0].meta
-    job.check_table(m.n_light, m.n_view, m.height * m.width)  # an ensemble's settings may have set normalise on
+    job.check_table(m.n_light, m.n_view, m.height, m.width)  # an ensemble's settings may have set normalise on
     norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
     doms = (("linear",) if linear_only else DOMAINS) if job.domain == "auto" else (job.domain,)

@@ -25,7 +25,7 @@ from typing import Any
 
 from . import defaults
 from .allocation import budget_of, check_room
-from .archive import normalisation_bytes
+from .archive import CHANNELS, PATCH_TABLE_BYTES, normalisation_bytes
 from .compress import Params
 from .domain import DOMAINS, LOG_OFFSETS
 from .errors import ParameterError
@@ -406,19 +406,35 @@ class Job:
                 f"than the data point ({patch_values} coefficients)"
             )
 
-    def check_table(self, n_light: int, n_view: int, texels: int) -> None:
-        """With ``normalise`` on, a budget (bytes, or bits per texel over ``texels``) must hold the
-        normalisation table of ``n_light`` x ``n_view`` angular images: refused before any work.
+    def check_table(self, n_light: int, n_view: int, height: int, width: int) -> None:
+        """A budget (bytes, or bits per texel over height x width texels) must hold the archive's
+        per-patch tables and, with ``normalise`` on, the normalisation table of ``n_light`` x
+        ``n_view`` angular images: refused before any work.
 
-        >>> Job.from_json({"inputs": ["m"], "output": "o", "normalise": "on", "budget_bytes": 100}).check_table(2, 2, 9)
-        >>> Job.from_json({"inputs": ["m"], "output": "o", "normalise": "on", "budget_bytes": 95}).check_table(2, 2, 9)
+        >>> Job.from_json({"inputs": ["m"], "output": "o", "normalise": "on", "budget_bytes": 200}).check_table(2, 2, 3, 3)
+        >>> Job.from_json({"inputs": ["m"], "output": "o", "normalise": "on", "budget_bytes": 95}).check_table(2, 2, 3, 3)
         Traceback (most recent call last):
         ...
         sparsebtf.errors.ParameterError: the budget (95 bytes) is smaller than the normalisation table (96 bytes) it must hold: give normalise off or a larger budget
+        >>> Job.from_json({"inputs": ["m"], "output": "o", "budget_bytes": 50}).check_table(2, 2, 3, 3)
+        Traceback (most recent call last):
+        ...
+        sparsebtf.errors.ParameterError: the budget (50 bytes) cannot hold the archive's per-patch tables (51 bytes: 17 a patch and channel, 1 patch): give a larger budget
         """
-        budget = budget_of(self.budget_bytes, self.bits_per_texel, texels)
-        if self.kind == "compress" and self.normalise == "on" and budget is not None:
-            check_room(budget, normalisation_bytes(n_light, n_view))
+        budget = budget_of(self.budget_bytes, self.bits_per_texel, height * width)
+        if self.kind != "compress" or budget is None:
+            return
+        table = normalisation_bytes(n_light, n_view) if self.normalise == "on" else 0
+        check_room(budget, table)
+        patches = -(-height // self.patch) * -(-width // self.patch)
+        tables = PATCH_TABLE_BYTES * len(CHANNELS) * patches
+        if budget < table + tables:
+            raise ParameterError(
+                f"the budget ({budget:,} bytes) cannot hold the archive's per-patch tables ({tables:,} bytes: "
+                f"{PATCH_TABLE_BYTES} a patch and channel, {patches:,} patch{'es' if patches > 1 else ''})"
+                + (f" and its normalisation table ({table:,} bytes)" if table else "")
+                + ": give a larger budget"
+            )
 
 
 _LOCAL_CLUSTER = re.compile(r"local:(\d{1,3})")

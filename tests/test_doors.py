@@ -58,6 +58,11 @@ COMPRESS_CASES = [
         {"normalise": "on", "bits_per_texel": 8},
         "the budget (81 bytes) is smaller than the normalisation table (864 bytes)",
     ),
+    (
+        ["--budget-bytes", "40"],
+        {"budget_bytes": 40},
+        "the budget (40 bytes) cannot hold the archive's per-patch tables",
+    ),
     (["--allocate", "everywhere"], {"allocate": "everywhere"}, "allocate = 'everywhere': must be one of patch, global"),
     (["--codec", "zip"], {"codec": "zip"}, "codec = 'zip': must be one of sparsebtf, pca, auto"),
     (["--codec", "pca", "--normalise"], {"codec": "pca", "normalise": True}, "normalise = on: applies to codec"),

@@ -68,7 +68,7 @@ def create(data: JSONBody, response: Response, db: DB, settings: SettingsDep) ->
     u = ready_btf(db, data.get("upload_id"))
     job.check_data(data_point_values(u, job.patch))
     meta = json.loads(u["meta"])
-    job.check_table(meta["lights"], meta["views"], meta["height"] * meta["width"])
+    job.check_table(meta["lights"], meta["views"], meta["height"], meta["width"])
     if job.ensemble is None and job.codec != "pca":
         limits.check_training(job, settings)  # without an ensemble the job trains one
     elif job.ensemble is not None:
