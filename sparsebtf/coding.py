@@ -280,6 +280,8 @@ def decode(
     # suffix positions: per patch its codes' fields back to back, then one sign bit per coefficient
     code_off = np.cumsum(width) - width
     code_base = np.concatenate([[0], np.cumsum(np.bincount(code_patch, weights=width, minlength=patches.size))])
+    if (np.diff(code_base).astype(np.int64) + cnt > slen).any():
+        raise CorruptFileError(f"{where}: a patch's codes run past its suffix segment")
     within = code_off - code_base[code_patch].astype(np.int64)
     y = (np.int64(1) << (lead - 1 + order)) + _get(coded.suffix, 8 * sstart[patches][code_patch] + within, width)
     x = y - (np.int64(1) << order)
@@ -290,8 +292,6 @@ def decode(
         8 * sstart[patches][owner] + code_base[1:][owner].astype(np.int64) - code_base[:-1][owner].astype(np.int64)
     )
     sign_at += np.arange(owner.size) - np.repeat(np.concatenate([[0], np.cumsum(cnt)[:-1]]), cnt)
-    if (sign_at - 8 * sstart[patches][owner] >= slen[owner]).any():
-        raise CorruptFileError(f"{where}: a patch's codes run past its suffix segment")
     sign = _get(coded.suffix, sign_at, np.ones(owner.size, np.int64))
     step_sum = np.bincount(owner, weights=gap + 1, minlength=patches.size).astype(np.int64)
     loc = np.cumsum(gap + 1) - 1 - np.repeat(np.cumsum(step_sum) - step_sum, cnt)

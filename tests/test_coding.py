@@ -74,6 +74,11 @@ def test_a_corrupt_stream_is_refused():
     locs, vals = np.array([5, 9, 2, 7, 1]), np.array([1.0, 2.0, 3.0, -1.0, 5.0], np.float32)
     steps = quantisation_steps(vals, counts)
     coded = encode(locs, vals, counts, steps)
+    for order in (9, 40):  # orders whose fields run past the patch's suffix segment
+        wrong = encode(locs, vals, counts, steps)
+        wrong.orders[1] = order
+        with pytest.raises(CorruptFileError, match="x.sbtf channel Y: a (patch's codes run past|code of)"):
+            decode(wrong, counts, steps, np.arange(2), where="x.sbtf channel Y")
     coded.prefix[:] = 0
     with pytest.raises(CorruptFileError, match="prefix stream holds 0 codes"):
         decode(coded, counts, steps, np.arange(2), where="x.sbtf channel Y")
