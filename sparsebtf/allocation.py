@@ -8,8 +8,9 @@ error reduction is its weighted square w_c v^2 (w_c turns a channel's, possibly 
 error into linear-RGB error). Its bytes are its own (``per``: the mean a coefficient takes in the
 archive's entropy-coded layout, about 1.7, measured by :func:`sparsebtf.compress.reallocate` on
 the archive it is about to write) plus those of the dictionary columns it needs that nothing else
-ships: the archive stores only the columns in use, and a light or view column costs as much as
-about 180 coefficients. Flat patches give their
+ships: the archive stores only the columns in use, entropy-coded (``row``: the mean bytes a
+column's row takes there, measured the same way), and a light or view column costs as much as
+about 50 to 100 coefficients. Flat patches give their
 coefficients to complex ones, and a column that only a few weak coefficients would use is not
 shipped at all.
 
@@ -92,13 +93,20 @@ class _Candidates:
     are positions in this order."""
 
     def __init__(
-        self, channels: dict[str, ChannelData], weights: np.ndarray, dims: tuple[int, ...], k: int, per: float | None
+        self,
+        channels: dict[str, ChannelData],
+        weights: np.ndarray,
+        dims: tuple[int, ...],
+        k: int,
+        per: float | None,
+        row: float | None = None,
     ):
         self.paper = coefficient_cost(int(np.prod(dims)))
         self.per = float(self.paper if per is None else per)
         base = np.concatenate([[0], np.cumsum(dims)])[:-1]  # a dictionary's columns: mode after mode
         span = int(sum(dims))
-        self.cost = np.tile(np.repeat(np.array(column_costs(dims)), dims), len(CHANNELS) * k).astype(np.float64)
+        costs = np.array(column_costs(dims), np.float64) if row is None else row * np.array(dims, np.float64)
+        self.cost = np.tile(np.repeat(costs, dims), len(CHANNELS) * k)
         gains, chan, patch, cols = [], [], [], []
         for ci, c in enumerate(CHANNELS):
             ch = channels[c]
@@ -197,6 +205,7 @@ def allocate(
     target_mse: float | None = None,
     table_bytes: int = 0,
     per: float | None = None,
+    row: float | None = None,
 ) -> Allocation:
     """Choose which of each patch's candidates to keep (see the module docstring).
 
@@ -206,7 +215,8 @@ def allocate(
     preset's: :func:`preset_bytes`) and ``target_mse`` is given; a budget also holds ``table_bytes``
     (a normalised archive's table), so what the archive's coefficients get is the rest. ``per``:
     bytes a kept coefficient is charged (the seed's layout's when None; the coded archive's mean,
-    calibrated by :func:`sparsebtf.compress.reallocate`). Ties go to the lower channel, then patch, then rank, so the
+    calibrated by :func:`sparsebtf.compress.reallocate`); ``row``: bytes a shipped column's row
+    is charged (float16's 2 when None; the coded archive's mean, calibrated alike). Ties go to the lower channel, then patch, then rank, so the
     result is deterministic.
 
     >>> ch = {c: ChannelData(np.zeros(2, np.int64), np.array([2, 2]), np.array([0, 1, 0, 1]),
@@ -218,7 +228,7 @@ def allocate(
     """
     if (budget is None) == (target_mse is None):
         raise ValueError("give a budget or a target MSE")
-    cand = _Candidates(channels, weights, dims, k, per)
+    cand = _Candidates(channels, weights, dims, k, per, row)
     rest = sum(weights[ci] * float(rests[c].sum()) for ci, c in enumerate(CHANNELS))
     met = None
     if budget is not None:

@@ -9,12 +9,17 @@ the encoding domain (``domain``: name, offset, white; see :mod:`sparsebtf.domain
 normalisation, per-channel tau/eps, the trial that chose auto settings (``settings``), and ``sections``: name -> [offset, nbytes, dtype, shape],
 offsets from the file start, each 64-byte aligned. Per channel C the sections are
 
-* ``C.U1`` .. ``C.U4``: the dictionaries' columns that some stored coefficient uses, as float16
-  rows (used columns, n), and ``C.Uj.used``: which columns those are, one bit per column of each
-  of the K dictionaries (bit-packed, (K, n) C order). A column no coefficient touches is not
-  shipped: at 30 x 30 texels the coefficients of SparseBTF(32) use 2 of 8 dictionaries per channel
-  and 8 to 46 of their 151 light and view columns, so this cuts the archive about 15-fold there.
-  On reading, the unused columns are zero (version 1 archives stored all of them, (K, n, n));
+* ``C.U1.used`` .. ``C.U4.used``: which of the dictionaries' columns some stored coefficient
+  uses, one bit per column of each of the K dictionaries (bit-packed, (K, n) C order). Only
+  those columns are shipped: at 30 x 30 texels the coefficients of SparseBTF(32) use 2 of 8
+  dictionaries per channel and 8 to 46 of their 151 light and view columns, so this cuts the
+  archive about 15-fold there. On reading, the unused columns are zero.
+* ``C.U.count``, ``C.U.step``, ``C.U.order``, ``C.U.length``, ``C.U.prefix``, ``C.U.suffix``:
+  the shipped columns, mode after mode, each in the masks' order, entropy-coded like the
+  coefficients (per column its count of non-zero rows, its step, orders and segment lengths,
+  and the two streams; :func:`sparsebtf.coding.column_steps`). Version 3 archives stored them as
+  float16 rows, ``C.U1`` .. ``C.U4`` (used columns, n), and version 1 all columns, (K, n, n);
+  both still read.
 * ``C.dictionary``: u8 per patch; ``C.count``: u16 per patch (u32 when tau > 65535);
 * ``C.step``: f32 per patch, the quantisation step of its values; ``C.order``: u8 (patch, 2), the
   exponential-Golomb orders of its gaps and magnitudes; ``C.length``: u32 (patch, 2), the bit
@@ -41,14 +46,26 @@ from pathlib import Path
 import numpy as np
 
 from .btf import BTFMeta
-from .coding import Coded, coded_bytes, decode, encode, quantisation_steps, rounding_error
+from .coding import (
+    Coded,
+    coded_bytes,
+    column_steps,
+    columns_bytes,
+    decode,
+    decode_columns,
+    encode,
+    encode_columns,
+    narrow,
+    quantisation_steps,
+    rounding_error,
+)
 from .ensemble import Ensemble
 from .errors import CorruptFileError, FormatError
 
 MAGIC = b"SBTF"
-VERSION = (
-    3  # 3: entropy-coded coefficients; 2: the seed's layout, dictionaries pruned to their used columns; 1: all columns
-)
+#: 4: entropy-coded dictionary columns; 3: entropy-coded coefficients; 2: the seed's layout,
+#: dictionaries pruned to their used columns; 1: all columns
+VERSION = 4
 ALIGN = 64
 CHANNELS = ("Y", "U", "V")
 
@@ -103,7 +120,8 @@ def coefficient_cost(elements: int) -> int:
 
 
 def column_costs(dims: tuple[int, ...]) -> tuple[int, ...]:
-    """Bytes per shipped dictionary column, per mode (float16 rows; see ``C.U1`` .. ``C.U4``).
+    """Bytes per shipped dictionary column, per mode, in the seed's layout (float16 rows): what
+    presets are counted in.
 
     >>> column_costs((10, 10, 151, 151))
     (20, 20, 302, 302)
@@ -134,21 +152,77 @@ def coefficient_bytes(n_patches: int, dims: tuple[int, int, int, int], tau: tupl
     return int(sum(n_patches * (per_patch + t * per_coeff) for t in tau))
 
 
-def used_columns(ch: ChannelData, dims: tuple[int, ...], k: int) -> list[np.ndarray]:
-    """Per mode, a (K, n) mask of the dictionary columns some coefficient of ``ch`` uses.
+def used_columns(ch: ChannelData, dims: tuple[int, ...], k: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per mode, a (K, n) mask of the dictionary columns some coefficient of ``ch`` uses, and the
+    energy (sum of squared values) of the coefficients on each column.
 
-    >>> ch = ChannelData(np.array([1]), np.array([2]), np.array([0, 5]), np.ones(2, np.float32))
-    >>> [m.nonzero()[1].tolist() for m in used_columns(ch, (2, 2, 2, 2), 2)]   # locations 0 and 5
-    [[0], [0, 1], [0], [0, 1]]
+    >>> ch = ChannelData(np.array([1]), np.array([2]), np.array([0, 5]), np.array([1.0, 2.0], np.float32))
+    >>> masks, energy = used_columns(ch, (2, 2, 2, 2), 2)
+    >>> [m.nonzero()[1].tolist() for m in masks], energy[3][1].tolist()   # locations 0 and 5
+    ([[0], [0, 1], [0], [0, 1]], [1.0, 4.0])
     """
     owner = np.repeat(np.asarray(ch.dictionary, np.int64), np.asarray(ch.counts, np.int64))
     modes = np.unravel_index(np.asarray(ch.locations, np.int64), dims)
-    masks = []
+    sq = np.asarray(ch.values, np.float64) ** 2
+    masks, energies = [], []
     for j, n in enumerate(dims):
-        m = np.zeros((k, n), bool)
-        m[owner, modes[j]] = True
-        masks.append(m)
-    return masks
+        at = owner * n + modes[j]
+        masks.append((np.bincount(at, minlength=k * n) > 0).reshape(k, n))
+        energies.append(np.bincount(at, weights=sq, minlength=k * n).reshape(k, n))
+    return masks, energies
+
+
+def shipped_columns(
+    ens: Ensemble, ch: ChannelData, tails: np.ndarray | None
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray] | None, int]:
+    """What the archive ships of a channel's dictionaries: per mode the used-column mask and those
+    columns' rows (m, n); their quantisation steps (``tails``: the energy each patch discards,
+    which bounds the columns' rounding error), or None for float16 rows: where those take fewer
+    bytes (short columns, whose tables would outweigh them) or without ``tails`` (an imported
+    encoding's dictionaries are kept as released); and the bytes they take (the masks aside).
+
+    >>> from sparsebtf.ensemble import random_orthonormal
+    >>> ens = random_orthonormal(np.random.default_rng(0), 2, (2, 2, 40, 40))
+    >>> ch = ChannelData(np.array([1]), np.array([2]), np.array([0, 4841]), np.array([1.0, 2.0], np.float32))
+    >>> masks, cols, steps, nbytes = shipped_columns(ens, ch, np.array([0.01]))
+    >>> [c.shape for c in cols], float(steps[3][0]) > float(steps[3][1]), nbytes < 2 * sum(c.size for c in cols)
+    ([(2, 2), (2, 2), (2, 40), (2, 40)], True, True)
+    >>> short = ChannelData(np.array([1]), np.array([2]), np.array([0, 15]), np.array([1.0, 2.0], np.float32))
+    >>> shipped_columns(random_orthonormal(np.random.default_rng(0), 2, (2, 2, 2, 2)), short, None)[2:]   # float16 rows
+    (None, 32)
+    """
+    masks, energies = used_columns(ch, ens.dims, ens.k)
+    cols = [np.ascontiguousarray(f.transpose(0, 2, 1)[m]) for f, m in zip(ens.factors, masks)]
+    float16 = 2 * sum(f.size for f in cols)
+    if tails is None:
+        return masks, cols, None, float16
+    steps = column_steps(cols, [e[m] for e, m in zip(energies, masks)], float(np.sum(tails)))
+    coded = columns_bytes(cols, steps)
+    return (masks, cols, steps, coded) if coded < float16 else (masks, cols, None, float16)
+
+
+def column_blobs(c: str, masks: list[np.ndarray], cols: list[np.ndarray], steps: list[np.ndarray] | None) -> list:
+    """The sections that store a channel's shipped columns (see the module docstring): coded at
+    ``steps``, or float16 rows.
+
+    >>> masks, cols = [np.array([[True, False]])] * 4, [np.array([[0.6, 0.8]], np.float32)] * 4
+    >>> [name for name, _ in column_blobs("Y", masks, cols, None)][3:]
+    ['Y.U4.used', 'Y.U1', 'Y.U2', 'Y.U3', 'Y.U4']
+    >>> [name for name, _ in column_blobs("Y", masks, cols, [np.array([0.1], np.float32)] * 4)][4:6]
+    ['Y.U.count', 'Y.U.step']
+    """
+    blobs = [(f"{c}.U{j + 1}.used", np.packbits(m.reshape(-1))) for j, m in enumerate(masks)]
+    if steps is None:
+        return blobs + [(f"{c}.U{j + 1}", f.astype("<f2")) for j, f in enumerate(cols)]
+    coded, counts = encode_columns(cols, steps)
+    return blobs + [
+        (f"{c}.U.count", narrow(counts)),
+        (f"{c}.U.step", np.concatenate(steps).astype("<f4")),
+        (f"{c}.U.order", coded.orders),
+        (f"{c}.U.length", narrow(coded.lengths)),
+        (f"{c}.U.prefix", coded.prefix),
+        (f"{c}.U.suffix", coded.suffix),
+    ]
 
 
 def write_archive(
@@ -165,8 +239,8 @@ def write_archive(
     (:func:`~sparsebtf.coding.quantisation_steps`); ``steps`` gives them outright.
 
     >>> arc = Archive(tiny_archive())   # written by compress() through write_archive
-    >>> sorted(arc.header["sections"])[:3]
-    ['U.U1', 'U.U1.used', 'U.U2']
+    >>> [name for name in arc.header["sections"] if name.startswith("Y.")][4:7]
+    ['Y.U1', 'Y.U2', 'Y.U3']
     """
     path = Path(path)
     max_count = max((int(ch.counts.max()) if ch.counts.size else 0) for ch in channels.values())
@@ -174,9 +248,7 @@ def write_archive(
     blobs: list[tuple[str, np.ndarray]] = []
     for c in CHANNELS:
         ens, ch = ensembles[c], channels[c]
-        for j, (f, used) in enumerate(zip(ens.factors, used_columns(ch, ens.dims, ens.k))):
-            blobs.append((f"{c}.U{j + 1}", np.ascontiguousarray(f.transpose(0, 2, 1)[used]).astype("<f2")))
-            blobs.append((f"{c}.U{j + 1}.used", np.packbits(used.reshape(-1))))
+        blobs += column_blobs(c, *shipped_columns(ens, ch, None if tails is None else tails[c])[:3])
         step = steps[c] if steps is not None else channel_steps(ch, None if tails is None else tails[c])
         coded = encode(ch.locations, ch.values, ch.counts, step)
         blobs += [
@@ -393,7 +465,7 @@ class Archive:
     def _ensemble(self, c: str) -> Ensemble:
         """The channel's dictionaries; the columns no coefficient uses, and in a subset archive
         the missing U3/U4 rows, are zero."""
-        mats = [self._factor(c, j) for j in range(1, 5)]
+        mats = self._factors(c)
         if self.subset:
             for j, key in ((2, "light_rows"), (3, "view_rows")):
                 rows = np.asarray(self.subset[key], dtype=np.int64)
@@ -402,20 +474,56 @@ class Archive:
                 mats[j] = full
         return Ensemble(tuple(mats))  # type: ignore[arg-type]
 
-    def _factor(self, c: str, j: int) -> np.ndarray:
-        """(K, rows, n) float32 mode-j matrices, rebuilt from the used columns (version 2)."""
-        data = self.section(f"{c}.U{j}").astype(np.float32)
-        if f"{c}.U{j}.used" not in self.header["sections"]:
-            return data
-        k, n = int(self.header["dictionaries"][c]), self.dims[j - 1]
-        used = np.unpackbits(self.section(f"{c}.U{j}.used"))[: k * n].reshape(k, n).astype(bool)
-        if int(used.sum()) != len(data):
-            raise CorruptFileError(
-                f"{self.path}: channel {c} U{j} marks {int(used.sum())} used columns but stores {len(data)}"
-            )
-        cols = np.zeros((k, n, data.shape[1]), np.float32)
-        cols[used] = data
-        return np.ascontiguousarray(cols.transpose(0, 2, 1))
+    def _factors(self, c: str) -> list[np.ndarray]:
+        """(K, stored rows, n) float32 mode matrices, rebuilt from the shipped columns."""
+        secs = self.header["sections"]
+        if f"{c}.U1.used" not in secs:  # version 1: every column, (K, n, n) float16
+            return [self.section(f"{c}.U{j}").astype(np.float32) for j in range(1, 5)]
+        k, masks = int(self.header["dictionaries"][c]), self._masks(c)
+        if f"{c}.U.prefix" in secs:
+            shapes = [(int(m.sum()), r) for m, r in zip(masks, self.stored_rows())]
+            coded = Coded(*(self.section(f"{c}.U.{name}") for name in ("order", "length", "prefix", "suffix")))
+            where = f"{self.path} channel {c} dictionary columns"
+            data = decode_columns(coded, self.section(f"{c}.U.count"), self.section(f"{c}.U.step"), shapes, where)
+        else:  # version 3 and earlier: float16 rows
+            data = [self.section(f"{c}.U{j}").astype(np.float32) for j in range(1, 5)]
+        mats = []
+        for j, (m, d) in enumerate(zip(masks, data), 1):
+            if int(m.sum()) != len(d):
+                raise CorruptFileError(
+                    f"{self.path}: channel {c} U{j} marks {int(m.sum())} used columns but stores {len(d)}"
+                )
+            cols = np.zeros((k, m.shape[1], d.shape[1]), np.float32)
+            cols[m] = d
+            mats.append(np.ascontiguousarray(cols.transpose(0, 2, 1)))
+        return mats
+
+    def stored_rows(self) -> list[int]:
+        """Rows each mode's stored columns have: a subset archive keeps some light and view rows."""
+        rows = list(self.dims)
+        if self.subset:
+            rows[2], rows[3] = len(self.subset["light_rows"]), len(self.subset["view_rows"])
+        return rows
+
+    def _masks(self, c: str) -> list[np.ndarray]:
+        """Per mode the (K, n) mask of the shipped columns (all of them in version 1)."""
+        if f"{c}.U1.used" not in self.header["sections"]:
+            return [np.ones(self.section(f"{c}.U{j}").shape[::2], bool) for j in range(1, 5)]
+        k = int(self.header["dictionaries"][c])
+        return [
+            np.unpackbits(self.section(f"{c}.U{j}.used"))[: k * n].reshape(k, n).astype(bool)
+            for j, n in enumerate(self.dims, 1)
+        ]
+
+    def columns(self, c: str) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray] | None]:
+        """Per mode the used-column mask, those columns' stored rows (m, stored rows) and their
+        steps (None: float16 rows): what a subset codes again."""
+        masks = self._masks(c)
+        cols = [np.ascontiguousarray(f.transpose(0, 2, 1)[m]) for f, m in zip(self._factors(c), masks)]
+        if f"{c}.U.step" not in self.header["sections"]:
+            return masks, cols, None
+        ends = np.cumsum([len(f) for f in cols])[:-1]
+        return masks, cols, np.split(self.section(f"{c}.U.step").astype(np.float32), ends)
 
     def stored_patches(self, patches: np.ndarray) -> np.ndarray:
         """Map patch indices of the full grid to the stored ones (identity unless a subset)."""
@@ -497,14 +605,16 @@ class Archive:
 
     def storage(self) -> dict:
         """Bytes by section group: the payload (dictionary index; the per-patch count, orders and
-        segment lengths; the coded coefficients; the float16 dictionaries) apart from the
-        quantisation steps (``scales``), the normalisation and the header. ``paper_bytes``: what
-        the seed's layout (5 bytes a coefficient, 3 a patch and channel) would spend on the same
-        coefficients and columns."""
+        segment lengths; the coded coefficients; the dictionaries' shipped columns, their tables
+        and masks) apart from the coefficients' quantisation steps (``scales``), the
+        normalisation and the header. ``paper_bytes``: what the seed's layout (5 bytes a
+        coefficient, 3 a patch and channel, float16 columns) would spend on the same coefficients
+        and columns."""
         secs = self.header["sections"]
+        own = {k: v[1] for k, v in secs.items() if ".U" not in k}
 
         def total(*suffixes: str) -> int:
-            return sum(v[1] for k, v in secs.items() if k.endswith(suffixes))
+            return sum(v for k, v in own.items() if k.endswith(suffixes))
 
         groups = {
             "dictionary_index": total(".dictionary"),
@@ -513,23 +623,24 @@ class Archive:
             "dictionaries": sum(v[1] for k, v in secs.items() if ".U" in k),
         }
         payload = sum(groups.values())
-        # what a budget holds besides a normalisation table: the coefficients, the shipped column
-        # rows and the per-patch tables
-        rows = sum(v[1] for k, v in secs.items() if ".U" in k and not k.endswith(".used"))
+        masks = sum(v[1] for k, v in secs.items() if k.endswith(".used"))
         extra = {"scales": total(".scale", ".step"), "normalisation": secs.get("normalisation", [0, 0])[1]}
         size = self.path.stat().st_size
         nnz = sum(int(self.starts[c][-1]) for c in CHANNELS)
+        float16 = sum(  # the shipped columns as float16 rows (as version 3 and earlier store them)
+            secs[f"{c}.U{j}"][1] if f"{c}.U{j}" in secs else 2 * int(m.sum()) * r
+            for c in CHANNELS
+            for j, (m, r) in enumerate(zip(self._masks(c), self.stored_rows()), 1)
+        )
         return {
             "total_bytes": size,
             "payload_bytes": payload,
-            "allocated_bytes": groups["coefficients"]
-            + rows
-            + groups["dictionary_index"]
-            + groups["counts"]
-            + extra["scales"],
+            # what a budget holds besides a normalisation table: all but the column masks
+            "allocated_bytes": payload - masks + extra["scales"],
             "paper_bytes": coefficient_cost(int(np.prod(self.dims))) * nnz
             + 3 * len(CHANNELS) * self.n_patches
-            + groups["dictionaries"],
+            + float16
+            + masks,
             "coefficients": nnz,
             "sections": groups,
             "scales_bytes": extra["scales"],

@@ -17,6 +17,12 @@ of the energy the patch discards anyway, and at least 2^-RANGE_BITS of its large
 coarser step (the smallest magnitude, 10 % of the tail) gave 0.9 % lower MSE on leather, but it
 turns the float32 differences between the numpy and OpenCL encodes into 30 times larger
 differences of the decoded error, and it weakens the border filter (BENCHMARKS.md).
+
+The dictionaries' shipped columns are coded the same way, each column a "patch" of its non-zero
+rows, with its own step (:func:`column_steps`): a column's rounding error e adds |e|^2 times
+the energy of the coefficients that use it to the decoded error, so columns that carry little
+energy are stored coarsely. Their error is held to :data:`COLUMN_FRACTION` of the channel's
+discarded energy; on a 400 x 400 leather archive that took 38 % of float16's bytes.
 """
 
 from __future__ import annotations
@@ -33,6 +39,9 @@ STEP_FRACTION = 0.5  # step / the patch's smallest kept magnitude
 FINE_FRACTION = 2.0**-10
 TAIL_FRACTION = 0.01  # quantisation error at most this share of the patch's discarded energy
 RANGE_BITS = 40  # magnitudes below 2^-40 of the patch's largest round to zero
+#: The dictionary columns' rounding error: at most this share of the channel's discarded energy.
+COLUMN_FRACTION = 0.02
+COLUMN_RANGE_BITS = 20  # a column's entries below 2^-20 of its largest round to zero (and codes stay exact in float32)
 MAX_ORDER = 48  # exponential-Golomb orders tried
 MAX_FIELD = 56  # bits of a suffix field: read as one little-endian 64-bit word at any bit offset
 
@@ -297,3 +306,107 @@ def decode(
     loc = np.cumsum(gap + 1) - 1 - np.repeat(np.cumsum(step_sum) - step_sum, cnt)
     vals = (1 - 2 * sign) * mag * steps.astype(np.float64)[patches][owner]
     return loc, vals.astype(np.float32)
+
+
+def column_steps(columns: list[np.ndarray], energies: list[np.ndarray], tail: float) -> list[np.ndarray]:
+    """Per mode, the quantisation step of each shipped column (the rows of ``columns[j]``, whose
+    coefficients carry ``energies[j]``): equal error shares per stored row, in all at most
+    :data:`COLUMN_FRACTION` of the channel's discarded energy ``tail`` (the optimum of the rate
+    for that error: step^2 proportional to 1 / energy).
+
+    >>> cols = [np.array([[0.6, 0.8], [0.8, -0.6]])]
+    >>> [np.round(s.astype(float), 3).tolist() for s in column_steps(cols, [np.array([100.0, 1.0])], 2.0)]   # 10 x the energy: step / sqrt(10)
+    [[0.035, 0.346]]
+    """
+    rows = sum(f.size for f in columns)
+    out = []
+    for f, e in zip(columns, energies):
+        peak = np.abs(f).max(axis=1) if f.size else np.zeros(len(f))
+        with np.errstate(divide="ignore"):
+            step = np.sqrt(12 * COLUMN_FRACTION * max(tail, 0.0) / (max(rows, 1) * e.astype(np.float64)))
+        out.append(
+            np.clip(step, peak * 2.0**-COLUMN_RANGE_BITS, 4 * peak).astype(np.float32)
+        )  # 4 x peak: all round to 0
+    return out
+
+
+def _column_entries(columns: list[np.ndarray], steps: list[np.ndarray]):
+    """(rows, values, counts, steps) of the columns' entries that do not round to zero, column
+    after column, as :func:`encode` takes them."""
+    f = np.concatenate([c.reshape(-1) for c in columns]).astype(np.float64)
+    n = np.concatenate([np.full(len(c), c.shape[1] if c.ndim == 2 else 0, np.int64) for c in columns])
+    step = np.concatenate(steps).astype(np.float64) if steps else np.zeros(0)
+    s = np.repeat(step, n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nz = np.where(s > 0, np.rint(np.abs(f) / s), 0) > 0
+    rows = np.arange(f.size) - np.repeat(np.cumsum(n) - n, n)
+    counts = np.bincount(np.repeat(np.arange(n.size), n)[nz], minlength=n.size)
+    return rows[nz], f[nz].astype(np.float32), counts, step.astype(np.float32)
+
+
+def encode_columns(columns: list[np.ndarray], steps: list[np.ndarray]) -> tuple[Coded, np.ndarray]:
+    """Code dictionary columns (per mode an (m, rows) array) at their steps: the coded streams and
+    each column's count of non-zero rows.
+
+    >>> cols = [np.array([[0.6, 0.8], [0.0, -1.0]], np.float32)]
+    >>> coded, counts = encode_columns(cols, [np.array([0.1, 0.1], np.float32)])
+    >>> counts.tolist(), decode_columns(coded, counts, np.array([0.1, 0.1], np.float32), [(2, 2)])[0].tolist()
+    ([2, 1], [[0.6000000238418579, 0.800000011920929], [0.0, -1.0]])
+    """
+    rows, values, counts, step = _column_entries(columns, steps)
+    return encode(rows, values, counts, step), counts
+
+
+def narrow(x: np.ndarray) -> np.ndarray:
+    """Counts and bit lengths as the archive stores them: u16 where every one fits, else u32.
+
+    >>> narrow(np.array([3, 70000])).dtype.str, narrow(np.array([3])).dtype.str
+    ('<u4', '<u2')
+    """
+    return np.asarray(x).astype("<u2" if np.max(x, initial=0) <= 0xFFFF else "<u4")
+
+
+def columns_bytes(columns: list[np.ndarray], steps: list[np.ndarray]) -> int:
+    """Bytes the archive takes for the columns coded by :func:`encode_columns`, with their tables
+    (a count, a float32 step, two orders and two segment lengths each), without coding.
+
+    >>> columns_bytes([np.array([[0.6, 0.8]], np.float32)], [np.array([0.1], np.float32)])
+    14
+    """
+    rows, values, counts, step = _column_entries(columns, steps)
+    f = _fields(rows, values, counts, step)
+    streams = int((-(-f.prefix_bits // 8)).sum() + (-(-f.suffix_bits // 8)).sum())
+    lengths = np.concatenate([f.prefix_bits, f.suffix_bits])
+    return streams + counts.size * (narrow(counts).itemsize + 4 + 2) + 2 * counts.size * narrow(lengths).itemsize
+
+
+def decode_columns(
+    coded: Coded, counts: np.ndarray, steps: np.ndarray, shapes: list[tuple[int, int]], where: str = "columns"
+) -> list[np.ndarray]:
+    """The columns :func:`encode_columns` coded, per mode an (m, rows) float32 array of the given
+    ``shapes``; ``where`` names them in errors.
+
+    >>> coded, counts = encode_columns([np.array([[0.5, 0.0, -0.25]], np.float32)], [np.array([0.25], np.float32)])
+    >>> decode_columns(coded, counts, np.array([0.25], np.float32), [(1, 3)])[0].tolist()
+    [[0.5, 0.0, -0.25]]
+    """
+    m = sum(s[0] for s in shapes)
+    if counts.shape != (m,) or steps.shape != (m,) or coded.orders.shape != (m, 2) or coded.lengths.shape != (m, 2):
+        raise CorruptFileError(f"{where}: the column tables do not hold one entry for each of the {m} columns")
+    n = np.concatenate([np.full(k, r, np.int64) for k, r in shapes]) if shapes else np.zeros(0, np.int64)
+    if (counts.astype(np.int64) > n).any():
+        bad = int(np.argmax(counts.astype(np.int64) > n))
+        raise CorruptFileError(f"{where}: column {bad} claims {int(counts[bad])} rows of {int(n[bad])}")
+    rows, values = decode(coded, counts.astype(np.int64), steps, np.arange(m), where) if m else (n[:0], np.zeros(0))
+    col = np.repeat(np.arange(m), counts.astype(np.int64))
+    if rows.size and (rows >= n[col]).any():
+        raise CorruptFileError(
+            f"{where}: a column entry lies past its column's {int(n[col][np.argmax(rows >= n[col])])} rows"
+        )
+    flat = np.zeros(int(n.sum()), np.float32)
+    flat[(np.cumsum(n) - n)[col] + rows] = values
+    out, at = [], 0
+    for k, r in shapes:
+        out.append(flat[at : at + k * r].reshape(k, r))
+        at += k * r
+    return out

@@ -33,6 +33,7 @@ from .archive import (
     normalisation_bytes,
     rewrite_header,
     rounding,
+    shipped_columns,
     write_archive,
 )
 from .backends import Backend, Encoded, dispatch
@@ -189,6 +190,7 @@ class EncodeResult:
     write_seconds: float = 0.0  # writing the archive (set by :func:`compress`)
     allocation: Allocation | None = None  # global allocation: what it chose
     candidates: tuple | None = None  # global allocation: every candidate (channels, rests) it chose from
+    shipped: dict[str, Ensemble] | None = None  # global allocation: the dictionaries the archive codes
 
 
 def encode_store(
@@ -202,9 +204,11 @@ def encode_store(
     cancelled: Callable[[], bool] | None = None,
     domain: Domain | None = None,
     executor=None,
+    shipped: dict[str, Ensemble] | None = None,
 ) -> EncodeResult:
     """Encode every patch of every channel (in ``domain``, normalised by ``norm``); batches
-    already in ``checkpoint`` are reused.
+    already in ``checkpoint`` are reused. ``shipped``: the dictionaries the archive will code
+    (whose coded bytes the global allocation counts), when not ``ensembles`` themselves.
 
     Each finished batch is written to ``checkpoint`` atomically (temp file + rename), so a run
     killed at any point resumes from the batches done and gives byte-identical results. An
@@ -267,7 +271,7 @@ def encode_store(
     fallbacks = sum(backend.fallbacks.values()) - fallbacks_before
     result = EncodeResult(channels, tails, curves, time.perf_counter() - t0, backend.name, fallbacks)
     if params.allocate == "global":
-        result.candidates = (channels, tails)
+        result.candidates, result.shipped = (channels, tails), shipped or ensembles
         reallocate(result, store, params, norm, params.target_mse)
     return result
 
@@ -387,9 +391,10 @@ def reallocate(
             + (f" and normalisation table ({table:,} bytes)" if table else "")
         )
     best, per, room, kept = None, None, None if budget is None else budget - tables, -1
+    row = None
     for _ in range(CODING_STEPS):
-        alloc = allocate(full, rests, weights, *shape, room, target_mse, table_bytes=table, per=per)
-        chans, tails = _kept(full, rests, alloc, tables)
+        alloc = allocate(full, rests, weights, *shape, room, target_mse, table_bytes=table, per=per, row=row)
+        chans, tails, rows = _kept(full, rests, alloc, tables, result.shipped)
         coded = alloc.payload_bytes - alloc.column_bytes - tables
         fits = budget is None or alloc.payload_bytes + table <= budget
         if fits and (budget is None or best is None or alloc.coefficients >= best[0].coefficients):
@@ -401,23 +406,28 @@ def reallocate(
             break  # the budget is filled, or no more is kept than last time (every candidate, say)
         kept = alloc.coefficients
         per = max(coded, 1) / max(alloc.coefficients, 1)  # the coded bytes a coefficient took here
+        row = max(alloc.column_bytes, 1) / max(rows, 1)  # and a shipped column's row
         if not fits:  # the mean moved the wrong way: give the coefficients only what the excess leaves
             room -= alloc.payload_bytes + table - budget
     if best is None:  # no allocation fitted: keep none (which fits, or the budget was refused above)
         alloc = allocate(full, rests, weights, *shape, table, table_bytes=table)
-        best = (alloc, *_kept(full, rests, alloc, tables))
+        best = (alloc, *_kept(full, rests, alloc, tables, result.shipped)[:2])
     result.allocation, result.channels, result.tails = best
 
 
 def _kept(
-    full: dict[str, ChannelData], rests: dict[str, np.ndarray], alloc: Allocation, tables: int
-) -> tuple[dict, dict]:
-    """The channels and per-patch tails of what ``alloc`` keeps; its payload set to what the
-    archive will store for them: their coded bytes, their columns and the per-patch ``tables``."""
+    full: dict[str, ChannelData], rests: dict[str, np.ndarray], alloc: Allocation, tables: int, shipped: dict
+) -> tuple[dict, dict, int]:
+    """The channels and per-patch tails of what ``alloc`` keeps, and the rows of the dictionary
+    columns they use; its payload set to what the archive will store for them: their coded
+    bytes, their coded columns (of the ``shipped`` dictionaries) and the per-patch ``tables``."""
     chans = {c: keep_only(full[c], alloc.keep[c]) for c in CHANNELS}
     tails = {c: discarded_energy(full[c], rests[c], alloc.keep[c]) for c in CHANNELS}
+    columns = [shipped_columns(shipped[c], chans[c], tails[c]) for c in CHANNELS]
+    alloc.column_bytes = sum(nbytes for *_, nbytes in columns)
+    rows = sum(f.size for _, cols, *_ in columns for f in cols)
     alloc.payload_bytes = sum(coded_size(chans[c], tails[c]) for c in CHANNELS) + alloc.column_bytes + tables
-    return chans, tails
+    return chans, tails, rows
 
 
 def given_budget(params: Params, store: BTFStore) -> int | None:
@@ -579,8 +589,11 @@ def compress(
     settings: dict | None = None,
     executor=None,
 ) -> tuple[Path, EncodeResult]:
-    """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding inverts the float16-rounded dictionaries the archive stores
-    (:meth:`Ensemble.analysis`), so what the error figures describe is exactly what decodes.
+    """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding
+    inverts the float16-rounded dictionaries (:meth:`Ensemble.analysis`), which the archive
+    stores as they are or, where that is smaller, coded at steps whose rounding adds at most 2 %
+    of the discarded energy (:func:`sparsebtf.coding.column_steps`); the report measures what
+    decodes.
 
     >>> from sparsebtf.archive import Archive
     >>> arc = Archive(tiny_archive(tau=(20, 4, 4)))   # global allocation, in the bytes of 4 x (20 + 4 + 4) coefficients
@@ -599,7 +612,9 @@ def compress(
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     if params.target_psnr is not None:
         params = replace(params, target_mse=target_mse_of(params, store), target_psnr=None)
-    result = encode_store(store, analysis, params, backend, norm, progress, checkpoint, cancelled, domain, executor)
+    result = encode_store(
+        store, analysis, params, backend, norm, progress, checkpoint, cancelled, domain, executor, shipped=ens16
+    )
     t0 = time.perf_counter()
 
     def write() -> Path:
@@ -612,8 +627,8 @@ def compress(
     path = write()
     target = params.target_mse
     for _ in range(CALIBRATION_STEPS if target is not None and result.allocation.target_met else 0):
-        # The prediction leaves out the cross terms between channels, float16 rounding, padding
-        # and clamping: measure, and rescale the target by what the measurement says.
+        # The prediction leaves out the cross terms between channels, the rounding of the
+        # coefficients and dictionary columns, padding and clamping: measure, and rescale the target by what the measurement says.
         from .decode import Decoder
         from .metrics import linear_mse
 

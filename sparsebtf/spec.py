@@ -114,7 +114,7 @@ class Job:
         None,
         "int",
         "global allocation: the archive's bytes but its JSON header: the entropy-coded coefficients (about "
-        "1.7 bytes each), the dictionary columns they use (float16), 17 bytes a patch and channel and, when "
+        "1.7 bytes each), the dictionary columns they use (entropy-coded too), 17 bytes a patch and channel and, when "
         "normalised, the normalisation table (24 bytes per angular image)",
         lo=1,
         hi=2**62,

@@ -9,8 +9,10 @@ A scene file (JSON)::
      "views": [[theta, phi], ...], "view_indices": [j, ...]}
 
 The subset keeps the patches covering ``rect`` and the U3/U4 rows (and any normalisation) of the
-listed directions and of their interpolation neighbours; everything is copied byte for byte, so decoding the scene's
-directions from the subset gives bit-identical results to the full archive. With a border filter
+listed directions and of their interpolation neighbours. The coefficients are copied byte for
+byte and the kept rows of the dictionary columns are coded again at their steps (the same
+values), so decoding the scene's directions from the subset gives bit-identical results to the
+full archive. With a border filter
 (:mod:`sparsebtf.deblock`) it also keeps the neighbouring patches the filter reads where ``rect``
 comes within the filter's depth of its patches' outer edge; they decode as context only (the
 subset's area is the scene's patches, ``scene_patch_origin`` and ``scene_patch_grid``).
@@ -23,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .archive import CHANNELS, Archive, header_fields, write_sections
+from .archive import CHANNELS, Archive, column_blobs, header_fields, write_sections
 from .coding import Coded, take
 from .directions import INTERPOLATIONS, check_angles
 from .errors import ParameterError
@@ -139,17 +141,9 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
         )
     blobs = []
     for c in CHANNELS:
-        blobs += [
-            (f"{c}.U1", arc.raw(f"{c}.U1")),
-            (f"{c}.U2", arc.raw(f"{c}.U2")),
-            (f"{c}.U3", arc.raw(f"{c}.U3")[:, lights]),  # rows are directions in either layout
-            (f"{c}.U4", arc.raw(f"{c}.U4")[:, views]),
-        ]
-        blobs += [
-            (f"{c}.U{j}.used", arc.raw(f"{c}.U{j}.used"))
-            for j in range(1, 5)
-            if f"{c}.U{j}.used" in arc.header["sections"]
-        ]
+        masks, cols, steps = arc.columns(c)
+        cols[2], cols[3] = cols[2][:, lights], cols[3][:, views]  # rows are directions
+        blobs += column_blobs(c, masks, cols, steps)
         part = take(Coded(*(arc.section(f"{c}.{name}") for name in ("order", "length", "prefix", "suffix"))), ids)
         blobs += [
             (f"{c}.dictionary", arc.raw(f"{c}.dictionary")[ids]),

@@ -1,9 +1,22 @@
-"""The coefficient streams of archive layout 3, checked against float64 quantisation."""
+"""The coefficient and dictionary-column streams of the archive, checked against float64
+quantisation."""
 
 import numpy as np
 import pytest
 
-from sparsebtf.coding import STEP_FRACTION, TAIL_FRACTION, coded_bytes, decode, encode, quantisation_steps
+from sparsebtf.archive import ChannelData, shipped_columns, used_columns
+from sparsebtf.coding import (
+    COLUMN_FRACTION,
+    STEP_FRACTION,
+    TAIL_FRACTION,
+    coded_bytes,
+    decode,
+    decode_columns,
+    encode,
+    encode_columns,
+    quantisation_steps,
+)
+from sparsebtf.ensemble import random_orthonormal
 from sparsebtf.errors import CorruptFileError
 
 ELEMENTS = 10 * 10 * 151 * 151
@@ -82,6 +95,46 @@ def test_a_corrupt_stream_is_refused():
     coded.prefix[:] = 0
     with pytest.raises(CorruptFileError, match="prefix stream holds 0 codes"):
         decode(coded, counts, steps, np.arange(2), where="x.sbtf channel Y")
+
+
+def test_columns_cost_their_error_share_and_come_back_within_half_a_step():
+    """The dictionary columns' rounding adds sum |e_col|^2 x (energy of the coefficients on that
+    column) to the decoded error (float64, exactly, column by column): the steps hold it to
+    COLUMN_FRACTION of the discarded energy and near it (coarser would waste it, finer would
+    waste bytes), columns weakly used get coarser steps, and the columns take well under
+    float16's bytes."""
+    rng = np.random.default_rng(5)
+    dims = (10, 10, 151, 151)
+    ens = random_orthonormal(rng, 4, dims)
+    counts = rng.integers(50, 400, 30)
+    locs, vals = _channel(rng, counts, 1)
+    ch = ChannelData(rng.integers(0, 4, counts.size), counts, locs, vals)
+    tails = rng.uniform(0.1, 1.0, counts.size) * float((vals.astype(np.float64) ** 2).sum()) * 1e-3
+    masks, cols, steps, nbytes = shipped_columns(ens, ch, tails)
+    assert steps is not None and nbytes < 0.6 * 2 * sum(c.size for c in cols)
+    coded, nonzero = encode_columns(cols, steps)
+    shapes = [c.shape for c in cols]
+    back = decode_columns(coded, nonzero, np.concatenate(steps), shapes)
+    energy = [e[m] for e, m in zip(used_columns(ch, dims, 4)[1], masks)]
+    added = 0.0
+    for c, b, s, e in zip(cols, back, steps, energy):
+        assert np.all(np.abs(b.astype(np.float64) - c) <= s[:, None] / 2 * (1 + 1e-6))
+        added += float((((b.astype(np.float64) - c) ** 2).sum(axis=1) * e).sum())
+        assert s[np.argmax(e)] <= s[np.argmin(e)]
+    assert 0.5 * COLUMN_FRACTION * tails.sum() < added < 1.2 * COLUMN_FRACTION * tails.sum()
+
+
+def test_corrupt_column_tables_are_refused():
+    cols = [np.array([[0.6, 0.8, 0.0], [0.0, -1.0, 0.0]], np.float32)]
+    steps = [np.array([0.01, 0.01], np.float32)]
+    coded, counts = encode_columns(cols, steps)
+    with pytest.raises(CorruptFileError, match="x.sbtf U: column 0 claims 4 rows of 3"):
+        decode_columns(coded, np.array([4, 1]), np.concatenate(steps), [(2, 3)], "x.sbtf U")
+    with pytest.raises(CorruptFileError, match="one entry for each of the 3 columns"):
+        decode_columns(coded, counts, np.concatenate(steps), [(3, 3)], "x.sbtf U")
+    coded.prefix[:] = 0
+    with pytest.raises(CorruptFileError, match="x.sbtf U: the prefix stream"):
+        decode_columns(coded, counts, np.concatenate(steps), [(2, 3)], "x.sbtf U")
 
 
 def test_a_version_2_archive_still_decodes(tmp_path, tiny_source):

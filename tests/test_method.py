@@ -200,21 +200,27 @@ def test_parameters_rejected():
         Params.make(preset=16, eps=float("nan"))
 
 
-@pytest.mark.parametrize("normalise,deblock", [(False, False), (True, False), (False, True)])
-def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise, deblock):
+@pytest.mark.parametrize(
+    "normalise,deblock,dense", [(False, False, False), (True, False, False), (False, True, False), (False, False, True)]
+)
+def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise, deblock, dense):
     """With the border filter, the subset also keeps the neighbouring patches it reads (here a
-    column either side and a row below: the rect reaches within its depth of those borders)."""
+    column either side and a row below: the rect reaches within its depth of those borders).
+    ``dense``: 31 x 17 directions, whose dictionary columns the archive entropy-codes (its rows of
+    the kept directions coded again in the subset), where 11 x 6 keeps them as float16."""
     from sparsebtf.directions import ring_set
     from sparsebtf.subset import subset
     from sparsebtf.synth import SynthSource
 
-    src = SynthSource(
-        "leather", (13, 17), ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5]), seed=3
-    )
+    light = ring_set("l", [0, 30, 60], [1, 12, 18] if dense else [1, 4, 6])
+    src = SynthSource("leather", (13, 17), light, ring_set("v", [0, 45], [1, 16] if dense else [1, 5]), seed=3)
     st = ingest(src, tmp_path / "st", 4)
+    if dense:
+        ens = {c: random_orthonormal(np.random.default_rng(2), 3, (4, 4, 31, 17)) for c in "YUV"}
     params = replace(Params.make(tau=(80, 20, 20), eps=0.0, normalise=normalise), deblock=deblock)
     compress(st, tmp_path / "a.sbtf", ens, params, NumpyBackend())
     assert ("deblock" in Archive(tmp_path / "a.sbtf").header) == deblock
+    assert ("Y.U.prefix" in Archive(tmp_path / "a.sbtf").header["sections"]) == dense
     scene = {
         "rect": [5, 2, 7, 6],
         "interp": "gaussian",
