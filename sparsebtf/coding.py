@@ -394,6 +394,9 @@ def decode_columns(
     if counts.shape != (m,) or steps.shape != (m,) or coded.orders.shape != (m, 2) or coded.lengths.shape != (m, 2):
         raise CorruptFileError(f"{where}: the column tables do not hold one entry for each of the {m} columns")
     n = np.concatenate([np.full(k, r, np.int64) for k, r in shapes]) if shapes else np.zeros(0, np.int64)
+    if not np.all(np.isfinite(steps) & (steps >= 0)):
+        bad = int(np.argmin(np.isfinite(steps) & (steps >= 0)))
+        raise CorruptFileError(f"{where}: column {bad} has quantisation step {steps[bad]}")
     if (counts.astype(np.int64) > n).any():
         bad = int(np.argmax(counts.astype(np.int64) > n))
         raise CorruptFileError(f"{where}: column {bad} claims {int(counts[bad])} rows of {int(n[bad])}")

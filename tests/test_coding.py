@@ -130,6 +130,8 @@ def test_corrupt_column_tables_are_refused():
     coded, counts = encode_columns(cols, steps)
     with pytest.raises(CorruptFileError, match="x.sbtf U: column 0 claims 4 rows of 3"):
         decode_columns(coded, np.array([4, 1]), np.concatenate(steps), [(2, 3)], "x.sbtf U")
+    with pytest.raises(CorruptFileError, match="x.sbtf U: column 1 has quantisation step nan"):
+        decode_columns(coded, counts, np.array([0.01, np.nan], np.float32), [(2, 3)], "x.sbtf U")
     with pytest.raises(CorruptFileError, match="one entry for each of the 3 columns"):
         decode_columns(coded, counts, np.concatenate(steps), [(3, 3)], "x.sbtf U")
     coded.prefix[:] = 0
