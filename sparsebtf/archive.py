@@ -24,8 +24,12 @@ offsets from the file start, each 64-byte aligned. Per channel C the sections ar
 * ``C.step``: f32 per patch, the quantisation step of its values; ``C.order``: u8 (patch, 2), the
   exponential-Golomb orders of its gaps and magnitudes; ``C.length``: u32 (patch, 2), the bit
   lengths of its segments of ``C.prefix`` and ``C.suffix``, the entropy-coded coefficients (each
-  patch sorted by location; :mod:`sparsebtf.coding`). About 14 bits a coefficient, where the
-  seed's layout (kept by archives of version 2 and earlier, which still read) spends 40:
+  patch sorted by its codes; :mod:`sparsebtf.coding`). ``C.pairs`` and ``C.pair_count`` (u32
+  per dictionary), where they pay for themselves: per dictionary the angular (light, view) pairs
+  its patches' coefficients use, the most used first (:func:`pair_tables`); a location is then
+  coded as spatial index x the table's length + the pair's rank in it, so the gaps between a
+  patch's locations shrink where every patch of that dictionary puts its coefficients. About 9
+  to 14 bits a coefficient, where the seed's layout (kept by archives of version 2 and earlier, which still read) spends 40:
   ``C.locations``, 3 bytes per coefficient, the little-endian flat C-order index into the (P, P,
   L, V) data point, ``C.values`` float16 in descending magnitude and ``C.scale`` an i8 power of
   two per patch. ``storage()["paper_bytes"]`` is what the seed's layout would take.
@@ -250,7 +254,13 @@ def write_archive(
         ens, ch = ensembles[c], channels[c]
         blobs += column_blobs(c, *shipped_columns(ens, ch, None if tails is None else tails[c])[:3])
         step = steps[c] if steps is not None else channel_steps(ch, None if tails is None else tails[c])
-        coded = encode(ch.locations, ch.values, ch.counts, step)
+        tables, _ = location_plan(ch, ens.dims, ens.k, step)
+        coded = encode(ch.locations if tables is None else _ranked(ch, tables, ens.dims), ch.values, ch.counts, step)
+        if tables is not None:
+            blobs += [
+                (f"{c}.pairs", narrow(np.concatenate(tables))),
+                (f"{c}.pair_count", np.array([t.size for t in tables], "<u4")),
+            ]
         blobs += [
             (f"{c}.dictionary", ch.dictionary.astype(np.uint8)),
             (f"{c}.count", ch.counts.astype(count_dtype)),
@@ -288,14 +298,66 @@ def rounding(ch: ChannelData, tails: np.ndarray | None) -> np.ndarray:
     return rounding_error(ch.values, ch.counts, channel_steps(ch, tails))
 
 
-def coded_size(ch: ChannelData, tails: np.ndarray | None) -> int:
-    """Bytes of a channel's coded coefficients (``C.prefix`` and ``C.suffix``), without writing.
+def pair_tables(ch: ChannelData, dims: tuple[int, ...], k: int) -> list[np.ndarray]:
+    """Per dictionary, the angular (light, view) pairs its patches' coefficients use, the most used
+    first (ties: the lower index). Coded as ranks in these tables, a patch's locations cluster
+    where every patch of that dictionary puts its coefficients, and their gaps shrink (on leather
+    at 100 x 100, 11.4 bits a coefficient fell to 8.2 with the tables' bytes left out).
+
+    >>> ch = ChannelData(np.array([0, 0]), np.array([2, 1]), np.array([5, 2, 5]), np.ones(3, np.float32))
+    >>> [t.tolist() for t in pair_tables(ch, (1, 1, 2, 3), 1)]   # pair 5 twice, pair 2 once
+    [[5, 2]]
+    """
+    a = int(dims[2] * dims[3])
+    owner = np.repeat(np.asarray(ch.dictionary, np.int64), np.asarray(ch.counts, np.int64))
+    use = np.bincount(owner * a + np.asarray(ch.locations, np.int64) % a, minlength=k * a).reshape(k, a)
+    return [np.flatnonzero(u)[np.lexsort((np.flatnonzero(u), -u[u > 0]))] for u in use]
+
+
+def _ranked(ch: ChannelData, tables: list[np.ndarray], dims: tuple[int, ...]) -> np.ndarray:
+    """The locations as the archive codes them with pair tables: spatial index x its dictionary's
+    table length + the rank of the angular pair in that table."""
+    a = int(dims[2] * dims[3])
+    rank = np.zeros((len(tables), a), np.int64)
+    for d, t in enumerate(tables):
+        rank[d, t] = np.arange(t.size)
+    owner = np.repeat(np.asarray(ch.dictionary, np.int64), np.asarray(ch.counts, np.int64))
+    spatial, pair = np.divmod(np.asarray(ch.locations, np.int64), a)
+    return spatial * np.array([t.size for t in tables], np.int64)[owner] + rank[owner, pair]
+
+
+def _table_bytes(tables: list[np.ndarray]) -> int:
+    """Bytes of a channel's ``C.pairs`` and ``C.pair_count`` sections."""
+    pairs = np.concatenate(tables) if tables else np.zeros(0, np.int64)
+    return narrow(pairs).nbytes + 4 * len(tables)
+
+
+def location_plan(
+    ch: ChannelData, dims: tuple[int, ...], k: int, steps: np.ndarray
+) -> tuple[list[np.ndarray] | None, int]:
+    """How the archive codes a channel's locations: its pair tables (:func:`pair_tables`), or None
+    (plain flat locations) where the tables would cost more than they save; and the bytes of
+    the coded coefficients (``C.prefix``, ``C.suffix``, and the tables), without writing.
 
     >>> ch = ChannelData(np.zeros(1, np.int64), np.array([2]), np.array([0, 1]), np.array([3.0, 1.0], np.float32))
-    >>> coded_size(ch, None)
+    >>> location_plan(ch, (1, 1, 1, 2), 1, channel_steps(ch, None))   # two coefficients: no table
+    (None, 2)
+    """
+    plain = coded_bytes(ch.locations, ch.values, ch.counts, steps)
+    tables = pair_tables(ch, dims, k)
+    ranked = coded_bytes(_ranked(ch, tables, dims), ch.values, ch.counts, steps) + _table_bytes(tables)
+    return (tables, ranked) if ranked < plain else (None, plain)
+
+
+def coded_size(ch: ChannelData, tails: np.ndarray | None, dims: tuple[int, ...], k: int) -> int:
+    """Bytes of a channel's coded coefficients (``C.prefix``, ``C.suffix`` and any pair tables),
+    without writing.
+
+    >>> ch = ChannelData(np.zeros(1, np.int64), np.array([2]), np.array([0, 1]), np.array([3.0, 1.0], np.float32))
+    >>> coded_size(ch, None, (1, 1, 1, 2), 1)
     2
     """
-    return coded_bytes(ch.locations, ch.values, ch.counts, channel_steps(ch, tails))
+    return location_plan(ch, dims, k, channel_steps(ch, tails))[1]
 
 
 #: Bytes per patch and channel besides its coefficients: dictionary index, count, step, the two
@@ -453,6 +515,13 @@ class Archive:
         if not np.all(np.isfinite(steps) & (steps >= 0)):
             bad = int(np.argmin(np.isfinite(steps) & (steps >= 0)))
             raise CorruptFileError(f"{self.path}: channel {c} patch {bad} has quantisation step {steps[bad]}")
+        if f"{c}.pairs" in self.header["sections"]:
+            sizes, pairs = self.section(f"{c}.pair_count").astype(np.int64), self.section(f"{c}.pairs")
+            k, a = int(self.header["dictionaries"][c]), int(self.dims[2] * self.dims[3])
+            if sizes.shape != (k,) or int(sizes.sum()) != pairs.size or (pairs.size and int(pairs.max()) >= a):
+                raise CorruptFileError(
+                    f"{self.path}: channel {c} pair tables do not hold {k} lists of angular pairs below {a}"
+                )
         lengths = self.section(f"{c}.length").astype(np.int64)
         for j, stream in enumerate(("prefix", "suffix")):
             need = int((-(-lengths[:, j] // 8)).sum())
@@ -582,7 +651,8 @@ class Archive:
 
     def coefficients(self, c: str, patches: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(dictionary, counts, flat locations, float32 values) of the given patches of channel c (each
-        patch sorted by location; by descending magnitude in version 2 archives)."""
+        patch in the order of its codes: by location, or by rank where the channel has pair tables; by
+        descending magnitude in version 2 archives)."""
         patches = self.stored_patches(patches)
         starts, counts = self.starts[c], self.counts[c]
         cnt = counts[patches]
@@ -593,6 +663,10 @@ class Archive:
         if self.version >= 3:
             coded = Coded(*(self.section(f"{c}.{name}") for name in ("order", "length", "prefix", "suffix")))
             locs, vals = decode(coded, counts, self.section(f"{c}.step"), patches, f"{self.path} channel {c}")
+            if f"{c}.pairs" in self.header["sections"]:
+                locs = self._unranked(
+                    c, np.repeat(self.section(f"{c}.dictionary")[patches].astype(np.int64), cnt), locs
+                )
         else:
             lb = int(self.header["location_bytes"])
             raw = self.section(f"{c}.locations").reshape(-1, lb)[idx].reshape(-1)
@@ -602,6 +676,19 @@ class Archive:
         if locs.size and int(locs.max()) >= int(np.prod(self.dims)):
             raise CorruptFileError(f"{self.path}: channel {c} holds a coefficient location outside the data point")
         return self.section(f"{c}.dictionary")[patches].astype(np.int64), cnt, locs, vals
+
+    def _unranked(self, c: str, owner: np.ndarray, codes: np.ndarray) -> np.ndarray:
+        """Flat locations from the codes of a channel with pair tables (:func:`pair_tables`), each
+        coefficient's dictionary ``owner``."""
+        sizes = self.section(f"{c}.pair_count").astype(np.int64)
+        n = sizes[owner]
+        if (n == 0).any():
+            raise CorruptFileError(f"{self.path}: channel {c} codes a coefficient of a dictionary with no pair table")
+        spatial, rank = np.divmod(codes, n)
+        start = np.cumsum(sizes) - sizes
+        return spatial * int(self.dims[2] * self.dims[3]) + self.section(f"{c}.pairs")[start[owner] + rank].astype(
+            np.int64
+        )
 
     def storage(self) -> dict:
         """Bytes by section group: the payload (dictionary index; the per-patch count, orders and
@@ -619,7 +706,7 @@ class Archive:
         groups = {
             "dictionary_index": total(".dictionary"),
             "counts": total(".count", ".order", ".length"),
-            "coefficients": total(".locations", ".values", ".prefix", ".suffix"),
+            "coefficients": total(".locations", ".values", ".prefix", ".suffix", ".pairs", ".pair_count"),
             "dictionaries": sum(v[1] for k, v in secs.items() if ".U" in k),
         }
         payload = sum(groups.values())

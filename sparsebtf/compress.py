@@ -426,7 +426,8 @@ def _kept(
     columns = [shipped_columns(shipped[c], chans[c], tails[c]) for c in CHANNELS]
     alloc.column_bytes = sum(nbytes for *_, nbytes in columns)
     rows = sum(f.size for _, cols, *_ in columns for f in cols)
-    alloc.payload_bytes = sum(coded_size(chans[c], tails[c]) for c in CHANNELS) + alloc.column_bytes + tables
+    coded = sum(coded_size(chans[c], tails[c], shipped[c].dims, shipped[c].k) for c in CHANNELS)
+    alloc.payload_bytes = coded + alloc.column_bytes + tables
     return chans, tails, rows
 
 

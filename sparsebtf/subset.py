@@ -145,6 +145,7 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
         cols[2], cols[3] = cols[2][:, lights], cols[3][:, views]  # rows are directions
         blobs += column_blobs(c, masks, cols, steps)
         part = take(Coded(*(arc.section(f"{c}.{name}") for name in ("order", "length", "prefix", "suffix"))), ids)
+        blobs += [(name, arc.raw(name)) for name in (f"{c}.pairs", f"{c}.pair_count") if name in arc.header["sections"]]
         blobs += [
             (f"{c}.dictionary", arc.raw(f"{c}.dictionary")[ids]),
             (f"{c}.count", arc.raw(f"{c}.count")[ids]),

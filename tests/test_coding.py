@@ -187,3 +187,41 @@ def test_a_version_2_archive_still_decodes(tmp_path, tiny_source):
         np.testing.assert_array_equal(val, expect[c][1].astype(np.float32))
     a, b = Decoder(old).angular_image(3, 2), Decoder(new).angular_image(3, 2)
     np.testing.assert_allclose(a, b, rtol=0, atol=2**-10 * np.abs(b).max())
+
+
+def test_pair_tables_round_trip_and_are_counted(tmp_path):
+    """Where the patches of a dictionary put their coefficients on the same angular pairs, the
+    archive codes locations as ranks in per-dictionary pair tables: every patch decodes to the
+    coefficients the encoder kept (locations exactly, values within half a step), the budget's
+    payload is what the archive spends (tables included), and a corrupt table is refused."""
+    from sparsebtf.archive import Archive
+    from sparsebtf.backends import NumpyBackend
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.directions import ring_set
+    from sparsebtf.store import ingest
+    from sparsebtf.synth import SynthSource
+
+    light, view = ring_set("l", [0, 30, 60], [1, 12, 18]), ring_set("v", [0, 45], [1, 16])
+    st = ingest(SynthSource("fabric", 12, light, view, seed=4), tmp_path / "st", 4)
+    ens = {c: random_orthonormal(np.random.default_rng(3), 2, (4, 4, 31, 17)) for c in "YUV"}
+    out, res = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(300, 30, 30), eps=0.0), NumpyBackend())
+    arc = Archive(out)
+    assert "Y.pairs" in arc.header["sections"]
+    assert arc.storage()["allocated_bytes"] == res.allocation.payload_bytes
+    for c in "YUV":
+        kept, steps = res.channels[c], arc.section(f"{c}.step")
+        d, cnt, loc, val = arc.coefficients(c, np.arange(arc.n_patches))
+        assert np.array_equal(cnt, kept.counts) and np.array_equal(d, kept.dictionary)
+        owner = np.repeat(np.arange(cnt.size), cnt)
+        mine, theirs = np.lexsort((loc, owner)), np.lexsort((kept.locations, owner))
+        assert np.array_equal(loc[mine], kept.locations[theirs])
+        err = np.abs(val[mine].astype(np.float64) - kept.values[theirs])
+        assert np.all(err <= steps[owner].astype(np.float64) / 2 * (1 + 1e-6) + 1e-30)
+    arc.close()
+    st.close()
+    raw = bytearray(out.read_bytes())
+    off = Archive(out).header["sections"]["Y.pair_count"][0]
+    raw[off : off + 4] = (10**6).to_bytes(4, "little")
+    (tmp_path / "b.sbtf").write_bytes(bytes(raw))
+    with pytest.raises(CorruptFileError, match="b.sbtf: channel Y pair tables do not hold 2 lists"):
+        Archive(tmp_path / "b.sbtf")

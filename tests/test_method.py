@@ -240,7 +240,8 @@ def test_subset_is_bit_identical_and_smaller(tmp_path, ens, normalise, deblock, 
     sizes = Archive(tmp_path / "s.sbtf").storage(), Archive(tmp_path / "a.sbtf").storage()
     grid = sub.archive.subset["patch_grid"]
     assert sub.archive.subset["scene_patch_grid"] == [2, 2] and grid == ([3, 4] if deblock else [2, 2])
-    assert sizes[0]["total_bytes"] < (0.8 if deblock else 0.5) * sizes[1]["total_bytes"]
+    # the payload: at this size the JSON header (directions, the filter) is most of the file
+    assert sizes[0]["payload_bytes"] < (0.8 if deblock else 0.5) * sizes[1]["payload_bytes"]
     if normalise:  # the kept (light, view) pairs only
         kept = len(sub.archive.subset["light_rows"]) * len(sub.archive.subset["view_rows"])
         assert sizes[0]["normalisation_bytes"] == 2 * 3 * kept * 4 < sizes[1]["normalisation_bytes"]
