@@ -333,3 +333,27 @@ def test_train_sums_match_numpy(ocl, rng):
         for a, b in zip(g1[k], g2[k]):
             assert a.shape == b.shape and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
     assert ocl.fallbacks == {}
+
+
+def test_decode_matches_numpy_on_coded_columns_and_pair_tables(ocl, tmp_path, rng):
+    """An archive whose dictionary columns are entropy-coded and whose locations are ranks in
+    pair tables (31 x 17 directions): device images and data points within 1e-5 of numpy's."""
+    from sparsebtf.archive import Archive
+    from sparsebtf.compress import Params, compress
+    from sparsebtf.decode import Decoder
+    from sparsebtf.directions import ring_set
+    from sparsebtf.store import ingest
+    from sparsebtf.synth import SynthSource
+
+    light, view = ring_set("l", [0, 30, 60], [1, 12, 18]), ring_set("v", [0, 45], [1, 16])
+    st = ingest(SynthSource("fabric", 12, light, view, seed=4), tmp_path / "st", 4)
+    ens = {c: random_orthonormal(rng, 2, (4, 4, 31, 17)) for c in "YUV"}
+    arc, _ = compress(st, tmp_path / "a.sbtf", ens, Params.make(tau=(300, 30, 30), eps=0.0), NumpyBackend())
+    assert {"Y.pairs", "Y.U.prefix"} <= set(Archive(arc).header["sections"])
+    ref, dev = Decoder(arc, clamp=False), Decoder(arc, backend=ocl, clamp=False)
+    for li, vi in ((0, 0), (5, 3), (30, 16)):
+        a, b = dev.angular_image(li, vi), ref.angular_image(li, vi)
+        assert np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+    a, b = dev.patches([0, 3, 8]), ref.patches([0, 3, 8])
+    assert np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+    st.close()
