@@ -111,11 +111,21 @@ def code_bits(x: np.ndarray, k: int | np.ndarray) -> np.ndarray:
 
 
 def _orders(x: np.ndarray, owner: np.ndarray, n: int) -> np.ndarray:
-    """Per patch the order with the fewest bits for its values ``x`` (the smallest among ties)."""
+    """Per patch the order with the fewest bits for its values ``x`` (the smallest among ties).
+
+    A code's bits depend on k only through x's bit length b and its run r of leading ones: k + 1
+    where b <= k, else 2 b - k - 1, plus 2 where adding 2^k carries out of the top (r >= b - k).
+    So each order is costed once per distinct (patch, b, r), not once per value.
+    """
+    b = _bit_length(x)
+    r = b - _bit_length((np.int64(1) << b) - 1 - x)
+    uniq, count = np.unique((owner * 64 + b) * 64 + r, return_counts=True)
+    patch, rest = np.divmod(uniq, 4096)
+    ub, ur = np.divmod(rest, 64)
     best, order = np.full(n, np.inf), np.zeros(n, np.int64)
-    top = int(_bit_length(np.array([x.max() if x.size else 0]))[0])
-    for k in range(min(top + 1, MAX_ORDER)):
-        cost = np.bincount(owner, weights=code_bits(x, k), minlength=n)
+    for k in range(min(int(ub.max(initial=0)) + 1, MAX_ORDER)):
+        bits = np.where(ub <= k, k + 1, 2 * ub - k - 1 + 2 * (ur >= ub - k))
+        cost = np.bincount(patch, weights=bits * count, minlength=n)
         better = cost < best
         best[better], order[better] = cost[better], k
     return order

@@ -225,3 +225,17 @@ def test_pair_tables_round_trip_and_are_counted(tmp_path):
     (tmp_path / "b.sbtf").write_bytes(bytes(raw))
     with pytest.raises(CorruptFileError, match="b.sbtf: channel Y pair tables do not hold 2 lists"):
         Archive(tmp_path / "b.sbtf")
+
+
+def test_orders_are_the_cheapest_codes():
+    """The order chosen per patch gives the fewest bits of every order tried one by one on the
+    values themselves (code_bits), the smallest order among ties."""
+    from sparsebtf.coding import MAX_ORDER, _orders, code_bits
+
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        n = int(rng.integers(1, 12))
+        owner = np.repeat(np.arange(n), rng.integers(0, 40, n))
+        x = np.minimum((rng.pareto(rng.uniform(0.3, 3), owner.size) * 10 ** rng.uniform(0, 12)).astype(np.int64), 2**55)
+        costs = np.stack([np.bincount(owner, weights=code_bits(x, k), minlength=n) for k in range(MAX_ORDER)])
+        assert np.array_equal(_orders(x, owner, n), np.argmin(costs, axis=0))
