@@ -37,10 +37,12 @@ from .archive import CHANNELS, ChannelData, coefficient_cost, column_costs
 from .color import YUV_TO_RGB
 from .errors import ParameterError
 
-#: Candidates per patch kept for the global allocation, as a multiple of the channel's tau: the
-#: coded layout keeps about 2.7 times tau's coefficients in a preset's bytes, and 4 held back the
-#: complex patches (leather at 100 x 100: 11 % lower MSE at 8, BENCHMARKS.md).
-CAP_FACTOR = 8
+#: Candidates per patch kept for the global allocation, as a multiple of the channel's tau. In a
+#: preset's bytes the coded layout keeps 9 times tau's Y coefficients a patch on leather (100 x
+#: 100), up to 20 times on its complex patches: at 8, 32 % of its Y patches stopped at the cap; at
+#: 32 none did, and the MSE fell 13 % at the same storage (BENCHMARKS.md). Memory grows with it
+#: (20 bytes a candidate).
+CAP_FACTOR = 32
 MAX_COUNT = 0xFFFF  # the archive's 2-byte count
 PRICE_STEPS = 24  # bisections of the price per byte, in log scale over the gains' range
 
@@ -49,7 +51,7 @@ def candidate_cap(tau: int, elements: int) -> int:
     """How many candidates per patch a channel with cap ``tau`` keeps for the allocation.
 
     >>> candidate_cap(885, 10 * 10 * 151 * 151), candidate_cap(64, 100)
-    (7080, 100)
+    (28320, 100)
     """
     return int(min(CAP_FACTOR * tau, elements, MAX_COUNT))
 
@@ -84,6 +86,17 @@ class Allocation:
     target_met: bool | None = None
     measured_mse: float | None = None  # target mode: the archive's linear-RGB MSE, measured
     measured_pu2_psnr: float | None = None  # PU2 target mode: the archive's PU2-PSNR, measured
+
+
+def at_cap(alloc: Allocation, candidates: dict[str, ChannelData]) -> dict[str, int]:
+    """Patches per channel that kept every candidate they had: those the cap (:data:`CAP_FACTOR`)
+    may have held back, which the report counts so that a binding cap shows.
+
+    >>> ch = ChannelData(np.zeros(2, np.int64), np.array([3, 3]), np.zeros(6, np.int64), np.zeros(6, np.float32))
+    >>> at_cap(Allocation({}, {"Y": np.array([3, 1])}, 4, 0, 0, 0.0), {"Y": ch})
+    {'Y': 1}
+    """
+    return {c: int(np.count_nonzero(n >= candidates[c].counts)) for c, n in alloc.counts.items()}
 
 
 class _Candidates:

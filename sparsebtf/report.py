@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from . import defaults
+from .allocation import at_cap
 from .backends import Dispatch
 from .compress import sparsity_report
 from .decode import Decoder, open_decoder
@@ -72,7 +73,12 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}
     if result.allocation is not None:
         a = result.allocation
-        report["allocation"] = {"mode": "global", "coefficients": a.coefficients, "payload_bytes": a.payload_bytes}
+        report["allocation"] = {
+            "mode": "global",
+            "coefficients": a.coefficients,
+            "payload_bytes": a.payload_bytes,
+            "patches_at_cap": at_cap(a, result.candidates[0]),
+        }
         _targets(report, job, a.predicted_mse, a.target_met)
     if res.training is not None:
         report["training_trace"] = {c: v["trace"] for c, v in res.training.items()}

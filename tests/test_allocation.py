@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from sparsebtf.allocation import channel_weights
+from sparsebtf.allocation import at_cap, channel_weights
 from sparsebtf.archive import PATCH_TABLE_BYTES, Archive, normalisation_bytes
 from sparsebtf.backends import NumpyBackend, get_backend
 from sparsebtf.compress import Params, compress
@@ -174,6 +174,8 @@ def test_target_beyond_the_candidates_is_reported(case):
         st, d / "t0.sbtf", ens, Params((4, 2, 2), (0.0,) * 3, allocate="global", target_mse=1e-12), NumpyBackend()
     )
     assert res.allocation.target_met is False and res.allocation.predicted_mse > 1e-12
+    # every candidate kept: the report's count of patches at the cap says so, for every channel
+    assert at_cap(res.allocation, res.candidates[0]) == dict.fromkeys("YUV", st.n_patches)
 
 
 def test_global_allocation_alike_on_opencl(case):
@@ -204,6 +206,7 @@ def test_job_options_and_report(case, tmp_path):
     job = _job(case, tmp_path, target_mse=2e-4)
     assert job.params().allocate == "global"
     rep = run(job).report
+    assert rep["allocation"]["patches_at_cap"] == dict.fromkeys("YUV", 0)  # the target needs fewer than all
     assert rep["allocation"]["target_mse"] == 2e-4 and abs(rep["allocation"]["achieved_mse"] / 2e-4 - 1) <= 0.02
     assert json.loads((tmp_path / "r.json").read_text())["allocation"]["mode"] == "global"
     for body, words in [
