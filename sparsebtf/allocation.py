@@ -44,6 +44,7 @@ from .errors import ParameterError
 #: (20 bytes a candidate).
 CAP_FACTOR = 32
 MAX_COUNT = 0xFFFF  # the archive's 2-byte count
+CHUNK = 1 << 22  # candidates whose column ids are worked out at a time (temporaries: about 0.3 GB)
 PRICE_STEPS = 24  # bisections of the price per byte, in log scale over the gains' range
 
 
@@ -120,24 +121,37 @@ class _Candidates:
         span = int(sum(dims))
         costs = np.array(column_costs(dims), np.float64) if row is None else row * np.array(dims, np.float64)
         self.cost = np.tile(np.repeat(costs, dims), len(CHANNELS) * k)
-        gains, chan, patch, cols = [], [], [], []
-        for ci, c in enumerate(CHANNELS):
-            ch = channels[c]
-            p = np.repeat(np.arange(ch.counts.size), ch.counts)
-            owner = (ci * k + np.asarray(ch.dictionary, np.int64)[p]) * span
-            modes = np.unravel_index(np.asarray(ch.locations, np.int64), dims)
-            gains.append(weights[ci] * ch.values.astype(np.float64) ** 2)
-            chan.append(np.full(p.size, ci, np.int8))
-            patch.append(p)
-            cols.append(np.stack([owner + base[j] + modes[j] for j in range(len(dims))]))
-        g, chan_, patch_ = (np.concatenate(x) for x in (gains, chan, patch))
+        self.sizes = [channels[c].values.size for c in CHANNELS]
+        g = np.concatenate([weights[ci] * channels[c].values.astype(np.float64) ** 2 for ci, c in enumerate(CHANNELS)])
         # laid out by channel, patch and rank already: a stable sort keeps that order among ties
         order = np.argsort(-g, kind="stable")
         self.index = order[g[order] > 0]  # a zero candidate reduces nothing
-        self.g, self.chan, self.patch = g[self.index], chan_[self.index], patch_[self.index]
-        self.cols = np.concatenate(cols, axis=1)[:, self.index]  # (modes, candidates), intp for bincount
-        self.size = g.size
-        self.sizes = [channels[c].values.size for c in CHANNELS]
+        del order
+        self.g, self.size = g[self.index], g.size
+        del g
+        # where each candidate, in this order, comes from: channel, patch and the ids of its
+        # dictionary columns, filled a chunk at a time so that the temporaries stay small: the
+        # peak is then the selection's, 77 bytes a candidate, where whole arrays took 163
+        starts = np.cumsum([0, *self.sizes])
+        self.chan = (np.searchsorted(starts, self.index, side="right") - 1).astype(np.int8)
+        self.patch = np.empty(self.index.size, np.int32)
+        self.cols = np.empty((len(dims), self.index.size), np.int32)  # (modes, candidates)
+        strides = np.cumprod([1, *dims[:0:-1]])[::-1]
+        for lo in range(0, self.index.size, CHUNK):
+            at = self.index[lo : lo + CHUNK]
+            ci = self.chan[lo : lo + CHUNK].astype(np.int64)
+            for i, c in enumerate(CHANNELS):  # each chunk's candidates of channel c
+                here = np.flatnonzero(ci == i)
+                if here.size == 0:
+                    continue
+                ch, own = channels[c], at[here] - starts[i]
+                first = np.concatenate([[0], np.cumsum(ch.counts)])
+                patch = np.searchsorted(first, own, side="right") - 1
+                self.patch[lo + here] = patch
+                owner = (i * k + np.asarray(ch.dictionary, np.int64)[patch]) * span
+                locs = np.asarray(ch.locations, np.int64)[own]
+                for j in range(len(dims)):
+                    self.cols[j, lo + here] = owner + base[j] + locs // strides[j] % dims[j]
         # prices from the largest gain per byte (nothing is kept) down to where everything pays
         # for its bytes and for every column it needs
         self.prices = (self.g[0] / self.per, self.g[-1] / (self.per + self.cost.max())) if self.g.size else (1.0, 1.0)

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from sparsebtf import allocation
 from sparsebtf.allocation import at_cap, channel_weights
 from sparsebtf.archive import PATCH_TABLE_BYTES, Archive, normalisation_bytes
 from sparsebtf.backends import NumpyBackend, get_backend
@@ -113,6 +114,21 @@ def test_columns_are_charged(case):
     per = (a.payload_bytes - a.column_bytes - tables) / a.coefficients
     reference = _by_magnitude(res, dims, 3000 - tables, per) / (st.n_patches * st.patch_values * 3)
     assert res.allocation.predicted_mse < 0.97 * reference, (res.allocation.predicted_mse, reference)
+
+
+def test_candidates_worked_out_in_chunks_alike(case, monkeypatch):
+    """The candidates' column ids are worked out a chunk at a time (to bound memory): chunks of 7
+    (straddling channels and patches) choose exactly what one chunk does."""
+    d, st, ens = case
+    _, res = compress(st, d / "ch.sbtf", ens, Params((40, 8, 8), (0.0,) * 3, allocate="global"), NumpyBackend())
+    full, rests = res.candidates
+    dims, w = (4, 4, st.meta.n_light, st.meta.n_view), channel_weights(None)
+    one = allocation.allocate(full, rests, w, 1, dims, ens["Y"].k, budget=3000)
+    monkeypatch.setattr(allocation, "CHUNK", 7)
+    chunked = allocation.allocate(full, rests, w, 1, dims, ens["Y"].k, budget=3000)
+    assert one.coefficients > 0 and one.payload_bytes == chunked.payload_bytes
+    for c in "YUV":
+        assert np.array_equal(one.keep[c], chunked.keep[c]) and np.array_equal(one.counts[c], chunked.counts[c])
 
 
 def test_normalisation_table_is_charged(case):
