@@ -407,8 +407,8 @@ def reallocate(
         kept = alloc.coefficients
         per = max(coded, 1) / max(alloc.coefficients, 1)  # the coded bytes a coefficient took here
         row = max(alloc.column_bytes, 1) / max(rows, 1)  # and a shipped column's row
-        if not fits:  # the mean moved the wrong way: give the coefficients only what the excess leaves
-            room -= alloc.payload_bytes + table - budget
+        if not fits:  # the mean moved the wrong way: give the coefficients only what the excess leaves (at worst none)
+            room = max(room - (alloc.payload_bytes + table - budget), table)
     if best is None:  # no allocation fitted: keep none (which fits, or the budget was refused above)
         alloc = allocate(full, rests, weights, *shape, table, table_bytes=table)
         best = (alloc, *_kept(full, rests, alloc, tables, result.shipped)[:2])
