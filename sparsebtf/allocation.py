@@ -39,10 +39,10 @@ from .errors import ParameterError
 
 #: Candidates per patch kept for the global allocation, as a multiple of the channel's tau. In a
 #: preset's bytes the coded layout keeps 9 times tau's Y coefficients a patch on leather (100 x
-#: 100), up to 20 times on its complex patches: at 8, 32 % of its Y patches stopped at the cap; at
-#: 32 none did, and the MSE fell 13 % at the same storage (BENCHMARKS.md). Memory grows with it
-#: (20 bytes a candidate).
-CAP_FACTOR = 32
+#: 100), up to 20 times on its complex patches: at 8, 32 % of its Y patches stopped at the cap and
+#: at 16, 7 %, for an MSE 13 % lower than at 8 and 0.2 % above 32's; 32 doubles the memory (20
+#: bytes a candidate, and 77 in the allocation) for that (BENCHMARKS.md).
+CAP_FACTOR = 16
 MAX_COUNT = 0xFFFF  # the archive's 2-byte count
 CHUNK = 1 << 22  # candidates whose column ids are worked out at a time (temporaries: about 0.3 GB)
 PRICE_STEPS = 24  # bisections of the price per byte, in log scale over the gains' range
@@ -52,7 +52,7 @@ def candidate_cap(tau: int, elements: int) -> int:
     """How many candidates per patch a channel with cap ``tau`` keeps for the allocation.
 
     >>> candidate_cap(885, 10 * 10 * 151 * 151), candidate_cap(64, 100)
-    (28320, 100)
+    (14160, 100)
     """
     return int(min(CAP_FACTOR * tau, elements, MAX_COUNT))
 
