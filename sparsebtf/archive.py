@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .angular_base import SECTIONS as BASE_SECTIONS
+from .angular_base import Base, read_base
 from .btf import BTFMeta
 from .coding import (
     Coded,
@@ -63,6 +65,7 @@ from .coding import (
     quantisation_steps,
     rounding_error,
 )
+from .domain import Domain
 from .ensemble import Ensemble
 from .errors import CorruptFileError, FormatError
 
@@ -237,10 +240,12 @@ def write_archive(
     normalisation: np.ndarray | None = None,
     tails: dict[str, np.ndarray] | None = None,
     steps: dict[str, np.ndarray] | None = None,
+    base: Base | None = None,
 ) -> Path:
     """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added.
     ``tails`` (per channel, the energy each patch discards) bound the quantisation steps
-    (:func:`~sparsebtf.coding.quantisation_steps`); ``steps`` gives them outright.
+    (:func:`~sparsebtf.coding.quantisation_steps`); ``steps`` gives them outright; ``base`` is
+    the shared angular base the coefficients are a residual of (:mod:`sparsebtf.base`).
 
     >>> arc = Archive(tiny_archive())   # written by compress() through write_archive
     >>> [name for name in arc.header["sections"] if name.startswith("Y.")][4:7]
@@ -274,6 +279,9 @@ def write_archive(
         blobs.append(("normalisation", normalisation.astype("<f4")))
     dictionaries = {c: ensembles[c].k for c in CHANNELS}  # the reader rebuilds the used columns from it
     header = dict(header, count_dtype=count_dtype, dictionaries=dictionaries)
+    if base is not None:
+        blobs += base.blobs()
+        header["base"] = base.header()
     header.pop("location_bytes", None)
     return write_sections(path, header, blobs)
 
@@ -490,6 +498,7 @@ class Archive:
         self.ensembles = {c: self._ensemble(c) for c in CHANNELS}
         self.counts = {c: self.section(f"{c}.count").astype(np.int64) for c in CHANNELS}
         self.starts = {c: np.concatenate([[0], np.cumsum(self.counts[c])]) for c in CHANNELS}
+        self.base = self._base()
         for c in CHANNELS:
             nnz = int(self.starts[c][-1])
             if self.version >= 3:
@@ -504,6 +513,34 @@ class Archive:
                 raise CorruptFileError(
                     f"{self.path}: channel {c} patch {bad} names dictionary {int(d[bad])} of {self.ensembles[c].k}"
                 )
+
+    def _base(self) -> Base | None:
+        """The shared angular base (:mod:`sparsebtf.base`), its rows for every (light, view) pair
+        (a subset's missing ones zero) and its texel weights over the stored patches; None without one."""
+        secs = self.header["sections"]
+        arrays = [self.section(name) if name in secs else None for name in BASE_SECTIONS]
+        base = read_base(self.header.get("base"), *arrays, str(self.path))
+        if base is None:
+            return None
+        if "normalisation" in secs or not Domain.from_json(self.header.get("domain")).linear:
+            raise CorruptFileError(f"{self.path}: a base is stored only in the linear domain without normalisation")
+        m, P, L, V = self.meta, self.patch, self.dims[2], self.dims[3]
+        sub = self.subset or {"patch_origin": (0, 0), "patch_grid": (self.rows, self.cols)}
+        (py0, px0), (rows, cols) = sub["patch_origin"], sub["patch_grid"]
+        texels = (min(m.height, (py0 + rows) * P) - py0 * P, min(m.width, (px0 + cols) * P) - px0 * P)
+        lights, views = (self.subset["light_rows"], self.subset["view_rows"]) if self.subset else (range(L), range(V))
+        want = (len(lights) * len(views), *texels, (py0 * P, px0 * P))
+        if (base.angular.shape[0], *base.spatial.shape[:2], tuple(base.origin)) != want:
+            raise CorruptFileError(
+                f"{self.path}: the base holds {base.angular.shape[0]} angular rows and {base.spatial.shape[0]} x "
+                f"{base.spatial.shape[1]} texel weights from texel {list(base.origin)}, where the archive needs "
+                f"{want[0]} and {texels[0]} x {texels[1]} from {list(want[3])}"
+            )
+        if self.subset:
+            full = np.zeros((L, V, base.n), np.float32)
+            full[np.ix_(list(lights), list(views))] = base.angular.reshape(len(lights), len(views), base.n)
+            base.angular = full.reshape(L * V, base.n)
+        return base
 
     def _check_coded(self, c: str) -> None:
         """The per-patch tables of a coded channel agree with each other and with its streams."""
@@ -708,6 +745,7 @@ class Archive:
             "counts": total(".count", ".order", ".length"),
             "coefficients": total(".locations", ".values", ".prefix", ".suffix", ".pairs", ".pair_count"),
             "dictionaries": sum(v[1] for k, v in secs.items() if ".U" in k),
+            "base": total(*BASE_SECTIONS),
         }
         payload = sum(groups.values())
         masks = sum(v[1] for k, v in secs.items() if k.endswith(".used"))

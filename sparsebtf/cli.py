@@ -374,12 +374,14 @@ def cmd_info(a: argparse.Namespace) -> None:
         "normalised": bool(h.get("normalised")),
         "settings": h.get("settings"),
         "deblock": h.get("deblock"),
+        "base": arc.base.summary() if arc.base is not None else None,
         "rainer_equal_storage": rainer_equal_storage(s["payload_bytes"], m.height, m.width),
     }
     text = (
         f"{a.archive}: {m.width} x {m.height} texels, {m.n_light} x {m.n_view} directions, {arc.patch}x{arc.patch} patches\n"
         f"  total {s['total_bytes']} bytes (payload {s['payload_bytes']}: {s['coefficients']} coefficients in "
-        f"{s['sections']['coefficients']}, {_bits_each(s)}, dictionaries {s['sections']['dictionaries']}; steps "
+        f"{s['sections']['coefficients']}, {_bits_each(s)}, dictionaries {s['sections']['dictionaries']}, "
+        f"{_base_words(arc.base)}; steps "
         f"{s['scales_bytes']}, normalisation {s['normalisation_bytes']}, header {s['header_and_padding_bytes']}); "
         f"the seed's layout would take {s['paper_bytes']} for the same\n"
         f"  ratio {info['compression_ratio']:.1f}:1 vs half floats, {info['bits_per_sample']:.3f} bits/sample; "
@@ -395,6 +397,14 @@ def cmd_info(a: argparse.Namespace) -> None:
         + _deblock_line(h.get("deblock"))
     )
     emit(info, a.json, text)
+
+
+def _base_words(base) -> str:
+    """'shared base 1 Y + 0 U + 0 V components in 65604': the shared angular base, as ``info`` prints it."""
+    if base is None:
+        return "no shared base"
+    n = base.summary()["components"]
+    return f"shared base {' + '.join(f'{k} {c}' for c, k in n.items())} components in {base.nbytes}"
 
 
 def _bits_each(s: dict) -> str:
@@ -418,7 +428,10 @@ def _why(settings: dict) -> str:
     """The trial behind auto settings, as one line of ``info``."""
     key = settings["objective"]
     rows = ", ".join(
-        f"{r['domain']}/{r['normalise']} " + ("no room for the table" if r[key] is None else f"{r[key]:.4g}")
+        f"{r['domain']}/{r['normalise']}"
+        + (f"/base {r['base']}" if r.get("base") else "")
+        + " "
+        + ("no room" if r[key] is None else f"{r[key]:.4g}")
         for r in settings["trial"]
     )
     return f" (auto: best {key} on {settings['patches']} sampled patches at equal storage: {rows})"

@@ -130,14 +130,15 @@ def _timed(fn, *args) -> tuple:
 
 
 def _encode_task(source, first: int, count: int, common: tuple, backend: str) -> tuple:
+    from .angular_base import ResidualStore
     from .compress import channels_of, encode_part
     from .store import BTFStore
 
-    ens, params, norm, domain = common
+    ens, params, norm, domain, base = common
 
     def work(be):
-        if isinstance(source, str):
-            with BTFStore(source) as st:
+        if isinstance(source, str):  # the store, less its shared base where it has one
+            with BTFStore(source) if base is None else ResidualStore(source, base) as st:
                 block = st.read_patches(first, count)
         else:
             block = source
@@ -296,7 +297,11 @@ class DaskExecutor:
             return (str(store.path) if shared else store.read_patches(first, count)), count
 
         for first, part, fallbacks in self._run(
-            _encode_task, pending, payload, (ensembles, params, norm, domain), backend.name
+            _encode_task,
+            pending,
+            payload,
+            (ensembles, params, norm, domain, getattr(store, "base", None)),
+            backend.name,
         ):
             for op, n in fallbacks.items():
                 backend.fallbacks[op] += n

@@ -24,6 +24,7 @@ from .allocation import (
     keep_only,
     preset_bytes,
 )
+from .angular_base import Base, ResidualStore
 from .archive import (
     CHANNELS,
     PATCH_TABLE_BYTES,
@@ -74,6 +75,8 @@ class Params:
     #: The preset's storage holds the normalisation table too (a trial chose to normalise at equal
     #: storage); an explicit budget always does, and otherwise the table comes on top of the preset.
     table_in_preset: bool = False
+    #: Bytes of the budget other sections hold (the shared angular base, :mod:`sparsebtf.angular_base`).
+    reserved_bytes: int = 0
 
     @classmethod
     def make(
@@ -384,12 +387,14 @@ def reallocate(
     tables = PATCH_TABLE_BYTES * len(CHANNELS) * store.n_patches
     if count is not None:  # the preset's bytes in the seed's layout, 3 a patch and channel with them
         budget = preset_bytes(full, weights, *shape[1:], count) + 3 * len(CHANNELS) * store.n_patches
-    if budget is not None and budget < tables + table:
+    if budget is not None and budget < tables + table + params.reserved_bytes:
         raise ParameterError(
             f"the budget ({budget:,} bytes) cannot hold the archive's per-patch tables ({tables:,} bytes, "
             f"{PATCH_TABLE_BYTES} a patch and channel)"
             + (f" and normalisation table ({table:,} bytes)" if table else "")
+            + (f" and shared base ({params.reserved_bytes:,} bytes)" if params.reserved_bytes else "")
         )
+    budget = None if budget is None else budget - params.reserved_bytes
     best, per, room, kept = None, None, None if budget is None else budget - tables, -1
     row = None
     for _ in range(CODING_STEPS):
@@ -413,6 +418,7 @@ def reallocate(
         alloc = allocate(full, rests, weights, *shape, table, table_bytes=table)
         best = (alloc, *_kept(full, rests, alloc, tables, result.shipped)[:2])
     result.allocation, result.channels, result.tails = best
+    result.allocation.payload_bytes += params.reserved_bytes  # what the budget holds: the base too
 
 
 def _kept(
@@ -589,12 +595,15 @@ def compress(
     domain: Domain | None = None,
     settings: dict | None = None,
     executor=None,
+    base: Base | None = None,
 ) -> tuple[Path, EncodeResult]:
     """Store -> ``.sbtf`` (and the encode result, with the error-vs-sparsity curves). Encoding
     inverts the float16-rounded dictionaries (:meth:`Ensemble.analysis`), which the archive
     stores as they are or, where that is smaller, coded at steps whose rounding adds at most 2 %
     of the discarded energy (:func:`sparsebtf.coding.column_steps`); the report measures what
-    decodes.
+    decodes. With a shared angular ``base`` (:mod:`sparsebtf.angular_base`) the coefficients
+    code ``store`` less the base, within the budget less its bytes; errors are measured on the
+    archive with the base against ``store``.
 
     >>> from sparsebtf.archive import Archive
     >>> arc = Archive(tiny_archive(tau=(20, 4, 4)))   # global allocation, in the bytes of 4 x (20 + 4 + 4) coefficients
@@ -613,8 +622,14 @@ def compress(
     analysis = {c: ens16[c].analysis() for c in CHANNELS}
     if params.target_psnr is not None:
         params = replace(params, target_mse=target_mse_of(params, store), target_psnr=None)
+    coded = store
+    if base is not None:
+        if norm is not None or not domain.linear:
+            raise ParameterError("a shared base needs the linear domain without normalisation")
+        coded, params = ResidualStore(store.path, base), replace(params, reserved_bytes=base.nbytes)
+        coded.before_batch = store.before_batch
     result = encode_store(
-        store, analysis, params, backend, norm, progress, checkpoint, cancelled, domain, executor, shipped=ens16
+        coded, analysis, params, backend, norm, progress, checkpoint, cancelled, domain, executor, shipped=ens16
     )
     t0 = time.perf_counter()
 
@@ -622,8 +637,8 @@ def compress(
         header = archive_header(store.meta, store.patch, params, ens16, encode_summary(store, result), domain)
         if settings is not None:  # what a trial of auto settings measured (sparsebtf.pipeline.choose_settings)
             header["settings"] = settings
-        path = write_archive(out, header, ens16, result.channels, norm, tails=result.tails)
-        return fit_deblock(path, store, backend) if params.deblock else path
+        path = write_archive(out, header, ens16, result.channels, norm, tails=result.tails, base=base)
+        return fit_deblock(path, coded, backend) if params.deblock else path
 
     path = write()
     target = params.target_mse
@@ -638,10 +653,12 @@ def compress(
         if abs(actual / params.target_mse - 1) <= CALIBRATION_TOLERANCE or actual <= 0:
             break
         target *= params.target_mse / actual
-        reallocate(result, store, params, norm, target)
+        reallocate(result, coded, params, norm, target)
         path = write()
     if params.target_pu2_psnr is not None:
         path = _search_pu2(params.target_pu2_psnr, result, store, params, norm, write, backend)
+    if coded is not store:
+        coded.close()
     result.write_seconds = time.perf_counter() - t0
     return path, result
 
@@ -657,7 +674,7 @@ def fit_deblock(path: Path, store: BTFStore, backend: Backend) -> Path:
     """
     from .decode import Decoder
 
-    dec = Decoder(path, backend, clamp=False, deblock=False)
+    dec = Decoder(path, backend, clamp=False, deblock=False, base=False)
     domain = Domain.from_json(dec.archive.header.get("domain"))
     try:
         entry = fit(

@@ -138,6 +138,8 @@ class Decoder(_Images):
     Radiance is non-negative: decoded RGB is clamped at zero (``clamp=False`` gives the raw sum,
     e.g. to look at one signed YUV channel). An archive's fitted border filter
     (:mod:`sparsebtf.deblock`) is applied on every path; ``deblock=False`` decodes without it.
+    An archive's shared angular base (:mod:`sparsebtf.angular_base`) is added on every path,
+    after the filter (which corrects the coefficients' error); ``base=False`` leaves it out.
 
     >>> dec = Decoder(tiny_archive())
     >>> dec.angular_image(1, 2).shape, dec.interpolated_image(30, 10, 0, 0, "bilinear").shape, dec.texel(2, 3).shape
@@ -145,10 +147,16 @@ class Decoder(_Images):
     """
 
     def __init__(
-        self, archive: Archive | str, backend: Backend | None = None, clamp: bool = True, deblock: bool = True
+        self,
+        archive: Archive | str,
+        backend: Backend | None = None,
+        clamp: bool = True,
+        deblock: bool = True,
+        base: bool = True,
     ):
         self.archive = archive if isinstance(archive, Archive) else Archive(archive)
         self.clamp = clamp
+        self._base = self.archive.base if base else None
         # The archive's fitted border filter (sparsebtf.deblock); deblock=False decodes without it.
         self._deblock = (
             weights_of(self.archive.header.get("deblock"), str(self.archive.path), self.archive.patch)
@@ -171,7 +179,8 @@ class Decoder(_Images):
     def channels(self, patch_ids: np.ndarray, deblock: bool = True) -> np.ndarray:
         """(3, n, P, P, L, V): the coded channels of the given patches as the archive's domain
         holds them (YUV, or log-luminance and relative chroma), denormalised; deblocked unless
-        ``deblock`` is False (the border filter works here, where the codec made its error)."""
+        ``deblock`` is False (the border filter works here, where the codec made its error);
+        with the base added."""
         a = self.archive
         patch_ids = np.asarray(patch_ids, dtype=np.int64)
         ch = np.empty((3, len(patch_ids)) + a.dims, np.float32)
@@ -179,7 +188,11 @@ class Decoder(_Images):
             d, cnt, loc, val = a.coefficients(c, patch_ids)
             ch[ci] = self.backend.reconstruct(d, cnt, loc, val, a.ensembles[c])
         ch = self._denormalised(ch)
-        return self._deblocked(patch_ids, ch) if deblock and self._deblock is not None else ch
+        if deblock and self._deblock is not None:
+            ch = self._deblocked(patch_ids, ch)
+        if self._base is not None:
+            ch += self._base.patches(patch_ids, a.patch, a.cols, *a.dims[2:])
+        return ch
 
     def _denormalised(self, ch: np.ndarray) -> np.ndarray:
         """Coded channels (3, n, a, b, L, V) times the per-angular-image std plus mean, in place."""
@@ -306,7 +319,10 @@ class Decoder(_Images):
                     t = line[at_line].copy() if t is None else t
                     fixes.append(axis_correction(line, axis, where, self._deblock[axis])[at_line])
         t = self._rect(y, y + 1, x, x + 1)[0, 0] if t is None else t
-        rgb = self._to_rgb(sum(fixes, t)[:, None])[0]  # (3, L, V)
+        t = sum(fixes, t)
+        if self._base is not None:
+            t = t + self._base.texel(y, x, *self.archive.dims[2:])
+        rgb = self._to_rgb(t[:, None])[0]  # (3, L, V)
         return self._clamped(np.ascontiguousarray(np.moveaxis(rgb, 0, -1), dtype=np.float32))
 
     # -- angular images -------------------------------------------------------------------------
@@ -316,7 +332,7 @@ class Decoder(_Images):
         self._check_rect(y, y + h, x, x + w)
         self.archive.check_directions(np.asarray(mixes.light).reshape(-1), np.asarray(mixes.view).reshape(-1))
         if self._deblock is None:
-            return self._mixed(mixes, (x, y, w, h), None)
+            return self._mixed(mixes, (x, y, w, h), None, (x, y, w, h))
         # The filter needs the texels up to its depth beyond the crop (inside the decoded area).
         d, (ay0, ay1, ax0, ax1), P = self._deblock.shape[2], self._area(), self.archive.patch
         ey0, ey1, ex0, ex1 = max(ay0, y - d), min(ay1, y + h + d), max(ax0, x - d), min(ax1, x + w + d)
@@ -326,19 +342,23 @@ class Decoder(_Images):
             out = deblocked(np.moveaxis(imgs, 0, 3), self._deblock, where)[y - ey0 : y - ey0 + h, x - ex0 : x - ex0 + w]
             return np.ascontiguousarray(np.moveaxis(out, 3, 0))
 
-        return self._mixed(mixes, (ex0, ey0, ex1 - ex0, ey1 - ey0), fix)
+        return self._mixed(mixes, (ex0, ey0, ex1 - ex0, ey1 - ey0), fix, (x, y, w, h))
 
-    def _mixed(self, mixes: Mixes, rect: tuple[int, int, int, int], fix) -> np.ndarray:
+    def _mixed(self, mixes: Mixes, rect: tuple[int, int, int, int], fix, crop: tuple[int, int, int, int]) -> np.ndarray:
         """:meth:`mixed_images` of a checked rectangle (x, y, w, h); ``fix``, if given, filters the
-        coded images of each sample (and crops them) before they leave the archive's domain."""
+        coded images of each sample and crops them to ``crop`` (else ``rect`` is the crop) before
+        they leave the archive's domain; the base, if any, is added to the crop."""
         x, y, w, h = rect
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
         P, n_mix = self.archive.patch, len(mixes.light)
         window = (y - py0 * P, x - px0 * P, h, w)
         if self._norm is None and self._domain.linear:
-            if fix is None:
+            if fix is None and self._base is None:
                 return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, 0.0 if self.clamp else None)
-            yuv = fix(self._request(ids, px1 - px0, window, mixes, np.eye(3), None))
+            yuv = self._request(ids, px1 - px0, window, mixes, np.eye(3), None)
+            yuv = yuv if fix is None else fix(yuv)
+            if self._base is not None:
+                yuv += self._base.images(mixes, crop, self.meta.n_view)
             return self._clamped(
                 np.ascontiguousarray(np.tensordot(yuv, YUV_TO_RGB.astype(np.float32), axes=([3], [1])))
             )

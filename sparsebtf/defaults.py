@@ -35,6 +35,11 @@ BATCH = 4  # patches per encode batch (and checkpoint)
 #: measured risk of a worse dictionary for 1.3-2x faster encoding (BENCHMARKS.md).
 SCREEN = 0
 SCREEN_RANK = 6  # spatial rank of the screening's estimate: the exact choice on 100 % of Y patches (BENCHMARKS.md)
+#: Components of the shared angular base (sparsebtf.angular_base) the coefficients are a residual
+#: of, chosen over Y, U and V by energy: measured against none at equal storage (BENCHMARKS.md).
+BASE = "auto"
+BASE_CANDIDATES = (0, 1, 3)  # what base = auto compares
+MAX_BASE = 64
 DICTIONARIES = 8  # K
 SAMPLES = 32  # training patches drawn
 MAX_OUTER = 6  # annealing steps (beta doublings)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
+from .angular_base import Base, ResidualStore, fit_base
 from .archive import normalisation_bytes
 from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
@@ -350,10 +351,15 @@ def run(
         norms = (
             [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise == "on" else None
         )
+        base = shared_base(job, stores[0], domains[0])
+        coded = [ResidualStore(stores[0].path, base), *stores[1:]] if base is not None else stores
+        for st in coded[:1] if base is not None else ():
+            stack.callback(st.close)
+            st.before_batch = tracker.check
         ens, training = (
             (given, None)
             if given is not None
-            else _ensembles(job, stores, backend, ws, tracker, norms, domains, executor)
+            else _ensembles(job, coded, backend, ws, tracker, norms, domains, executor)
         )
         tracker.end()
         if job.kind == "train":
@@ -379,6 +385,7 @@ def run(
             domain=domains[0],
             settings=settings,
             executor=executor,
+            base=base,
         )
         res = RunResult(Path(out), tracker.timings, training, result, fallbacks=_delta(backend, before))
         res.settings = settings
@@ -391,6 +398,21 @@ def run(
         return res
 
 
+def shared_base(job: Job, store: BTFStore, domain: Domain) -> Base | None:
+    """The shared angular base a compress job codes its residual against (:mod:`sparsebtf.angular_base`):
+    ``job.base`` components where the settings allow one (linear domain, no normalisation), else None.
+
+    >>> job = Job.from_json({"inputs": ["-"], "output": "o.sbtf", "base": 2, "normalise": "off", "domain": "linear"})
+    >>> with tiny_store() as st:
+    ...     shared_base(job, st, Domain()).n
+    2
+    """
+    usable = job.kind == "compress" and isinstance(job.base, int) and job.normalise != "on" and domain.linear
+    if not usable or not job.base:
+        return None
+    return fit_base(store, job.base, job.seed)
+
+
 def choose_settings(
     job: Job, stores: list[BTFStore], backend: Dispatch, ws: Path, cancelled: Callable[[], bool] | None = None
 ) -> tuple[Job, dict | None]:
@@ -399,15 +421,18 @@ def choose_settings(
     of :data:`~sparsebtf.defaults.TRIAL_DICTIONARIES` dictionaries on them, or with the job's
     ensemble) in every candidate setting at the same storage (the job's budget or the first
     candidate's payload; a normalised candidate's share of the normalisation table included, and
-    the candidate not run when that share leaves no room), the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it). The
+    the candidate not run when that share leaves no room), the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it).
+    ``base`` = auto is chosen alike: without normalisation in the linear domain each of
+    :data:`~sparsebtf.defaults.BASE_CANDIDATES` is a candidate (the trial's archive fits its own base, and
+    is charged the trial's share of its angular images). The
     measurements are returned (and kept in ``ws``, so a resumed run chooses the same). An
     ensemble trained by sparsebtf records its settings; a job using it takes those instead.
 
     >>> job = Job.from_json({"inputs": ["-"], "tau": [20, 4, 4], "patch": 3, "dictionaries": 2, "backend": "numpy"})
     >>> with tiny_store() as st:
     ...     job2, info = choose_settings(job, [st], get_backend("numpy"), tmp)
-    >>> (job2.normalise, job2.domain) == (info["chosen"]["normalise"], info["chosen"]["domain"]), len(info["trial"])
-    (True, 6)
+    >>> (job2.normalise, job2.domain, job2.base) == tuple(info["chosen"].values()), len(info["trial"])
+    (True, 8)
     """
 
     from .decode import Decoder
@@ -423,8 +448,14 @@ def choose_settings(
     norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
     doms = (("linear",) if linear_only else DOMAINS) if job.domain == "auto" else (job.domain,)
-    if len(norms) * len(doms) == 1:
-        return replace(job, normalise=norms[0], domain=doms[0]), None
+    # base = auto: measured, but not for a train job (it ships dictionaries, no base) nor with a
+    # given ensemble (trained on whole patches, not on a residual).
+    given = isinstance(job.base, int) or job.kind != "compress" or job.ensemble is not None
+    bases = (job.base if isinstance(job.base, int) else 0,) if given else defaults.BASE_CANDIDATES
+    # A shared base only in the linear domain without normalisation (sparsebtf.angular_base).
+    cands = [(n, d, b) for n in norms for d in doms for b in (bases if (n, d) == ("off", "linear") else (0,))]
+    if len(cands) == 1:
+        return replace(job, normalise=cands[0][0], domain=cands[0][1], base=cands[0][2]), None
     saved = ws / "settings.json"
     if saved.exists():
         info = json.loads(saved.read_text())
@@ -443,49 +474,60 @@ def choose_settings(
         given = job.bits_per_texel * trial.meta.height * trial.meta.width / 8
     charged = given is not None or len(norms) > 1
     room, rows = given, []
-    for n in norms:
-        for d in doms:
-            budget = {}
-            if room is not None and job.params().allocate == "global":
-                charge = share * table if n == "on" and charged else 0.0
-                if room < charge:
-                    rows.append({"normalise": n, "domain": d, "mse": None, "pu2_psnr": None, "bytes": None})
-                    continue
-                payload = max(1, int(room - charge))
-                budget = {"budget_bytes": payload + (table if n == "on" else 0), "bits_per_texel": None}
-            trial_job = replace(
-                job,
-                kind="compress",
-                preset=None,
-                tau=tau,
-                inputs=(str(trial.path),),
-                output=str(ws / "trial" / f"{n}-{d}.sbtf"),
-                report=None,
-                normalise=n,
-                domain=d,
-                deblock="off",  # its patches are not neighbours
-                codec="sparsebtf",
-                scheduler=None,  # a trial of a few patches: not worth a cluster
-                samples=min(job.samples, trial.n_patches),
-                dictionaries=min(job.dictionaries, defaults.TRIAL_DICTIONARIES),
-                max_outer=1,
-                max_inner=1,
-                time_budget=None,
-                target_mse=None,
-                target_psnr=None,
-                target_pu2_psnr=None,
-                **budget,
-            )
+    for n, d, b in cands:
+        budget = {}
+        # A base's angular images are the archive's whatever its texels: the trial's archive
+        # holds them whole, so all but the trial's share of them is added back (float16).
+        back = b * trial.meta.n_light * trial.meta.n_view * 2 * (1 - share)
+        if room is not None and job.params().allocate == "global":
+            charge = share * table if n == "on" and charged else 0.0
+            if room < charge:
+                rows.append({"normalise": n, "domain": d, "base": b, "mse": None, "pu2_psnr": None, "bytes": None})
+                continue
+            payload = max(1, int(room - charge))
+            budget = {"budget_bytes": payload + (table if n == "on" else 0) + int(back), "bits_per_texel": None}
+        trial_job = replace(
+            job,
+            kind="compress",
+            preset=None,
+            tau=tau,
+            inputs=(str(trial.path),),
+            output=str(ws / "trial" / f"{n}-{d}.sbtf"),
+            report=None,
+            normalise=n,
+            domain=d,
+            base=b,
+            deblock="off",  # its patches are not neighbours
+            codec="sparsebtf",
+            scheduler=None,  # a trial of a few patches: not worth a cluster
+            samples=min(job.samples, trial.n_patches),
+            dictionaries=min(job.dictionaries, defaults.TRIAL_DICTIONARIES),
+            max_outer=1,
+            max_inner=1,
+            time_budget=None,
+            target_mse=None,
+            target_psnr=None,
+            target_pu2_psnr=None,
+            **budget,
+        )
+        try:
             dec = Decoder(run(trial_job, cancelled=cancelled, backend=backend).output, backend)
-            ev = evaluate(dec, trial, pca=False)
-            payload = dec.archive.storage()["allocated_bytes"]
-            room = payload if room is None else room
-            spent = payload + (share * table if n == "on" and charged else 0)
-            rows.append({"normalise": n, "domain": d, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"], "bytes": spent})
+        except ParameterError:  # a base that leaves the trial's budget no room for its tables
+            if not b:
+                raise
+            rows.append({"normalise": n, "domain": d, "base": b, "mse": None, "pu2_psnr": None, "bytes": None})
+            continue
+        ev = evaluate(dec, trial, pca=False)
+        payload = dec.archive.storage()["allocated_bytes"] - back
+        room = payload if room is None else room
+        spent = payload + (share * table if n == "on" and charged else 0)
+        rows.append(
+            {"normalise": n, "domain": d, "base": b, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"], "bytes": spent}
+        )
     rows_run = [r for r in rows if r["mse"] is not None]
     best = min(rows_run, key=lambda r: r["mse"]) if objective == "mse" else max(rows_run, key=lambda r: r["pu2_psnr"])
     info = {
-        "chosen": {"normalise": best["normalise"], "domain": best["domain"]},
+        "chosen": {k: best[k] for k in ("normalise", "domain", "base") if k != "base" or job.kind == "compress"},
         "objective": objective,
         "compared_normalise": len(norms) > 1,  # so the preset's storage holds the table (see Params)
         "patches": trial.n_patches,

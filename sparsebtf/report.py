@@ -68,6 +68,14 @@ def build_report(job: Job, res: RunResult, store: BTFStore, timings: dict[str, f
     report["codec"] = {"codec": "sparsebtf"}
     # The fitted border filter (sparsebtf.deblock): every error figure above includes it.
     report["deblock"] = {"applied": "deblock" in dec.archive.header, **dec.archive.header.get("deblock", {})}
+    base = dec.archive.base  # the shared angular base (sparsebtf.angular_base), in every error figure too
+    report["base"] = {"applied": base is not None, **(base.summary() if base is not None else {})}
+    if base is None:
+        report["base"]["why_not"] = (
+            f"normalise {job.normalise}, domain {job.domain}: a base needs linear, unnormalised"
+            if job.normalise == "on" or job.domain != "linear"
+            else "base 0: asked for, or the trial's choice (settings)"
+        )
     report["sparsity"] = sparsity_report(result, store, job.params())
     report["timings"]["write_archive"] = result.write_seconds
     report["backend"] = {"name": result.backend, "fallback_batches": result.fallbacks}

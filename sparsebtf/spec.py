@@ -51,6 +51,7 @@ class Option:
     http: bool = True
     flags: tuple[str, ...] = ()  # extra CLI spellings
     bools: tuple[str, ...] = ()  # choice: the values false and true stand for (and a bare CLI flag means true)
+    words: tuple[str, ...] = ()  # int: words it takes besides integers (``auto``)
 
 
 def _opt(default: Any, type: str, help: str, **kw: Any) -> Any:
@@ -185,6 +186,18 @@ class Job:
         hi=256,
         kinds=COMPRESS,
     )
+    base: int | str = _opt(
+        defaults.BASE,
+        "int",
+        "components of a shared angular base, stored once (an angular image and a weight per texel each, "
+        "chosen over Y, U and V by energy, out of the same budget); the dictionaries code what is left. "
+        f"0: none (the paper); auto: {', '.join(map(str, defaults.BASE_CANDIDATES))} compared by the trial of "
+        "auto settings at equal storage. Only in the linear domain without normalisation",
+        lo=0,
+        hi=defaults.MAX_BASE,
+        kinds=COMPRESS,
+        words=("auto",),
+    )
     ensemble: str | None = _opt(
         None,
         "str",
@@ -295,6 +308,22 @@ class Job:
             raise ParameterError(
                 f"{name} = {getattr(job, name)}: with domain {job.domain} the allocation weighs relative error; "
                 "give a budget or target_pu2_psnr"
+            )
+        if (
+            "base" in obj
+            and job.base not in (0, "auto")
+            and (job.normalise == "on" or job.domain in LOG_OFFSETS or job.codec == "pca")
+        ):
+            what = (
+                "codec pca"
+                if job.codec == "pca"
+                else "normalise on"
+                if job.normalise == "on"
+                else f"domain {job.domain}"
+            )
+            raise ParameterError(
+                f"base = {job.base}: a shared base is coded with the linear domain without normalisation, "
+                f"not with {what}; give base 0"
             )
         if job.preset is not None and job.tau is not None:
             raise ParameterError(f"preset = {job.preset} and tau = {list(job.tau)}: give one of them, not both")
@@ -525,7 +554,14 @@ def parse(name: str, raw: Any) -> Any:
         for v in vals:
             _bounds(name, o, v, list(vals))
         return vals * 3 if len(vals) == 1 else vals
-    value = _number(name, raw, int if o.type == "int" else float, raw)
+    if o.words and raw in o.words:
+        return raw
+    try:
+        value = _number(name, raw, int if o.type == "int" else float, raw)
+    except ParameterError as err:
+        if o.words:
+            raise ParameterError(f"{err} or {' or '.join(o.words)}") from None
+        raise
     if o.choices and value not in o.choices:
         raise ParameterError(f"{name} = {value}: must be one of {', '.join(map(str, o.choices))}")
     _bounds(name, o, value, value)
@@ -692,6 +728,8 @@ def json_schema(kind: str, extra: dict | None = None) -> dict:
             for key, bound in (("minimum", o.lo), ("maximum", o.hi)):
                 if bound is not None:
                     p[key] = int(bound) if o.type == "int" else bound
+            if o.words:
+                p = {"anyOf": [p, {"type": "string", "enum": list(o.words)}], "description": o.help}
         elif o.type == "bool":
             p["type"] = "boolean"
         else:

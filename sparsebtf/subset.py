@@ -157,7 +157,17 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
         ]
     if arc.normalisation() is not None:  # only the kept (light, view) pairs' mean and std
         blobs.append(("normalisation", np.ascontiguousarray(arc.raw("normalisation")[:, :, lights][:, :, :, views])))
+    if arc.base is not None:  # the base's rows of the kept (light, view) pairs, its weights of the kept patches' texels
+        L, V = arc.dims[2:]
+        ang = arc.raw("base.angular").reshape(L, V, -1)[lights][:, views]
+        y1, x1 = min(m.height, py1 * P), min(m.width, px1 * P)
+        blobs += [
+            ("base.angular", np.ascontiguousarray(ang.reshape(len(lights) * len(views), -1))),
+            ("base.spatial", np.ascontiguousarray(arc.raw("base.spatial")[py0 * P : y1, px0 * P : x1])),
+        ]
     header = header_fields(arc.header)
+    if arc.base is not None:
+        header["base"] = dict(header["base"], origin=[py0 * P, px0 * P])
     header["subset"] = {
         "patch_origin": [py0, px0],
         "patch_grid": [py1 - py0, px1 - px0],

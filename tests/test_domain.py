@@ -1,6 +1,8 @@
 """The log encoding domain: exact transforms, consistent decoding on both backends, relative
 accuracy in shadows far below the highlights, and the options it refuses."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -60,6 +62,7 @@ def encoded(tmp_path_factory):
                 "samples": 8,
                 "max_outer": 3,
                 "domain": dom,
+                "base": 0,  # the domains alone (a shared base would keep the linear shadow in part)
                 "backend": "numpy",
             }
         )
@@ -152,11 +155,13 @@ def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
     assert (job.normalise, job.domain) == ("auto", "auto")
     res = run(job, checkpoint=tmp_path / "ck")
     rows = res.settings["trial"]
-    assert [(r["normalise"], r["domain"]) for r in rows] == [(n, d) for n in ("off", "on") for d in DOMAINS]
-    assert all(0 < r["bytes"] <= rows[0]["bytes"] for r in rows)  # equal storage, a table's share paid
+    assert [(r["normalise"], r["domain"], r["base"]) for r in rows] == [
+        (n, d, b) for n in ("off", "on") for d in DOMAINS for b in ((0, 1, 3) if (n, d) == ("off", "linear") else (0,))
+    ]
+    assert all(0 < r["bytes"] <= rows[0]["bytes"] for r in rows)  # equal storage, a table's or a base's share paid
     best = min(rows, key=lambda r: r["mse"])
     assert res.settings["objective"] == "mse" and res.settings["chosen"] == {
-        k: best[k] for k in ("normalise", "domain")
+        k: best[k] for k in ("normalise", "domain", "base")
     }
     header = Decoder(res.output).archive.header
     assert header["settings"] == res.settings and header["domain"]["name"] == best["domain"]
@@ -166,13 +171,14 @@ def test_auto_settings_are_chosen_by_a_measured_trial(encoded, tmp_path):
     pu2 = Job.from_json({**base, "output": "-", "target_pu2_psnr": 30})
     _, info = choose_settings(pu2, [st], get_backend("numpy"), tmp_path / "ck2")
     best = max(info["trial"], key=lambda r: r["pu2_psnr"])
-    assert info["objective"] == "pu2_psnr" and info["chosen"] == {k: best[k] for k in ("normalise", "domain")}
+    assert info["objective"] == "pu2_psnr" and info["chosen"] == {k: best[k] for k in ("normalise", "domain", "base")}
     _, info = choose_settings(
         Job.from_json({**base, "output": "-", "target_mse": 1e-3}), [st], get_backend("numpy"), tmp_path / "ck3"
     )
     assert {r["domain"] for r in info["trial"]} == {"linear"}  # an absolute target keeps the linear domain
     fixed = Job.from_json({**base, "output": "-", "normalise": "on", "domain": "log"})
-    assert choose_settings(fixed, [st], get_backend("numpy"), tmp_path / "ck4") == (fixed, None)
+    # no trial; a base = auto resolved to none (there is none in the log domain)
+    assert choose_settings(fixed, [st], get_backend("numpy"), tmp_path / "ck4") == (replace(fixed, base=0), None)
 
 
 def test_no_trial_where_the_table_leaves_no_room(encoded, tmp_path):
@@ -185,7 +191,14 @@ def test_no_trial_where_the_table_leaves_no_room(encoded, tmp_path):
     _, st = encoded
     base = {"inputs": [str(st.path)], "output": "-", "tau": [1, 1, 1], "patch": 4, "dictionaries": 2}
     _, info = choose_settings(Job.from_json(base), [st], get_backend("numpy"), tmp_path / "ck")
-    assert [r["mse"] is None for r in info["trial"]] == [n == "on" for n in ("off", "on") for _ in DOMAINS]
+    # a base's share leaves these patches no room either
+    assert [r["mse"] is None for r in info["trial"]] == [
+        n == "on" or r["base"] > 0
+        for n, r in zip(
+            [n for n in ("off", "on") for d in DOMAINS for _ in ((0, 1, 3) if (n, d) == ("off", "linear") else (0,))],
+            info["trial"],
+        )
+    ]
     assert info["chosen"]["normalise"] == "off"
     on = Job.from_json({**base, "normalise": "on", "budget_bytes": 1583})  # the table: 24 x 11 x 6 bytes
     with pytest.raises(ParameterError, match=r"budget \(1,583 bytes\) is smaller than the normalisation table"):

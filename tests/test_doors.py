@@ -67,6 +67,13 @@ COMPRESS_CASES = [
     (["--codec", "zip"], {"codec": "zip"}, "codec = 'zip': must be one of sparsebtf, pca, auto"),
     (["--codec", "pca", "--normalise"], {"codec": "pca", "normalise": True}, "normalise = on: applies to codec"),
     (
+        ["--base", "2", "--normalise", "on"],
+        {"base": 2, "normalise": "on"},
+        "base = 2: a shared base is coded with the linear domain without normalisation, not with normalise on",
+    ),
+    (["--base", "65"], {"base": 65}, "base = 65: must be at most 64"),
+    (["--base", "some"], {"base": "some"}, "base = some: expected an integer or auto"),
+    (
         ["--codec", "auto", "--target-pu2-psnr", "30"],
         {"codec": "auto", "target_pu2_psnr": 30},
         "target_pu2_psnr = 30.0: not available with codec auto",

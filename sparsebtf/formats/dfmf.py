@@ -66,7 +66,9 @@ class _Reader:
         return struct.unpack("<i", self.read(4, what))[0]
 
     def f32(self, n: int, what: str) -> np.ndarray:
-        return np.frombuffer(self.read(4 * n, what), dtype="<f4").astype(np.float64)
+        raw = np.frombuffer(self.read(4 * n, what), dtype="<f4")
+        with np.errstate(invalid="ignore"):  # a signalling NaN's bits: the values are checked where they are used
+            return raw.astype(np.float64)
 
 
 def _angles(theta_phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

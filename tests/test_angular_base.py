@@ -1,0 +1,185 @@
+"""The shared angular base: base + residual is the input, every decode path adds it back, a subset
+keeps it, a damaged one is refused, and at equal storage it lowers the error where the material's
+texels share their angular behaviour."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from sparsebtf.angular_base import ResidualStore, fit_base
+from sparsebtf.archive import Archive, rewrite_header
+from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.color import yuv_to_rgb
+from sparsebtf.compress import Params, compress
+from sparsebtf.decode import Decoder
+from sparsebtf.directions import ring_set
+from sparsebtf.errors import CorruptFileError, ParameterError
+from sparsebtf.metrics import linear_mse
+from sparsebtf.store import ingest
+from sparsebtf.subset import subset
+from sparsebtf.synth import SynthSource
+from sparsebtf.train import TrainConfig, sample_points, train
+
+TAU = (40, 8, 8)
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    """A 14 x 14 leather (patches of 4, the last row and column padded; 11 x 6 directions), its
+    base of two components, and an ensemble trained on its residual."""
+    d = tmp_path_factory.mktemp("base")
+    light, view = ring_set("l", [0, 30, 60], [1, 4, 6]), ring_set("v", [0, 45], [1, 5])
+    st = ingest(SynthSource("leather", 14, light, view, seed=1), d / "st", 4)
+    base = fit_base(st, 2)
+    res = ResidualStore(st.path, base)
+    pts = sample_points([res], 8, 0)
+    ens = {c: train(pts[c], TrainConfig(k=3, sparsity=40, max_outer=2, init="hosvd")).ensemble for c in "YUV"}
+    path, _ = compress(st, d / "b.sbtf", ens, Params(TAU, budget_bytes=9000), NumpyBackend(), base=base)
+    yield d, st, base, ens, path
+    res.close()
+    st.close()
+
+
+def test_base_plus_residual_is_the_input(case):
+    """The residual view's patches (padding included) and angular images plus the base give back
+    the store's values; the base holds most of the energy."""
+    _, st, base, _, _ = case
+    res = ResidualStore(st.path, base)
+    m = st.meta
+    orig = st.read_patches(0, st.n_patches).astype(np.float64)
+    resid = res.read_patches(0, st.n_patches).astype(np.float64)
+    added = yuv_to_rgb(base.patches(np.arange(st.n_patches), st.patch, st.cols, m.n_light, m.n_view), axis=0)
+    np.testing.assert_allclose(resid + np.moveaxis(added, 0, 1), orig, atol=2e-6 * np.abs(orig).max())
+    assert (resid**2).sum() < 0.2 * (orig**2).sum()
+    img = res.angular_image(3, 2).astype(np.float64)
+    P = st.patch
+    tiles = resid[..., 3, 2].reshape(st.rows, st.cols, 3, P, P).transpose(0, 3, 1, 4, 2)
+    np.testing.assert_allclose(img, tiles.reshape(st.rows * P, st.cols * P, 3)[: m.height, : m.width], atol=1e-5)
+    res.close()
+
+
+def test_every_decode_path_adds_the_base(case):
+    """Patches, sampled and interpolated images, crops and texels of an archive with a base agree
+    with its coefficients' decode plus the base, and the OpenCL images with numpy's."""
+    _, st, base, _, path = case
+    m = st.meta
+    dec, raw = Decoder(path, NumpyBackend()), Decoder(path, NumpyBackend(), clamp=False, base=False)
+    assert dec.archive.base.n == 2 and dec.storage()["sections"]["base"] == base.nbytes
+    ids = np.arange(st.n_patches)
+    yuv = raw.channels(ids) + base.patches(ids, st.patch, st.cols, m.n_light, m.n_view)
+    want = np.maximum(np.moveaxis(yuv_to_rgb(yuv, axis=0), 0, 1), 0)
+    np.testing.assert_allclose(dec.patches(ids), want, atol=1e-5)
+    texels = dec.read_texels(0, m.height, 0, m.width)  # (h, w, L, V, 3)
+    np.testing.assert_allclose(dec.angular_image(4, 3), texels[:, :, 4, 3], atol=1e-5)
+    np.testing.assert_allclose(dec.angular_image(4, 3, crop=(5, 2, 6, 9)), texels[2:11, 5:11, 4, 3], atol=1e-5)
+    np.testing.assert_allclose(dec.texel(13, 6), texels[13, 6], atol=1e-5)
+    unclamped = Decoder(path, NumpyBackend(), clamp=False)
+    li, lw = m.light.weights(np.array([20.0]), np.array([40.0]), "bilinear")
+    vi, vw = m.view.weights(np.array([30.0]), np.array([100.0]), "bilinear")
+    mixed = sum(
+        lw[0, i] * vw[0, j] * unclamped.angular_image(int(li[0, i]), int(vi[0, j]))
+        for i in range(li.shape[1])
+        for j in range(vi.shape[1])
+    )
+    np.testing.assert_allclose(unclamped.interpolated_image(20, 40, 30, 100, "bilinear"), mixed, atol=1e-5)
+    cl = Decoder(path, get_backend("opencl"))
+    np.testing.assert_allclose(cl.angular_image(4, 3), dec.angular_image(4, 3), rtol=1e-4, atol=1e-5)
+
+
+def test_subset_keeps_the_base(case):
+    """A scene's subset decodes its directions and texels as the full archive does, base included,
+    and ships only the base's rows and texel weights the scene needs."""
+    d, st, _, _, path = case
+    out = subset(path, {"rect": [4, 4, 5, 6], "light_indices": [2], "view_indices": [1]}, d / "s.sbtf")
+    full, part = Decoder(path, NumpyBackend()), Decoder(out, NumpyBackend())
+    np.testing.assert_allclose(
+        part.angular_image(2, 1, crop=(4, 4, 5, 6)), full.angular_image(2, 1, crop=(4, 4, 5, 6)), atol=1e-6
+    )
+    np.testing.assert_allclose(part.texel(6, 7)[2, 1], full.texel(6, 7)[2, 1], atol=1e-6)
+    assert part.storage()["sections"]["base"] < full.storage()["sections"]["base"]
+
+
+def test_a_damaged_base_is_refused(case):
+    """A base whose texel weights do not match the archive's texture is a corrupt archive, named."""
+    d, _, _, _, path = case
+    entry = Archive(path).header["base"]
+    bad = rewrite_header(shutil.copy(path, d / "bad.sbtf"), base=dict(entry, origin=[4, 0]))
+    with pytest.raises(CorruptFileError, match="the base holds 66 angular rows and 14 x 14 texel weights"):
+        Archive(bad)
+    bad = rewrite_header(bad, base=dict(entry, origin=[0, 0], channels=[0, 3]))
+    with pytest.raises(CorruptFileError, match="the base's sections do not hold its 2 components"):
+        Archive(bad)
+
+
+def test_base_lowers_error_at_equal_storage(case, tmp_path):
+    """Same budget, each ensemble trained on what it codes: on this leather the residual of a
+    one-component base codes to a lower error (by more than 20 %) than the input itself, and the
+    archive (base included) stays within the budget."""
+    _, st, _, _, _ = case
+    out = {}
+    for n in (0, 1):
+        base = fit_base(st, n)
+        src = ResidualStore(st.path, base) if base is not None else st
+        pts = sample_points([src], 8, 0)
+        ens = {c: train(pts[c], TrainConfig(k=3, sparsity=40, max_outer=2, init="hosvd")).ensemble for c in "YUV"}
+        out[n], _ = compress(st, tmp_path / f"{n}.sbtf", ens, Params(TAU, budget_bytes=9000), NumpyBackend(), base=base)
+        assert Archive(out[n]).storage()["allocated_bytes"] <= 9000
+    assert linear_mse(Decoder(out[1]), st) < 0.8 * linear_mse(Decoder(out[0]), st)
+
+
+def test_a_budget_that_cannot_hold_the_base_is_refused(case, tmp_path):
+    _, st, base, ens, _ = case
+    with pytest.raises(ParameterError, match=f"shared base \\({base.nbytes:,} bytes\\)"):
+        compress(st, tmp_path / "x.sbtf", ens, Params(TAU, budget_bytes=base.nbytes), NumpyBackend(), base=base)
+
+
+def test_auto_base_is_chosen_by_the_trial_and_reported(case, tmp_path):
+    """``base = auto`` puts 0, 1 and 3 components to the trial at equal storage; the archive
+    stores the chosen base, the report and ``settings`` say so, and its error is measured with it."""
+    import json
+
+    from sparsebtf.pipeline import run
+    from sparsebtf.spec import Job
+
+    _, st, _, _, _ = case
+    job = Job.from_json(
+        {
+            "inputs": [str(st.path)],
+            "output": str(tmp_path / "a.sbtf"),
+            "report": str(tmp_path / "r.json"),
+            "tau": list(TAU),
+            "patch": 4,
+            "dictionaries": 2,
+            "samples": 4,
+            "max_outer": 1,
+            "normalise": "off",
+            "domain": "linear",
+            "backend": "numpy",
+        }
+    )
+    res = run(job)
+    rows = res.settings["trial"]
+    assert [r["base"] for r in rows] == [0, 1, 3]
+    best = min((r for r in rows if r["mse"] is not None), key=lambda r: r["mse"])
+    assert res.settings["chosen"]["base"] == best["base"]
+    arc = Archive(res.output)
+    assert (arc.base.n if arc.base is not None else 0) == best["base"]
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["base"]["applied"] == (best["base"] > 0)
+    assert report["mse"] == pytest.approx(linear_mse(Decoder(res.output), st), rel=1e-6)
+
+
+def test_a_base_is_left_out_where_the_settings_cannot_take_one(case, tmp_path):
+    """Normalised (chosen or given), the job stores no base and the report says why."""
+    import json
+
+    from sparsebtf.pipeline import run
+    from sparsebtf.spec import Job
+
+    _, st, _, _, _ = case
+    paths = {"inputs": [str(st.path)], "output": str(tmp_path / "a.sbtf"), "report": str(tmp_path / "r.json")}
+    small = {"tau": list(TAU), "patch": 4, "dictionaries": 2, "samples": 4, "max_outer": 1, "backend": "numpy"}
+    res = run(Job.from_json({**paths, **small, "normalise": "on", "domain": "linear"}))
+    assert Archive(res.output).base is None
+    assert "a base needs linear, unnormalised" in json.loads((tmp_path / "r.json").read_text())["base"]["why_not"]
