@@ -98,6 +98,31 @@ class Base:
         weights = self._weights(np.arange(y, y + h)[:, None], np.arange(x, x + w)[None, :])  # (h, w, n)
         return np.moveaxis(self._channels(weights, mixed), 0, -1).transpose(2, 0, 1, 3)
 
+    def top(self, n: int) -> Base | None:
+        """The base of the first ``n`` components (:func:`fit_base` orders them by energy); None for 0."""
+        if n <= 0:
+            return None
+        return Base(self.channel[:n], self.angular[:, :n], self.spatial[..., :n], self.origin, self.dtype)
+
+    def gathered(self, ids: np.ndarray, patch: int, cols: int) -> Base:
+        """The base over patches ``ids`` (of a grid ``cols`` wide) laid side by side in one patch
+        row, as the trial's store lays out its sampled patches."""
+        r = np.arange(patch)
+        ys = (np.asarray(ids) // cols)[:, None, None] * patch + r[None, :, None]  # (n, P, 1)
+        xs = (np.asarray(ids) % cols)[:, None, None] * patch + r[None, None, :]  # (n, 1, P)
+        w = self._weights(ys, xs)  # (n, P, P, c)
+        spatial = np.ascontiguousarray(w.transpose(1, 0, 2, 3).reshape(patch, len(ids) * patch, -1))
+        return Base(self.channel, self.angular, spatial, (0, 0), self.dtype)
+
+    def save(self, path: str | Path) -> None:
+        """Keep the base beside a run's checkpoint (a resumed run reuses it)."""
+        np.savez(path, channel=self.channel, angular=self.angular, spatial=self.spatial, dtype=np.array(self.dtype))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Base:
+        with np.load(path) as z:
+            return cls(z["channel"], z["angular"], z["spatial"], (0, 0), str(z["dtype"]))
+
     def blobs(self) -> list[tuple[str, np.ndarray]]:
         """The archive sections that hold the base."""
         return [(name, a.astype(self.dtype)) for name, a in zip(SECTIONS, (self.angular, self.spatial))]
@@ -149,8 +174,8 @@ def fit_base(store: BTFStore, components: int, seed: int = 0, batch: int = 4) ->
 
     >>> with tiny_store() as st:
     ...     b = fit_base(st, 2)
-    >>> b.channel.tolist(), b.angular.shape, b.spatial.shape
-    ([0, 2], (16, 2), (6, 6, 2))
+    >>> b.channel.tolist(), b.angular.shape, b.spatial.shape, b.top(1).channel.tolist()
+    ([0, 2], (16, 2), (6, 6, 2), [0])
     """
     from .pca import FLOAT16_RANGE
 
@@ -189,7 +214,7 @@ def fit_base(store: BTFStore, components: int, seed: int = 0, batch: int = 4) ->
         energies.append(np.maximum(w[::-1], 0.0))
         vecs.append(vec[:, ::-1])
     ranked = sorted((-float(e), c, j) for c in range(3) for j, e in enumerate(energies[c][:components]))
-    chosen = sorted((c, j) for _, c, j in ranked[:components])
+    chosen = [(c, j) for _, c, j in ranked[:components]]  # largest first: top(n) is the n-component base
     lo, hi = FLOAT16_RANGE
     dtype = "<f2" if lo <= top <= hi else "<f4"
     channel = np.array([c for c, _ in chosen], np.int64)
@@ -230,3 +255,19 @@ class ResidualStore(BTFStore):
             Mixes(np.array([[light]]), one, np.array([[view]]), one), (0, 0, m.width, m.height), m.n_view
         )
         return img - np.tensordot(yuv[0], YUV_TO_RGB.astype(np.float32), axes=([2], [1]))
+
+
+def attach(path: str | Path, base: Base) -> Path:
+    """An archive written without a base, with ``base`` added (its coefficients then code the
+    residual of it): what the trial of auto settings measures a base candidate by.
+
+    >>> from sparsebtf.archive import Archive
+    >>> with tiny_store() as st:
+    ...     b = fit_base(st, 1)
+    >>> Archive(attach(tiny_archive(), b)).base.n
+    1
+    """
+    from .archive import header_fields, read_sections, write_sections
+
+    header, blobs = read_sections(path)
+    return write_sections(path, dict(header_fields(header), base=base.header()), blobs + base.blobs())

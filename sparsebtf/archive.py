@@ -417,6 +417,23 @@ def header_fields(header: dict) -> dict:
     return {k: v for k, v in header.items() if k not in ("sections", "format", "version", "channels")}
 
 
+def read_sections(path: str | Path) -> tuple[dict, list[tuple[str, np.ndarray]]]:
+    """An archive's header and its sections as (name, array), read whole (to write them again).
+
+    >>> header, blobs = read_sections(write_sections(tmp / "r.sbtf", {"a": 1}, [("x", np.arange(3, dtype=np.uint8))]))
+    >>> header["a"], blobs[0][0], blobs[0][1].tolist()
+    (1, 'x', [0, 1, 2])
+    """
+    with open(path, "rb") as f:
+        head = f.read(16)
+        header = json.loads(f.read(struct.unpack("<Q", head[8:16])[0]))
+        blobs = []
+        for name, (off, nbytes, dtype, shape) in header["sections"].items():
+            f.seek(off)
+            blobs.append((name, np.frombuffer(f.read(nbytes), np.dtype(dtype)).reshape(shape)))
+    return header, blobs
+
+
 def rewrite_header(path: str | Path, **fields: object) -> Path:
     """The archive with header fields set (None removes one), its sections copied: atomic, and
     cheap (an archive is small beside its BTF).
@@ -426,13 +443,7 @@ def rewrite_header(path: str | Path, **fields: object) -> Path:
     >>> h = json.loads(out.read_bytes()[16 : 16 + n]); h["a"], h["b"], h["sections"]["x"][1]
     (1, 2, 3)
     """
-    with open(path, "rb") as f:
-        head = f.read(16)
-        header = json.loads(f.read(struct.unpack("<Q", head[8:16])[0]))
-        blobs = []
-        for name, (off, nbytes, dtype, shape) in header["sections"].items():
-            f.seek(off)
-            blobs.append((name, np.frombuffer(f.read(nbytes), np.dtype(dtype)).reshape(shape)))
+    header, blobs = read_sections(path)
     new = header_fields(header)
     for k, v in fields.items():
         if v is None:

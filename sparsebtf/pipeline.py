@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
-from .angular_base import Base, ResidualStore, fit_base
+from .angular_base import Base, ResidualStore, attach, fit_base
 from .archive import normalisation_bytes
 from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
@@ -351,7 +351,7 @@ def run(
         norms = (
             [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise == "on" else None
         )
-        base = shared_base(job, stores[0], domains[0])
+        base = shared_base(job, stores[0], domains[0], ws)
         coded = [ResidualStore(stores[0].path, base), *stores[1:]] if base is not None else stores
         for st in coded[:1] if base is not None else ():
             stack.callback(st.close)
@@ -398,19 +398,33 @@ def run(
         return res
 
 
-def shared_base(job: Job, store: BTFStore, domain: Domain) -> Base | None:
+def fitted_base(store: BTFStore, components: int, seed: int, ws: Path) -> Base:
+    """The store's base of ``components`` (or its first of more, fitted for the trial of auto
+    settings), kept in the run's workspace ``ws``: one fit serves the trial and the encode, and a
+    resumed run the same base."""
+    saved = ws / "base.npz"
+    if saved.exists():
+        have = Base.load(saved)
+        if have.n >= components:
+            return have.top(components)  # type: ignore[return-value]
+    base = fit_base(store, components, seed)
+    base.save(saved)  # type: ignore[union-attr]
+    return base  # type: ignore[return-value]
+
+
+def shared_base(job: Job, store: BTFStore, domain: Domain, ws: Path) -> Base | None:
     """The shared angular base a compress job codes its residual against (:mod:`sparsebtf.angular_base`):
     ``job.base`` components where the settings allow one (linear domain, no normalisation), else None.
 
     >>> job = Job.from_json({"inputs": ["-"], "output": "o.sbtf", "base": 2, "normalise": "off", "domain": "linear"})
     >>> with tiny_store() as st:
-    ...     shared_base(job, st, Domain()).n
+    ...     shared_base(job, st, Domain(), tmp).n
     2
     """
     usable = job.kind == "compress" and isinstance(job.base, int) and job.normalise != "on" and domain.linear
     if not usable or not job.base:
         return None
-    return fit_base(store, job.base, job.seed)
+    return fitted_base(store, job.base, job.seed, ws)
 
 
 def choose_settings(
@@ -423,8 +437,9 @@ def choose_settings(
     candidate's payload; a normalised candidate's share of the normalisation table included, and
     the candidate not run when that share leaves no room), the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it).
     ``base`` = auto is chosen alike: without normalisation in the linear domain each of
-    :data:`~sparsebtf.defaults.BASE_CANDIDATES` is a candidate (the trial's archive fits its own base, and
-    is charged the trial's share of its angular images). The
+    :data:`~sparsebtf.defaults.BASE_CANDIDATES` is a candidate: the sampled patches less the
+    job's base (:func:`fitted_base`, once on the whole input, and reused by the encode), charged
+    their share of its bytes, measured with the base added back. The
     measurements are returned (and kept in ``ws``, so a resumed run chooses the same). An
     ensemble trained by sparsebtf records its settings; a job using it takes those instead.
 
@@ -460,7 +475,9 @@ def choose_settings(
     if saved.exists():
         info = json.loads(saved.read_text())
         return replace(job, **info["chosen"]), info
-    trial = _trial_store(stores, ws / "trial", job.patch, job.seed)
+    trial, picks = _trial_store(stores, ws / "trial", job.patch, job.seed)
+    most = max(b for *_, b in cands)  # one base for every candidate: its components are nested
+    full = fitted_base(stores[0], most, job.seed, ws) if most else None
     share = trial.n_patches / sum(st.n_patches for st in stores)
     objective = "pu2_psnr" if job.target_pu2_psnr is not None else "mse"
     table = normalisation_bytes(trial.meta.n_light, trial.meta.n_view)
@@ -476,27 +493,32 @@ def choose_settings(
     room, rows = given, []
     for n, d, b in cands:
         budget = {}
-        # A base's angular images are the archive's whatever its texels: the trial's archive
-        # holds them whole, so all but the trial's share of them is added back (float16).
-        back = b * trial.meta.n_light * trial.meta.n_view * 2 * (1 - share)
+        # A base candidate: the sampled patches less the job's base (fitted on the whole input),
+        # its share of the base's bytes charged; the base is added to the trial's archive after.
+        part = full.top(b) if full is not None else None
+        coded = (
+            _trial_store([ResidualStore(stores[0].path, part)], ws / "trial" / "base", job.patch, job.seed)[0]
+            if part
+            else trial
+        )
+        charge = share * table if n == "on" and charged else share * part.nbytes if part else 0.0
         if room is not None and job.params().allocate == "global":
-            charge = share * table if n == "on" and charged else 0.0
             if room < charge:
                 rows.append({"normalise": n, "domain": d, "base": b, "mse": None, "pu2_psnr": None, "bytes": None})
                 continue
             payload = max(1, int(room - charge))
-            budget = {"budget_bytes": payload + (table if n == "on" else 0) + int(back), "bits_per_texel": None}
+            budget = {"budget_bytes": payload + (table if n == "on" else 0), "bits_per_texel": None}
         trial_job = replace(
             job,
             kind="compress",
             preset=None,
             tau=tau,
-            inputs=(str(trial.path),),
-            output=str(ws / "trial" / f"{n}-{d}.sbtf"),
+            inputs=(str(coded.path),),
+            output=str(ws / "trial" / f"{n}-{d}-{b}.sbtf"),
             report=None,
             normalise=n,
             domain=d,
-            base=b,
+            base=0,
             deblock="off",  # its patches are not neighbours
             codec="sparsebtf",
             scheduler=None,  # a trial of a few patches: not worth a cluster
@@ -511,16 +533,25 @@ def choose_settings(
             **budget,
         )
         try:
-            dec = Decoder(run(trial_job, cancelled=cancelled, backend=backend).output, backend)
+            out = run(trial_job, cancelled=cancelled, backend=backend).output
         except ParameterError:  # a base that leaves the trial's budget no room for its tables
             if not b:
                 raise
             rows.append({"normalise": n, "domain": d, "base": b, "mse": None, "pu2_psnr": None, "bytes": None})
             continue
+        finally:
+            if coded is not trial:
+                coded.close()
+        dec = Decoder(out, backend)
+        payload = dec.archive.storage()["allocated_bytes"]
+        if part is not None:
+            dec.close()
+            dec = Decoder(
+                attach(out, part.gathered(np.array([p for _, p in picks]), job.patch, stores[0].cols)), backend
+            )
         ev = evaluate(dec, trial, pca=False)
-        payload = dec.archive.storage()["allocated_bytes"] - back
         room = payload if room is None else room
-        spent = payload + (share * table if n == "on" and charged else 0)
+        spent = payload + (charge if n == "on" and charged or part is not None else 0)
         rows.append(
             {"normalise": n, "domain": d, "base": b, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"], "bytes": spent}
         )
@@ -539,8 +570,9 @@ def choose_settings(
     return replace(job, **info["chosen"]), info
 
 
-def _trial_store(stores: list[BTFStore], where: Path, patch: int, seed: int) -> BTFStore:
-    """A store of seeded sampled patches of ``stores``, side by side in one patch row."""
+def _trial_store(stores: list[BTFStore], where: Path, patch: int, seed: int) -> tuple[BTFStore, list[tuple[int, int]]]:
+    """A store of seeded sampled patches of ``stores``, side by side in one patch row, and which
+    (store, patch) each one is."""
     from .btf import BTFMeta
 
     rng = np.random.default_rng(seed)
@@ -554,7 +586,7 @@ def _trial_store(stores: list[BTFStore], where: Path, patch: int, seed: int) -> 
         si, p = pool[k]
         trial.write_patches(i, stores[si].read_patches(p, 1))
     trial._mark_complete()
-    return trial
+    return trial, [pool[k] for k in picks]
 
 
 def pca_budget(job: Job, store: BTFStore) -> tuple[int | None, float | None]:
