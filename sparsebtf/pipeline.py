@@ -401,7 +401,13 @@ def run(
 def fitted_base(store: BTFStore, components: int, seed: int, ws: Path) -> Base:
     """The store's base of ``components`` (or its first of more, fitted for the trial of auto
     settings), kept in the run's workspace ``ws``: one fit serves the trial and the encode, and a
-    resumed run the same base."""
+    resumed run the same base.
+
+    >>> with tiny_store() as st:
+    ...     three, one = fitted_base(st, 3, 0, tmp), fitted_base(st, 1, 0, tmp)   # the second: read back
+    >>> bool(np.array_equal(one.angular, three.angular[:, :1])), (tmp / "base.npz").exists()
+    (True, True)
+    """
     saved = ws / "base.npz"
     if saved.exists():
         have = Base.load(saved)

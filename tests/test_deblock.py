@@ -41,6 +41,7 @@ def _job(tmp, path, name, **extra):
             "max_inner": 1,
             "normalise": "off",
             "domain": "linear",
+            "base": 0,  # the filter on its own (with a base it corrects the residual's coefficients alike)
             "backend": "numpy",
             **extra,
         }
