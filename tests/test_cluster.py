@@ -67,6 +67,19 @@ def test_compress_on_the_cluster_is_byte_identical(material, cluster, tmp_path):
     assert out.read_bytes() == material["archive"].read_bytes()
 
 
+def test_a_shared_base_reaches_the_workers(material, cluster, tmp_path):
+    """With a shared angular base the workers still read the store themselves, less the base the
+    job sends them: the archive is byte-identical to a local run's."""
+    from sparsebtf.archive import Archive
+
+    fixed = ["--base", "1", "--normalise", "off", "--domain", "linear"]
+    local, far = tmp_path / "local.sbtf", tmp_path / "far.sbtf"
+    cli("compress", str(material["input"]), "-o", str(local), *OPTIONS, *fixed)
+    res = cli("compress", str(material["input"]), "-o", str(far), *OPTIONS, *fixed, "--scheduler", cluster.address)
+    assert "read by the workers from a shared filesystem" in res.stdout
+    assert Archive(far).base.n == 1 and far.read_bytes() == local.read_bytes()
+
+
 def test_a_crossed_handshake_is_tried_again(cluster):
     """distributed's client fails its handshake when another client's message (a cancel, say) is
     batched with the scheduler's stream-start: the executor tries again, and gives up by name."""
