@@ -9,12 +9,19 @@ requests) and, round robin, each after a pause (a request after idle: worker thr
 caches cold). Then per backend a data point's reconstruction
 (one channel) and full decode (three channels to RGB) beside its projection on K = 8 dictionaries.
 
+Then the same archive as the defaults often write it: with a shared angular base (3 components,
+Y 2 and V 1, as on leather) and/or a fitted border filter (depth 2). Their images are finished on
+the device (``Finish``: filter, crop, base, colour); the column "host finish" is the same decode
+with that last step in numpy on the host, as before it moved (the OpenCL decode to YUV, then
+:func:`~sparsebtf.backends.finished` and the colour matrix), all round robin.
+
     python bench/decode.py [--repeats 5]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import sys
 import tempfile
@@ -25,8 +32,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import median_time, round_robin  # noqa: E402
 
+from sparsebtf.angular_base import Base
 from sparsebtf.archive import ChannelData, write_archive
-from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.backends import NumpyBackend, finished, get_backend
 from sparsebtf.btf import BTFMeta
 from sparsebtf.decode import Decoder
 from sparsebtf.directions import builtin
@@ -122,6 +130,62 @@ def main() -> None:
                 (f"full decode, 3 channels to RGB, {be.name}", tf),
             ):
                 print(f"{name:<52}{t * 1e3:>12.1f}{t / tp:>10.2f}")
+        if len(decoders) > 1:
+            extras(Path(tmp), header, ens, chans, decoders[1].backend, dirs, rng, a.repeats)
+
+
+def host_finished(dec: Decoder):
+    """``dec`` with the images' last step on the host: its backend's requests lose their
+    ``finish``, which numpy then applies with the colour matrix and the clamp."""
+    inner = dec.backend
+
+    class HostFinish:
+        name = inner.name
+
+        def images(self, req):
+            if req.finish is None:
+                return inner.images(req)
+            raw = inner.images(dataclasses.replace(req, matrix=np.eye(3, dtype=np.float32), floor=None, finish=None))
+            out = np.tensordot(finished(raw, req.finish), req.matrix, axes=([3], [1]))
+            return np.maximum(out, np.float32(req.floor), out=out) if req.floor is not None else out
+
+        def __getattr__(self, op):
+            return getattr(inner, op)
+
+    dec.backend = HostFinish()
+    return dec
+
+
+def extras(tmp: Path, header: dict, ens: dict, chans: dict, backend, dirs: np.ndarray, rng, repeats: int) -> None:
+    """The archive with a base, a border filter and both: OpenCL with the device finish beside the host's."""
+    base = Base(
+        np.array([0, 0, 2]),
+        rng.standard_normal((151 * 151, 3)).astype(np.float16).astype(np.float32),
+        rng.standard_normal((400, 400, 3)).astype(np.float16).astype(np.float32),
+    )
+    deblock = {"depth": 2, "weights": (0.1 * rng.standard_normal((2, 3, 2))).tolist()}
+    print("\nthe defaults' extras, OpenCL, ms per image, round robin:")
+    print(f"{'archive':<28}{'one sampled':>14}{'host finish':>14}{'16 interp.':>14}{'host finish':>14}")
+    for name, b, d in (
+        ("plain", None, None),
+        ("base", base, None),
+        ("border filter", None, deblock),
+        ("both", base, deblock),
+    ):
+        h = dict(header, **({"deblock": d} if d else {}))
+        path = write_archive(tmp / f"{name.replace(' ', '-')}.sbtf", h, ens, chans, base=b)
+        dev, host = Decoder(path, backend), host_finished(Decoder(path, backend))
+        fns = {}
+        for tag, dec in (("dev", dev), ("host", host)):
+            fns[tag + "1"] = functools.partial(dec.angular_image, 40, 100)
+            fns[tag + "16"] = functools.partial(dec.interpolated_images, dirs, "gaussian")
+        t = round_robin(fns, repeats, 0.0)
+        print(
+            f"{name:<28}"
+            + "".join(
+                f"{t[k] * 1e3 / (16 if k.endswith('16') else 1):>14.1f}" for k in ("dev1", "host1", "dev16", "host16")
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -24,8 +24,11 @@
     __global const uint *at_##c, __global const float *val_##c
 #define DECODE_PARAMS(COUNT) \
     CHANNEL(0), CHANNEL(1), CHANNEL(2), const int n3, const int n4, const int dp, const int COUNT, \
-    const int cols, const int y0, const int x0, const int h, const int w, __constant float *M, \
+    const int cols, const int y0, const int x0, const int h, const int w, BASE_PARAMS, __constant float *M, \
     const float floor, __global float *dst
+/* A shared angular base (see finish_images), added to each texel on its way to dst. */
+#define BASE_PARAMS \
+    const int nb, __global const int *bch, __global const float *ba, __global const float *bs
 #define CHANNEL_ARGS(c) U1_##c, U2_##c, A_##c, B_##c, dic_##c, start_##c, at_##c, val_##c
 #define CHANNEL_PARAMS \
     __global const float *U1, __global const float *U2, __global const float *A, __global const float *B, \
@@ -66,7 +69,7 @@ static void core_product(const float8 *core, const float8 *v1, const float8 *v2,
  * per work-item, not per texel (a division each). */
 typedef struct {
     long o[8];
-    int y[8], x[8];
+    int y[8], x[8], d[8];
 } Lanes;
 
 static void lanes_at(Lanes *L, const int lanes, const int d0, const int dd, const int p0, const int pp,
@@ -76,27 +79,33 @@ static void lanes_at(Lanes *L, const int lanes, const int d0, const int dd, cons
         const int p = p0 + j * pp;
         L->y[j] = p / cols * P1 - y0;  /* the patch's first texel in window coordinates */
         L->x[j] = p % cols * P2 - x0;
-        L->o[j] = (((long)(d0 + j * dd) * h + L->y[j]) * w + L->x[j]) * 3;
+        L->d[j] = d0 + j * dd;
+        L->o[j] = (((long)L->d[j] * h + L->y[j]) * w + L->x[j]) * 3;
     }
 }
 
-/* Texel q of the 8 lanes, channels c0, c1, c2: in RGB (M times the channels, at least floor) to
- * dst where it falls in the window (h x w). */
+/* Texel q of the 8 lanes, channels c0, c1, c2: in RGB (M times the channels and the base's nb
+ * components, at least floor) to dst where it falls in the window (h x w). */
 static void put(const float8 c0, const float8 c1, const float8 c2, const int q, const int lanes, const Lanes *L,
-                const int h, const int w, __constant float *M, const float floor, __global float *dst)
+                const int h, const int w, BASE_PARAMS, __constant float *M, const float floor, __global float *dst)
 {
     float rgb[3][8];
-    vstore8(fmax(M[0] * c0 + M[1] * c1 + M[2] * c2, (float8)(floor)), 0, rgb[0]);
-    vstore8(fmax(M[3] * c0 + M[4] * c1 + M[5] * c2, (float8)(floor)), 0, rgb[1]);
-    vstore8(fmax(M[6] * c0 + M[7] * c1 + M[8] * c2, (float8)(floor)), 0, rgb[2]);
+    vstore8(M[0] * c0 + M[1] * c1 + M[2] * c2, 0, rgb[0]);
+    vstore8(M[3] * c0 + M[4] * c1 + M[5] * c2, 0, rgb[1]);
+    vstore8(M[6] * c0 + M[7] * c1 + M[8] * c2, 0, rgb[2]);
     const int qy = q / P2, qx = q % P2;
     for (int j = 0; j < lanes; ++j) {
         const int y = L->y[j] + qy, x = L->x[j] + qx;
         if (y < 0 || y >= h || x < 0 || x >= w) continue;
+        float r[3] = {rgb[0][j], rgb[1][j], rgb[2][j]};
+        if (nb > 0) {
+            float b[3] = {0.0f, 0.0f, 0.0f};
+            __global const float *sp = bs + ((long)y * w + x) * nb, *an = ba + (long)L->d[j] * nb;
+            for (int k = 0; k < nb; ++k) b[bch[k]] += sp[k] * an[k];
+            for (int c = 0; c < 3; ++c) r[c] += M[3 * c] * b[0] + M[3 * c + 1] * b[1] + M[3 * c + 2] * b[2];
+        }
         __global float *o = dst + L->o[j] + (qy * w + qx) * 3;
-        o[0] = rgb[0][j];
-        o[1] = rgb[1][j];
-        o[2] = rgb[2][j];
+        for (int c = 0; c < 3; ++c) o[c] = fmax(r[c], floor);
     }
 }
 
@@ -131,7 +140,7 @@ __kernel void angular(DECODE_PARAMS(nd))
     const int lanes = min(8, nd - 8 * g);
     Lanes L;
     lanes_at(&L, lanes, 8 * g, 1, p, 0, cols, y0, x0, h, w);
-    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, M, floor, dst);
+    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, nb, bch, ba, bs, M, floor, dst);
 }
 
 /* One channel of patches 8g .. 8g + 7 (one float8 lane per patch) under mix d into res. The
@@ -172,5 +181,49 @@ __kernel void angular_patches(DECODE_PARAMS(n))
     const int lanes = min(8, n - 8 * g);
     Lanes L;
     lanes_at(&L, lanes, d, 0, 8 * g, 1, cols, y0, x0, h, w);
-    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, M, floor, dst);
+    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, nb, bch, ba, bs, M, floor, dst);
+}
+
+/* The border filter, a crop and the shared angular base, then M and floor: the images' last steps
+ * (sparsebtf.backends.Finish) on `src` (D, H, W, 3), the channels the kernels above decoded over
+ * the window, into dst (D, h, w, 3), the crop from row cy, column cx of the window. Per window
+ * row and column, `by`/`bx` hold the patch border whose filter moves it and `ty`/`tx` the tap:
+ * k + 1 where it lies k texels before the border (it gains w[axis, c, k] times the jump), -(k + 1)
+ * where it lies k texels from it on the far side (it loses as much), 0 where no border moves it;
+ * depth <= P / 2, so one border at most per axis. Then channel bch[k] gains bs[y, x, k] ba[d, k]
+ * for the nb components of the base. Work-item (y, d): row y of the crop in image d (a loop
+ * over its texels: one work-item per texel costs the CPU device more than the texel's work). */
+__kernel void finish_images(__global const float *src, const int H, const int W, const int cy, const int cx,
+                            const int h, const int w, __global const int *by, __global const int *ty,
+                            __global const int *bx, __global const int *tx, __constant float *wts, const int depth,
+                            BASE_PARAMS, __constant float *M, const float floor, __global float *dst)
+{
+    const int y = get_global_id(0), d = get_global_id(1);
+    if (y >= h) return;
+    const int Y = y + cy, t0 = depth > 0 ? ty[Y] : 0;
+    __global const float *img = src + (long)d * H * W * 3;
+    __global const float *row = img + (long)Y * W * 3;
+    /* the row's jumps across the border row by[Y] come from rows by[Y] and by[Y] - 1 */
+    __global const float *below = img + (long)(t0 != 0 ? by[Y] : Y) * W * 3, *above = below - (t0 != 0 ? W * 3 : 0);
+    float wy[3], wx[3][FINISH_DEPTH];
+    const float sy = t0 > 0 ? 1.0f : -1.0f;
+    for (int c = 0; c < 3; ++c) wy[c] = t0 != 0 ? sy * wts[c * depth + abs(t0) - 1] : 0.0f;
+    for (int c = 0; c < 3; ++c)
+        for (int k = 0; k < depth && k < FINISH_DEPTH; ++k) wx[c][k] = wts[(3 + c) * depth + k];
+    __global const float *sp = bs + (long)y * w * nb;
+    __global float *o = dst + ((long)d * h + y) * w * 3;
+    for (int x = 0; x < w; ++x) {
+        const int X = x + cx;
+        float v[3];
+        for (int c = 0; c < 3; ++c) v[c] = row[X * 3 + c] + wy[c] * (below[X * 3 + c] - above[X * 3 + c]);
+        const int t1 = depth > 0 ? tx[X] : 0;
+        if (t1 != 0) {  /* the jump across the border column bx[X], in this row */
+            const int b = bx[X] * 3, k = abs(t1) - 1;
+            const float s = t1 > 0 ? 1.0f : -1.0f;
+            for (int c = 0; c < 3; ++c) v[c] += s * wx[c][k] * (row[b + c] - row[b - 3 + c]);
+        }
+        for (int k = 0; k < nb; ++k) v[bch[k]] += sp[x * nb + k] * ba[(long)d * nb + k];
+        for (int c = 0; c < 3; ++c)
+            o[x * 3 + c] = fmax(M[3 * c] * v[0] + M[3 * c + 1] * v[1] + M[3 * c + 2] * v[2], floor);
+    }
 }

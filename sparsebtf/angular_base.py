@@ -88,14 +88,23 @@ class Base:
         """(3, L, V) YUV of the base at one texel."""
         return self._channels(self._weights(np.array([y]), np.array([x])), self.angular).reshape(3, n_light, n_view)
 
-    def images(self, mixes: Mixes, rect: tuple[int, int, int, int], n_view: int) -> np.ndarray:
-        """(D, h, w, 3) YUV: image d = sum_ij light_w[d, i] view_w[d, j] * base(light[d, i], view[d, j])."""
+    def terms(self, mixes: Mixes, rect: tuple[int, int, int, int], n_view: int) -> tuple[np.ndarray, np.ndarray]:
+        """The base of D mixed images over ``rect`` (x, y, w, h) as factors: the mixed angular rows
+        (D, n), ``[d, k] = sum_ij light_w[d, i] view_w[d, j] angular[light[d, i] * n_view + view[d, j], k]``,
+        and the texel weights (h, w, n); channel[k] of image d gains their product."""
         x, y, w, h = rect
         li, vi = np.asarray(mixes.light, np.int64), np.asarray(mixes.view, np.int64)
         rows = li[:, :, None] * n_view + vi[:, None, :]  # (D, ml, mv) light-major
         wts = np.asarray(mixes.light_w, np.float64)[:, :, None] * np.asarray(mixes.view_w, np.float64)[:, None, :]
         mixed = np.einsum("dij,dijn->dn", wts, self.angular[rows].astype(np.float64)).astype(np.float32)
-        weights = self._weights(np.arange(y, y + h)[:, None], np.arange(x, x + w)[None, :])  # (h, w, n)
+        (oy, ox), (sh, sw) = self.origin, self.spatial.shape[:2]
+        if oy <= y and y + h <= oy + sh and ox <= x and x + w <= ox + sw:  # inside: a view, no gather
+            return mixed, self.spatial[y - oy : y - oy + h, x - ox : x - ox + w]
+        return mixed, self._weights(np.arange(y, y + h)[:, None], np.arange(x, x + w)[None, :])
+
+    def images(self, mixes: Mixes, rect: tuple[int, int, int, int], n_view: int) -> np.ndarray:
+        """(D, h, w, 3) YUV: image d = sum_ij light_w[d, i] view_w[d, j] * base(light[d, i], view[d, j])."""
+        mixed, weights = self.terms(mixes, rect, n_view)
         return np.moveaxis(self._channels(weights, mixed), 0, -1).transpose(2, 0, 1, 3)
 
     def top(self, n: int) -> Base | None:
@@ -161,7 +170,7 @@ def read_base(entry: dict | None, angular: np.ndarray | None, spatial: np.ndarra
         or not (np.isfinite(angular).all() and np.isfinite(spatial).all())
     ):
         raise CorruptFileError(f"{where}: the base's sections do not hold its {n} components")
-    return Base(channel, angular.astype(np.float32), spatial.astype(np.float32), origin, angular.dtype.str)  # type: ignore[arg-type]
+    return Base(channel, np.array(angular, np.float32), np.array(spatial, np.float32), origin, angular.dtype.str)  # type: ignore[arg-type]
 
 
 def fit_base(store: BTFStore, components: int, seed: int = 0, batch: int = 4) -> Base | None:

@@ -245,7 +245,7 @@ def write_archive(
     """Write the archive atomically (temp file + rename); ``header`` gets ``sections`` added.
     ``tails`` (per channel, the energy each patch discards) bound the quantisation steps
     (:func:`~sparsebtf.coding.quantisation_steps`); ``steps`` gives them outright; ``base`` is
-    the shared angular base the coefficients are a residual of (:mod:`sparsebtf.base`).
+    the shared angular base the coefficients are a residual of (:mod:`sparsebtf.angular_base`).
 
     >>> arc = Archive(tiny_archive())   # written by compress() through write_archive
     >>> [name for name in arc.header["sections"] if name.startswith("Y.")][4:7]
@@ -526,7 +526,7 @@ class Archive:
                 )
 
     def _base(self) -> Base | None:
-        """The shared angular base (:mod:`sparsebtf.base`), its rows for every (light, view) pair
+        """The shared angular base (:mod:`sparsebtf.angular_base`), its rows for every (light, view) pair
         (a subset's missing ones zero) and its texel weights over the stored patches; None without one."""
         secs = self.header["sections"]
         arrays = [self.section(name) if name in secs else None for name in BASE_SECTIONS]

@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from .archive import CHANNELS, Archive
-from .backends import Backend, ImageRequest, Mixes, PatchCoefficients, dispatch
+from .backends import Backend, Finish, ImageRequest, Mixes, PatchCoefficients, dispatch, finished
 from .btf import BTFMeta
 from .color import YUV_TO_RGB
-from .deblock import apply as deblocked
 from .deblock import axis_correction, borders, weights_of
 from .domain import Domain
 from .errors import FormatError, ParameterError
@@ -332,36 +331,35 @@ class Decoder(_Images):
         self._check_rect(y, y + h, x, x + w)
         self.archive.check_directions(np.asarray(mixes.light).reshape(-1), np.asarray(mixes.view).reshape(-1))
         if self._deblock is None:
-            return self._mixed(mixes, (x, y, w, h), None, (x, y, w, h))
+            return self._mixed(mixes, (x, y, w, h), (x, y, w, h), None)
         # The filter needs the texels up to its depth beyond the crop (inside the decoded area).
         d, (ay0, ay1, ax0, ax1), P = self._deblock.shape[2], self._area(), self.archive.patch
         ey0, ey1, ex0, ex1 = max(ay0, y - d), min(ay1, y + h + d), max(ax0, x - d), min(ax1, x + w + d)
         where = (borders(ey0, ey1 - ey0, P, ay0, ay1), borders(ex0, ex1 - ex0, P, ax0, ax1))
+        return self._mixed(mixes, (ex0, ey0, ex1 - ex0, ey1 - ey0), (x, y, w, h), where)
 
-        def fix(imgs: np.ndarray) -> np.ndarray:  # (N, H, W, 3) coded, the grown rectangle -> the crop, filtered
-            out = deblocked(np.moveaxis(imgs, 0, 3), self._deblock, where)[y - ey0 : y - ey0 + h, x - ex0 : x - ex0 + w]
-            return np.ascontiguousarray(np.moveaxis(out, 3, 0))
-
-        return self._mixed(mixes, (ex0, ey0, ex1 - ex0, ey1 - ey0), fix, (x, y, w, h))
-
-    def _mixed(self, mixes: Mixes, rect: tuple[int, int, int, int], fix, crop: tuple[int, int, int, int]) -> np.ndarray:
-        """:meth:`mixed_images` of a checked rectangle (x, y, w, h); ``fix``, if given, filters the
-        coded images of each sample and crops them to ``crop`` (else ``rect`` is the crop) before
-        they leave the archive's domain; the base, if any, is added to the crop."""
+    def _mixed(
+        self, mixes: Mixes, rect: tuple[int, int, int, int], crop: tuple[int, int, int, int], where
+    ) -> np.ndarray:
+        """:meth:`mixed_images` of a checked crop (x, y, w, h) decoded over ``rect``, which holds
+        it and the texels the border filter reads at the borders ``where`` (None: no filter); the
+        filter, the crop and the base (:class:`~sparsebtf.backends.Finish`) run before the images
+        leave the archive's domain."""
         x, y, w, h = rect
         ids, py0, py1, px0, px1 = self._patch_ids(y, y + h, x, x + w)
-        P, n_mix = self.archive.patch, len(mixes.light)
-        window = (y - py0 * P, x - px0 * P, h, w)
+        n_mix = len(mixes.light)
+        window = (y - py0 * self.archive.patch, x - px0 * self.archive.patch, h, w)
+        floor = 0.0 if self.clamp else None
+        local = (crop[1] - y, crop[0] - x, crop[3], crop[2])
+        weights = None if where is None else self._deblock
         if self._norm is None and self._domain.linear:
-            if fix is None and self._base is None:
-                return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, 0.0 if self.clamp else None)
-            yuv = self._request(ids, px1 - px0, window, mixes, np.eye(3), None)
-            yuv = yuv if fix is None else fix(yuv)
+            if where is None and self._base is None:
+                return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, floor)
+            fin = Finish(local, weights, where or (np.empty(0, np.int64),) * 2)
             if self._base is not None:
-                yuv += self._base.images(mixes, crop, self.meta.n_view)
-            return self._clamped(
-                np.ascontiguousarray(np.tensordot(yuv, YUV_TO_RGB.astype(np.float32), axes=([3], [1])))
-            )
+                fin.channel = self._base.channel
+                fin.angular, fin.spatial = self._base.terms(mixes, crop, self.meta.n_view)
+            return self._request(ids, px1 - px0, window, mixes, YUV_TO_RGB, floor, fin)
         # Normalised per angular image, or a non-linear domain: mix decoded samples, all pairs
         # decoded in one batch.
         lidx, vidx = np.asarray(mixes.light), np.asarray(mixes.view)
@@ -372,8 +370,8 @@ class Decoder(_Images):
         samples = self._request(ids, px1 - px0, window, Mixes(li[:, None], one, vi[:, None], one), np.eye(3), None)
         if self._norm is not None:  # (D ml mv, h, w, 3) * per (image, channel) std + mean
             samples = samples * self._norm[1][:, li, vi].T[:, None, None] + self._norm[0][:, li, vi].T[:, None, None]
-        if fix is not None:
-            samples = fix(samples)
+        if where is not None:
+            samples = finished(samples, Finish(local, weights, where))
         h, w = samples.shape[1:3]
         samples = np.moveaxis(self._domain.inverse(np.moveaxis(samples, 3, 0)), 0, 3).reshape(n_mix, ml * mv, h, w, 3)
         wts = (np.asarray(mixes.light_w)[:, :, None] * np.asarray(mixes.view_w)[:, None, :]).reshape(n_mix, ml * mv)
@@ -381,7 +379,7 @@ class Decoder(_Images):
         rgb = np.tensordot(yuv, YUV_TO_RGB.astype(np.float32), axes=([3], [1]))
         return self._clamped(np.ascontiguousarray(rgb, dtype=np.float32))
 
-    def _request(self, ids: np.ndarray, cols: int, window, mixes: Mixes, matrix, floor) -> np.ndarray:
+    def _request(self, ids: np.ndarray, cols: int, window, mixes: Mixes, matrix, floor, finish=None) -> np.ndarray:
         """(D, h, w, 3) from the backend: the patches ``ids`` (a block ``cols`` wide) under ``mixes``."""
         arc = self.archive
         req = ImageRequest(
@@ -392,6 +390,7 @@ class Decoder(_Images):
             window,
             np.asarray(matrix, np.float32),
             floor,
+            finish,
         )
         return self.backend.images(req)
 

@@ -9,7 +9,7 @@ import pytest
 
 from sparsebtf.angular_base import ResidualStore, fit_base
 from sparsebtf.archive import Archive, rewrite_header
-from sparsebtf.backends import NumpyBackend, get_backend
+from sparsebtf.backends import Mixes, NumpyBackend, get_backend
 from sparsebtf.color import yuv_to_rgb
 from sparsebtf.compress import Params, compress
 from sparsebtf.decode import Decoder
@@ -85,6 +85,30 @@ def test_every_decode_path_adds_the_base(case):
     np.testing.assert_allclose(unclamped.interpolated_image(20, 40, 30, 100, "bilinear"), mixed, atol=1e-5)
     cl = Decoder(path, get_backend("opencl"))
     np.testing.assert_allclose(cl.angular_image(4, 3), dec.angular_image(4, 3), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("n_mix", [1, 9])
+@pytest.mark.parametrize("deblock", [False, True])
+def test_the_device_finishes_images_as_numpy_does(case, n_mix, deblock):
+    """Images of an archive with a base, with and without a border filter (the device's second
+    pass, or the base folded into the decode kernels), whole and cropped, clamped and not, one
+    mix (patches in the lanes) and nine (mixes in the lanes): OpenCL within 1e-5 of numpy, and
+    no call handed to numpy."""
+    d, st, _, _, path = case
+    weights = (0.3 * np.random.default_rng(5).standard_normal((2, 3, 2))).tolist()
+    entry = {"depth": 2, "weights": weights} if deblock else None
+    path = rewrite_header(shutil.copy(path, d / f"deblock-{deblock}.sbtf"), deblock=entry)
+    m, rng = st.meta, np.random.default_rng(n_mix)
+    li, vi = rng.integers(0, m.n_light, (n_mix, 2)), rng.integers(0, m.n_view, (n_mix, 3))
+    lw, vw = rng.random((n_mix, 2)), rng.random((n_mix, 3))
+    mixes = Mixes(li, lw / lw.sum(1, keepdims=True), vi, vw / vw.sum(1, keepdims=True))
+    for clamp in (True, False):
+        ref, dev = Decoder(path, NumpyBackend(), clamp=clamp), Decoder(path, get_backend("opencl"), clamp=clamp)
+        for crop in (None, (3, 5, 9, 6)):
+            b = ref.mixed_images(mixes, crop)
+            a = dev.mixed_images(mixes, crop)
+            assert a.shape == b.shape and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
+        assert not dev.backend.fallbacks
 
 
 def test_subset_keeps_the_base(case):

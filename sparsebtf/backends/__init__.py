@@ -19,7 +19,18 @@ import numpy as np
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError, DeviceMemoryError, ParameterError
-from .base import Backend, Declined, Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, choose_dictionary
+from .base import (
+    Backend,
+    Declined,
+    Encoded,
+    Finish,
+    ImageRequest,
+    Mixes,
+    PatchCoefficients,
+    Selection,
+    choose_dictionary,
+    finished,
+)
 from .numpy_backend import NumpyBackend
 
 __all__ = [
@@ -28,6 +39,7 @@ __all__ = [
     "Declined",
     "Dispatch",
     "Encoded",
+    "Finish",
     "ImageRequest",
     "Mixes",
     "NAMES",
@@ -36,6 +48,7 @@ __all__ = [
     "Selection",
     "choose_dictionary",
     "dispatch",
+    "finished",
     "get_backend",
     "NumpyBackend",
 ]

@@ -143,14 +143,53 @@ class Mixes:
     view_w: np.ndarray
 
 
+@dataclass
+class Finish:
+    """The decoded channels' last steps before ``matrix``, run where the images are: the border
+    filter (:mod:`sparsebtf.deblock`, ``weights`` (2, C, depth) or None) at the window's border
+    rows and columns ``borders`` (local positions), then the ``crop`` (y, x, h, w) of the window,
+    then a shared angular base (:mod:`sparsebtf.angular_base`) unless ``channel`` is None:
+    channel ``channel[k]`` of image d gains ``spatial[y, x, k] * angular[d, k]`` (``spatial``
+    (h, w, n), ``angular`` (D, n))."""
+
+    crop: tuple[int, int, int, int]
+    weights: np.ndarray | None
+    borders: tuple[np.ndarray, np.ndarray]
+    channel: np.ndarray | None = None
+    angular: np.ndarray | None = None
+    spatial: np.ndarray | None = None
+
+
+def finished(block: np.ndarray, f: Finish) -> np.ndarray:
+    """The numpy reference of :class:`Finish` on ``block`` (D, H, W, C): (D, h, w, C).
+
+    >>> block = np.zeros((1, 2, 2, 3), np.float32)
+    >>> f = Finish((0, 1, 2, 1), None, (np.empty(0), np.empty(0)), np.array([2]), np.ones((1, 1)), np.full((2, 1, 1), 3.0))
+    >>> finished(block, f)[0, :, 0].tolist()
+    [[0.0, 0.0, 3.0], [0.0, 0.0, 3.0]]
+    """
+    from ..deblock import apply
+
+    if f.weights is not None:
+        block = np.moveaxis(apply(np.moveaxis(block, 0, 3), f.weights, f.borders), 3, 0)
+    y, x, h, w = f.crop
+    out = np.array(block[:, y : y + h, x : x + w], np.float32)
+    for c in range(out.shape[3] if f.channel is not None else 0):
+        sel = np.flatnonzero(f.channel == c)
+        if sel.size:
+            out[..., c] += np.einsum("hwn,dn->dhw", f.spatial[..., sel], f.angular[:, sel]).astype(np.float32)
+    return out
+
+
 @dataclass(eq=False)
 class ImageRequest:
     """What a decoder asks a backend for: D angular images (``mixes``) of a rows x cols block of
     patches, every channel (``channels[c]`` holds the block's patches in row-major order, decoded
     with ``ensembles[c]``), cut to ``window`` = (y, x, h, w) in the block's texels, each texel's
     channel vector multiplied by ``matrix`` (C_out, C) (YUV -> RGB, or the identity) and clamped
-    below at ``floor`` unless it is None. One call for everything, so a backend can convert and
-    lay out the images where it computed them."""
+    below at ``floor`` unless it is None; with ``finish``, filtered, cropped and given the base
+    first (:class:`Finish`). One call for everything, so a backend can convert and lay out the
+    images where it computed them."""
 
     channels: tuple[PatchCoefficients, ...]
     ensembles: tuple[Ensemble, ...]
@@ -159,6 +198,7 @@ class ImageRequest:
     window: tuple[int, int, int, int]
     matrix: np.ndarray
     floor: float | None = None
+    finish: Finish | None = None
 
 
 class Backend(Protocol):

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..ensemble import Ensemble
-from .base import Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, mixed_tensors
+from .base import Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, finished, mixed_tensors
 
 
 def mode_products(
@@ -278,6 +278,8 @@ class NumpyBackend:
         rows, (y, x, h, w) = n // req.cols, req.window
         block = np.stack(planes).reshape(len(planes), d, rows, req.cols, p1, p2).transpose(1, 2, 4, 3, 5, 0)
         block = block.reshape(d, rows * p1, req.cols * p2, len(planes))[:, y : y + h, x : x + w]
+        if req.finish is not None:
+            block = finished(block, req.finish)
         out = np.ascontiguousarray(np.tensordot(block, np.asarray(req.matrix, np.float32), axes=([3], [1])))
         if req.floor is not None:
             np.maximum(out, np.float32(req.floor), out=out)

@@ -61,7 +61,17 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError, DeviceMemoryError
-from .base import MEMBERSHIP_RTOL, Declined, Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, mixed_rows
+from .base import (
+    MEMBERSHIP_RTOL,
+    Declined,
+    Encoded,
+    Finish,
+    ImageRequest,
+    Mixes,
+    PatchCoefficients,
+    Selection,
+    mixed_rows,
+)
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
@@ -74,6 +84,7 @@ LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields
 RECOMPACT_LIMIT = 64
 FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side: at 2
 # mixes 3.1-4.1 ms per image against 4.5-5.3 with mixes in the lanes; even at 3; slower from 4)
+FINISH_DEPTH = 8  # the deepest border filter finish_images holds (kernels/decode.cl); deblock.DEPTH is 2
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 RMAX = 16  # the largest rank compact_mixed takes (RMAX in kernels/selection.cl)
 KERNEL_FILES = ("projection.cl", "selection.cl", "train.cl", "decode.cl")
@@ -292,6 +303,7 @@ class OpenCLBackend:
                         f"-DAB={ab}",
                         f"-DNB={NB}",
                         f"-DRMAX={RMAX}",
+                        f"-DFINISH_DEPTH={FINISH_DEPTH}",
                         f"-DTM={self.tile_rows}",
                         f"-DTN={self.tile_vecs}",
                         f"-DTS={LOCAL_TILE}",
@@ -896,21 +908,28 @@ class OpenCLBackend:
     def images(self, req: ImageRequest) -> np.ndarray:
         nd, nc, (y, x, h, w), mo = len(req.mixes.light), len(req.channels), req.window, len(req.matrix)
         n, (p1, p2, n3, n4) = len(req.channels[0].dictionary), req.ensembles[0].dims
-        res = np.empty((nd, h, w, mo), np.float32)
+        fin = req.finish
+        res = np.empty((nd,) + ((fin.crop[2], fin.crop[3]) if fin else (h, w)) + (mo,), np.float32)
         if not res.size:
             return res
         if (nc, mo) != (3, 3):
             raise Declined(f"{nc} -> {mo} channels: not the decode kernels' shape")
-        if res.nbytes > self.max_alloc:
+        if max(res.nbytes, nd * h * w * 12) > self.max_alloc:
             raise Declined(f"{res.nbytes} bytes of images: more than the device's largest buffer ({self.max_alloc})")
         if p1 * p2 > 256 or max(n3, n4) > 4096:
             raise Declined(f"{p1} x {p2} x {n3} x {n4} data points: beyond the decode kernels' packed indices")
+        if fin and fin.weights is not None and fin.weights.shape[2] > FINISH_DEPTH:
+            raise Declined(f"a border filter {fin.weights.shape[2]} texels deep: the kernel holds {FINISH_DEPTH}")
         groups = -(-nd // 8)
         channels = [
             a for pc, ens in zip(req.channels, req.ensembles) for a in self._channel(pc, ens, req.mixes, groups)
         ]
         # Written in place into ``res`` where the device shares host memory (the CPU device): no copy.
         out = cl.Buffer(self.ctx, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=res)
+        # A base alone goes straight into the decode kernel's output; a filter needs a second pass.
+        alone = fin is not None and fin.weights is None and tuple(fin.crop) == (0, 0, h, w)
+        second = fin is not None and not alone
+        decoded = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, nd * h * w * 12) if second else out
         few = nd < FEW_MIXES  # lanes = patches, else lanes = mixes
         self._kernel("angular_patches" if few else "angular", p1, p2)(
             self.queue,
@@ -922,13 +941,52 @@ class OpenCLBackend:
             i32(8 * groups),
             i32(n if few else nd),
             *(i32(v) for v in (req.cols, y, x, h, w)),
+            *self._base_args(fin if alone else None),
+            self._const(np.eye(3) if second else req.matrix, np.float32),
+            np.float32(-np.inf if req.floor is None or second else req.floor),
+            decoded,
+        )
+        if second:
+            self._finish(decoded, (nd, h, w, p1, p2), fin, req, out)
+        mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0, res.shape, res.dtype)
+        mapped.base.release()  # mapping makes ``res`` current (a copy only where memory is not shared)
+        return res
+
+    def _finish(
+        self, decoded: cl.Buffer, shape: tuple[int, ...], fin: Finish, req: ImageRequest, out: cl.Buffer
+    ) -> None:
+        """``finish_images`` (kernels/decode.cl): the border filter, crop and base of ``fin`` on the
+        decoded channels (D, H, W, 3) of ``shape`` (D, H, W, p1, p2), then the request's matrix
+        and floor, into ``out``."""
+        nd, H, W, p1, p2 = shape
+        cy, cx, h, w = fin.crop
+        depth = 0 if fin.weights is None else fin.weights.shape[2]
+        (by, ty), (bx, tx) = (border_taps(n, where, depth) for n, where in zip((H, W), fin.borders))
+        self._kernel("finish_images", p1, p2)(
+            self.queue,
+            (h, nd),
+            (1, 1) if self.cpu else None,
+            decoded,
+            *(i32(v) for v in (H, W, cy, cx, h, w)),
+            *(self._const(v, np.int32) for v in (by, ty, bx, tx)),
+            self._const(np.zeros(1) if fin.weights is None else fin.weights, np.float32),
+            i32(depth),
+            *self._base_args(fin),
             self._const(req.matrix, np.float32),
             np.float32(-np.inf if req.floor is None else req.floor),
             out,
         )
-        mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0, res.shape, res.dtype)
-        mapped.base.release()  # mapping makes ``res`` current (a copy only where memory is not shared)
-        return res
+
+    def _base_args(self, fin: Finish | None) -> tuple:
+        """The decode kernels' BASE_PARAMS: the components of ``fin``'s base (none without one)."""
+        if fin is None or fin.channel is None or not len(fin.channel):
+            return (i32(0), *(self._const(np.zeros(1), t) for t in (np.int32, np.float32, np.float32)))
+        return (
+            i32(len(fin.channel)),
+            self._const(fin.channel, np.int32),
+            self._const(fin.angular, np.float32),
+            self._const(fin.spatial, np.float32),
+        )
 
     def _channel(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes, groups: int) -> tuple[cl.Buffer, ...]:
         """One channel's arguments of the decode kernels (kernels/decode.cl): U1, U2, the mixed
@@ -960,6 +1018,22 @@ class OpenCLBackend:
         self.transfer_queue.finish()
         self.queue.finish()
         self._bufs.clear()
+
+
+def border_taps(length: int, where: np.ndarray, depth: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per texel of one axis of the window (``length``), the border at local positions ``where``
+    whose filter moves it and its tap for the ``finish_images`` kernel: k + 1 at b - 1 - k, -(k + 1) at
+    b + k (k < depth), 0 where no border moves it (then its border is 0).
+
+    >>> [v.tolist() for v in border_taps(8, np.array([4]), 2)]
+    [[0, 0, 4, 4, 4, 4, 0, 0], [0, 0, 2, 1, -1, -2, 0, 0]]
+    """
+    border, tap = np.zeros(max(length, 1), np.int32), np.zeros(max(length, 1), np.int32)
+    for k in range(depth):
+        for t, value in ((np.asarray(where) - 1 - k, k + 1), (np.asarray(where) + k, -(k + 1))):
+            ok = (t >= 0) & (t < length)
+            border[t[ok]], tap[t[ok]] = np.asarray(where)[ok], value
+    return border, tap
 
 
 def spread(pc: PatchCoefficients, n4: int) -> np.ndarray:
