@@ -202,28 +202,39 @@ __kernel void finish_images(__global const float *src, const int H, const int W,
     if (y >= h) return;
     const int Y = y + cy, t0 = depth > 0 ? ty[Y] : 0;
     __global const float *img = src + (long)d * H * W * 3;
-    __global const float *row = img + (long)Y * W * 3;
-    /* the row's jumps across the border row by[Y] come from rows by[Y] and by[Y] - 1 */
-    __global const float *below = img + (long)(t0 != 0 ? by[Y] : Y) * W * 3, *above = below - (t0 != 0 ? W * 3 : 0);
-    float wy[3], wx[3][FINISH_DEPTH];
+    __global const float *row = img + ((long)Y * W + cx) * 3;
+    /* the row's jumps across the border row by[Y]: rows by[Y] and by[Y] - 1 (none: a zero weight) */
+    __global const float *below = img + ((long)(t0 != 0 ? by[Y] : Y) * W + cx) * 3;
+    __global const float *above = below - (t0 != 0 ? W * 3 : 0);
     const float sy = t0 > 0 ? 1.0f : -1.0f;
-    for (int c = 0; c < 3; ++c) wy[c] = t0 != 0 ? sy * wts[c * depth + abs(t0) - 1] : 0.0f;
-    for (int c = 0; c < 3; ++c)
-        for (int k = 0; k < depth && k < FINISH_DEPTH; ++k) wx[c][k] = wts[(3 + c) * depth + k];
-    __global const float *sp = bs + (long)y * w * nb;
+    const int ky = abs(t0) - 1;
+    const float wy0 = t0 != 0 ? sy * wts[ky] : 0.0f, wy1 = t0 != 0 ? sy * wts[depth + ky] : 0.0f,
+                wy2 = t0 != 0 ? sy * wts[2 * depth + ky] : 0.0f;
+    __global const float *sp = bs + (long)y * w * nb, *an = ba + (long)d * nb;
+    __global const int *txr = tx + cx, *bxr = bx + cx;
     __global float *o = dst + ((long)d * h + y) * w * 3;
     for (int x = 0; x < w; ++x) {
-        const int X = x + cx;
-        float v[3];
-        for (int c = 0; c < 3; ++c) v[c] = row[X * 3 + c] + wy[c] * (below[X * 3 + c] - above[X * 3 + c]);
-        const int t1 = depth > 0 ? tx[X] : 0;
-        if (t1 != 0) {  /* the jump across the border column bx[X], in this row */
-            const int b = bx[X] * 3, k = abs(t1) - 1;
+        const int i = 3 * x;
+        float v0 = row[i] + wy0 * (below[i] - above[i]);
+        float v1 = row[i + 1] + wy1 * (below[i + 1] - above[i + 1]);
+        float v2 = row[i + 2] + wy2 * (below[i + 2] - above[i + 2]);
+        const int t1 = depth > 0 ? txr[x] : 0;
+        if (t1 != 0) { /* the jump across the border column bx[X], in this row */
+            const int b = 3 * (bxr[x] - cx), k = abs(t1) - 1;
             const float s = t1 > 0 ? 1.0f : -1.0f;
-            for (int c = 0; c < 3; ++c) v[c] += s * wx[c][k] * (row[b + c] - row[b - 3 + c]);
+            v0 += s * wts[3 * depth + k] * (row[b] - row[b - 3]);
+            v1 += s * wts[4 * depth + k] * (row[b + 1] - row[b - 2]);
+            v2 += s * wts[5 * depth + k] * (row[b + 2] - row[b - 1]);
         }
-        for (int k = 0; k < nb; ++k) v[bch[k]] += sp[x * nb + k] * ba[(long)d * nb + k];
-        for (int c = 0; c < 3; ++c)
-            o[x * 3 + c] = fmax(M[3 * c] * v[0] + M[3 * c + 1] * v[1] + M[3 * c + 2] * v[2], floor);
+        for (int k = 0; k < nb; ++k) {
+            const float add = sp[x * nb + k] * an[k];
+            const int c = bch[k];
+            v0 += c == 0 ? add : 0.0f;
+            v1 += c == 1 ? add : 0.0f;
+            v2 += c == 2 ? add : 0.0f;
+        }
+        o[i] = fmax(M[0] * v0 + M[1] * v1 + M[2] * v2, floor);
+        o[i + 1] = fmax(M[3] * v0 + M[4] * v1 + M[5] * v2, floor);
+        o[i + 2] = fmax(M[6] * v0 + M[7] * v1 + M[8] * v2, floor);
     }
 }
