@@ -44,10 +44,13 @@ from sparsebtf.synth import SynthSource
 REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
-def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: bool, domain: str) -> Path:
+def ensemble_file(
+    tmp: Path, other: Path | None, n: int, init: str, normalise: bool, domain: str, base: int = 0
+) -> Path:
     """The released ensemble as a file (``other`` is None), or one trained by the pipeline on the
     store ``other`` at SparseBTF(n)'s tau, on patches in the domain and normalised as the encoded
-    material will be."""
+    material will be, less ``base`` components of its own shared base (recorded in the file, so
+    the encode takes as many of the encoded material's own)."""
     if other is None:
         out = tmp / "released.sbens"
         if not out.exists():
@@ -57,7 +60,7 @@ def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: b
         {
             "kind": "train",
             "inputs": [str(other)],
-            "output": str(tmp / f"{other.name}-{n}-{domain}.sbens"),
+            "output": str(tmp / f"{other.name}-{n}-{domain}-{base}.sbens"),
             "dictionaries": 8,
             "samples": 16,
             "max_outer": 4,
@@ -66,9 +69,16 @@ def ensemble_file(tmp: Path, other: Path | None, n: int, init: str, normalise: b
             "normalise": normalise,
             "domain": domain,
             "train_sparsity": list(PRESETS[n]),
+            "base": base,
         }
     )
     return run(job).output
+
+
+def base_components(report: dict) -> int:
+    """How many shared-base components the archive holds (its report's ``base``)."""
+    base = report.get("base") or {}
+    return sum(base.get("components", {}).values()) if base.get("applied") else 0
 
 
 def main() -> None:
@@ -88,6 +98,12 @@ def main() -> None:
     ap.add_argument("--codec", default="sparsebtf", help="codecs side by side: sparsebtf, pca, auto")
     ap.add_argument("--domain", default="linear", help="encoding domains side by side: linear, log")
     ap.add_argument(
+        "--train-base",
+        default="0",
+        help="--ensemble trained: train less a shared base of N components, side by side (e.g. 0,3); "
+        "the encode then takes N of its material's own (0: whole patches, the encode's trial may still add one)",
+    )
+    ap.add_argument(
         "--budget-bytes", type=int, default=None, help="SparseBTF rows at this payload instead of the preset's storage"
     )
     ap.add_argument(
@@ -106,10 +122,11 @@ def main() -> None:
     released = a.ensemble == "released"
     presets = [int(n) for n in a.presets.split(",")]
     runs = [
-        (codec, alloc, dom)
+        (codec, alloc, dom, tb)
         for codec in a.codec.split(",")
         for alloc in (a.allocate.split(",") if codec != "pca" else ["-"])
         for dom in (a.domain.split(",") if codec != "pca" else ["linear"])
+        for tb in ([int(v) for v in a.train_base.split(",")] if codec != "pca" and a.ensemble == "trained" else [0])
     ]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
@@ -125,7 +142,7 @@ def main() -> None:
     )
     print(
         f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>20}{'mse':>12}{'psnr':>7}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
-        f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'s':>7}"
+        f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'base':>6}{'s':>7}"
     )
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
@@ -140,10 +157,10 @@ def main() -> None:
                 ingest(SynthSource(m, a.size, ds, ds, seed=seed), store, 10).close()
                 shown = {name: [] for name in view_pair(ds)}
                 for n in presets:
-                    for codec, alloc, dom in runs:
+                    for codec, alloc, dom, tb in runs:
                         method = {}
                         if codec != "pca":
-                            ens = str(given or ensemble_file(tmp, other, n, a.init, normalise, dom))
+                            ens = str(given or ensemble_file(tmp, other, n, a.init, normalise, dom, tb))
                             method = {"normalise": normalise, "ensemble": ens, "allocate": alloc, "domain": dom}
                             method["deblock"] = "off" if a.deblock == "off" else "on"
                             if a.budget_bytes is not None:
@@ -163,6 +180,7 @@ def main() -> None:
                         r = run(job).report
                         alloc = alloc if codec == "sparsebtf" else f"{codec}:{r['codec']['codec']}"
                         alloc += f"/{dom}" if dom != "linear" else ""
+                        alloc += f"/train-base {tb}" if tb else ""
                         rows.append((m, n, alloc, r["sigma_pca"], r["sigma_pca_shared_dictionaries"]))
                         if a.pictures:
                             dec = open_decoder(job.output)
@@ -175,7 +193,7 @@ def main() -> None:
                         if a.deblock == "both" and codec != "pca":  # the same archive, decoded without the filter
                             with BTFStore(store) as st:
                                 raw = evaluate(Decoder(job.output, deblock=False), st, pca=False)
-                            for key in ("pca", "pca_shared_dictionaries", "storage"):
+                            for key in ("pca", "pca_shared_dictionaries", "storage", "base"):
                                 raw[key] = r[key]
                             raw["sigma_pca"] = raw["mse"] / r["pca"]["mse"]
                             raw["sigma_pca_shared_dictionaries"] = raw["mse"] / r["pca_shared_dictionaries"]["mse"]
@@ -188,7 +206,7 @@ def main() -> None:
                                 f"{m:<10}{seed:>5}{n:>7}{label:>20}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
                                 f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
                                 f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
-                                f"{seconds:>7.0f}",
+                                f"{base_components(r):>6}{seconds:>7.0f}",
                                 flush=True,
                             )
                 if a.pictures:

@@ -351,11 +351,13 @@ def run(
         norms = (
             [normalisation_stats(st, job.batch, d) for st, d in zip(stores, domains)] if job.normalise == "on" else None
         )
-        base = shared_base(job, stores[0], domains[0], ws)
-        coded = [ResidualStore(stores[0].path, base), *stores[1:]] if base is not None else stores
-        for st in coded[:1] if base is not None else ():
-            stack.callback(st.close)
-            st.before_batch = tracker.check
+        bases = shared_bases(job, stores, domains[0], ws)
+        base = bases[0]
+        coded = [st if b is None else ResidualStore(st.path, b) for st, b in zip(stores, bases)]
+        for st, b in zip(coded, bases):
+            if b is not None:
+                stack.callback(st.close)
+                st.before_batch = tracker.check
         ens, training = (
             (given, None)
             if given is not None
@@ -364,9 +366,10 @@ def run(
         tracker.end()
         if job.kind == "train":
             out = Path(job.output)
-            _save_atomic(
-                out, ens, "float16" if job.float16 else "float32", {"normalise": job.normalise, "domain": job.domain}
-            )
+            # The base each input was trained less (none: the ensemble codes whole patches and a
+            # compress with it may still compare bases).
+            recorded = {"normalise": job.normalise, "domain": job.domain, **({"base": job.base} if base else {})}
+            _save_atomic(out, ens, "float16" if job.float16 else "float32", recorded)
             res = RunResult(out, tracker.timings, training, fallbacks=_delta(backend, before), settings=settings)
             res.executor = executor.info() if executor is not None else None
             return res
@@ -398,17 +401,17 @@ def run(
         return res
 
 
-def fitted_base(store: BTFStore, components: int, seed: int, ws: Path) -> Base:
+def fitted_base(store: BTFStore, components: int, seed: int, ws: Path, name: str = "base") -> Base:
     """The store's base of ``components`` (or its first of more, fitted for the trial of auto
-    settings), kept in the run's workspace ``ws``: one fit serves the trial and the encode, and a
-    resumed run the same base.
+    settings), kept in the run's workspace ``ws`` as ``name``.npz: one fit serves the trial and
+    the encode, and a resumed run the same base.
 
     >>> with tiny_store() as st:
     ...     three, one = fitted_base(st, 3, 0, tmp), fitted_base(st, 1, 0, tmp)   # the second: read back
     >>> bool(np.array_equal(one.angular, three.angular[:, :1])), (tmp / "base.npz").exists()
     (True, True)
     """
-    saved = ws / "base.npz"
+    saved = ws / f"{name}.npz"
     if saved.exists():
         have = Base.load(saved)
         if have.n >= components:
@@ -418,19 +421,20 @@ def fitted_base(store: BTFStore, components: int, seed: int, ws: Path) -> Base:
     return base  # type: ignore[return-value]
 
 
-def shared_base(job: Job, store: BTFStore, domain: Domain, ws: Path) -> Base | None:
-    """The shared angular base a compress job codes its residual against (:mod:`sparsebtf.angular_base`):
-    ``job.base`` components where the settings allow one (linear domain, no normalisation), else None.
+def shared_bases(job: Job, stores: list[BTFStore], domain: Domain, ws: Path) -> list[Base | None]:
+    """Per input, the shared angular base its residual is coded or trained against
+    (:mod:`sparsebtf.angular_base`): ``job.base`` components of its own where the settings allow
+    one (linear domain, no normalisation), else None.
 
     >>> job = Job.from_json({"inputs": ["-"], "output": "o.sbtf", "base": 2, "normalise": "off", "domain": "linear"})
     >>> with tiny_store() as st:
-    ...     shared_base(job, st, Domain(), tmp).n
-    2
+    ...     [b.n for b in shared_bases(job, [st], Domain(), tmp)]
+    [2]
     """
-    usable = job.kind == "compress" and isinstance(job.base, int) and job.normalise != "on" and domain.linear
-    if not usable or not job.base:
-        return None
-    return fitted_base(store, job.base, job.seed, ws)
+    usable = isinstance(job.base, int) and job.base > 0 and job.normalise != "on" and domain.linear
+    if not usable:
+        return [None] * len(stores)
+    return [fitted_base(st, job.base, job.seed, ws, "base" if i == 0 else f"base-{i}") for i, st in enumerate(stores)]  # type: ignore[arg-type]
 
 
 def choose_settings(
@@ -469,9 +473,9 @@ def choose_settings(
     norms = ("off", "on") if job.normalise == "auto" else (job.normalise,)
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
     doms = (("linear",) if linear_only else DOMAINS) if job.domain == "auto" else (job.domain,)
-    # base = auto: measured, but not for a train job (it ships dictionaries, no base) nor with a
-    # given ensemble (trained on whole patches, not on a residual).
-    given = isinstance(job.base, int) or job.kind != "compress" or job.ensemble is not None
+    # base = auto: measured for a compress job (with a given ensemble too: the trial codes with
+    # it, so whether whole-patch dictionaries gain from a base is measured); a train job's is 0.
+    given = isinstance(job.base, int) or job.kind != "compress"
     bases = (job.base if isinstance(job.base, int) else 0,) if given else defaults.BASE_CANDIDATES
     # A shared base only in the linear domain without normalisation (sparsebtf.angular_base).
     cands = [(n, d, b) for n in norms for d in doms for b in (bases if (n, d) == ("off", "linear") else (0,))]

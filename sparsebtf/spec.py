@@ -192,10 +192,11 @@ class Job:
         "components of a shared angular base, stored once (an angular image and a weight per texel each, "
         "chosen over Y, U and V by energy, out of the same budget); the dictionaries code what is left. "
         f"0: none (the paper); auto: {', '.join(map(str, defaults.BASE_CANDIDATES))} compared by the trial of "
-        "auto settings at equal storage. Only in the linear domain without normalisation",
+        "auto settings at equal storage (a compress job; a train job's auto is 0). Training with N: "
+        "the dictionaries learn what is left of each input less its own N-component base, and the "
+        "ensemble records N, so a compress with it takes N too. Only in the linear domain without normalisation",
         lo=0,
         hi=defaults.MAX_BASE,
-        kinds=COMPRESS,
         words=("auto",),
     )
     ensemble: str | None = _opt(

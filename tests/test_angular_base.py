@@ -207,3 +207,36 @@ def test_a_base_is_left_out_where_the_settings_cannot_take_one(case, tmp_path):
     res = run(Job.from_json({**paths, **small, "normalise": "on", "domain": "linear"}))
     assert Archive(res.output).base is None
     assert "a base needs linear, unnormalised" in json.loads((tmp_path / "r.json").read_text())["base"]["why_not"]
+
+
+def test_an_ensemble_trained_less_a_base_brings_it_along(case, tmp_path):
+    """A train job with base 2 trains on each input less its own base and records it; a compress
+    with that ensemble and base = auto codes against the material's own 2-component base, at a
+    lower error than whole-patch dictionaries give at the same budget. An ensemble trained on
+    whole patches records no base, and a compress with it puts bases to the trial."""
+    from sparsebtf.ensemble import ensemble_settings
+    from sparsebtf.pipeline import run
+    from sparsebtf.spec import Job
+
+    _, st, _, _, _ = case
+    common = {"inputs": [str(st.path)], "patch": 4, "backend": "numpy", "normalise": "off", "domain": "linear"}
+    training = {**common, "kind": "train", "dictionaries": 3, "samples": 8, "max_outer": 2, "train_sparsity": TAU[0]}
+    mse = {}
+    for b in (0, 2):
+        ens = tmp_path / f"e{b}.sbens"
+        run(Job.from_json({**training, "output": str(ens), "base": b}))
+        assert ensemble_settings(ens).get("base") == (b or None)
+        res = run(
+            Job.from_json(
+                {**common, "output": str(tmp_path / f"a{b}.sbtf"), "ensemble": str(ens), "tau": list(TAU)}
+                | {"budget_bytes": 9000}
+            )
+        )
+        arc = Archive(res.output)
+        if b:
+            assert res.settings is None and arc.base.n == 2
+            np.testing.assert_allclose(arc.base.angular, fit_base(st, 2).angular, rtol=2e-3, atol=1e-3)
+        else:
+            assert [r["base"] for r in res.settings["trial"]] == [0, 1, 3]
+        mse[b] = linear_mse(Decoder(res.output), st)
+    assert mse[2] < 0.85 * mse[0]  # 0.77 measured

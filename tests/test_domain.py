@@ -208,7 +208,8 @@ def test_no_trial_where_the_table_leaves_no_room(encoded, tmp_path):
 
 def test_trained_ensembles_carry_their_settings(encoded, tmp_path):
     """A train job records the settings it chose in the .sbens; a compress job with that ensemble
-    and auto settings encodes as the dictionaries were trained, without a trial of its own."""
+    and auto settings encodes as the dictionaries were trained, with no trial of those settings
+    (only of a shared base, where they allow one: the ensemble was trained on whole patches)."""
     from sparsebtf.ensemble import ensemble_settings
 
     _, st = encoded
@@ -222,5 +223,9 @@ def test_trained_ensembles_carry_their_settings(encoded, tmp_path):
         )
     )
     header = Decoder(res.output).archive.header
-    assert res.settings is None and "settings" not in header
+    if (chosen["normalise"], chosen["domain"]) == ("off", "linear"):  # whole-patch dictionaries: bases tried
+        rows = res.settings["trial"]
+        assert [(r["normalise"], r["domain"], r["base"]) for r in rows] == [("off", "linear", b) for b in (0, 1, 3)]
+    else:
+        assert res.settings is None and "settings" not in header
     assert header["domain"]["name"] == chosen["domain"] and header["normalised"] == (chosen["normalise"] == "on")

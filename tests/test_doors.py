@@ -84,6 +84,11 @@ TRAIN_CASES = [
     (["-K", "0"], {"dictionaries": 0}, "dictionaries = 0"),
     (["--train-sparsity", "5000"], {"train_sparsity": 5000}, "5000 is larger than the data point"),
     (["--samples", "1e9"], {"samples": 1e9}, "samples = 1000000000: must be at most 100000"),
+    (
+        ["--base", "3", "--domain", "log"],
+        {"base": 3, "domain": "log"},
+        "base = 3: a shared base is coded with the linear domain without normalisation, not with domain log",
+    ),
 ]
 
 

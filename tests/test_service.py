@@ -365,7 +365,7 @@ def test_backend_fallbacks_reach_metrics(tmp_path, material):
             j = c.post(
                 "/v1/jobs",
                 json={"upload_id": u["id"], "tau": [40, 8, 8], "ensemble": "fb", "backend": "opencl"}
-                | {"normalise": "off", "domain": "linear"},  # no trial of auto settings: its encodes count too
+                | {"normalise": "off", "domain": "linear", "base": 0},  # no trial of auto settings: its encodes count too
             )
             assert wait_job(c, j.json()["id"])["state"] == "succeeded"
             text = c.get("/metrics").text
