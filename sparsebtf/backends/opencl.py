@@ -51,6 +51,7 @@ import weakref
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from importlib import resources
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -61,17 +62,10 @@ except ImportError as err:  # re-raised as BackendUnavailableError by get_backen
 
 from ..ensemble import Ensemble
 from ..errors import BackendUnavailableError, DeviceMemoryError
-from .base import (
-    MEMBERSHIP_RTOL,
-    Declined,
-    Encoded,
-    Finish,
-    ImageRequest,
-    Mixes,
-    PatchCoefficients,
-    Selection,
-    mixed_rows,
-)
+from .base import MEMBERSHIP_RTOL, Declined, Encoded, ImageRequest, Mixes, PatchCoefficients, Selection, mixed_rows
+
+if TYPE_CHECKING:  # annotations only
+    from .base import Finish
 
 NB, SHIFT, CHUNK_ROWS = 2048, 20, 1024
 LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields: bits 20-30, 9-19, 0-8
