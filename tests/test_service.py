@@ -364,8 +364,9 @@ def test_backend_fallbacks_reach_metrics(tmp_path, material):
             register_ensemble(c, "fb", (10, 10, 11, 11), k=2)
             j = c.post(
                 "/v1/jobs",
+                # settings given: no trial of auto settings, whose encodes would count too
                 json={"upload_id": u["id"], "tau": [40, 8, 8], "ensemble": "fb", "backend": "opencl"}
-                | {"normalise": "off", "domain": "linear", "base": 0},  # no trial of auto settings: its encodes count too
+                | {"normalise": "off", "domain": "linear", "base": 0},
             )
             assert wait_job(c, j.json()["id"])["state"] == "succeeded"
             text = c.get("/metrics").text
