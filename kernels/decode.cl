@@ -1,6 +1,7 @@
 /* Angular images from sparse coefficients: the seed's equation (1) per patch, in coefficient space,
- * all three channels in one launch and straight to the caller's RGB (nothing between the channels
- * and the colour conversion goes through memory).
+ * all three channels in one launch. With few mixes (angular_patches: patches in the vector lanes)
+ * straight to the caller's RGB; with more (angular_stacked: mixes in the lanes) to the channels
+ * with the lanes innermost, which finish_lanes then filters and converts eight images at a time.
  *
  * The host gives, per channel, the mixed angular rows A[k, l3, d] = sum_i light_w[d, i]
  * U3[k, light[d, i], l3] and B[k, l4, d] likewise from U4, (K, n, Dp) with Dp = 8 * groups (zero
@@ -17,15 +18,11 @@
 #define L3(t) ((t) >> 8 & 0xfff)
 #define L4(t) ((t) >> 20)
 
-/* One channel's arguments, then both decode kernels' (the count, of mixes or patches, named). */
+/* One channel's arguments of the decode kernels. */
 #define CHANNEL(c) \
     __global const float *U1_##c, __global const float *U2_##c, __global const float *A_##c, \
     __global const float *B_##c, __global const int *dic_##c, __global const int *start_##c, \
     __global const uint *at_##c, __global const float *val_##c
-#define DECODE_PARAMS(COUNT) \
-    CHANNEL(0), CHANNEL(1), CHANNEL(2), const int n3, const int n4, const int dp, const int COUNT, \
-    const int cols, const int y0, const int x0, const int h, const int w, BASE_PARAMS, __constant float *M, \
-    const float floor, __global float *dst
 /* A shared angular base (see finish_images), added to each texel on its way to dst. */
 #define BASE_PARAMS \
     const int nb, __global const int *bch, __global const float *ba, __global const float *bs
@@ -63,24 +60,24 @@ static void core_product(const float8 *core, const float8 *v1, const float8 *v2,
     rows_product(v1, P1, P1, part, 1, P2, res);  /* res[x, y] = sum_l1 U1[x, l1] part[l1, y] */
 }
 
-/* Where each of 8 lanes writes: lane j is patch p0 + j pp in image d0 + j dd, whose first texel
- * is at row y[j], column x[j] of the window (perhaps outside it) and would be at o[j] in dst
- * (D, h, w, 3): texel q at o[j] + (q / P2 * w + q % P2) * 3 where that is inside. Worked out once
- * per work-item, not per texel (a division each). */
+/* Where each of 8 lanes writes: lane j is patch p0 + j in image d, whose first texel is at row
+ * y[j], column x[j] of the window (perhaps outside it) and would be at o[j] in dst (D, h, w, 3):
+ * texel q at o[j] + (q / P2 * w + q % P2) * 3 where that is inside. Worked out once per
+ * work-item, not per texel (a division each). */
 typedef struct {
     long o[8];
-    int y[8], x[8], d[8];
+    int y[8], x[8], d;
 } Lanes;
 
-static void lanes_at(Lanes *L, const int lanes, const int d0, const int dd, const int p0, const int pp,
-                     const int cols, const int y0, const int x0, const int h, const int w)
+static void lanes_at(Lanes *L, const int lanes, const int d, const int p0, const int cols, const int y0,
+                     const int x0, const int h, const int w)
 {
+    L->d = d;
     for (int j = 0; j < lanes; ++j) {
-        const int p = p0 + j * pp;
+        const int p = p0 + j;
         L->y[j] = p / cols * P1 - y0;  /* the patch's first texel in window coordinates */
         L->x[j] = p % cols * P2 - x0;
-        L->d[j] = d0 + j * dd;
-        L->o[j] = (((long)L->d[j] * h + L->y[j]) * w + L->x[j]) * 3;
+        L->o[j] = (((long)d * h + L->y[j]) * w + L->x[j]) * 3;
     }
 }
 
@@ -100,7 +97,7 @@ static void put(const float8 c0, const float8 c1, const float8 c2, const int q, 
         float r[3] = {rgb[0][j], rgb[1][j], rgb[2][j]};
         if (nb > 0) {
             float b[3] = {0.0f, 0.0f, 0.0f};
-            __global const float *sp = bs + ((long)y * w + x) * nb, *an = ba + (long)L->d[j] * nb;
+            __global const float *sp = bs + ((long)y * w + x) * nb, *an = ba + (long)L->d * nb;
             for (int k = 0; k < nb; ++k) b[bch[k]] += sp[k] * an[k];
             for (int c = 0; c < 3; ++c) r[c] += M[3 * c] * b[0] + M[3 * c + 1] * b[1] + M[3 * c + 2] * b[2];
         }
@@ -129,18 +126,28 @@ static void mixes_channel(CHANNEL_PARAMS, const int n3, const int n4, const int 
     core_product(core, v1, v2, res);
 }
 
-/* Work-item (p, g): patch p of the selection under mixes 8g .. 8g + 7. */
-__kernel void angular(DECODE_PARAMS(nd))
+/* Work-item (p, g): patch p of the selection under mixes 8g .. 8g + 7, the channels as they are,
+ * for finish_lanes: texel (y, x) of the window (h x w), channel c at float8 ((y w + x) 3 + c)
+ * dp / 8 + g of dst (h, w, 3, dp), one vector store per texel and channel (padding lanes hold
+ * zeros). Measured against writing each lane's RGB from here: faster, base and filter included. */
+__kernel void angular_stacked(CHANNEL(0), CHANNEL(1), CHANNEL(2), const int n3, const int n4, const int dp,
+                              const int cols, const int y0, const int x0, const int h, const int w,
+                              __global float8 *dst)
 {
-    const int p = get_global_id(0), g = get_global_id(1);
+    const int p = get_global_id(0), g = get_global_id(1), rg = dp / 8;
     float8 r0[P1 * P2], r1[P1 * P2], r2[P1 * P2];
     mixes_channel(CHANNEL_ARGS(0), n3, n4, dp, p, g, r0);
     mixes_channel(CHANNEL_ARGS(1), n3, n4, dp, p, g, r1);
     mixes_channel(CHANNEL_ARGS(2), n3, n4, dp, p, g, r2);
-    const int lanes = min(8, nd - 8 * g);
-    Lanes L;
-    lanes_at(&L, lanes, 8 * g, 1, p, 0, cols, y0, x0, h, w);
-    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, nb, bch, ba, bs, M, floor, dst);
+    const int py = p / cols * P1 - y0, px = p % cols * P2 - x0;
+    for (int q = 0; q < P1 * P2; ++q) {
+        const int y = py + q / P2, x = px + q % P2;
+        if (y < 0 || y >= h || x < 0 || x >= w) continue;
+        __global float8 *o = dst + ((long)y * w + x) * 3 * rg + g;
+        o[0] = r0[q];
+        o[rg] = r1[q];
+        o[2 * rg] = r2[q];
+    }
 }
 
 /* One channel of patches 8g .. 8g + 7 (one float8 lane per patch) under mix d into res. The
@@ -170,8 +177,10 @@ static void patches_channel(CHANNEL_PARAMS, const int n3, const int n4, const in
     core_product((const float8 *)core, (const float8 *)u1, (const float8 *)u2, res);
 }
 
-/* The same images for few mixes: work-item (g, d) decodes patches 8g .. 8g + 7 under mix d. */
-__kernel void angular_patches(DECODE_PARAMS(n))
+/* Work-item (g, d): patches 8g .. 8g + 7 of the n under mix d, to RGB (for few mixes). */
+__kernel void angular_patches(CHANNEL(0), CHANNEL(1), CHANNEL(2), const int n3, const int n4, const int dp,
+                              const int n, const int cols, const int y0, const int x0, const int h, const int w,
+                              BASE_PARAMS, __constant float *M, const float floor, __global float *dst)
 {
     const int g = get_global_id(0), d = get_global_id(1);
     float8 r0[P1 * P2], r1[P1 * P2], r2[P1 * P2];
@@ -180,7 +189,7 @@ __kernel void angular_patches(DECODE_PARAMS(n))
     patches_channel(CHANNEL_ARGS(2), n3, n4, dp, n, g, d, r2);
     const int lanes = min(8, n - 8 * g);
     Lanes L;
-    lanes_at(&L, lanes, d, 0, 8 * g, 1, cols, y0, x0, h, w);
+    lanes_at(&L, lanes, d, 8 * g, cols, y0, x0, h, w);
     for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, nb, bch, ba, bs, M, floor, dst);
 }
 
@@ -236,5 +245,60 @@ __kernel void finish_images(__global const float *src, const int H, const int W,
         o[i] = fmax(M[0] * v0 + M[1] * v1 + M[2] * v2, floor);
         o[i + 1] = fmax(M[3] * v0 + M[4] * v1 + M[5] * v2, floor);
         o[i + 2] = fmax(M[6] * v0 + M[7] * v1 + M[8] * v2, floor);
+    }
+}
+
+/* finish_images for the images in `angular_stacked`'s lanes: src (H, W, 3, dp), the base's
+ * angular part transposed, bt (nb, dp), zero past the nd images. Work-item (y, g): row y of the
+ * crop in images 8g .. 8g + 7, each step one texel of all eight (the filter's and the base's
+ * weights shared by the lanes, loads and arithmetic in vectors). */
+__kernel void finish_lanes(__global const float8 *src, const int H, const int W, const int cy, const int cx,
+                           const int h, const int w, const int nd, const int dp, __global const int *by,
+                           __global const int *ty, __global const int *bx, __global const int *tx,
+                           __constant float *wts, const int depth, const int nb, __global const int *bch,
+                           __global const float8 *bt, __global const float *bs, __constant float *M,
+                           const float floor, __global float *dst)
+{
+    const int y = get_global_id(0), g = get_global_id(1), rg = dp / 8;
+    if (y >= h) return;
+    const int Y = y + cy, t0 = depth > 0 ? ty[Y] : 0, lanes = min(8, nd - 8 * g);
+    __global const float8 *img = src + g, *row = img + (long)Y * W * 3 * rg;
+    __global const float8 *below = img + (long)(t0 != 0 ? by[Y] : Y) * W * 3 * rg;
+    __global const float8 *above = below - (t0 != 0 ? W * 3 * rg : 0);
+    const float sy = t0 > 0 ? 1.0f : -1.0f;
+    const int ky = abs(t0) - 1;
+    const float wy0 = t0 != 0 ? sy * wts[ky] : 0.0f, wy1 = t0 != 0 ? sy * wts[depth + ky] : 0.0f,
+                wy2 = t0 != 0 ? sy * wts[2 * depth + ky] : 0.0f;
+    __global const float *sp = bs + (long)y * w * nb;
+    for (int x = 0; x < w; ++x) {
+        const int X = x + cx, i = 3 * X * rg;
+        float8 v0 = row[i] + wy0 * (below[i] - above[i]);
+        float8 v1 = row[i + rg] + wy1 * (below[i + rg] - above[i + rg]);
+        float8 v2 = row[i + 2 * rg] + wy2 * (below[i + 2 * rg] - above[i + 2 * rg]);
+        const int t1 = depth > 0 ? tx[X] : 0;
+        if (t1 != 0) { /* the jump across the border column bx[X], in this row */
+            const int b = 3 * bx[X] * rg, a = b - 3 * rg, k = abs(t1) - 1;
+            const float s = t1 > 0 ? 1.0f : -1.0f;
+            v0 += s * wts[3 * depth + k] * (row[b] - row[a]);
+            v1 += s * wts[4 * depth + k] * (row[b + rg] - row[a + rg]);
+            v2 += s * wts[5 * depth + k] * (row[b + 2 * rg] - row[a + 2 * rg]);
+        }
+        for (int k = 0; k < nb; ++k) {
+            const float8 add = sp[x * nb + k] * bt[k * rg + g];
+            const int c = bch[k];
+            v0 += c == 0 ? add : (float8)(0.0f);
+            v1 += c == 1 ? add : (float8)(0.0f);
+            v2 += c == 2 ? add : (float8)(0.0f);
+        }
+        float rgb[3][8];
+        vstore8(fmax(M[0] * v0 + M[1] * v1 + M[2] * v2, floor), 0, rgb[0]);
+        vstore8(fmax(M[3] * v0 + M[4] * v1 + M[5] * v2, floor), 0, rgb[1]);
+        vstore8(fmax(M[6] * v0 + M[7] * v1 + M[8] * v2, floor), 0, rgb[2]);
+        for (int j = 0; j < lanes; ++j) {
+            __global float *o = dst + (((long)(8 * g + j) * h + y) * w + x) * 3;
+            o[0] = rgb[0][j];
+            o[1] = rgb[1][j];
+            o[2] = rgb[2][j];
+        }
     }
 }

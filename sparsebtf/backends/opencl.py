@@ -76,8 +76,9 @@ LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields
 #: every batch fell back, and an update took 15-20 % longer than at 64 (the merge sort of the
 #: finish is m log m in its candidates).
 RECOMPACT_LIMIT = 64
-FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side: at 2
-# mixes 3.1-4.1 ms per image against 4.5-5.3 with mixes in the lanes; even at 3; slower from 4)
+FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side,
+# mixes in the lanes then finish_lanes: 1 mix 3.8-6.2 ms against 6.6-8.7, 2 mixes 2.8-3.4 against
+# 3.4-4.9; even at 3 (3.1-3.7 against 2.5-3.4), faster from 4)
 FINISH_DEPTH = 8  # the deepest border filter finish_images holds (kernels/decode.cl); deblock.DEPTH is 2
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 RMAX = 16  # the largest rank compact_mixed takes (RMAX in kernels/selection.cl)
@@ -908,32 +909,44 @@ class OpenCLBackend:
             return res
         if (nc, mo) != (3, 3):
             raise Declined(f"{nc} -> {mo} channels: not the decode kernels' shape")
-        if max(res.nbytes, nd * h * w * 12) > self.max_alloc:
+        groups = -(-nd // 8)
+        if max(res.nbytes, 8 * groups * h * w * 12) > self.max_alloc:
             raise Declined(f"{res.nbytes} bytes of images: more than the device's largest buffer ({self.max_alloc})")
         if p1 * p2 > 256 or max(n3, n4) > 4096:
             raise Declined(f"{p1} x {p2} x {n3} x {n4} data points: beyond the decode kernels' packed indices")
         if fin and fin.weights is not None and fin.weights.shape[2] > FINISH_DEPTH:
             raise Declined(f"a border filter {fin.weights.shape[2]} texels deep: the kernel holds {FINISH_DEPTH}")
-        groups = -(-nd // 8)
         channels = [
             a for pc, ens in zip(req.channels, req.ensembles) for a in self._channel(pc, ens, req.mixes, groups)
         ]
         # Written in place into ``res`` where the device shares host memory (the CPU device): no copy.
         out = cl.Buffer(self.ctx, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=res)
-        # A base alone goes straight into the decode kernel's output; a filter needs a second pass.
+        if nd >= FEW_MIXES:  # mixes in the lanes: the channels as they are, then finish_lanes
+            decoded = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, h * w * 12 * 8 * groups)
+            self._kernel("angular_stacked", p1, p2)(
+                self.queue,
+                (n, groups),
+                (1, 1) if self.cpu else None,
+                *channels,
+                *(i32(v) for v in (n3, n4, 8 * groups, req.cols, y, x, h, w)),
+                decoded,
+            )
+            self._finish(decoded, (nd, h, w, p1, p2), fin, req, out, 8 * groups)
+            return self._mapped(out, res)
+        # Patches in the lanes: a base alone goes straight into the kernel's output; a filter or a
+        # crop needs finish_images.
         alone = fin is not None and fin.weights is None and tuple(fin.crop) == (0, 0, h, w)
         second = fin is not None and not alone
         decoded = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, nd * h * w * 12) if second else out
-        few = nd < FEW_MIXES  # lanes = patches, else lanes = mixes
-        self._kernel("angular_patches" if few else "angular", p1, p2)(
+        self._kernel("angular_patches", p1, p2)(
             self.queue,
-            (-(-n // 8), nd) if few else (n, groups),
+            (-(-n // 8), nd),
             (1, 1) if self.cpu else None,
             *channels,
             i32(n3),
             i32(n4),
             i32(8 * groups),
-            i32(n if few else nd),
+            i32(n),
             *(i32(v) for v in (req.cols, y, x, h, w)),
             *self._base_args(fin if alone else None),
             self._const(np.eye(3) if second else req.matrix, np.float32),
@@ -942,30 +955,49 @@ class OpenCLBackend:
         )
         if second:
             self._finish(decoded, (nd, h, w, p1, p2), fin, req, out)
+        return self._mapped(out, res)
+
+    def _mapped(self, out: cl.Buffer, res: np.ndarray) -> np.ndarray:
+        """``res`` once the queue has written ``out`` (its device view) into it."""
         mapped, _ = cl.enqueue_map_buffer(self.queue, out, cl.map_flags.READ, 0, res.shape, res.dtype)
         mapped.base.release()  # mapping makes ``res`` current (a copy only where memory is not shared)
         return res
 
     def _finish(
-        self, decoded: cl.Buffer, shape: tuple[int, ...], fin: Finish, req: ImageRequest, out: cl.Buffer
+        self,
+        decoded: cl.Buffer,
+        shape: tuple[int, ...],
+        fin: Finish | None,
+        req: ImageRequest,
+        out: cl.Buffer,
+        lanes: int = 0,
     ) -> None:
-        """``finish_images`` (kernels/decode.cl): the border filter, crop and base of ``fin`` on the
-        decoded channels (D, H, W, 3) of ``shape`` (D, H, W, p1, p2), then the request's matrix
-        and floor, into ``out``."""
+        """``finish_images`` (kernels/decode.cl): the border filter, crop and base of ``fin`` (None:
+        none of them) on the decoded channels (D, H, W, 3) of ``shape`` (D, H, W, p1, p2), then the
+        request's matrix and floor, into ``out``; ``finish_lanes`` instead on channels
+        (H, W, 3, lanes) as ``angular_stacked`` writes them."""
         nd, H, W, p1, p2 = shape
-        cy, cx, h, w = fin.crop
-        depth = 0 if fin.weights is None else fin.weights.shape[2]
-        (by, ty), (bx, tx) = (border_taps(n, where, depth) for n, where in zip((H, W), fin.borders))
-        self._kernel("finish_images", p1, p2)(
+        cy, cx, h, w = fin.crop if fin else (0, 0, H, W)
+        weights = fin.weights if fin else None
+        depth = 0 if weights is None else weights.shape[2]
+        borders = fin.borders if fin else (np.empty(0, int),) * 2
+        (by, ty), (bx, tx) = (border_taps(n, where, depth) for n, where in zip((H, W), borders))
+        base = self._base_args(fin)
+        if lanes:  # the base's angular part as (nb, lanes), zero past the images
+            nb = int(base[0])
+            bt = np.zeros((max(nb, 1), lanes), np.float32)
+            bt[:nb, :nd] = fin.angular.T if nb else 0.0
+            base = (base[0], base[1], self._const(bt, np.float32), base[3])
+        self._kernel("finish_lanes" if lanes else "finish_images", p1, p2)(
             self.queue,
-            (h, nd),
+            (h, lanes // 8) if lanes else (h, nd),
             (1, 1) if self.cpu else None,
             decoded,
-            *(i32(v) for v in (H, W, cy, cx, h, w)),
+            *(i32(v) for v in (H, W, cy, cx, h, w) + ((nd, lanes) if lanes else ())),
             *(self._const(v, np.int32) for v in (by, ty, bx, tx)),
-            self._const(np.zeros(1) if fin.weights is None else fin.weights, np.float32),
+            self._const(np.zeros(1) if weights is None else weights, np.float32),
             i32(depth),
-            *self._base_args(fin),
+            *base,
             self._const(req.matrix, np.float32),
             np.float32(-np.inf if req.floor is None else req.floor),
             out,
