@@ -76,9 +76,9 @@ LEVEL_SHIFTS = (SHIFT, SHIFT - 11, 0)  # the histogram levels' 11-bit key fields
 #: every batch fell back, and an update took 15-20 % longer than at 64 (the merge sort of the
 #: finish is m log m in its candidates).
 RECOMPACT_LIMIT = 64
-FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side,
-# mixes in the lanes then finish_lanes: 1 mix 3.8-6.2 ms against 6.6-8.7, 2 mixes 2.8-3.4 against
-# 3.4-4.9; even at 3 (3.1-3.7 against 2.5-3.4), faster from 4)
+FEW_MIXES = 3  # below this many mixes decode puts patches in the vector lanes (measured side by side
+# against mixes in the lanes then finish_lanes, ms per image: 1 mix 3.8-6.2 against 6.6-8.7, 2 mixes
+# 2.8-3.4 against 3.4-4.9; from 3 the mixes win, 2.5-3.4 against 3.1-3.7)
 FINISH_DEPTH = 8  # the deepest border filter finish_images holds (kernels/decode.cl); deblock.DEPTH is 2
 LOCAL_TILE = 16  # gemm_local's work-group tile (TS in kernels/projection.cl)
 RMAX = 16  # the largest rank compact_mixed takes (RMAX in kernels/selection.cl)
