@@ -4,9 +4,10 @@
  * with the lanes innermost, which finish_lanes then filters and converts eight images at a time.
  *
  * The host gives, per channel, the mixed angular rows A[k, l3, d] = sum_i light_w[d, i]
- * U3[k, light[d, i], l3] and B[k, l4, d] likewise from U4, (K, n, Dp) with Dp = 8 * groups (zero
- * lanes pad). Each coefficient (value, and packed in `at` its spatial cell l1 * P2 + l2 in bits 0-7,
- * angular indices l3 in bits 8-19 and l4 in 20-31) of the patch's dictionary k adds value *
+ * U3[k, light[d, i], l3] and B[k, l4, d] likewise from U4, (K, n, Dp): Dp = 8 * groups for
+ * angular_stacked (zero lanes pad), the number of mixes D for angular_patches. Each coefficient
+ * (value, and packed in `at` its spatial cell l1 * P2 + l2 in bits 0-7, angular indices l3 in
+ * bits 8-19 and l4 in 20-31) of the patch's dictionary k adds value *
  * A[k, l3] * B[k, l4] to its cell of a P1 x P2 core; the image is then U1[k] core U2[k]^T (2 P^3
  * multiply-adds instead of P^2 per coefficient). The host orders each patch's coefficients by l4,
  * so successive adds mostly hit different cells and do not wait on each other. U1, U2 are
@@ -63,22 +64,26 @@ static void core_product(const float8 *core, const float8 *v1, const float8 *v2,
 /* Where each of 8 lanes writes: lane j is patch p0 + j in image d, whose first texel is at row
  * y[j], column x[j] of the window (perhaps outside it) and would be at o[j] in dst (D, h, w, 3):
  * texel q at o[j] + (q / P2 * w + q % P2) * 3 where that is inside. Worked out once per
- * work-item, not per texel (a division each). */
+ * work-item, not per texel (a division each). True where all 8 lanes' patches lie wholly inside
+ * the window (put_inside then writes them without a test). */
 typedef struct {
     long o[8];
     int y[8], x[8], d;
 } Lanes;
 
-static void lanes_at(Lanes *L, const int lanes, const int d, const int p0, const int cols, const int y0,
+static bool lanes_at(Lanes *L, const int lanes, const int d, const int p0, const int cols, const int y0,
                      const int x0, const int h, const int w)
 {
     L->d = d;
+    bool inside = lanes == 8;
     for (int j = 0; j < lanes; ++j) {
         const int p = p0 + j;
         L->y[j] = p / cols * P1 - y0;  /* the patch's first texel in window coordinates */
         L->x[j] = p % cols * P2 - x0;
         L->o[j] = (((long)d * h + L->y[j]) * w + L->x[j]) * 3;
+        inside = inside && L->y[j] >= 0 && L->y[j] + P1 <= h && L->x[j] >= 0 && L->x[j] + P2 <= w;
     }
+    return inside;
 }
 
 /* Texel q of the 8 lanes, channels c0, c1, c2: in RGB (M times the channels and the base's nb
@@ -103,6 +108,36 @@ static void put(const float8 c0, const float8 c1, const float8 c2, const int q, 
         }
         __global float *o = dst + L->o[j] + (qy * w + qx) * 3;
         for (int c = 0; c < 3; ++c) o[c] = fmax(r[c], floor);
+    }
+}
+
+/* put for 8 lanes whose patches lie wholly inside the window, all texels at once: no tests, each
+ * lane's values stored from the vectors by name (s0 .. s7), the base's spatial weights gathered
+ * likewise, the base and M in vectors. Measured for one 400 x 400 image against put: 0.5 ms less
+ * plain, 1.5 ms less with a base. */
+#define LANES(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
+static void put_inside(const float8 *c0, const float8 *c1, const float8 *c2, const Lanes *L, const int w,
+                       BASE_PARAMS, __constant float *M, const float floor, __global float *dst)
+{
+#define AT(j) __global float *o##j = dst + L->o[j]; \
+    __global const float *s##j = bs + ((long)L->y[j] * w + L->x[j]) * nb;
+    LANES(AT)
+    __global const float *an = ba + (long)L->d * nb;
+    for (int q = 0; q < P1 * P2; ++q) {
+        const int t = q / P2 * w + q % P2;
+        float8 v0 = c0[q], v1 = c1[q], v2 = c2[q];
+        for (int k = 0; k < nb; ++k) {
+            const int i = t * nb + k, c = bch[k];
+            const float8 add = an[k] * (float8)(s0[i], s1[i], s2[i], s3[i], s4[i], s5[i], s6[i], s7[i]);
+            v0 += c == 0 ? add : (float8)(0.0f);
+            v1 += c == 1 ? add : (float8)(0.0f);
+            v2 += c == 2 ? add : (float8)(0.0f);
+        }
+        const float8 r = fmax(M[0] * v0 + M[1] * v1 + M[2] * v2, floor);
+        const float8 g = fmax(M[3] * v0 + M[4] * v1 + M[5] * v2, floor);
+        const float8 b = fmax(M[6] * v0 + M[7] * v1 + M[8] * v2, floor);
+#define ST(j) o##j[3 * t] = r.s##j; o##j[3 * t + 1] = g.s##j; o##j[3 * t + 2] = b.s##j;
+        LANES(ST)
     }
 }
 
@@ -189,8 +224,10 @@ __kernel void angular_patches(CHANNEL(0), CHANNEL(1), CHANNEL(2), const int n3, 
     patches_channel(CHANNEL_ARGS(2), n3, n4, dp, n, g, d, r2);
     const int lanes = min(8, n - 8 * g);
     Lanes L;
-    lanes_at(&L, lanes, d, 8 * g, cols, y0, x0, h, w);
-    for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, nb, bch, ba, bs, M, floor, dst);
+    if (lanes_at(&L, lanes, d, 8 * g, cols, y0, x0, h, w))
+        put_inside(r0, r1, r2, &L, w, nb, bch, ba, bs, M, floor, dst);
+    else
+        for (int q = 0; q < P1 * P2; ++q) put(r0[q], r1[q], r2[q], q, lanes, &L, h, w, nb, bch, ba, bs, M, floor, dst);
 }
 
 /* The border filter, a crop and the shared angular base, then M and floor: the images' last steps

@@ -41,6 +41,18 @@ def case(tmp_path_factory):
     st.close()
 
 
+@pytest.fixture(scope="module")
+def wide(case):
+    """An 8 x 36 leather with its own two-component base, coded with the case's ensemble: its
+    patches lie wholly inside the texture, eight to a group of the device's lanes but for the last
+    two (written with tests per texel, the others without)."""
+    d, st, _, ens, _ = case
+    wst = ingest(SynthSource("leather", (8, 36), st.meta.light, st.meta.view, seed=2), d / "wide", 4)
+    path, _ = compress(wst, d / "w.sbtf", ens, Params(TAU, budget_bytes=10000), NumpyBackend(), base=fit_base(wst, 2))
+    yield path
+    wst.close()
+
+
 def test_base_plus_residual_is_the_input(case):
     """The residual view's patches (padding included) and angular images plus the base give back
     the store's values; the base holds most of the energy."""
@@ -87,26 +99,28 @@ def test_every_decode_path_adds_the_base(case):
     np.testing.assert_allclose(cl.angular_image(4, 3), dec.angular_image(4, 3), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("archive, crop", [("padded", (3, 5, 9, 6)), ("wide", (5, 2, 20, 5))])
 @pytest.mark.parametrize("n_mix", [1, 9])
 @pytest.mark.parametrize("deblock", [False, True])
-def test_the_device_finishes_images_as_numpy_does(case, n_mix, deblock):
-    """Images of an archive with a base, with and without a border filter (the device's second
-    pass, or the base folded into the decode kernels), whole and cropped, clamped and not, one
-    mix (patches in the lanes) and nine (mixes in the lanes): OpenCL within 1e-5 of numpy, and
-    no call handed to numpy."""
+def test_the_device_finishes_images_as_numpy_does(case, wide, archive, crop, n_mix, deblock):
+    """Images of an archive with a base (the case's, its last patches padded, or the wide one),
+    with and without a border filter (the device's second pass, or the base folded into the decode
+    kernels), whole and cropped, clamped and not, one mix (patches in the lanes) and nine (mixes in
+    the lanes): OpenCL within 1e-5 of numpy, and no call handed to numpy."""
     d, st, _, _, path = case
+    path = wide if archive == "wide" else path
     weights = (0.3 * np.random.default_rng(5).standard_normal((2, 3, 2))).tolist()
     entry = {"depth": 2, "weights": weights} if deblock else None
-    path = rewrite_header(shutil.copy(path, d / f"deblock-{deblock}.sbtf"), deblock=entry)
+    path = rewrite_header(shutil.copy(path, d / f"{archive}-deblock-{deblock}.sbtf"), deblock=entry)
     m, rng = st.meta, np.random.default_rng(n_mix)
     li, vi = rng.integers(0, m.n_light, (n_mix, 2)), rng.integers(0, m.n_view, (n_mix, 3))
     lw, vw = rng.random((n_mix, 2)), rng.random((n_mix, 3))
     mixes = Mixes(li, lw / lw.sum(1, keepdims=True), vi, vw / vw.sum(1, keepdims=True))
     for clamp in (True, False):
         ref, dev = Decoder(path, NumpyBackend(), clamp=clamp), Decoder(path, get_backend("opencl"), clamp=clamp)
-        for crop in (None, (3, 5, 9, 6)):
-            b = ref.mixed_images(mixes, crop)
-            a = dev.mixed_images(mixes, crop)
+        for window in (None, crop):
+            b = ref.mixed_images(mixes, window)
+            a = dev.mixed_images(mixes, window)
             assert a.shape == b.shape and np.abs(a - b).max() <= 1e-5 * np.abs(b).max()
         assert not dev.backend.fallbacks
 

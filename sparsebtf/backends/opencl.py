@@ -916,22 +916,22 @@ class OpenCLBackend:
             raise Declined(f"{p1} x {p2} x {n3} x {n4} data points: beyond the decode kernels' packed indices")
         if fin and fin.weights is not None and fin.weights.shape[2] > FINISH_DEPTH:
             raise Declined(f"a border filter {fin.weights.shape[2]} texels deep: the kernel holds {FINISH_DEPTH}")
-        channels = [
-            a for pc, ens in zip(req.channels, req.ensembles) for a in self._channel(pc, ens, req.mixes, groups)
-        ]
+        # The mixed rows' width: 8 lanes a group with the mixes in the lanes, else just the mixes.
+        dp = 8 * groups if nd >= FEW_MIXES else nd
+        channels = [a for pc, ens in zip(req.channels, req.ensembles) for a in self._channel(pc, ens, req.mixes, dp)]
         # Written in place into ``res`` where the device shares host memory (the CPU device): no copy.
         out = cl.Buffer(self.ctx, cl.mem_flags.WRITE_ONLY | cl.mem_flags.USE_HOST_PTR, hostbuf=res)
         if nd >= FEW_MIXES:  # mixes in the lanes: the channels as they are, then finish_lanes
-            decoded = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, h * w * 12 * 8 * groups)
+            decoded = cl.Buffer(self.ctx, cl.mem_flags.READ_WRITE, h * w * 12 * dp)
             self._kernel("angular_stacked", p1, p2)(
                 self.queue,
                 (n, groups),
                 (1, 1) if self.cpu else None,
                 *channels,
-                *(i32(v) for v in (n3, n4, 8 * groups, req.cols, y, x, h, w)),
+                *(i32(v) for v in (n3, n4, dp, req.cols, y, x, h, w)),
                 decoded,
             )
-            self._finish(decoded, (nd, h, w, p1, p2), fin, req, out, 8 * groups)
+            self._finish(decoded, (nd, h, w, p1, p2), fin, req, out, dp)
             return self._mapped(out, res)
         # Patches in the lanes: a base alone goes straight into the kernel's output; a filter or a
         # crop needs finish_images.
@@ -945,7 +945,7 @@ class OpenCLBackend:
             *channels,
             i32(n3),
             i32(n4),
-            i32(8 * groups),
+            i32(dp),
             i32(n),
             *(i32(v) for v in (req.cols, y, x, h, w)),
             *self._base_args(fin if alone else None),
@@ -1014,9 +1014,9 @@ class OpenCLBackend:
             self._const(fin.spatial, np.float32),
         )
 
-    def _channel(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes, groups: int) -> tuple[cl.Buffer, ...]:
+    def _channel(self, pc: PatchCoefficients, ens: Ensemble, mixes: Mixes, dp: int) -> tuple[cl.Buffer, ...]:
         """One channel's arguments of the decode kernels (kernels/decode.cl): U1, U2, the mixed
-        rows of U3 and U4, then its coefficients (laid out once per patch set)."""
+        rows of U3 and U4 (``dp`` wide), then its coefficients (laid out once per patch set)."""
         if len(pc.values) >= 2**31:
             raise Declined("too many coefficients for 32-bit device indices")
         coeffs = self._coeff_bufs.get(pc)
@@ -1035,7 +1035,7 @@ class OpenCLBackend:
             self._coeff_bufs[pc] = coeffs
         u12 = self._per_ensemble(ens, "angular", lambda: tuple(self._const(f, np.float32) for f in ens.factors[:2]))
         rows = tuple(
-            self._const(mixed_rows(u, idx, wt, 8 * groups), np.float32)
+            self._const(mixed_rows(u, idx, wt, dp), np.float32)
             for u, idx, wt in zip(ens.factors[2:], (mixes.light, mixes.view), (mixes.light_w, mixes.view_w))
         )
         return u12 + rows + coeffs
