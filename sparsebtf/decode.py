@@ -118,13 +118,19 @@ def check_image(meta, light: int, view: int) -> None:
 
 
 def check_rect(meta, y0: int, y1: int, x0: int, x1: int) -> None:
-    """A texel rectangle within the texture.
+    """A texel rectangle within the texture, at least one texel wide and high.
 
     >>> check_rect(tiny.meta, 0, 7, 0, 1)
     Traceback (most recent call last):
     ...
     sparsebtf.errors.ParameterError: texel rectangle x 0..0, y 0..6 is outside the 6 x 6 texture
+    >>> check_rect(tiny.meta, 0, 5, 2, 2)
+    Traceback (most recent call last):
+    ...
+    sparsebtf.errors.ParameterError: texel rectangle of 0 x 5 texels (width x height) is empty
     """
+    if y1 <= y0 or x1 <= x0:
+        raise ParameterError(f"texel rectangle of {x1 - x0} x {y1 - y0} texels (width x height) is empty")
     if not (0 <= y0 < y1 <= meta.height and 0 <= x0 < x1 <= meta.width):
         raise ParameterError(
             f"texel rectangle x {x0}..{x1 - 1}, y {y0}..{y1 - 1} is outside the {meta.width} x {meta.height} texture"

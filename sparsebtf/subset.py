@@ -27,6 +27,7 @@ import numpy as np
 
 from .archive import CHANNELS, Archive, column_blobs, header_fields, write_sections
 from .coding import Coded, take
+from .decode import check_rect
 from .directions import INTERPOLATIONS, check_angles
 from .errors import ParameterError
 
@@ -124,8 +125,7 @@ def subset(archive: str | Path, scene: dict, out: str | Path) -> Path:
     if not lights or not views:
         raise ParameterError("the scene names no light or no view direction")
     x, y, w, h = scene.get("rect", [0, 0, m.width, m.height])
-    if not (0 <= x and 0 <= y and w > 0 and h > 0 and x + w <= m.width and y + h <= m.height):
-        raise ParameterError(f"scene rect {[x, y, w, h]} is outside the {m.width} x {m.height} texture")
+    check_rect(m, y, y + h, x, x + w)
     py0, px0, py1, px1 = y // P, x // P, -(-(y + h) // P), -(-(x + w) // P)
     scene_grid = {"scene_patch_origin": [py0, px0], "scene_patch_grid": [py1 - py0, px1 - px0]}
     entry = arc.header.get("deblock")

@@ -166,6 +166,11 @@ def test_images_and_scenes_refused_alike(doors):
             {"light": 1, "view": 1, "crop": "1,2,3"},
             "crop = '1,2,3'",
         ),
+        (
+            ["--light", "1", "--view", "1", "--crop", "1,2,0,3"],
+            {"light": 1, "view": 1, "crop": "1,2,0,3"},
+            "texel rectangle of 0 x 3 texels (width x height) is empty",
+        ),
     ]
     for flags, query, words in image_cases:
         code, message = cli(d, "decompress", "a.sbtf", "-o", "i.png", *flags)
@@ -177,6 +182,7 @@ def test_images_and_scenes_refused_alike(doors):
         ({"lights": [[95, 0]], "view_indices": [0]}, "theta = 95"),
         ({"light_indices": [99], "view_indices": [0]}, "scene direction index 99: outside 0..5"),
         ({"rect": [0, 0, 50, 50], "light_indices": [0], "view_indices": [0]}, "outside the 9 x 9 texture"),
+        ({"rect": [2, 2, 4, 0], "light_indices": [0], "view_indices": [0]}, "rectangle of 4 x 0 texels"),
     ]
     for scene, words in scene_cases:
         (d / "scene.json").write_text(json.dumps(scene))
