@@ -113,7 +113,7 @@ def _register(layout: Layout, db: JobStore, name: str, res, timings: dict, d) ->
     os.replace(tmp, dest)
     info = {c: {"k": e.k, "dims": list(e.dims)} for c, e in load_ensembles(dest).items()}
     db.add_ensemble(name, str(dest), info)
-    report = {"ensemble": name, **training_report(res.training or {}, timings, info)}
+    report = {"ensemble": name, **training_report(res.training or {}, timings, info, res.settings)}
     write_training_report(report, d / "report.json")
 
 

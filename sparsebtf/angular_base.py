@@ -78,11 +78,16 @@ class Base:
 
     def patches(self, ids: np.ndarray, patch: int, cols: int, n_light: int, n_view: int) -> np.ndarray:
         """(3, n, P, P, L, V) YUV of the base over patches ``ids`` of a grid ``cols`` patches wide."""
+        w = self._patch_weights(ids, patch, cols)
+        return self._channels(w, self.angular).reshape(3, len(w), patch, patch, n_light, n_view)
+
+    def _patch_weights(self, ids: np.ndarray, patch: int, cols: int) -> np.ndarray:
+        """(n, P, P, c) texel weights over patches ``ids`` of a grid ``cols`` patches wide."""
         ids = np.asarray(ids, np.int64)
         r = np.arange(patch)
         ys = (ids // cols)[:, None, None] * patch + r[None, :, None]
         xs = (ids % cols)[:, None, None] * patch + r[None, None, :]
-        return self._channels(self._weights(ys, xs), self.angular).reshape(3, len(ids), patch, patch, n_light, n_view)
+        return self._weights(ys, xs)
 
     def texel(self, y: int, x: int, n_light: int, n_view: int) -> np.ndarray:
         """(3, L, V) YUV of the base at one texel."""
@@ -112,16 +117,6 @@ class Base:
         if n <= 0:
             return None
         return Base(self.channel[:n], self.angular[:, :n], self.spatial[..., :n], self.origin, self.dtype)
-
-    def gathered(self, ids: np.ndarray, patch: int, cols: int) -> Base:
-        """The base over patches ``ids`` (of a grid ``cols`` wide) laid side by side in one patch
-        row, as the trial's store lays out its sampled patches."""
-        r = np.arange(patch)
-        ys = (np.asarray(ids) // cols)[:, None, None] * patch + r[None, :, None]  # (n, P, 1)
-        xs = (np.asarray(ids) % cols)[:, None, None] * patch + r[None, None, :]  # (n, 1, P)
-        w = self._weights(ys, xs)  # (n, P, P, c)
-        spatial = np.ascontiguousarray(w.transpose(1, 0, 2, 3).reshape(patch, len(ids) * patch, -1))
-        return Base(self.channel, self.angular, spatial, (0, 0), self.dtype)
 
     def save(self, path: str | Path) -> None:
         """Keep the base beside a run's checkpoint (a resumed run reuses it)."""
@@ -264,6 +259,32 @@ class ResidualStore(BTFStore):
             Mixes(np.array([[light]]), one, np.array([[view]]), one), (0, 0, m.width, m.height), m.n_view
         )
         return img - np.tensordot(yuv[0], YUV_TO_RGB.astype(np.float32), axes=([2], [1]))
+
+
+def gathered(bases: list[Base], picks: list[tuple[int, int]], patch: int, cols: list[int]) -> Base:
+    """One base over the sampled patches ``picks`` ((input, patch) pairs; input i's grid is
+    ``cols[i]`` patches wide) laid side by side in one patch row, as the trial's store lays them
+    out: every input's components, each weighted zero outside its own input's patches, so each
+    patch gets its own input's base.
+
+    >>> b = Base(np.array([0]), np.ones((4, 1), np.float32), np.arange(4.0, dtype=np.float32).reshape(2, 2, 1))
+    >>> g = gathered([b, b], [(0, 3), (1, 1)], 1, [2, 2])
+    >>> g.n, g.spatial[..., 0].tolist(), g.spatial[..., 1].tolist()
+    (2, [[3.0, 0.0]], [[0.0, 1.0]])
+    """
+    ids = np.array([p for _, p in picks])
+    owner = np.repeat([i for i, _ in picks], patch)  # the input of each texel column
+    spatial = []
+    for i, b in enumerate(bases):
+        w = b._patch_weights(ids, patch, cols[i]).transpose(1, 0, 2, 3).reshape(patch, len(ids) * patch, -1)
+        spatial.append(np.where((owner == i)[None, :, None], w, np.float32(0)))
+    return Base(
+        np.concatenate([b.channel for b in bases]),
+        np.concatenate([b.angular for b in bases], axis=1),
+        np.ascontiguousarray(np.concatenate(spatial, axis=2), dtype=np.float32),
+        (0, 0),
+        bases[0].dtype,
+    )
 
 
 def attach(path: str | Path, base: Base) -> Path:

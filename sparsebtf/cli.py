@@ -216,12 +216,13 @@ def cmd_train(a: argparse.Namespace) -> None:
         from .report import training_report, write_training_report
 
         dicts = {c: {"k": e.k, "dims": list(e.dims)} for c, e in load_ensembles(res.output).items()}
-        write_training_report(training_report(res.training or {}, res.timings, dicts), a.report)
+        write_training_report(training_report(res.training or {}, res.timings, dicts, res.settings), a.report)
     emit(
         {"out": str(res.output), "channels": info, "timings": res.timings, "executor": res.executor},
         a.json,
         f"wrote {res.output}: K={job.dictionaries} per channel; "
         + "; ".join(f"{c}: {_trained(v)}" for c, v in info.items())
+        + (_why(res.settings) if res.settings else "")
         + _ran_on(res.executor),
     )
 
@@ -349,7 +350,10 @@ def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
 
 def cmd_info(a: argparse.Namespace) -> None:
     from .decode import FactorDecoder, open_decoder
+    from .ensemble import is_npz
 
+    if Path(a.archive).is_file() and is_npz(a.archive):
+        return _info_ensemble(a)
     dec = open_decoder(a.archive)
     if isinstance(dec, FactorDecoder):
         return _info_factors(a, dec)
@@ -434,7 +438,43 @@ def _why(settings: dict) -> str:
         + ("no room" if r[key] is None else f"{r[key]:.4g}")
         for r in settings["trial"]
     )
-    return f" (auto: best {key} on {settings['patches']} sampled patches at equal storage: {rows})"
+    n = settings["patches"]
+    return f" (auto: best {key} on {n} sampled patch{'es' if n != 1 else ''} at equal storage: {rows})"
+
+
+def _info_ensemble(a: argparse.Namespace) -> None:
+    """``info`` of an ``.sbens``: its dictionaries and the settings they were trained for, which
+    a compress with it takes where its own are auto."""
+    from .ensemble import ensemble_settings, load_ensembles
+
+    ens, settings = load_ensembles(a.archive), ensemble_settings(a.archive)
+    info = {
+        "kind": "ensemble",
+        "bytes": Path(a.archive).stat().st_size,
+        "channels": {c: {"k": e.k, "dims": list(e.dims)} for c, e in ens.items()},
+        "settings": settings,
+    }
+    if settings is None:
+        trained = (
+            "no recorded settings (an imported or older file): a compress with it puts its auto settings to its trial"
+        )
+    else:
+        trained = (
+            f"trained for domain {settings['domain']}, "
+            + ("normalised" if settings["normalise"] == "on" else "not normalised")
+            + (
+                f", on each input less its own {settings['base']}-component base (a compress with it codes "
+                "against the material's own)"
+                if settings.get("base")
+                else ", on whole patches (a compress with it puts bases to its trial)"
+            )
+        )
+    text = (
+        f"{a.archive}: ensemble, {info['bytes']} bytes; "
+        + ", ".join(f"{c} {e.k} dictionaries of {' x '.join(map(str, e.dims))}" for c, e in ens.items())
+        + f"\n  {trained}"
+    )
+    emit(info, a.json, text)
 
 
 def _info_factors(a: argparse.Namespace, dec) -> None:
@@ -639,7 +679,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="one YUV channel of the angular image (e.g. the chroma of an imported reference material)",
     )
 
-    s = add("info", cmd_info, "storage breakdown of an archive")
+    s = add("info", cmd_info, "storage breakdown of an archive, or an ensemble's dictionaries and settings")
     s.add_argument("archive")
 
     s = add("report", cmd_report, "reconstruction error against a reference BTF")

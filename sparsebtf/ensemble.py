@@ -118,6 +118,19 @@ def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32",
     return Path(path)
 
 
+def is_npz(path: str | Path) -> bool:
+    """Whether the file begins as a .npz (a zip) does, as every ``.sbens`` does.
+
+    >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
+    >>> (tmp / "x.bin").write_bytes(b"SBTF")
+    4
+    >>> is_npz(save_ensembles(tmp / "z.sbens", ens)), is_npz(tmp / "x.bin")
+    (True, False)
+    """
+    with open(path, "rb") as f:
+        return f.read(4) == b"PK\x03\x04"
+
+
 def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
     """The ensembles of an ``.sbens`` file, per channel, as float32; a file that is not one is a
     clear error.
@@ -130,9 +143,8 @@ def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
     sparsebtf.errors.FormatError: ...bad.sbens: not a sparsebtf ensemble file (an .sbens is a .npz archive)
     """
     path = Path(path)
-    with open(path, "rb") as f:
-        if f.read(4) != b"PK\x03\x04":
-            raise FormatError(f"{path}: not a sparsebtf ensemble file (an .sbens is a .npz archive)")
+    if not is_npz(path):
+        raise FormatError(f"{path}: not a sparsebtf ensemble file (an .sbens is a .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["format"]) != FORMAT:

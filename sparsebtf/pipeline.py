@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import defaults
-from .angular_base import Base, ResidualStore, attach, fit_base
+from .angular_base import Base, ResidualStore, attach, fit_base, gathered
 from .archive import normalisation_bytes
 from .backends import Dispatch, get_backend
 from .compress import EncodeResult, check_ensembles, compress, normalisation_stats
@@ -434,7 +434,19 @@ def shared_bases(job: Job, stores: list[BTFStore], domain: Domain, ws: Path) -> 
     usable = isinstance(job.base, int) and job.base > 0 and job.normalise != "on" and domain.linear
     if not usable:
         return [None] * len(stores)
-    return [fitted_base(st, job.base, job.seed, ws, "base" if i == 0 else f"base-{i}") for i, st in enumerate(stores)]  # type: ignore[arg-type]
+    return fitted_bases(stores, job.base, job.seed, ws)  # type: ignore[arg-type,return-value]
+
+
+def fitted_bases(stores: list[BTFStore], components: int, seed: int, ws: Path) -> list[Base]:
+    """Per input, its :func:`fitted_base` (one file each in ``ws``: the trial's fit is the encode's
+    or the training's).
+
+    >>> with tiny_store() as st:
+    ...     bases = fitted_bases([st, st], 2, 0, tmp)
+    >>> [b.n for b in bases], sorted(p.name for p in tmp.glob("base*.npz"))
+    ([2, 2], ['base-1.npz', 'base.npz'])
+    """
+    return [fitted_base(st, components, seed, ws, "base" if i == 0 else f"base-{i}") for i, st in enumerate(stores)]
 
 
 def choose_settings(
@@ -447,9 +459,12 @@ def choose_settings(
     candidate's payload; a normalised candidate's share of the normalisation table included, and
     the candidate not run when that share leaves no room), the one with the lowest linear MSE kept (the highest PU2-PSNR when the job targets it).
     ``base`` = auto is chosen alike: without normalisation in the linear domain each of
-    :data:`~sparsebtf.defaults.BASE_CANDIDATES` is a candidate: the sampled patches less the
-    job's base (:func:`fitted_base`, once on the whole input, and reused by the encode), charged
-    their share of its bytes, measured with the base added back. The
+    :data:`~sparsebtf.defaults.BASE_CANDIDATES` is a candidate: the sampled patches less their
+    input's base (:func:`fitted_bases`, once on each whole input, and reused by the encode or the
+    training), charged their share of its bytes, measured with the base added back. A compress
+    job with a given ensemble so measures whether its whole-patch dictionaries gain from a base;
+    a train job (and a compress job that trains), whose trial trains on the residual, whether
+    residual dictionaries gain. The
     measurements are returned (and kept in ``ws``, so a resumed run chooses the same). An
     ensemble trained by sparsebtf records its settings; a job using it takes those instead.
 
@@ -474,9 +489,9 @@ def choose_settings(
     linear_only = job.target_mse is not None or job.target_psnr is not None  # absolute targets: linear
     doms = (("linear",) if linear_only else DOMAINS) if job.domain == "auto" else (job.domain,)
     # base = auto: measured for a compress job (with a given ensemble too: the trial codes with
-    # it, so whether whole-patch dictionaries gain from a base is measured); a train job's is 0.
-    given = isinstance(job.base, int) or job.kind != "compress"
-    bases = (job.base if isinstance(job.base, int) else 0,) if given else defaults.BASE_CANDIDATES
+    # it, so whether whole-patch dictionaries gain from a base is measured) and for a train job
+    # (whose trial trains on the residual, so whether residual dictionaries gain is measured).
+    bases = (job.base,) if isinstance(job.base, int) else defaults.BASE_CANDIDATES
     # A shared base only in the linear domain without normalisation (sparsebtf.angular_base).
     cands = [(n, d, b) for n in norms for d in doms for b in (bases if (n, d) == ("off", "linear") else (0,))]
     if len(cands) == 1:
@@ -486,8 +501,8 @@ def choose_settings(
         info = json.loads(saved.read_text())
         return replace(job, **info["chosen"]), info
     trial, picks = _trial_store(stores, ws / "trial", job.patch, job.seed)
-    most = max(b for *_, b in cands)  # one base for every candidate: its components are nested
-    full = fitted_base(stores[0], most, job.seed, ws) if most else None
+    most = max(b for *_, b in cands)  # one base per input for every candidate: its components are nested
+    fulls = fitted_bases(stores, most, job.seed, ws) if most else []
     share = trial.n_patches / sum(st.n_patches for st in stores)
     objective = "pu2_psnr" if job.target_pu2_psnr is not None else "mse"
     table = normalisation_bytes(trial.meta.n_light, trial.meta.n_view)
@@ -503,15 +518,17 @@ def choose_settings(
     room, rows = given, []
     for n, d, b in cands:
         budget = {}
-        # A base candidate: the sampled patches less the job's base (fitted on the whole input),
-        # its share of the base's bytes charged; the base is added to the trial's archive after.
-        part = full.top(b) if full is not None else None
-        coded = (
-            _trial_store([ResidualStore(stores[0].path, part)], ws / "trial" / "base", job.patch, job.seed)[0]
-            if part
-            else trial
-        )
-        charge = share * table if n == "on" and charged else share * part.nbytes if part else 0.0
+        # A base candidate: the sampled patches less their input's base (fitted on the whole
+        # input), a share of the bases' bytes charged; the bases are added to the trial's archive after.
+        parts = [f.top(b) for f in fulls] if b else []
+        if parts:
+            residuals = [ResidualStore(st.path, p) for st, p in zip(stores, parts)]
+            coded = _trial_store(residuals, ws / "trial" / "base", job.patch, job.seed)[0]  # the same picks
+            for r in residuals:
+                r.close()
+        else:
+            coded = trial
+        charge = share * table if n == "on" and charged else share * sum(p.nbytes for p in parts)
         if room is not None and job.params().allocate == "global":
             if room < charge:
                 rows.append({"normalise": n, "domain": d, "base": b, "mse": None, "pu2_psnr": None, "bytes": None})
@@ -554,21 +571,19 @@ def choose_settings(
                 coded.close()
         dec = Decoder(out, backend)
         payload = dec.archive.storage()["allocated_bytes"]
-        if part is not None:
+        if parts:
             dec.close()
-            dec = Decoder(
-                attach(out, part.gathered(np.array([p for _, p in picks]), job.patch, stores[0].cols)), backend
-            )
+            dec = Decoder(attach(out, gathered(parts, picks, job.patch, [st.cols for st in stores])), backend)
         ev = evaluate(dec, trial, pca=False)
         room = payload if room is None else room
-        spent = payload + (charge if n == "on" and charged or part is not None else 0)
+        spent = payload + (charge if n == "on" and charged or parts else 0)
         rows.append(
             {"normalise": n, "domain": d, "base": b, "mse": ev["mse"], "pu2_psnr": ev["pu2_psnr"], "bytes": spent}
         )
     rows_run = [r for r in rows if r["mse"] is not None]
     best = min(rows_run, key=lambda r: r["mse"]) if objective == "mse" else max(rows_run, key=lambda r: r["pu2_psnr"])
     info = {
-        "chosen": {k: best[k] for k in ("normalise", "domain", "base") if k != "base" or job.kind == "compress"},
+        "chosen": {k: best[k] for k in ("normalise", "domain", "base")},
         "objective": objective,
         "compared_normalise": len(norms) > 1,  # so the preset's storage holds the table (see Params)
         "patches": trial.n_patches,

@@ -134,16 +134,17 @@ def _trace_panel(ax, traces: dict[str, list[dict]], title: str) -> None:
         ax.legend()
 
 
-def training_report(training: dict, timings: dict, info: dict) -> dict:
+def training_report(training: dict, timings: dict, info: dict, settings: dict | None = None) -> dict:
     """What a training run reports: the dictionaries (``info``: K and dims per channel), the
-    stage timings, and per channel how training stopped and its trace (objective against time).
+    stage timings, per channel how training stopped and its trace (objective against time), and
+    the trial behind its auto settings (``settings``: what was chosen and each candidate's error).
 
     >>> rep = training_report({"Y": {"stopped": "binary", "trace": [], "iterations": 0}}, {"train": 1.0}, {})
     >>> rep["training_trace"]["Y"]["stopped"]
     'binary'
     """
     traces = {c: {"stopped": v["stopped"], "trace": v["trace"]} for c, v in training.items()}
-    return {"info": info, "timings": timings, "training_trace": traces}
+    return {"info": info, "timings": timings, "training_trace": traces, "settings": settings}
 
 
 def write_training_report(report: dict, path: str | Path) -> None:

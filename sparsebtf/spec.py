@@ -192,7 +192,8 @@ class Job:
         "components of a shared angular base, stored once (an angular image and a weight per texel each, "
         "chosen over Y, U and V by energy, out of the same budget); the dictionaries code what is left. "
         f"0: none (the paper); auto: {', '.join(map(str, defaults.BASE_CANDIDATES))} compared by the trial of "
-        "auto settings at equal storage (a compress job; a train job's auto is 0). Training with N: "
+        "auto settings at equal storage (a train job's trial trains on what is left, so it measures "
+        "whether residual dictionaries gain). Training with N: "
         "the dictionaries learn what is left of each input less its own N-component base, and the "
         "ensemble records N, so a compress with it takes N too. Only in the linear domain without normalisation",
         lo=0,

@@ -254,3 +254,53 @@ def test_an_ensemble_trained_less_a_base_brings_it_along(case, tmp_path):
             assert [r["base"] for r in res.settings["trial"]] == [0, 1, 3]
         mse[b] = linear_mse(Decoder(res.output), st)
     assert mse[2] < 0.85 * mse[0]  # 0.77 measured
+
+
+@pytest.fixture(scope="module")
+def other(case):
+    """A second input for training: an 8 x 8 fabric on the case's directions (2 x 2 patches of 4)."""
+    d, st, *_ = case
+    ost = ingest(SynthSource("fabric", 8, st.meta.light, st.meta.view, seed=3), d / "other", 4)
+    yield ost
+    ost.close()
+
+
+def test_the_trial_gives_each_sampled_patch_its_own_inputs_base(case, other, tmp_path):
+    """The trial of several inputs samples the same patches of each input less its base, and its
+    gathered base (two inputs, two bases of their own) adds back to the sampled input exactly."""
+    from sparsebtf.angular_base import gathered
+    from sparsebtf.color import YUV_TO_RGB
+    from sparsebtf.pipeline import _trial_store
+
+    _, st, _, _, _ = case
+    stores, bases = [st, other], [fit_base(st, 2), fit_base(other, 1)]
+    trial, picks = _trial_store(stores, tmp_path / "t", 4, 0)
+    residuals = [ResidualStore(s.path, b) for s, b in zip(stores, bases)]
+    rtrial, rpicks = _trial_store(residuals, tmp_path / "r", 4, 0)
+    assert rpicks == picks and {i for i, _ in picks} == {0, 1}
+    g = gathered(bases, picks, 4, [s.cols for s in stores])
+    n, (light, view) = len(picks), (st.meta.n_light, st.meta.n_view)
+    rgb = np.moveaxis(np.tensordot(YUV_TO_RGB, g.patches(np.arange(n), 4, n, light, view), axes=([1], [0])), 0, 1)
+    want = trial.read_patches(0, n).astype(np.float64)
+    np.testing.assert_allclose(rtrial.read_patches(0, n) + rgb, want, atol=1e-5 * np.abs(want).max())
+    assert np.abs(rgb).max() > 0.1 * np.abs(want).max()  # the bases are not nothing
+    for s in (trial, rtrial, *residuals):
+        s.close()
+
+
+def test_a_train_jobs_auto_base_is_chosen_by_its_trial_and_recorded(case, other, tmp_path):
+    """A train job's ``base = auto`` (two inputs) puts 0, 1 and 3 components to its trial, whose
+    dictionaries train on what is left, and trains and records the one with the lowest error."""
+    from sparsebtf.ensemble import ensemble_settings
+    from sparsebtf.pipeline import run
+    from sparsebtf.spec import Job
+
+    _, st, _, _, _ = case
+    job = {"kind": "train", "inputs": [str(st.path), str(other.path)], "output": str(tmp_path / "e.sbens")}
+    small = {"patch": 4, "dictionaries": 2, "samples": 8, "max_outer": 1, "train_sparsity": TAU[0]}
+    res = run(Job.from_json({**job, **small, "normalise": "off", "domain": "linear", "backend": "numpy"}))
+    rows = res.settings["trial"]
+    assert [r["base"] for r in rows] == [0, 1, 3] and all(r["mse"] > 0 for r in rows)
+    best = min(rows, key=lambda r: r["mse"])
+    assert res.settings["chosen"]["base"] == best["base"]
+    assert ensemble_settings(res.output).get("base") == (best["base"] or None)

@@ -78,6 +78,20 @@ def test_screened_compress_says_so(workdir):
     ]
 
 
+def test_info_of_an_ensemble(workdir):
+    """``info e.sbens``: its dictionaries and the settings they were trained for, as recorded."""
+    from sparsebtf.ensemble import ensemble_settings, load_ensembles
+
+    info = json.loads(run("info", "e.sbens", "--json", cwd=workdir).stdout)
+    ens = load_ensembles(workdir / "e.sbens")
+    assert info["channels"] == {c: {"k": 2, "dims": list(e.dims)} for c, e in ens.items()}
+    assert info["settings"] == ensemble_settings(workdir / "e.sbens") and info["settings"]["domain"]
+    assert info["bytes"] == (workdir / "e.sbens").stat().st_size
+    text = run("info", "e.sbens", cwd=workdir).stdout
+    assert f"Y 2 dictionaries of 4 x 4 x {' x '.join(map(str, ens['Y'].dims[2:]))}" in text
+    assert f"trained for domain {info['settings']['domain']}" in text
+
+
 def test_train_start_options(workdir):
     """--init hosvd starts from the data's principal axes: after the same 2 annealing steps its
     representation error is below the seed's random start's."""

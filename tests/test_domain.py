@@ -207,23 +207,26 @@ def test_no_trial_where_the_table_leaves_no_room(encoded, tmp_path):
 
 
 def test_trained_ensembles_carry_their_settings(encoded, tmp_path):
-    """A train job records the settings it chose in the .sbens; a compress job with that ensemble
-    and auto settings encodes as the dictionaries were trained, with no trial of those settings
-    (only of a shared base, where they allow one: the ensemble was trained on whole patches)."""
+    """A train job records the settings it chose in the .sbens (a base only where it trained less
+    one); a compress job with that ensemble and auto settings encodes as the dictionaries were
+    trained, with no trial of those settings (only of a shared base, where they allow one and the
+    ensemble was trained on whole patches)."""
     from sparsebtf.ensemble import ensemble_settings
 
     _, st = encoded
     common = {"inputs": [str(st.path)], "patch": 4, "dictionaries": 2, "backend": "numpy"}
     train = run(Job.from_json({**common, "kind": "train", "output": str(tmp_path / "e.sbens"), "samples": 4}))
     chosen = ensemble_settings(tmp_path / "e.sbens")
-    assert chosen == train.settings["chosen"]
+    assert chosen == {k: v for k, v in train.settings["chosen"].items() if k != "base" or v}
     res = run(
         Job.from_json(
             {**common, "output": str(tmp_path / "a.sbtf"), "tau": [40, 8, 8], "ensemble": str(tmp_path / "e.sbens")}
         )
     )
     header = Decoder(res.output).archive.header
-    if (chosen["normalise"], chosen["domain"]) == ("off", "linear"):  # whole-patch dictionaries: bases tried
+    if chosen.get("base"):  # residual dictionaries: the material's own base of as many components
+        assert res.settings is None and Decoder(res.output).archive.base.n == chosen["base"]
+    elif (chosen["normalise"], chosen["domain"]) == ("off", "linear"):  # whole-patch dictionaries: bases tried
         rows = res.settings["trial"]
         assert [(r["normalise"], r["domain"], r["base"]) for r in rows] == [("off", "linear", b) for b in (0, 1, 3)]
     else:

@@ -278,6 +278,7 @@ def test_train_ensemble_as_a_job_then_use_it(client, material, tmp_path):
     assert "learned" in [e["name"] for e in client.get("/v1/ensembles").json()]
     rep = client.get(f"/v1/jobs/{t['id']}/report").json()
     assert rep["training_trace"]["Y"]["trace"] and rep["info"]["Y"]["k"] == 2
+    assert rep["settings"]["chosen"]["normalise"] == "on" and len(rep["settings"]["trial"]) > 1
     assert client.get(f"/v1/jobs/{t['id']}/archive").status_code == 404
     j = client.post(
         "/v1/jobs", json={"upload_id": u["id"], "tau": [30, 8, 8], "ensemble": "learned", "normalise": True}

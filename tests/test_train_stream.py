@@ -148,8 +148,11 @@ def test_a_budget_too_small_for_one_update_keeps_the_start(tmp_path):
 
 
 def test_train_report_has_the_trace(tmp_path):
-    """`train --report` writes each channel's trace (objective against seconds) and a plot."""
+    """`train --report` writes each channel's trace (objective against seconds), the trial behind
+    its auto base (recorded in the ensemble as chosen), and a plot."""
     import json
+
+    from sparsebtf.ensemble import ensemble_settings
 
     flags = ["--report", str(tmp_path / "t.json"), "--samples", "1", "--max-outer", "3", "--max-inner", "1"]
     r = train_cli(tmp_path, "fabric", *flags)
@@ -160,6 +163,10 @@ def test_train_report_has_the_trace(tmp_path):
         trace = rep["training_trace"][c]["trace"]
         assert 1 <= len(trace) <= 3 and rep["training_trace"][c]["stopped"] in ("binary", "max_outer")
         assert all(b["elapsed"] >= a["elapsed"] for a, b in zip(trace, trace[1:]))
+    trial, chosen = rep["settings"]["trial"], rep["settings"]["chosen"]
+    assert [r["base"] for r in trial] == [0, 1, 3] and chosen["base"] == min(trial, key=lambda r: r["mse"])["base"]
+    assert ensemble_settings(tmp_path / "e.sbens") == {k: v for k, v in chosen.items() if k != "base" or v}
+    assert "auto: best mse on 1 sampled patch at equal storage: linear/off " in r.stdout  # its one patch
     assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
 
 
