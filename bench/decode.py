@@ -13,7 +13,8 @@ Then the same archive as the defaults often write it: with a shared angular base
 Y 2 and V 1, as on leather) and/or a fitted border filter (depth 2). Their images are finished on
 the device (``Finish``: filter, crop, base, colour); the column "host finish" is the same decode
 with that last step in numpy on the host, as before it moved (the OpenCL decode to YUV, then
-:func:`~sparsebtf.backends.finished` and the colour matrix), all round robin.
+:func:`~sparsebtf.backends.finished` and the colour matrix), round robin; the device finish also
+back to back, as the first table's "in sequence" columns.
 
     python bench/decode.py [--repeats 5]
 """
@@ -164,8 +165,10 @@ def extras(tmp: Path, header: dict, ens: dict, chans: dict, backend, dirs: np.nd
         rng.standard_normal((400, 400, 3)).astype(np.float16).astype(np.float32),
     )
     deblock = {"depth": 2, "weights": (0.1 * rng.standard_normal((2, 3, 2))).tolist()}
-    print("\nthe defaults' extras, OpenCL, ms per image, round robin:")
-    print(f"{'archive':<28}{'one sampled':>14}{'host finish':>14}{'16 interp.':>14}{'host finish':>14}")
+    print("\nthe defaults' extras, OpenCL, ms per image: in sequence (back to back), and round robin (rr: each")
+    print("call after the others' work):")
+    heads = ("one, in seq.", "one, rr", "host fin., rr", "16, in seq.", "16, rr", "host fin., rr")
+    print(f"{'archive':<16}" + "".join(f"{h:>15}" for h in heads))
     for name, b, d in (
         ("plain", None, None),
         ("base", base, None),
@@ -179,13 +182,9 @@ def extras(tmp: Path, header: dict, ens: dict, chans: dict, backend, dirs: np.nd
         for tag, dec in (("dev", dev), ("host", host)):
             fns[tag + "1"] = functools.partial(dec.angular_image, 40, 100)
             fns[tag + "16"] = functools.partial(dec.interpolated_images, dirs, "gaussian")
-        t = round_robin(fns, repeats, 0.0)
-        print(
-            f"{name:<28}"
-            + "".join(
-                f"{t[k] * 1e3 / (16 if k.endswith('16') else 1):>14.1f}" for k in ("dev1", "host1", "dev16", "host16")
-            )
-        )
+        t = {k + "seq": median_time(fns[k], repeats) for k in ("dev1", "dev16")} | round_robin(fns, repeats, 0.0)
+        keys = ("dev1seq", "dev1", "host1", "dev16seq", "dev16", "host16")
+        print(f"{name:<16}" + "".join(f"{t[k] * 1e3 / (16 if '16' in k else 1):>15.1f}" for k in keys))
 
 
 if __name__ == "__main__":

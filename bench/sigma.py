@@ -45,12 +45,13 @@ REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-data"
 
 
 def ensemble_file(
-    tmp: Path, other: Path | None, n: int, init: str, normalise: bool, domain: str, base: int = 0
+    tmp: Path, other: Path | None, n: int, init: str, normalise: bool, domain: str, base: int | str = 0
 ) -> Path:
     """The released ensemble as a file (``other`` is None), or one trained by the pipeline on the
     store ``other`` at SparseBTF(n)'s tau, on patches in the domain and normalised as the encoded
     material will be, less ``base`` components of its own shared base (recorded in the file, so
-    the encode takes as many of the encoded material's own)."""
+    the encode takes as many of the encoded material's own; ``auto``: as many as the train job's
+    trial chooses)."""
     if other is None:
         out = tmp / "released.sbens"
         if not out.exists():
@@ -100,8 +101,9 @@ def main() -> None:
     ap.add_argument(
         "--train-base",
         default="0",
-        help="--ensemble trained: train less a shared base of N components, side by side (e.g. 0,3); "
-        "the encode then takes N of its material's own (0: whole patches, the encode's trial may still add one)",
+        help="--ensemble trained: train less a shared base of N components, side by side (e.g. 0,3,auto); "
+        "the encode then takes N of its material's own (0: whole patches, the encode's trial may still add one; "
+        "auto: the train job's trial picks N, its default)",
     )
     ap.add_argument(
         "--budget-bytes", type=int, default=None, help="SparseBTF rows at this payload instead of the preset's storage"
@@ -126,7 +128,11 @@ def main() -> None:
         for codec in a.codec.split(",")
         for alloc in (a.allocate.split(",") if codec != "pca" else ["-"])
         for dom in (a.domain.split(",") if codec != "pca" else ["linear"])
-        for tb in ([int(v) for v in a.train_base.split(",")] if codec != "pca" and a.ensemble == "trained" else [0])
+        for tb in (
+            [v if v == "auto" else int(v) for v in a.train_base.split(",")]
+            if codec != "pca" and a.ensemble == "trained"
+            else [0]
+        )
     ]
     if released and not (REFERENCE / "DictEnsOrth4DY.bin").exists():
         raise SystemExit(f"--ensemble released needs {REFERENCE}; use --ensemble trained")
