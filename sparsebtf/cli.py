@@ -350,9 +350,9 @@ def rainer_equal_storage(payload: int, height: int, width: int) -> dict:
 
 def cmd_info(a: argparse.Namespace) -> None:
     from .decode import FactorDecoder, open_decoder
-    from .ensemble import is_npz
+    from .ensemble import is_ensemble
 
-    if Path(a.archive).is_file() and is_npz(a.archive):
+    if Path(a.archive).is_file() and is_ensemble(a.archive):
         return _info_ensemble(a)
     dec = open_decoder(a.archive)
     if isinstance(dec, FactorDecoder):

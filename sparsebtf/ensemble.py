@@ -10,6 +10,7 @@ mode j, the float32 (or, exported, float16) array ``C/U{j}`` of shape (K, n_j, n
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -118,17 +119,21 @@ def save_ensembles(path, ensembles: dict[str, Ensemble], dtype: str = "float32",
     return Path(path)
 
 
-def is_npz(path: str | Path) -> bool:
-    """Whether the file begins as a .npz (a zip) does, as every ``.sbens`` does.
+def is_ensemble(path: str | Path) -> bool:
+    """Whether ``path`` is a zip that holds an ensemble's ``format`` entry, as every ``.sbens``
+    does: ``info`` tells ensembles from archives by it (a zip of EXR images is not one).
 
     >>> ens = {c: random_orthonormal(np.random.default_rng(0), 2, (3, 3, 4, 4)) for c in "YUV"}
-    >>> (tmp / "x.bin").write_bytes(b"SBTF")
-    4
-    >>> is_npz(save_ensembles(tmp / "z.sbens", ens)), is_npz(tmp / "x.bin")
+    >>> with zipfile.ZipFile(tmp / "images.zip", "w") as z:
+    ...     z.writestr("l000_v000.exr", b"")
+    >>> is_ensemble(save_ensembles(tmp / "z.sbens", ens)), is_ensemble(tmp / "images.zip")
     (True, False)
     """
-    with open(path, "rb") as f:
-        return f.read(4) == b"PK\x03\x04"
+    try:
+        with zipfile.ZipFile(path) as z:
+            return "format.npy" in z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
@@ -143,8 +148,9 @@ def load_ensembles(path: str | Path) -> dict[str, Ensemble]:
     sparsebtf.errors.FormatError: ...bad.sbens: not a sparsebtf ensemble file (an .sbens is a .npz archive)
     """
     path = Path(path)
-    if not is_npz(path):
-        raise FormatError(f"{path}: not a sparsebtf ensemble file (an .sbens is a .npz archive)")
+    with open(path, "rb") as f:
+        if f.read(4) != b"PK\x03\x04":
+            raise FormatError(f"{path}: not a sparsebtf ensemble file (an .sbens is a .npz archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             if str(z["format"]) != FORMAT:

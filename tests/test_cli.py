@@ -4,6 +4,7 @@ import json
 import re
 import subprocess
 import sys
+import zipfile
 
 import numpy as np
 import pytest
@@ -188,6 +189,8 @@ def test_decompress_outputs(workdir):
 def test_errors_are_one_line(workdir):
     (workdir / "words.json").write_text('{"theta_deg": ["a", 3], "phi_deg": [0, 0]}')
     (workdir / "list.json").write_text("[1, 2]")
+    with zipfile.ZipFile(workdir / "images.zip", "w") as z:
+        z.writestr("l000_v000.exr", b"not an image")
     for args, pattern in [
         (("compress", "missing.btf", "-o", "x.sbtf"), "no such file"),
         (
@@ -197,6 +200,7 @@ def test_errors_are_one_line(workdir):
         (("compress", "m.btf", "-o", "x.sbtf", "--preset", "17", "--patch", "4"), "preset = 17: must be one of"),
         (("decompress", "m.sbtf", "-o", "x.exr", "--light", "99", "--view", "0"), "outside"),
         (("info", "m.npy"), "not a .sbtf archive"),
+        (("info", "images.zip"), "images.zip: not a .sbtf archive"),  # a zip, not an ensemble
         (("info", "."), ".: a folder, not a .sbtf archive or a .btf"),
         (("compress", "m.btf", "-o", "no/such/m.sbtf"), "output no/such/m.sbtf: the folder"),
         (("synth", "d.npy", "--sampling", "rings:0/40:3/5"), "directions 0 (theta 0, phi 0) and 1 (theta 0, phi 120)"),
