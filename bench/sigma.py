@@ -13,6 +13,8 @@ at the preset's tau, so the material encoded was never seen in training.
                           [--normalise on|off] [--allocate patch,global] [--codec sparsebtf,pca,auto]
                           [--domain linear,log] [--budget-bytes N]
 
+``pu2-psnr`` pools the PU2 error of all angular images (dominated by the worst, grazing ones);
+``pu2 med`` is the median image's PU2-PSNR, the statistic of the seed's Figure 3.
 ``--domain linear,log`` adds log-domain rows (ensembles trained in the same domain).
 ``--pictures DIR`` writes DIR/<material>-<size>.png per material and seed: the original and every
 row's decoding at the frontal and the most grazing direction (as ``bench/pictures.py``).
@@ -147,7 +149,7 @@ def main() -> None:
         f"{a.size} x {a.size} texels, UBO2014 151 x 151, {'normalised' if normalise else 'not normalised'}, ensemble: {where}"
     )
     print(
-        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>20}{'mse':>12}{'psnr':>7}{'pu2-psnr':>9}{'pca mse':>12}{'sigma':>9}"
+        f"{'material':<10}{'seed':>5}{'preset':>7}{'alloc':>20}{'mse':>12}{'psnr':>7}{'pu2-psnr':>9}{'pu2 med':>8}{'pca mse':>12}{'sigma':>9}"
         f"{'pca mse*':>12}{'sigma*':>9}{'bytes':>10}{'base':>6}{'s':>7}"
     )
     rows = []
@@ -210,7 +212,7 @@ def main() -> None:
                         for label, r in shown_rows:
                             print(
                                 f"{m:<10}{seed:>5}{n:>7}{label:>20}{r['mse']:>12.3e}{r['psnr']:>7.2f}{r['pu2_psnr']:>9.2f}"
-                                f"{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
+                                f"{r['per_image']['pu2_psnr']['median']:>8.2f}{r['pca']['mse']:>12.3e}{r['sigma_pca']:>9.2f}{r['pca_shared_dictionaries']['mse']:>12.3e}"
                                 f"{r['sigma_pca_shared_dictionaries']:>9.2f}{r['storage']['total_bytes']:>10}"
                                 f"{base_components(r):>6}{seconds:>7.0f}",
                                 flush=True,

@@ -281,7 +281,7 @@ def cmd_compress(a: argparse.Namespace) -> None:
         )
     if res.report is not None:
         obj["report"] = {k: res.report[k] for k in ("mse", "psnr", "pu2_psnr") if k in res.report}
-        text += f"; MSE {res.report['mse']:.4g}, PU2-PSNR {res.report['pu2_psnr']:.2f} dB (report {a.report})"
+        text += f"; MSE {res.report['mse']:.4g}, {_pu2(res.report)} (report {a.report})"
     emit(obj, a.json, text)
 
 
@@ -499,6 +499,17 @@ def _info_factors(a: argparse.Namespace, dec) -> None:
     emit(info, a.json, text)
 
 
+def _pu2(report: dict) -> str:
+    """PU2-PSNR of all angular images pooled, and of the median image, as the seed's Figure 3 gives it
+    (the pooled figure is dominated by the worst images, typically grazing ones).
+
+    >>> _pu2({"pu2_psnr": 23.9, "per_image": {"pu2_psnr": {"median": 34.65}}})
+    'PU2-PSNR 23.90 dB (median image 34.65 dB)'
+    """
+    median = report.get("per_image", {}).get("pu2_psnr", {}).get("median")
+    return f"PU2-PSNR {report['pu2_psnr']:.2f} dB" + (f" (median image {median:.2f} dB)" if median is not None else "")
+
+
 def cmd_report(a: argparse.Namespace) -> None:
     from . import defaults
     from .decode import Decoder, open_decoder
@@ -509,7 +520,7 @@ def cmd_report(a: argparse.Namespace) -> None:
     with opened_store(a.reference, patch, not a.json) as st:
         res = evaluate(dec, st, pca=not a.no_pca)
     res["storage"] = dec.storage()
-    text = f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  PU2-PSNR {res['pu2_psnr']:.2f} dB" + (
+    text = f"MSE {res['mse']:.4g}  PSNR {res['psnr']:.2f} dB  {_pu2(res)}" + (
         f"  sigma vs PCA {res['sigma_pca']:.3f}" if "sigma_pca" in res else ""
     )
     emit(res, a.json, text)

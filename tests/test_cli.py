@@ -64,6 +64,10 @@ def test_info_and_report_json(workdir):
     for key in ("mse", "psnr", "pu2_psnr", "sigma_pca"):
         assert np.isfinite(rep[key])
     assert rep["mse"] > 0 and rep["per_image"]["psnr"]["min"] <= rep["per_image"]["psnr"]["max"]
+    # the text line gives the pooled PU2-PSNR and the median image's (the seed's Figure 3 statistic)
+    line = run("report", "m.sbtf", "--reference", "m.npy", "--no-pca", cwd=workdir).stdout
+    pooled, median = map(float, re.search(r"PU2-PSNR (\S+) dB \(median image (\S+) dB\)", line).groups())
+    assert (pooled, median) == (round(rep["pu2_psnr"], 2), round(rep["per_image"]["pu2_psnr"]["median"], 2))
 
 
 def test_screened_compress_says_so(workdir):
