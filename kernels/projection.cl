@@ -27,24 +27,53 @@
  * C + oc + j * sc_k + (s / p) * sc_b + l3 * ldc. Launch (VP / 16 TN, slices) with local size
  * (1, 1) (one work-item per `t`) and `t` of N3 * TN float16.
  */
-/* acc = rows r0 .. r0 + TM - 1 of A (n3 rows of pitch lda; rows past n3 re-read row r0) times the
- * kdim x 16 TN matrix B (float16 rows bstride apart): one register tile of `modes43`. */
-#define TILE_PRODUCT(acc, A, r0, n3, lda, B, bstride, kdim)                                \
+/* acc = rows r0 .. r0 + ROWS - 1 of A (n3 rows of pitch lda; rows past n3 re-read row r0) times
+ * the kdim x COLS-vector matrix B (rows of VT vectors, bstride vectors apart): one register tile
+ * of `modes43`. */
+#define TILE_PRODUCT(VT, ROWS, COLS, acc, A, r0, n3, lda, B, bstride, kdim)                   \
     {                                                                                      \
-        long off_[TM];                                                                     \
-        _Pragma("unroll") for (int r_ = 0; r_ < TM; ++r_) {                                \
+        long off_[ROWS];                                                                   \
+        _Pragma("unroll") for (int r_ = 0; r_ < ROWS; ++r_) {                              \
             off_[r_] = (long)((r0) + r_ < (n3) ? (r0) + r_ : (r0)) * (lda);                \
-            _Pragma("unroll") for (int v_ = 0; v_ < TN; ++v_) acc[r_][v_] = 0;             \
+            _Pragma("unroll") for (int v_ = 0; v_ < COLS; ++v_) acc[r_][v_] = 0;           \
         }                                                                                  \
         for (int k_ = 0; k_ < (kdim); ++k_) {                                              \
-            float16 bv_[TN];                                                               \
-            _Pragma("unroll") for (int v_ = 0; v_ < TN; ++v_) bv_[v_] = (B)[k_ * (bstride) + v_]; \
-            _Pragma("unroll") for (int r_ = 0; r_ < TM; ++r_) {                            \
+            VT bv_[COLS];                                                                  \
+            _Pragma("unroll") for (int v_ = 0; v_ < COLS; ++v_) bv_[v_] = (B)[k_ * (bstride) + v_]; \
+            _Pragma("unroll") for (int r_ = 0; r_ < ROWS; ++r_) {                          \
                 const float av_ = (A)[off_[r_] + k_];                                      \
-                _Pragma("unroll") for (int v_ = 0; v_ < TN; ++v_) acc[r_][v_] = av_ * bv_[v_] + acc[r_][v_]; \
+                _Pragma("unroll") for (int v_ = 0; v_ < COLS; ++v_) acc[r_][v_] = av_ * bv_[v_] + acc[r_][v_]; \
             }                                                                              \
         }                                                                                  \
     }
+
+/* One dictionary's C_s panel = A3 (X_s B4) in VT vectors, COLS of them a row, ROWS-row register
+ * tiles; t (local) holds X_s B4, c is the panel's first column of C_s's row 0. */
+#define PANEL(VT, ROWS, COLS, x, ldx, a3, b4, t, c, ldc, n3, n4, vp)                         \
+    {                                                                                      \
+        VT acc[ROWS][COLS];                                                                \
+        for (int r0 = 0; r0 < (n3); r0 += ROWS) { /* t = X_s B4 */                         \
+            TILE_PRODUCT(VT, ROWS, COLS, acc, x, r0, n3, ldx, b4, (vp) / (int)(sizeof(VT) / 4), n4) \
+            _Pragma("unroll") for (int r = 0; r < ROWS; ++r)                               \
+                if (r0 + r < (n3))                                                         \
+                    _Pragma("unroll") for (int v = 0; v < COLS; ++v) t[(r0 + r) * COLS + v] = acc[r][v]; \
+        }                                                                                  \
+        for (int a0 = 0; a0 < (n3); a0 += ROWS) { /* C_s panel = A3 t */                   \
+            TILE_PRODUCT(VT, ROWS, COLS, acc, a3, a0, n3, n3, t, COLS, n3)                 \
+            _Pragma("unroll") for (int r = 0; r < ROWS; ++r)                               \
+                if (a0 + r < (n3))                                                         \
+                    _Pragma("unroll") for (int v = 0; v < COLS; ++v)                       \
+                        ((__global VT *)((c) + (long)(a0 + r) * (ldc)))[v] = acc[r][v];    \
+        }                                                                                  \
+    }
+
+/* Rows of the narrow tiles that `modes43` gives a last panel with at most 8 real columns (151
+ * view directions: 7 of 16), in float8 vectors. Full-size modes43 on the 2-core AMD EPYC, paired
+ * against 16-column tiles there (medians of 10-12): 8 rows 0.91-0.98x the time, 12 rows
+ * 0.97-0.98x, 16 rows 1.03-1.08x (the accumulators spill). */
+#ifndef TM8
+#define TM8 8
+#endif
 
 __kernel void modes43(
     __global const float *X, __global const float *A3, __global const float *B4, __global float *C,
@@ -53,27 +82,21 @@ __kernel void modes43(
 {
     const int n0 = get_global_id(0) * (16 * TN);
     const int s = get_global_id(1);
+    /* The last panel, where no more than 8 of its columns are real: float8 tiles over those 8
+     * (the rest of the panel written as zeros, as zero columns of B4 would give), not 16 TN. */
+    const bool narrow = n4 - n0 <= 8;
     __global const float *x = X + ox + (long)s * n3 * ldx;
     for (int d = 0; d < nk; ++d) {
         __global const float *a3 = A3 + (long)(k0 + d) * n3 * n3;
-        __global const float16 *b4 = (__global const float16 *)(B4 + (long)(k0 + d) * vp * vp + n0);
+        __global const float *b4 = B4 + (long)(k0 + d) * vp * vp + n0;
         __global float *c = C + oc + d * sc_k + (long)(s / p) * sc_b + (long)(s % p) * vp + n0;
-        float16 acc[TM][TN];
-        for (int r0 = 0; r0 < n3; r0 += TM) {  /* t = X_s B4 */
-            TILE_PRODUCT(acc, x, r0, n3, ldx, b4, vp / 16, n4)
-#pragma unroll
-            for (int r = 0; r < TM; ++r)
-                if (r0 + r < n3)
-#pragma unroll
-                    for (int v = 0; v < TN; ++v) t[(r0 + r) * TN + v] = acc[r][v];
-        }
-        for (int a0 = 0; a0 < n3; a0 += TM) {  /* C_s panel = A3 t */
-            TILE_PRODUCT(acc, a3, a0, n3, n3, t, TN, n3)
-#pragma unroll
-            for (int r = 0; r < TM; ++r)
-                if (a0 + r < n3)
-#pragma unroll
-                    for (int v = 0; v < TN; ++v) ((__global float16 *)(c + (long)(a0 + r) * ldc))[v] = acc[r][v];
+        if (narrow) {
+            __local float8 *t8 = (__local float8 *)t;
+            PANEL(float8, TM8, 1, x, ldx, a3, (__global const float8 *)b4, t8, c, ldc, n3, n4, vp)
+            for (int r = 0; r < n3; ++r)
+                for (int v = 8; v < 16 * TN; ++v) c[(long)r * ldc + v] = 0.0f;
+        } else {
+            PANEL(float16, TM, TN, x, ldx, a3, (__global const float16 *)b4, t, c, ldc, n3, n4, vp)
         }
     }
 }
